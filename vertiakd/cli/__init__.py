@@ -1,0 +1,49 @@
+"""The ``vertiakd`` command. Each subcommand imports its part of the project lazily, so that
+``vertiakd log info`` works without the simulator or the server installed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(help="VertiAKD fleet adaptation service.", no_args_is_help=True, add_completion=False)
+log_app = typer.Typer(help="Inspect log files.", no_args_is_help=True)
+app.add_typer(log_app, name="log")
+
+
+@log_app.command("info")
+def log_info(
+    files: list[Path] = typer.Argument(..., help="log files (.npz)"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON instead of a table"),
+) -> None:
+    """Validate log files and print a summary of each."""
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from vertiakd.logs import LogFormatError, read_log, summarize
+
+    console = Console()
+    failed = False
+    for path in files:
+        try:
+            summary = summarize(read_log(path))
+        except LogFormatError as exc:
+            console.print(f"[red]{path}: invalid log: {exc}[/red]")
+            failed = True
+            continue
+        if as_json:
+            print(json.dumps({"file": str(path), **summary}))
+            continue
+        table = Table(title=str(path), show_header=False)
+        for key, value in summary.items():
+            table.add_row(key, json.dumps(value) if isinstance(value, dict) else str(value))
+        console.print(table)
+    if failed:
+        raise typer.Exit(1)
+
+
+def main() -> None:
+    app()

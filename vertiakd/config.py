@@ -1,0 +1,269 @@
+"""One config system with two named presets, ``quick`` (2 CPU cores, the default) and ``paper`` (GPU).
+
+Every size used by the pipeline is a preset value here, never a constant in the code that uses it.
+Units are given in the field comments. ``preset(name)`` is the only way to obtain one; overrides go
+through ``Preset.model_copy(update=...)`` so the config hash (``Preset.digest``) always names what ran.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+# --- State, control and time contract (DESIGN.md "Contracts") ---------------------------------
+DT = 0.1  # s, control and recording period (10 Hz)
+STATE_DIM = 8  # x_t = [0, 0, 0, roll, pitch, 0, yaw_rate, v]
+NEXT_STATE_DIM = 6  # x_{t+1} = [dx, dy, dz, roll', pitch', dyaw] in the gravity-aligned body frame of t
+CONTROL_DIM = 2  # u_t = [steer, speed], each normalised to [-1, 1]
+# The paper calls a transition token p_t = [x_t, u_t, x_{t+1}] an element of R^18, but its own
+# definitions give 8 + 2 + 6 = 16. We follow the definitions: a transition token has 16 entries.
+TOKEN_DIM = STATE_DIM + CONTROL_DIM + NEXT_STATE_DIM
+
+# Physical limits behind the normalised controls (also documented in sim/vehicle.py).
+MAX_STEER_RAD = 0.45  # rad, front wheel angle at steer = +-1 (positive steers left)
+MAX_SPEED_MPS = 5.0  # m/s, commanded longitudinal speed at speed = +-1 (negative drives backwards)
+
+CONFIG_FIELDS = ("mass_scale", "tire_friction", "spring_scale")
+# Training ranges of c = [mass_scale, tire_friction, spring_scale] (paper, Sec. IV-A).
+CONFIG_RANGES: dict[str, tuple[float, float]] = {
+    "mass_scale": (0.5, 2.0),
+    "tire_friction": (0.6, 0.9),
+    "spring_scale": (0.6, 1.8),
+}
+
+
+class ConfigRangeError(ValueError):
+    """A vehicle configuration entry lies outside the training ranges."""
+
+
+class VehicleConfig(BaseModel):
+    """Physical configuration c = [mass_scale, tire_friction, spring_scale] of one vehicle."""
+
+    model_config = ConfigDict(frozen=True)
+
+    mass_scale: float = Field(gt=0, description="chassis mass / nominal chassis mass")
+    tire_friction: float = Field(gt=0, description="rigid tyre friction coefficient")
+    spring_scale: float = Field(gt=0, description="suspension stiffness / nominal stiffness")
+
+    @field_validator("mass_scale", "tire_friction", "spring_scale")
+    @classmethod
+    def _finite(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("must be finite")
+        return value
+
+    @classmethod
+    def parse(cls, text: str) -> VehicleConfig:
+        """Parse ``"0.6,0.75,1.2"`` (mass_scale, tire_friction, spring_scale)."""
+        parts = [p.strip() for p in text.split(",")]
+        if len(parts) != 3:
+            raise ValueError(
+                f"vehicle configuration needs 3 comma-separated numbers "
+                f"{CONFIG_FIELDS}, got {len(parts)}: {text!r}"
+            )
+        try:
+            values = [float(p) for p in parts]
+        except ValueError as exc:
+            raise ValueError(f"vehicle configuration {text!r} is not numeric") from exc
+        return cls.from_array(values)
+
+    @classmethod
+    def from_array(cls, values: np.ndarray | list[float] | tuple[float, ...]) -> VehicleConfig:
+        arr = np.asarray(values, dtype=np.float64).reshape(-1)
+        if arr.shape != (3,):
+            raise ValueError(f"vehicle configuration must have 3 entries {CONFIG_FIELDS}, got {arr.shape}")
+        return cls(**dict(zip(CONFIG_FIELDS, (float(v) for v in arr), strict=True)))
+
+    def as_array(self) -> np.ndarray:
+        """(3,) float64 in CONFIG_FIELDS order."""
+        return np.array([self.mass_scale, self.tire_friction, self.spring_scale], dtype=np.float64)
+
+    def normalized(self) -> np.ndarray:
+        """(3,) min-max normalised to [0, 1] over the training ranges (values outside map outside)."""
+        lo = np.array([CONFIG_RANGES[f][0] for f in CONFIG_FIELDS])
+        hi = np.array([CONFIG_RANGES[f][1] for f in CONFIG_FIELDS])
+        return (self.as_array() - lo) / (hi - lo)
+
+    def out_of_range(self) -> list[str]:
+        """Names and values of entries outside the training ranges (empty when all are inside)."""
+        problems = []
+        for name in CONFIG_FIELDS:
+            lo, hi = CONFIG_RANGES[name]
+            value = getattr(self, name)
+            if not lo - 1e-9 <= value <= hi + 1e-9:
+                problems.append(f"{name}={value:g} outside [{lo:g}, {hi:g}]")
+        return problems
+
+    def require_in_range(self) -> VehicleConfig:
+        problems = self.out_of_range()
+        if problems:
+            raise ConfigRangeError("vehicle configuration out of the training ranges: " + "; ".join(problems))
+        return self
+
+    def label(self) -> str:
+        return f"[{self.mass_scale:g}, {self.tire_friction:g}, {self.spring_scale:g}]"
+
+
+# --- Preset sections ----------------------------------------------------------------------------
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class PatchConfig(_Section):
+    size: int = Field(gt=0)  # px, side of the square vehicle-aligned terrain patch
+    resolution: float = Field(gt=0)  # m/px
+    # Elevation is stored in metres relative to the terrain height under the vehicle and divided by
+    # this global scale (then clipped) to reach [-1, 1] (paper: "globally normalized").
+    elevation_scale: float = 1.0  # m that maps to +-1
+    local_map_size: int = Field(gt=0)  # px, side of the world-aligned local map the vehicle publishes
+
+    @property
+    def extent(self) -> float:
+        """Side of the patch in metres."""
+        return self.size * self.resolution
+
+
+class AutoencoderConfig(_Section):
+    feature_shape: tuple[int, int, int]  # (C, H, W) of the encoder's spatial feature map
+    hidden: int  # channels of the hidden conv layers
+    lr: float = 1e-4
+    batch: int = 64
+    steps: int  # gradient steps per autoencoder
+
+
+class EncoderConfig(_Section):
+    blocks: int = 4
+    d: int = 32
+    heads: int = 4
+    window: int = 64  # L, transitions per trajectory window
+    margin: float = 2.0  # triplet margin delta
+    w_u: float = 1.0
+    w_c: float = 1.0
+    w_v: float = 0.1
+    var_target: float = 1.0  # rho of L_var
+    config_hidden: tuple[int, int, int] = (3, 8, 32)  # config MLP sizes, Tanh
+    adaln_scale: float = 0.5
+    null_p: float = 0.1  # probability of the null configuration embedding in training
+    candidates: int = 32  # candidate windows per anchor
+    pool_refresh: int  # iterations between refreshes of the candidate pool
+    lr: float = 1e-4
+    batch: int = 128
+    max_iters: int
+    eval_every: int
+    patience: int = 10  # evaluations without improvement before early stopping
+
+
+class DescriptorConfig(_Section):
+    pca_dims: int  # dimensions kept by PCA
+    k_min: int = 2
+    k_max: int  # KMeans K searched in [k_min, k_max] by silhouette
+    swd_projections: int  # random projections of the sliced Wasserstein distance
+    retain_weight: float = 0.9  # keep the top descriptors whose cumulative weight exceeds this
+    window_stride: int  # transitions between consecutive embedding windows
+
+
+class FunctionEncoderConfig(_Section):
+    n_basis: int = 8
+    dt: float = DT  # s, RK4 step
+    integrator: str = "rk4"
+    ridge_lambda: float = 1e-3
+    feature_dim: int = 16  # state, control and fused terrain features
+    hidden: int  # width of each basis MLP
+    descriptors_per_step: int = 2
+    traj_per_descriptor: int = 12
+    example_traj: int = 3
+    rollout_steps: int = 16
+    steps: int  # gradient steps
+    lr: float = 1e-3
+
+
+class RLSConfig(_Section):
+    buffer: int = 10  # B, transitions per update
+    forgetting: float = 0.98  # gamma in (0, 1]
+    noise: float = 1e-2  # Q = noise * I
+    p_max: float = 1e6  # bound on the covariance trace under forgetting
+
+
+class CollectConfig(_Section):
+    fleet_size: int = 5  # training vehicles, sampled from CONFIG_RANGES
+    worlds: tuple[str, ...]  # "SEED:DIFFICULTY" of the training worlds
+    minutes: float  # simulated minutes per vehicle and world
+    episode_seconds: float  # s, longest episode before a fresh start pose
+    novel_minutes: float  # simulated minutes for each novel vehicle in evaluation
+
+
+class EvalConfig(_Section):
+    horizon: int = 64  # steps of autoregressive prediction
+    scratch_trajectories: int  # trajectories of the From Scratch baseline
+
+
+class Preset(_Section):
+    name: Literal["quick", "paper"]
+    seed: int = 0
+    patch: PatchConfig
+    autoencoder: AutoencoderConfig
+    encoder: EncoderConfig
+    descriptors: DescriptorConfig
+    function_encoder: FunctionEncoderConfig
+    rls: RLSConfig
+    collect: CollectConfig
+    eval: EvalConfig
+
+    @property
+    def digest(self) -> str:
+        """Content hash of the full config (sha256 of its canonical JSON)."""
+        text = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _quick() -> Preset:
+    return Preset(
+        name="quick",
+        patch=PatchConfig(size=32, resolution=0.1, local_map_size=128),
+        autoencoder=AutoencoderConfig(feature_shape=(8, 8, 8), hidden=16, steps=1500),
+        encoder=EncoderConfig(pool_refresh=200, max_iters=3000, eval_every=250),
+        descriptors=DescriptorConfig(pca_dims=8, k_max=8, swd_projections=64, window_stride=16),
+        function_encoder=FunctionEncoderConfig(hidden=64, steps=600),
+        rls=RLSConfig(),
+        collect=CollectConfig(
+            worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=8.0
+        ),
+        eval=EvalConfig(scratch_trajectories=100),
+    )
+
+
+def _paper() -> Preset:
+    return Preset(
+        name="paper",
+        patch=PatchConfig(size=128, resolution=0.025, local_map_size=512),
+        autoencoder=AutoencoderConfig(feature_shape=(18, 16, 16), hidden=32, steps=20000),
+        encoder=EncoderConfig(pool_refresh=1000, max_iters=100_000, eval_every=1000),
+        descriptors=DescriptorConfig(pca_dims=16, k_max=12, swd_projections=128, window_stride=8),
+        function_encoder=FunctionEncoderConfig(hidden=128, steps=2000),
+        rls=RLSConfig(),
+        collect=CollectConfig(
+            worlds=("1:low", "2:mid", "3:high", "4:mid", "5:high"),
+            minutes=30.0,
+            episode_seconds=120.0,
+            novel_minutes=45.0,
+        ),
+        eval=EvalConfig(scratch_trajectories=400),
+    )
+
+
+PRESETS = {"quick": _quick, "paper": _paper}
+
+
+def preset(name: str = "quick") -> Preset:
+    """The named preset (``quick`` or ``paper``)."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None

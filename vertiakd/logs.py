@@ -1,0 +1,324 @@
+"""The log format: one file format for sim recordings, training datasets and uploads.
+
+A log is a compressed ``.npz`` (never pickled) holding one vehicle's transitions in one world:
+
+=============  ========  ===============  ==========================================================
+field          dtype     shape            meaning
+=============  ========  ===============  ==========================================================
+``x``          float32   (N, 8)           x_t = [0, 0, 0, roll, pitch, 0, yaw_rate, v] (rad, rad/s, m/s)
+``u``          float32   (N, 2)           u_t = [steer, speed] normalised to [-1, 1]
+``x_next``     float32   (N, 6)           x_{t+1} = [dx, dy, dz, roll', pitch', dyaw] (m, rad)
+``pose``       float64   (N, 6)           world pose at t: [x, y, z, roll, pitch, yaw] (m, rad)
+``elev_patch`` float16   (N, S, S)        elevation patch, metres relative to the ground under the
+                                          vehicle (see :mod:`vertiakd.patches` for the axes)
+``rgb_patch``  uint8     (N, S, S, 3)     RGB semantic patch
+``episode``    int32     (N,)             episode id; an episode's rows are contiguous, in time order
+``t``          float32   (N,)             s since the start of the episode
+``metadata``   uint8     (bytes,)         UTF-8 JSON of :class:`LogMeta`
+=============  ========  ===============  ==========================================================
+
+:func:`read_log` validates everything and raises :class:`LogFormatError` naming the field at fault.
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, VehicleConfig
+
+LOG_FORMAT = "vertiakd-log"
+LOG_FORMAT_VERSION = 1
+DEFAULT_MAX_UNCOMPRESSED = 4 << 30  # bytes; a guard against compressed archives that expand hugely
+_ZERO_STATE_COLUMNS = (0, 1, 2, 5)  # x, y, z and yaw are reset to zero in the body frame
+
+
+class LogFormatError(ValueError):
+    """A file is not a valid log; the message names the field or the problem."""
+
+    def __init__(self, field: str, problem: str):
+        self.field = field
+        self.problem = problem
+        super().__init__(f"{field}: {problem}")
+
+
+class LogMeta(BaseModel):
+    """Metadata of one log (JSON inside the archive)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format: str = LOG_FORMAT
+    format_version: int = LOG_FORMAT_VERSION
+    world_id: str = Field(min_length=1, description="id of the world the log was recorded in")
+    patch_size: int = Field(gt=0, description="S, patch side in pixels")
+    patch_resolution: float = Field(gt=0, description="metres per patch pixel")
+    dt: float = Field(default=DT, gt=0, description="s between consecutive transitions")
+    vehicle_config: VehicleConfig | None = None
+    vehicle_id: str | None = None
+    source: str = "sim"
+    # Why each episode ended, by episode id ("time_limit", "rollover", "stuck", ...).
+    episode_end: dict[str, str] = Field(default_factory=dict)
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+
+# name -> (dtype kind check, stored dtype, trailing shape builder from patch size)
+_FLOAT = "f"
+_ARRAY_SPECS: dict[str, tuple[str, np.dtype, Any]] = {
+    "x": (_FLOAT, np.dtype(np.float32), lambda s: (STATE_DIM,)),
+    "u": (_FLOAT, np.dtype(np.float32), lambda s: (CONTROL_DIM,)),
+    "x_next": (_FLOAT, np.dtype(np.float32), lambda s: (NEXT_STATE_DIM,)),
+    "pose": (_FLOAT, np.dtype(np.float64), lambda s: (6,)),
+    "elev_patch": (_FLOAT, np.dtype(np.float16), lambda s: (s, s)),
+    "rgb_patch": ("u1", np.dtype(np.uint8), lambda s: (s, s, 3)),
+    "episode": ("i", np.dtype(np.int32), lambda s: ()),
+    "t": (_FLOAT, np.dtype(np.float32), lambda s: ()),
+}
+
+
+@dataclass(frozen=True)
+class Log:
+    """One vehicle's transitions in one world; arrays as in the module table, N rows each."""
+
+    x: np.ndarray
+    u: np.ndarray
+    x_next: np.ndarray
+    pose: np.ndarray
+    elev_patch: np.ndarray
+    rgb_patch: np.ndarray
+    episode: np.ndarray
+    t: np.ndarray
+    meta: LogMeta
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
+
+    def select(self, rows: np.ndarray | slice) -> Log:
+        """A log of the given rows (indices, boolean mask or slice); episodes must stay contiguous."""
+        sliced: dict[str, Any] = {k: v[rows] for k, v in self.arrays().items()}
+        return replace(self, **sliced)
+
+    def episode_slices(self) -> Iterator[slice]:
+        """Row slices of each episode, in order."""
+        if len(self) == 0:
+            return
+        cuts = np.flatnonzero(np.diff(self.episode)) + 1
+        bounds = [0, *cuts.tolist(), len(self)]
+        for a, b in itertools.pairwise(bounds):
+            yield slice(a, b)
+
+    def window_starts(self, length: int, stride: int) -> np.ndarray:
+        """First rows of every window of ``length`` consecutive transitions inside one episode."""
+        if length <= 0 or stride <= 0:
+            raise ValueError(f"window length and stride must be positive, got {length}, {stride}")
+        starts = [np.arange(s.start, s.stop - length + 1, stride) for s in self.episode_slices()]
+        return np.concatenate(starts).astype(np.int64) if starts else np.zeros(0, dtype=np.int64)
+
+    @property
+    def duration(self) -> float:
+        """Seconds of driving in the log."""
+        return len(self) * self.meta.dt
+
+
+def _fail(field: str, problem: str) -> LogFormatError:
+    return LogFormatError(field, problem)
+
+
+def validate(log: Log) -> None:
+    """Check dtypes, shapes, finiteness and the body-frame contract; raise :class:`LogFormatError`."""
+    meta = log.meta
+    if meta.format != LOG_FORMAT:
+        raise _fail("metadata.format", f"expected {LOG_FORMAT!r}, got {meta.format!r}")
+    if meta.format_version != LOG_FORMAT_VERSION:
+        raise _fail(
+            "metadata.format_version",
+            f"version {meta.format_version} is not supported (this reader reads {LOG_FORMAT_VERSION})",
+        )
+    n = None
+    for name, (kind, _, trailing) in _ARRAY_SPECS.items():
+        arr = getattr(log, name)
+        if not isinstance(arr, np.ndarray):
+            raise _fail(name, f"must be a numpy array, got {type(arr).__name__}")
+        ok_kind = arr.dtype.kind == kind if kind != "u1" else arr.dtype == np.uint8
+        if kind == "i":
+            ok_kind = arr.dtype.kind in "iu"
+        if not ok_kind:
+            raise _fail(name, f"wrong dtype {arr.dtype}, expected {_ARRAY_SPECS[name][1]}")
+        want = trailing(meta.patch_size)
+        if arr.ndim != 1 + len(want) or tuple(arr.shape[1:]) != want:
+            raise _fail(name, f"wrong shape {tuple(arr.shape)}, expected (N, {', '.join(map(str, want))})")
+        if n is None:
+            n = arr.shape[0]
+        elif arr.shape[0] != n:
+            raise _fail(name, f"has {arr.shape[0]} rows but x has {n}")
+        if kind == _FLOAT and not np.isfinite(arr).all():
+            bad = int(np.count_nonzero(~np.isfinite(arr)))
+            raise _fail(name, f"contains {bad} NaN or Inf values")
+    if np.abs(log.u).max(initial=0.0) > 1.0 + 1e-6:
+        raise _fail("u", "controls must be normalised to [-1, 1]")
+    if np.abs(log.x[:, _ZERO_STATE_COLUMNS]).max(initial=0.0) > 1e-6:
+        raise _fail("x", "columns 0, 1, 2, 5 (x, y, z, yaw) must be zero in the gravity-aligned body frame")
+    if len(log.episode):
+        changes = log.episode[1:] != log.episode[:-1]
+        if len(np.unique(log.episode)) != int(np.count_nonzero(changes)) + 1:
+            raise _fail("episode", "rows of each episode must be contiguous")
+        same = ~changes
+        if np.any(np.diff(log.t)[same] <= 0):
+            raise _fail("t", "time must increase within an episode")
+
+
+def make_log(meta: LogMeta, **arrays: np.ndarray) -> Log:
+    """Build a log, casting each array to its stored dtype (after checking its kind)."""
+    missing = sorted(set(_ARRAY_SPECS) - set(arrays))
+    if missing:
+        raise _fail(missing[0], "missing field")
+    cast = {}
+    for name, (kind, dtype, _) in _ARRAY_SPECS.items():
+        arr = np.asarray(arrays[name])
+        if kind == _FLOAT and arr.dtype.kind not in "fiu":
+            raise _fail(name, f"wrong dtype {arr.dtype}, expected {dtype}")
+        cast[name] = arr.astype(dtype, copy=False) if arr.dtype.kind in "fiu" else arr
+    return Log(meta=meta, **cast)
+
+
+def write_log(path: str | os.PathLike[str], log: Log) -> Path:
+    """Write atomically (temp file + rename) so a reader never sees half a log."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(log_bytes(log))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def log_bytes(log: Log) -> bytes:
+    """The log file's bytes (what an upload sends)."""
+    meta = np.frombuffer(log.meta.model_dump_json().encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    payload: dict[str, Any] = {"metadata": meta, **log.arrays()}
+    np.savez_compressed(buf, **payload)
+    return buf.getvalue()
+
+
+def read_log(
+    source: str | os.PathLike[str] | bytes | IO[bytes],
+    *,
+    max_uncompressed_bytes: int = DEFAULT_MAX_UNCOMPRESSED,
+) -> Log:
+    """Read and validate a log from a path, bytes or a binary file object.
+
+    Raises:
+        LogFormatError: the file is not a valid log; ``.field`` names what is wrong.
+    """
+    if isinstance(source, bytes | bytearray):
+        if not source:
+            raise _fail("file", "is empty")
+        fh: IO[bytes] = io.BytesIO(source)
+    elif isinstance(source, str | os.PathLike):
+        p = Path(source)
+        if not p.is_file():
+            raise _fail("file", f"{p} does not exist")
+        if p.stat().st_size == 0:
+            raise _fail("file", f"{p} is empty")
+        fh = io.BytesIO(p.read_bytes())
+    else:
+        fh = source
+    try:
+        with zipfile.ZipFile(fh) as zf:
+            total = sum(info.file_size for info in zf.infolist())
+            if total > max_uncompressed_bytes:
+                raise _fail("file", f"expands to {total} bytes, over the limit of {max_uncompressed_bytes}")
+            bad = zf.testzip()
+            if bad is not None:
+                raise _fail("file", f"is truncated or corrupt (member {bad} fails its CRC)")
+        fh.seek(0)
+        with np.load(fh, allow_pickle=False) as npz:
+            contents = {k: npz[k] for k in npz.files}
+    except LogFormatError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError) as exc:
+        raise _fail("file", f"is not a readable .npz archive (truncated or not a log): {exc}") from exc
+    except ValueError as exc:
+        raise _fail("file", f"holds data that cannot be read without pickle: {exc}") from exc
+    if "metadata" not in contents:
+        raise _fail("metadata", "missing field")
+    try:
+        raw = json.loads(contents.pop("metadata").tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise _fail("metadata", f"is not UTF-8 JSON: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise _fail("metadata", "must be a JSON object")
+    version = raw.get("format_version")
+    if version != LOG_FORMAT_VERSION:
+        raise _fail(
+            "metadata.format_version",
+            f"version {version!r} is not supported (this reader reads {LOG_FORMAT_VERSION})",
+        )
+    try:
+        meta = LogMeta.model_validate(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"])
+        raise _fail(f"metadata.{where}", err["msg"]) from exc
+    for name in _ARRAY_SPECS:
+        if name not in contents:
+            raise _fail(name, "missing field")
+    log = Log(meta=meta, **{k: contents[k] for k in _ARRAY_SPECS})
+    if len(log) == 0:
+        raise _fail("x", "the log contains no transitions")
+    return log
+
+
+def summarize(log: Log) -> dict[str, Any]:
+    """Headline figures of a log (what ``vertiakd log info`` prints)."""
+    speed = log.x[:, 7]
+    ends: dict[str, int] = {}
+    for reason in log.meta.episode_end.values():
+        ends[reason] = ends.get(reason, 0) + 1
+    return {
+        "world_id": log.meta.world_id,
+        "vehicle_id": log.meta.vehicle_id,
+        "vehicle_config": None if log.meta.vehicle_config is None else log.meta.vehicle_config.label(),
+        "transitions": len(log),
+        "duration_s": round(log.duration, 2),
+        "episodes": len(np.unique(log.episode)),
+        "episode_end": ends,
+        "patch": f"{log.meta.patch_size}x{log.meta.patch_size} @ {log.meta.patch_resolution:g} m/px",
+        "speed_mps": _stats(speed),
+        "roll_deg": _stats(np.degrees(log.x[:, 3])),
+        "pitch_deg": _stats(np.degrees(log.x[:, 4])),
+        "yaw_rate_rps": _stats(log.x[:, 6]),
+        "elevation_relative_m": _stats(log.elev_patch.astype(np.float32)),
+    }
+
+
+def _stats(a: np.ndarray) -> dict[str, float]:
+    if a.size == 0:
+        return {}
+    return {
+        "mean": round(float(a.mean()), 4),
+        "std": round(float(a.std()), 4),
+        "min": round(float(a.min()), 4),
+        "max": round(float(a.max()), 4),
+    }

@@ -1,0 +1,135 @@
+"""Terrain maps, vehicle-aligned patch cropping, and the paper's patch normalisation (one place each).
+
+Map convention (:class:`GridMap`): ``data[c, i, j]`` is the value at world
+``(x, y) = (origin_x + j * resolution, origin_y + i * resolution)``; rows follow +y, columns +x.
+A map stacks channels ``[elevation_m, r, g, b]`` (elevation in metres, colour in 0..255).
+
+Patch convention: ``patch[..., a, b]`` is the terrain at body-frame (yaw-only) offset
+``(forward, left) = ((a - (S - 1) / 2) * r, (b - (S - 1) / 2) * r)``, i.e. rows run forward and columns
+run to the left, centred on the vehicle. The same code crops patches while recording in the simulator,
+during the function encoder's rollouts at predicted poses, and inside MPPI.
+
+Stored patches are *raw*: elevation in metres relative to the terrain under the vehicle centre
+(float16) and RGB in uint8. :func:`normalize_elevation` and :func:`normalize_rgb` turn them into model
+inputs in [-1, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+MAP_CHANNELS = 4  # elevation (m), r, g, b (0..255)
+
+
+def normalize_elevation(relative_m: torch.Tensor | np.ndarray, scale: float) -> torch.Tensor:
+    """Paper, Sec. IV-A: elevation globally normalised to [-1, 1].
+
+    ``relative_m`` (..., S, S) metres relative to the terrain under the vehicle; one global ``scale``
+    (``PatchConfig.elevation_scale``, metres) maps to +-1 and larger offsets are clipped.
+    """
+    t = torch.as_tensor(relative_m, dtype=torch.float32)
+    return (t / scale).clamp(-1.0, 1.0)
+
+
+def normalize_rgb(rgb: torch.Tensor | np.ndarray) -> torch.Tensor:
+    """Paper, Sec. IV-A: RGB semantic images normalised channel-wise to [-1, 1].
+
+    ``rgb`` (..., S, S, 3) in 0..255 (uint8 or float) -> (..., 3, S, S) float32, channels first.
+    """
+    t = torch.as_tensor(rgb).to(torch.float32)
+    if t.shape[-1] != 3:
+        raise ValueError(f"RGB patches must end in 3 channels, got shape {tuple(t.shape)}")
+    return (t / 127.5 - 1.0).movedim(-1, -3)
+
+
+@dataclass(frozen=True)
+class GridMap:
+    """A world-aligned raster: ``data`` (C, H, W) float32 with its origin and resolution."""
+
+    data: torch.Tensor
+    origin: tuple[float, float]  # m, world (x, y) of cell (0, 0)
+    resolution: float  # m per cell
+
+    def __post_init__(self) -> None:
+        if self.data.ndim != 3:
+            raise ValueError(f"GridMap data must be (C, H, W), got shape {tuple(self.data.shape)}")
+        if self.resolution <= 0:
+            raise ValueError(f"GridMap resolution must be positive, got {self.resolution}")
+
+    @classmethod
+    def from_arrays(
+        cls, elevation: np.ndarray, rgb: np.ndarray, origin: tuple[float, float], resolution: float
+    ) -> GridMap:
+        """``elevation`` (H, W) metres and ``rgb`` (H, W, 3) 0..255 -> a 4-channel map."""
+        if elevation.ndim != 2 or rgb.shape != (*elevation.shape, 3):
+            raise ValueError(
+                f"elevation must be (H, W) and rgb (H, W, 3); got {elevation.shape} and {rgb.shape}"
+            )
+        stacked = np.concatenate([elevation[None].astype(np.float32), np.moveaxis(rgb, -1, 0)], axis=0)
+        return cls(torch.from_numpy(np.ascontiguousarray(stacked, dtype=np.float32)), origin, resolution)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return int(self.data.shape[1]), int(self.data.shape[2])
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) in metres, cell centres."""
+        h, w = self.shape
+        x0, y0 = self.origin
+        return x0, x0 + (w - 1) * self.resolution, y0, y0 + (h - 1) * self.resolution
+
+    def _normalized(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        h, w = self.shape
+        gx = (x - self.origin[0]) / (self.resolution * (w - 1)) * 2 - 1
+        gy = (y - self.origin[1]) / (self.resolution * (h - 1)) * 2 - 1
+        return torch.stack([gx, gy], dim=-1)
+
+    def sample(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Bilinear values at world points ``x, y`` (any equal shapes P) -> (P..., C); border-clamped."""
+        grid = self._normalized(x.to(torch.float32), y.to(torch.float32)).reshape(1, 1, -1, 2)
+        out = F.grid_sample(
+            self.data[None], grid, mode="bilinear", padding_mode="border", align_corners=True
+        )  # (1, C, 1, P)
+        return out[0, :, 0].T.reshape(*x.shape, self.data.shape[0])
+
+
+def patch_offsets(size: int, resolution: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Body-frame (forward, left) offsets (S, S) of every patch pixel, in metres."""
+    ticks = (torch.arange(size, dtype=torch.float32) - (size - 1) / 2) * resolution
+    forward, left = torch.meshgrid(ticks, ticks, indexing="ij")
+    return forward, left
+
+
+def crop_patches(
+    grid: GridMap, poses: torch.Tensor | np.ndarray, size: int, resolution: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Vehicle-aligned patches at planar poses.
+
+    Args:
+        grid: map with channels ``[elevation_m, r, g, b]``.
+        poses: (N, >=3) world poses; columns 0, 1 are x, y (m) and the last column is yaw (rad), so a
+            full (N, 6) pose ``[x, y, z, roll, pitch, yaw]`` or an (N, 3) ``[x, y, yaw]`` both work.
+        size: S, patch side in pixels.
+        resolution: metres per patch pixel.
+
+    Returns:
+        elevation (N, S, S) metres relative to the terrain under each pose centre, and
+        rgb (N, S, S, 3) float32 in 0..255.
+    """
+    p = torch.as_tensor(poses, dtype=torch.float32)
+    if p.ndim != 2 or p.shape[1] < 3:
+        raise ValueError(f"poses must be (N, 3) or (N, 6), got shape {tuple(p.shape)}")
+    x, y, yaw = p[:, 0], p[:, 1], p[:, -1]
+    forward, left = patch_offsets(size, resolution)
+    c, s = torch.cos(yaw)[:, None, None], torch.sin(yaw)[:, None, None]
+    wx = x[:, None, None] + c * forward - s * left
+    wy = y[:, None, None] + s * forward + c * left
+    values = grid.sample(wx, wy)  # (N, S, S, C)
+    centre = grid.sample(x, y)[:, 0]  # (N,) terrain height under the vehicle
+    elevation = values[..., 0] - centre[:, None, None]
+    return elevation, values[..., 1:4]
