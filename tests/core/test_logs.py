@@ -1,0 +1,159 @@
+import io
+import json
+
+import numpy as np
+import pytest
+
+from vertiakd.config import VehicleConfig
+from vertiakd.logs import LogFormatError, LogMeta, log_bytes, make_log, read_log, summarize, write_log
+
+S = 8
+
+
+def _arrays(n: int = 30, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    x = np.zeros((n, 8), np.float32)
+    x[:, 3:5] = rng.normal(0, 0.1, (n, 2))
+    x[:, 6:8] = rng.normal(0, 1, (n, 2))
+    episode = np.repeat([0, 1], [n // 2, n - n // 2]).astype(np.int32)
+    t = np.concatenate([np.arange(n // 2), np.arange(n - n // 2)]).astype(np.float32) * 0.1
+    return {
+        "x": x,
+        "u": rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        "x_next": rng.normal(0, 0.2, (n, 6)).astype(np.float32),
+        "pose": rng.normal(0, 3, (n, 6)),
+        "elev_patch": rng.normal(0, 0.1, (n, S, S)).astype(np.float16),
+        "rgb_patch": rng.integers(0, 256, (n, S, S, 3), dtype=np.uint8),
+        "episode": episode,
+        "t": t,
+    }
+
+
+def _meta(**kw) -> LogMeta:
+    base = dict(world_id="w1-low", patch_size=S, patch_resolution=0.1, vehicle_id="v0")
+    base.update(kw)
+    return LogMeta(vehicle_config=VehicleConfig.parse("1,0.7,1"), **base)
+
+
+def _raw_file(arrays: dict[str, np.ndarray], meta: dict | bytes | None) -> bytes:
+    payload = dict(arrays)
+    if meta is not None:
+        raw = meta if isinstance(meta, bytes) else json.dumps(meta).encode()
+        payload["metadata"] = np.frombuffer(raw, dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **payload)
+    return buf.getvalue()
+
+
+def _good_meta_dict() -> dict:
+    return json.loads(_meta().model_dump_json())
+
+
+def test_round_trip_is_exact(tmp_path):
+    log = make_log(_meta(), **_arrays())
+    path = write_log(tmp_path / "a.npz", log)
+    back = read_log(path)
+    for name, arr in log.arrays().items():
+        np.testing.assert_array_equal(getattr(back, name), arr)
+        assert getattr(back, name).dtype == arr.dtype
+    assert back.meta == log.meta
+    assert read_log(log_bytes(log)).meta == log.meta
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_windows_stay_inside_episodes():
+    log = make_log(_meta(), **_arrays(n=30))
+    starts = log.window_starts(10, 3)
+    assert list(starts) == [0, 3, 15, 18]
+    assert [(s.start, s.stop) for s in log.episode_slices()] == [(0, 15), (15, 30)]
+    assert summarize(log)["episodes"] == 2
+
+
+def _mutated(name: str, value) -> dict:
+    arrays = _arrays()
+    arrays[name] = value
+    return arrays
+
+
+nan_x = _arrays()["x"].copy()
+nan_x[3, 4] = np.nan
+inf_pose = _arrays()["pose"].copy()
+inf_pose[0, 0] = np.inf
+bad_order = _arrays()["episode"].copy()
+bad_order[5] = 1
+
+BAD_FILES = {
+    "empty file": (b"", "file: .*empty"),
+    "not an archive": (b"hello, this is not a zip", "file: is not a readable"),
+    "truncated": (_raw_file(_arrays(), _good_meta_dict())[:-200], "file: "),
+    "missing metadata": (_raw_file(_arrays(), None), "metadata: missing"),
+    "metadata not JSON": (_raw_file(_arrays(), b"{not json"), "metadata: is not UTF-8 JSON"),
+    "version mismatch": (
+        _raw_file(_arrays(), {**_good_meta_dict(), "format_version": 99}),
+        "format_version: version 99 is not supported",
+    ),
+    "missing field": (
+        _raw_file({k: v for k, v in _arrays().items() if k != "u"}, _good_meta_dict()),
+        "u: missing field",
+    ),
+    "wrong shape": (
+        _raw_file(_mutated("x_next", np.zeros((30, 5), np.float32)), _good_meta_dict()),
+        "x_next: wrong shape",
+    ),
+    "patch size mismatch": (
+        _raw_file(_mutated("elev_patch", np.zeros((30, 4, 4), np.float16)), _good_meta_dict()),
+        "elev_patch: wrong shape",
+    ),
+    "NaN": (_raw_file(_mutated("x", nan_x), _good_meta_dict()), "x: contains 1 NaN or Inf"),
+    "Inf": (_raw_file(_mutated("pose", inf_pose), _good_meta_dict()), "pose: contains 1 NaN or Inf"),
+    "wrong dtype": (
+        _raw_file(_mutated("rgb_patch", np.zeros((30, S, S, 3), np.float32)), _good_meta_dict()),
+        "rgb_patch: wrong dtype",
+    ),
+    "row count mismatch": (
+        _raw_file(_mutated("t", np.arange(29, dtype=np.float32)), _good_meta_dict()),
+        "t: has 29 rows",
+    ),
+    "no transitions": (
+        _raw_file({k: v[:0] for k, v in _arrays().items()}, _good_meta_dict()),
+        "x: the log contains no transitions",
+    ),
+    "controls out of range": (
+        _raw_file(_mutated("u", np.full((30, 2), 3, np.float32)), _good_meta_dict()),
+        "u: controls",
+    ),
+    "episodes interleaved": (
+        _raw_file(_mutated("episode", bad_order), _good_meta_dict()),
+        "episode: rows of each",
+    ),
+    "bad vehicle config": (
+        _raw_file(_arrays(), {**_good_meta_dict(), "vehicle_config": {"mass_scale": 1.0}}),
+        "metadata.vehicle_config.tire_friction",
+    ),
+    "object array (pickle)": (
+        _raw_file(_mutated("t", np.array([object()] * 30, dtype=object)), _good_meta_dict()),
+        "file: holds data that cannot be read without pickle",
+    ),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_FILES))
+def test_reader_refuses_bad_files_naming_the_problem(kind, tmp_path):
+    data, pattern = BAD_FILES[kind]
+    with pytest.raises(LogFormatError, match=pattern):
+        read_log(data)
+    path = tmp_path / "bad.npz"
+    path.write_bytes(data)
+    with pytest.raises(LogFormatError):
+        read_log(path)
+
+
+def test_archive_that_expands_too_far_is_refused():
+    data = log_bytes(make_log(_meta(), **_arrays()))
+    with pytest.raises(LogFormatError, match="over the limit"):
+        read_log(data, max_uncompressed_bytes=1000)
+
+
+def test_missing_path_is_named(tmp_path):
+    with pytest.raises(LogFormatError, match="does not exist"):
+        read_log(tmp_path / "nope.npz")

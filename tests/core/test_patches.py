@@ -1,0 +1,56 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from vertiakd.patches import GridMap, crop_patches, normalize_elevation, normalize_rgb
+
+
+def _ramp_map():
+    # Elevation = 0.1 * x (a ramp rising along world +x); red channel = 10 * y + 100.
+    n, res = 101, 0.1
+    xs = np.arange(n) * res - 5.0
+    xx, yy = np.meshgrid(xs, xs)  # rows follow y, columns follow x
+    elevation = (0.1 * xx).astype(np.float32)
+    rgb = np.zeros((n, n, 3), dtype=np.uint8)
+    rgb[..., 0] = np.clip(10 * yy + 100, 0, 255).astype(np.uint8)
+    return GridMap.from_arrays(elevation, rgb, origin=(-5.0, -5.0), resolution=res)
+
+
+def test_sample_matches_the_map_convention():
+    grid = _ramp_map()
+    v = grid.sample(torch.tensor([1.0, -2.0]), torch.tensor([0.0, 3.0]))
+    np.testing.assert_allclose(v[:, 0].numpy(), [0.1, -0.2], atol=1e-5)
+    np.testing.assert_allclose(v[:, 1].numpy(), [100, 130], atol=1e-4)
+
+
+def test_patches_are_vehicle_aligned_and_relative():
+    grid = _ramp_map()
+    size, res = 9, 0.2
+    # Facing +x, forward rows climb the ramp; facing +y, the ramp rises to the right (-left).
+    poses = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, math.pi / 2]])
+    elev, rgb = crop_patches(grid, poses, size, res)
+    assert elev.shape == (2, size, size) and rgb.shape == (2, size, size, 3)
+    assert float(elev[0, 4, 4]) == pytest.approx(0.0, abs=1e-6)
+    forward = (np.arange(size) - 4) * res
+    np.testing.assert_allclose(elev[0, :, 4].numpy(), 0.1 * forward, atol=1e-5)
+    np.testing.assert_allclose(elev[1, 4, :].numpy(), -0.1 * forward, atol=1e-5)
+
+
+def test_normalisation_ranges_and_layout():
+    e = normalize_elevation(np.array([[-3.0, 0.5], [0.0, 2.0]]), scale=1.0)
+    np.testing.assert_allclose(e.numpy(), [[-1, 0.5], [0, 1]])
+    rgb = np.zeros((2, 4, 4, 3), dtype=np.uint8)
+    rgb[..., 1] = 255
+    n = normalize_rgb(rgb)
+    assert n.shape == (2, 3, 4, 4)
+    assert float(n[:, 0].max()) == -1.0 and float(n[:, 1].min()) == 1.0
+
+
+def test_bad_inputs_are_refused():
+    grid = _ramp_map()
+    with pytest.raises(ValueError, match="poses must be"):
+        crop_patches(grid, torch.zeros(3), 4, 0.1)
+    with pytest.raises(ValueError, match="3 channels"):
+        normalize_rgb(np.zeros((4, 4, 2)))
