@@ -16,7 +16,9 @@ inputs in [-1, 1].
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -71,6 +73,30 @@ class GridMap:
             )
         stacked = np.concatenate([elevation[None].astype(np.float32), np.moveaxis(rgb, -1, 0)], axis=0)
         return cls(torch.from_numpy(np.ascontiguousarray(stacked, dtype=np.float32)), origin, resolution)
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write as ``.npz`` (elevation float32 m, rgb uint8, origin, resolution); no pickle."""
+        rgb = np.moveaxis(self.data[1:4].numpy(), 0, -1).round().clip(0, 255).astype(np.uint8)
+        np.savez_compressed(
+            path,
+            elevation=self.data[0].numpy(),
+            rgb=rgb,
+            origin=np.asarray(self.origin, dtype=np.float64),
+            resolution=np.float64(self.resolution),
+        )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> GridMap:
+        try:
+            with np.load(Path(path), allow_pickle=False) as npz:
+                elevation, rgb = npz["elevation"], npz["rgb"]
+                origin = npz["origin"].astype(float)
+                resolution = float(npz["resolution"])
+        except (OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"{path}: not a terrain map file: {exc}") from exc
+        if not np.isfinite(elevation).all():
+            raise ValueError(f"{path}: elevation contains NaN or Inf")
+        return cls.from_arrays(elevation, rgb, (float(origin[0]), float(origin[1])), resolution)
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -47,3 +47,6 @@ def log_info(
 
 def main() -> None:
     app()
+
+
+from vertiakd.cli import collect_cmd  # noqa: E402,F401

@@ -1,0 +1,25 @@
+"""Run benchmarks: ``python -m bench [NAME ...]`` (default: all)."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+
+from bench.common import write
+
+BENCHMARKS = ("sim",)
+
+
+def main(names: list[str]) -> None:
+    for name in names or BENCHMARKS:
+        if name not in BENCHMARKS:
+            raise SystemExit(f"unknown benchmark {name!r}; choose from {', '.join(BENCHMARKS)}")
+        figures = importlib.import_module(f"bench.{name}").run()
+        path = write(name, figures)
+        print(json.dumps(figures, indent=2))
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

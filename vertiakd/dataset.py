@@ -1,0 +1,123 @@
+"""A fleet dataset on disk: the logs of several vehicles over several worlds, plus the world maps.
+
+Layout::
+
+    dataset.json                  DatasetManifest (vehicles, worlds, logs, preset, seed)
+    logs/<vehicle>__<world>.npz   one log per vehicle and world (vertiakd.logs format)
+    worlds/<world>.json           the world spec (rebuilds the world exactly with sim.terrain.generate)
+    worlds/<world>.map.npz        the world's terrain map (vertiakd.patches.GridMap), for re-cropping
+                                  patches at predicted poses during training and evaluation
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from vertiakd.config import VehicleConfig
+from vertiakd.logs import Log, read_log
+from vertiakd.patches import GridMap
+
+DATASET_FORMAT = "vertiakd-dataset"
+DATASET_FORMAT_VERSION = 1
+MANIFEST = "dataset.json"
+
+
+class DatasetError(ValueError):
+    """A dataset directory is missing files or its manifest is invalid."""
+
+
+class VehicleEntry(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    vehicle_id: str
+    config: VehicleConfig
+
+
+class WorldEntry(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    world_id: str
+    spec_file: str  # relative to the dataset root
+    map_file: str
+
+
+class LogEntry(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    file: str
+    vehicle_id: str
+    world_id: str
+    transitions: int
+    episodes: int
+    seed: int
+    episode_end: dict[str, int] = Field(default_factory=dict)  # reason -> count
+    wall_s: float = 0.0  # s spent collecting this log
+
+
+class DatasetManifest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    format: str = DATASET_FORMAT
+    format_version: int = DATASET_FORMAT_VERSION
+    preset: str
+    seed: int
+    patch_size: int
+    patch_resolution: float
+    vehicles: list[VehicleEntry]
+    worlds: list[WorldEntry]
+    logs: list[LogEntry]
+
+
+def log_filename(vehicle_id: str, world_id: str) -> str:
+    return f"logs/{vehicle_id}__{world_id}.npz"
+
+
+def write_manifest(root: str | os.PathLike[str], manifest: DatasetManifest) -> Path:
+    path = Path(root) / MANIFEST
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(manifest.model_dump_json(indent=1))
+    os.replace(tmp, path)
+    return path
+
+
+def read_manifest(root: str | os.PathLike[str]) -> DatasetManifest:
+    path = Path(root) / MANIFEST
+    if not path.is_file():
+        raise DatasetError(f"{root} is not a dataset: {MANIFEST} is missing")
+    try:
+        manifest = DatasetManifest.model_validate_json(path.read_text())
+    except ValidationError as exc:
+        raise DatasetError(f"{path}: invalid manifest: {exc}") from exc
+    if manifest.format != DATASET_FORMAT or manifest.format_version != DATASET_FORMAT_VERSION:
+        raise DatasetError(
+            f"{path}: unsupported dataset format {manifest.format!r} v{manifest.format_version}"
+        )
+    return manifest
+
+
+@dataclass
+class Dataset:
+    """A dataset loaded into memory: logs in manifest order and the terrain map of every world."""
+
+    root: Path
+    manifest: DatasetManifest
+    logs: list[Log]
+    maps: dict[str, GridMap]
+
+    @classmethod
+    def load(cls, root: str | os.PathLike[str]) -> Dataset:
+        base = Path(root)
+        manifest = read_manifest(base)
+        maps = {w.world_id: GridMap.load(base / w.map_file) for w in manifest.worlds}
+        logs = []
+        for entry in manifest.logs:
+            if entry.world_id not in maps:
+                raise DatasetError(f"{entry.file}: world {entry.world_id!r} is not listed in the manifest")
+            logs.append(read_log(base / entry.file))
+        return cls(base, manifest, logs, maps)
+
+    def vehicle(self, vehicle_id: str) -> VehicleConfig:
+        for v in self.manifest.vehicles:
+            if v.vehicle_id == vehicle_id:
+                return v.config
+        raise DatasetError(f"unknown vehicle {vehicle_id!r} in dataset {self.root}")
