@@ -49,4 +49,5 @@ def main() -> None:
     app()
 
 
-from vertiakd.cli import collect_cmd  # noqa: E402,F401
+# Subcommand modules register themselves on `app` when imported.
+from vertiakd.cli import collect_cmd, demo_cmd
