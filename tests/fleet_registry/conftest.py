@@ -1,0 +1,88 @@
+"""Fixtures: every ``registry`` test runs on SQLite (a file under tmp_path) and on PostgreSQL (its own
+schema in the ``test`` database, dropped afterwards). PostgreSQL cases skip, saying why, only when
+the server is unreachable; ``VERTIAKD_TEST_PG_URL`` points them elsewhere."""
+
+from __future__ import annotations
+
+import functools
+import os
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import torch
+from sqlalchemy import create_engine, text
+
+from fleet_registry import DESCRIPTOR_DOCUMENT, Registry, open_registry
+from vertiakd.bundle import BundleWriter
+
+PG_URL = os.environ.get("VERTIAKD_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+
+
+@functools.cache
+def _pg_unreachable() -> str | None:
+    engine = create_engine(PG_URL, connect_args={"connect_timeout": 3})
+    try:
+        with engine.connect() as connection:
+            connection.execute(text("SELECT 1"))
+    except Exception as exc:
+        return f"PostgreSQL unreachable at {PG_URL}: {type(exc).__name__}: {str(exc).splitlines()[0]}"
+    finally:
+        engine.dispose()
+    return None
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path}/registry.db"
+        return
+    reason = _pg_unreachable()
+    if reason:
+        pytest.skip(reason)
+    schema = f"test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as connection:
+        connection.execute(text(f'CREATE SCHEMA "{schema}"'))
+    try:
+        yield f"{PG_URL}?options=-csearch_path%3D{schema}"
+    finally:
+        with admin.connect() as connection:
+            connection.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
+        admin.dispose()
+
+
+@pytest.fixture
+def registry(db_url: str, tmp_path: Path) -> Iterator[Registry]:
+    with open_registry(db_url, tmp_path / "artifacts") as reg:
+        yield reg
+
+
+DESCRIPTORS = {
+    "clusters": [
+        {"id": 0, "size": 40, "centroid": [0.1, -0.2], "vehicles": ["v0", "v1"], "worlds": [1, 2]},
+        {"id": 1, "size": 25, "centroid": [-0.3, 0.4], "vehicles": ["v2"], "worlds": [2]},
+    ]
+}
+
+
+@pytest.fixture
+def make_bundle(tmp_path: Path) -> Callable[..., Path]:
+    """``make_bundle(seed)`` writes a small bundle (tensors + documents) whose version depends on seed."""
+
+    def make(seed: int = 0, *, descriptors: bool = True) -> Path:
+        g = torch.Generator().manual_seed(seed)
+        writer = BundleWriter()
+        writer.add_tensors("basis", {"weight": torch.randn(4, 3, generator=g), "bias": torch.zeros(3)})
+        writer.add_tensors("coefficients", {"alpha": torch.randn(2, 8, generator=g, dtype=torch.float64)})
+        writer.add_document("config", {"seed": seed, "basis": 8})
+        if descriptors:
+            writer.add_document(DESCRIPTOR_DOCUMENT, DESCRIPTORS)
+        path = tmp_path / "bundles" / f"b{seed}-{int(descriptors)}"
+        writer.write(
+            path, preset="quick", config_digest=f"digest-{seed}", metrics={"val_mse": 0.01 * (seed + 1)}
+        )
+        return path
+
+    return make
