@@ -51,3 +51,4 @@ def main() -> None:
 
 # Subcommand modules register themselves on `app` when imported.
 from vertiakd.cli import collect_cmd, demo_cmd
+from vertiakd.cli import keys_cmd  # noqa: E402,F401

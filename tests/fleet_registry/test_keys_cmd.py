@@ -1,0 +1,67 @@
+"""``vertiakd keys`` against a registry found through the environment, as the server finds it."""
+
+import pytest
+from typer.testing import CliRunner
+
+from fleet_registry import defaults, open_registry
+from vertiakd.cli import app
+
+
+@pytest.fixture
+def env_registry(tmp_path, monkeypatch):
+    url = f"sqlite:///{tmp_path}/reg/registry.db"
+    monkeypatch.setenv(defaults.REGISTRY_URL_ENV, url)
+    monkeypatch.setenv(defaults.ARTIFACT_DIR_ENV, str(tmp_path / "blobs"))
+    return url, tmp_path / "blobs"
+
+
+def test_keys_create_prints_the_token_once_on_the_last_line_then_list_and_revoke(env_registry):
+    runner = CliRunner()
+    created = runner.invoke(
+        app, ["keys", "create", "--name", "ops", "--scope", "vehicle", "--scope", "admin"]
+    )
+    assert created.exit_code == 0, created.output
+    lines = created.output.strip().splitlines()
+    token = lines[-1]
+    assert token.startswith("vak_") and sum(token in line for line in lines) == 1
+    with open_registry(*env_registry) as registry:
+        key = registry.authenticate(token)
+    assert key is not None and key.scopes == ("admin", "vehicle") and key.id in lines[0]
+
+    listed = runner.invoke(app, ["keys", "list"])
+    assert listed.exit_code == 0 and key.id in listed.output and "admin,vehicle" in listed.output
+    assert token.split("_", 2)[2] not in listed.output
+
+    revoked = runner.invoke(app, ["keys", "revoke", key.id])
+    assert revoked.exit_code == 0 and f"revoked key {key.id}" in revoked.output
+    with open_registry(*env_registry) as registry:
+        assert registry.authenticate(token) is None
+
+
+def test_keys_errors_are_reported_plainly(env_registry, tmp_path):
+    runner = CliRunner()
+    bad_scope = runner.invoke(app, ["keys", "create", "--name", "x", "--scope", "root"])
+    assert (
+        bad_scope.exit_code == 2 and "scopes: ['root']: choose from ['admin', 'vehicle']" in bad_scope.output
+    )
+    unknown = runner.invoke(app, ["keys", "revoke", "0123456789ab"])
+    assert unknown.exit_code == 1 and "api key '0123456789ab' not found" in unknown.output
+    bad_url = runner.invoke(app, ["keys", "list", "--registry-url", "mysql://h/db"])
+    assert bad_url.exit_code == 2 and "unsupported database 'mysql'" in bad_url.output
+    explicit = f"sqlite:///{tmp_path}/other.db"
+    made = runner.invoke(
+        app, ["keys", "create", "--name", "y", "--scope", "vehicle", "--registry-url", explicit]
+    )
+    assert made.exit_code == 0
+    with open_registry(explicit, tmp_path / "blobs") as registry:
+        assert [k.name for k in registry.list_api_keys()] == ["y"]
+
+
+def test_defaults_follow_the_environment(monkeypatch):
+    monkeypatch.delenv(defaults.REGISTRY_URL_ENV, raising=False)
+    monkeypatch.delenv(defaults.ARTIFACT_DIR_ENV, raising=False)
+    assert defaults.registry_url() == "sqlite:///runs/registry/registry.db"
+    assert str(defaults.artifact_dir()) == "runs/registry/artifacts"
+    monkeypatch.setenv(defaults.REGISTRY_URL_ENV, "postgresql+psycopg://u@h/db")
+    assert defaults.registry_url() == "postgresql+psycopg://u@h/db"
+    assert defaults.registry_url("sqlite:///x.db") == "sqlite:///x.db"
