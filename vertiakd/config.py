@@ -142,6 +142,7 @@ class EncoderConfig(_Section):
     blocks: int = 4
     d: int = 32
     heads: int = 4
+    ffn: int = 128  # hidden width of each Transformer block's feed-forward network (paper: unstated)
     window: int = 64  # L, transitions per trajectory window
     margin: float = 2.0  # triplet margin delta
     w_u: float = 1.0
@@ -153,6 +154,9 @@ class EncoderConfig(_Section):
     null_p: float = 0.1  # probability of the null configuration embedding in training
     candidates: int = 32  # candidate windows per anchor
     pool_refresh: int  # iterations between refreshes of the candidate pool
+    pool_size: int = 2048  # windows in the candidate pool (anchors and candidates are drawn from it)
+    val_fraction: float = Field(default=0.2, gt=0, lt=1)  # episodes held out for early stopping
+    eval_windows: int = 1024  # held-out windows scored at each evaluation (a seeded subsample)
     lr: float = 1e-4
     batch: int = 128
     max_iters: int
@@ -167,6 +171,9 @@ class DescriptorConfig(_Section):
     swd_projections: int  # random projections of the sliced Wasserstein distance
     retain_weight: float = 0.9  # keep the top descriptors whose cumulative weight exceeds this
     window_stride: int  # transitions between consecutive embedding windows
+    silhouette_sample: int = 4000  # windows scored per K when choosing K (a seeded subsample)
+    ood_quantile: float = Field(default=0.95, gt=0, lt=1)  # quantile of in-fleet SWDs used as OOD threshold
+    ood_repeats: int = 64  # held-out subsets drawn to calibrate the OOD threshold
 
 
 class FunctionEncoderConfig(_Section):

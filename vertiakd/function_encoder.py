@@ -1,0 +1,725 @@
+"""The terrain-conditioned function encoder (paper Secs. III-D and IV-C): basis, least squares, prior,
+prediction, training and evaluation.
+
+ODE state and basis outputs
+---------------------------
+Each basis function i is a neural ODE on the 6-d state ``s = [dx, dy, dz, roll, pitch, dyaw]`` (m, rad)
+in the gravity-aligned body frame of step t. It starts from ``s0 = [0, 0, 0, roll_t, pitch_t, 0]``
+(:func:`initial_state`) and is integrated over one control period dt = 0.1 s with RK4, holding the
+control and the terrain constant (zero-order hold). The basis output is the increment
+``G_i = s_i(dt) - s0``, so the model of the paper's Delta x_t = sum_i alpha_i G_i reads
+
+    x_{t+1} = s0 + sum_i alpha_i G_i      (roll', pitch' absolute, as the state contract requires)
+
+and the least-squares targets are ``y = x_{t+1} - s0`` (:func:`increment_targets`), in physical units
+(m, rad) everywhere: in Eqn. 2, in RLS and in evaluation. Inside the vector field the ODE state enters
+as its translation-invariant part ``[roll, pitch, dyaw]``; position does not.
+
+Terrain
+-------
+Elevation and semantic autoencoder features arrive as spatial maps (N, C, H, W) (preset
+``autoencoder.feature_shape``). Each goes through its own cross-attention branch: one query per sample
+from the state-control features, keys and values from the H*W spatial tokens of C channels.
+:meth:`TerrainConditionedBasis.project_terrain` is a per-pixel affine map, so it commutes with bilinear
+resampling; a caller that evaluates many poses on one map (MPPI) may project a map-wide feature map
+once and resample keys and values instead of re-projecting every patch.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, FunctionEncoderConfig
+from vertiakd.frames import compose, relative_motion, state_vector, wrap_angle
+from vertiakd.integrators import get_step, integrate
+
+TerrainFeatures = tuple[Tensor, Tensor]  # (elevation (N, C, H, W), semantic (N, C, H, W)) feature maps
+TerrainFn = Callable[[Tensor], TerrainFeatures]  # world poses (N, 6) -> features of patches at those poses
+WorldTerrainFn = Callable[[Sequence[str], Tensor], TerrainFeatures]  # (world ids (N,), poses (N, 6))
+ProgressFn = Callable[[int, int, float], None]  # (steps done, total steps, last loss)
+
+_ROLL, _PITCH, _DYAW = 3, 4, 5  # columns of s and x_{t+1}; roll and pitch are also columns 3, 4 of x_t
+_YAW_RATE, _SPEED = 6, 7  # columns of x_t
+
+
+def _check_shape(t: Tensor, shape: tuple[int | None, ...], name: str) -> None:
+    """Raise a ValueError naming ``name`` unless ``t`` has ``shape`` (None matches any size)."""
+    if t.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape, strict=True)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
+
+
+# --- The ODE state contract -----------------------------------------------------------------------
+
+
+def initial_state(x: Tensor) -> Tensor:
+    """x_t (..., 8) -> s0 = [0, 0, 0, roll_t, pitch_t, 0] (..., 6), the start of every basis ODE."""
+    s0 = torch.zeros(*x.shape[:-1], NEXT_STATE_DIM, dtype=x.dtype, device=x.device)
+    s0[..., _ROLL] = x[..., _ROLL]
+    s0[..., _PITCH] = x[..., _PITCH]
+    return s0
+
+
+def increment_targets(x: Tensor, x_next: Tensor) -> Tensor:
+    """Least-squares targets y = x_{t+1} - s0 (..., 6): [dx, dy, dz, droll, dpitch, dyaw] (m, rad)."""
+    return x_next - initial_state(x)
+
+
+def next_state(x_next: Tensor, dt: float = DT) -> Tensor:
+    """The state x_{t+1} (..., 8) that follows a predicted x_{t+1} (..., 6) in a rollout.
+
+    Roll and pitch are the predicted absolute angles; the yaw rate is dyaw / dt (rad/s) and the speed is
+    the forward displacement dx / dt (m/s), i.e. rates averaged over the step just predicted.
+    """
+    return state_vector(x_next[..., _ROLL], x_next[..., _PITCH], x_next[..., _DYAW] / dt, x_next[..., 0] / dt)
+
+
+# --- The basis ------------------------------------------------------------------------------------
+
+
+class TerrainTokens(NamedTuple):
+    """Projected terrain tokens of both branches, each (N, H*W, D) with D the feature width."""
+
+    elev_keys: Tensor
+    elev_values: Tensor
+    sem_keys: Tensor
+    sem_values: Tensor
+
+
+def _stacked(n_basis: int, fan_in: int, fan_out: int) -> nn.Parameter:
+    """(K, fan_in, fan_out) weights, each basis initialised like nn.Linear."""
+    bound = 1.0 / math.sqrt(fan_in)
+    return nn.Parameter(torch.empty(n_basis, fan_in, fan_out).uniform_(-bound, bound))
+
+
+class TerrainConditionedBasis(nn.Module):
+    """K_b terrain-conditioned neural-ODE basis functions, evaluated as one batched computation.
+
+    ``forward(x (N, 8), u (N, 2), elev (N, C, H, W), sem (N, C, H, W)) -> G (N, 6, K_b)`` (m, rad).
+
+    Shared encoders map the state and the control each to ``feature_dim`` features (16); two separate
+    cross-attention branches (elevation, semantics) are fused into a ``feature_dim`` terrain feature.
+    The concatenation h (N, 3 * feature_dim) feeds every basis vector field
+    ``ds/dt = rate_scale * [motion head, attitude head](tanh(A_i h + B_i s_in + b_i))``: a trunk layer,
+    then separate heads for [dx, dy, dz, dyaw] and for [roll, pitch]. All basis weights are stacked
+    along a leading basis dimension and applied with batched matmuls.
+    """
+
+    # Normalisation buffers (see fit_normalization), declared for the type checker.
+    x_mean: Tensor
+    x_std: Tensor
+    ode_mean: Tensor
+    ode_std: Tensor
+    rate_scale: Tensor
+    elev_mean: Tensor
+    elev_std: Tensor
+    sem_mean: Tensor
+    sem_std: Tensor
+
+    def __init__(
+        self,
+        feature_shape: tuple[int, int, int],
+        n_basis: int = 8,
+        hidden: int = 64,
+        feature_dim: int = 16,
+        dt: float = DT,
+        integrator: str = "rk4",
+    ) -> None:
+        super().__init__()
+        if len(feature_shape) != 3 or min(feature_shape) < 1:
+            raise ValueError(f"feature_shape must be (C, H, W) positive, got {feature_shape}")
+        if n_basis < 1 or hidden < 2 or feature_dim < 1:
+            raise ValueError(
+                f"need n_basis >= 1, hidden >= 2, feature_dim >= 1; got {n_basis}, {hidden}, {feature_dim}"
+            )
+        get_step(integrator)  # refuse unknown integrators at construction
+        self.feature_shape = tuple(int(v) for v in feature_shape)
+        self.n_basis, self.hidden, self.feature_dim = n_basis, hidden, feature_dim
+        self.dt, self.integrator = float(dt), integrator
+        channels, tokens = self.feature_shape[0], self.feature_shape[1] * self.feature_shape[2]
+        d = feature_dim
+
+        self.state_enc = nn.Linear(STATE_DIM, d)
+        self.control_enc = nn.Linear(CONTROL_DIM, d)
+        # One projection to [keys | values] per branch; positions are added to the keys after projection
+        # so that the projection stays per-pixel (see the module docstring).
+        self.elev_kv = nn.Linear(channels, 2 * d)
+        self.sem_kv = nn.Linear(channels, 2 * d)
+        self.elev_pos = nn.Parameter(0.1 * torch.randn(tokens, d))
+        self.sem_pos = nn.Parameter(0.1 * torch.randn(tokens, d))
+        self.elev_query = nn.Linear(2 * d, d)
+        self.sem_query = nn.Linear(2 * d, d)
+        self.fuse = nn.Linear(2 * d, d)
+
+        half = hidden // 2
+        self._half = half
+        self.w_in_h = _stacked(n_basis, 3 * d, hidden)
+        self.w_in_s = _stacked(n_basis, 3, hidden)  # ODE-state input [roll, pitch, dyaw]
+        self.b_in = nn.Parameter(torch.zeros(n_basis, 1, hidden))
+        # First layers of both heads in one matmul: columns [:half] motion head, [half:] attitude head.
+        self.w_head = _stacked(n_basis, hidden, hidden)
+        self.b_head = nn.Parameter(torch.zeros(n_basis, 1, hidden))
+        self.w_motion = _stacked(n_basis, half, 4)  # -> d[dx, dy, dz, dyaw]/dt
+        self.b_motion = nn.Parameter(torch.zeros(n_basis, 1, 4))
+        self.w_attitude = _stacked(n_basis, hidden - half, 2)  # -> d[roll, pitch]/dt
+        self.b_attitude = nn.Parameter(torch.zeros(n_basis, 1, 2))
+
+        # Fitted normalisation (fit_normalization); the defaults leave inputs and outputs unscaled.
+        self.register_buffer("x_mean", torch.zeros(STATE_DIM))
+        self.register_buffer("x_std", torch.ones(STATE_DIM))
+        self.register_buffer("ode_mean", torch.zeros(3))  # rad, [roll, pitch, dyaw]
+        self.register_buffer("ode_std", torch.ones(3))
+        self.register_buffer("rate_scale", torch.ones(NEXT_STATE_DIM))  # m/s, rad/s per output component
+        self.register_buffer("elev_mean", torch.zeros(channels))
+        self.register_buffer("elev_std", torch.ones(channels))
+        self.register_buffer("sem_mean", torch.zeros(channels))
+        self.register_buffer("sem_std", torch.ones(channels))
+
+    # -- construction ---------------------------------------------------------------------------
+
+    @classmethod
+    def from_config(
+        cls, cfg: FunctionEncoderConfig, feature_shape: tuple[int, int, int]
+    ) -> TerrainConditionedBasis:
+        return cls(feature_shape, cfg.n_basis, cfg.hidden, cfg.feature_dim, cfg.dt, cfg.integrator)
+
+    @property
+    def spec(self) -> dict[str, Any]:
+        """JSON-able constructor arguments: ``TerrainConditionedBasis(**spec)`` rebuilds the architecture."""
+        return {
+            "feature_shape": list(self.feature_shape),
+            "n_basis": self.n_basis,
+            "hidden": self.hidden,
+            "feature_dim": self.feature_dim,
+            "dt": self.dt,
+            "integrator": self.integrator,
+        }
+
+    @torch.no_grad()
+    def fit_normalization(
+        self, x: Tensor, x_next: Tensor, elev: Tensor | None = None, sem: Tensor | None = None
+    ) -> None:
+        """Fit the normalisation buffers from training transitions.
+
+        x (M, 8), x_next (M, 6); optional terrain features elev, sem (M, C, H, W) for per-channel
+        statistics. Outputs are scaled by the RMS rate of each increment component (m/s, rad/s) so that
+        every component starts at a comparable scale; a component that never moves in the data (RMS 0)
+        gets a negligible output scale. Constant inputs (the zero columns of x_t) keep unit scale.
+        """
+        _check_shape(x, (None, STATE_DIM), "x")
+        _check_shape(x_next, (x.shape[0], NEXT_STATE_DIM), "x_next")
+        if x.shape[0] < 2:
+            raise ValueError(f"fit_normalization needs at least 2 transitions, got {x.shape[0]}")
+
+        def safe(std: Tensor) -> Tensor:
+            return torch.where(std > 1e-8, std, torch.ones_like(std))
+
+        x, x_next = x.to(self.x_mean), x_next.to(self.x_mean)
+        self.x_mean.copy_(x.mean(0))
+        self.x_std.copy_(safe(x.std(0)))
+        y = increment_targets(x, x_next)
+        rms = y.square().mean(0).sqrt()
+        self.rate_scale.copy_(rms.clamp_min(1e-6) / self.dt)
+        self.ode_mean.copy_(torch.stack([x[:, _ROLL].mean(), x[:, _PITCH].mean(), x.new_zeros(())]))
+        self.ode_std.copy_(safe(torch.stack([x[:, _ROLL].std(), x[:, _PITCH].std(), rms[_DYAW]])))
+        for feats, mean, std, name in (
+            (elev, self.elev_mean, self.elev_std, "elev"),
+            (sem, self.sem_mean, self.sem_std, "sem"),
+        ):
+            if feats is None:
+                continue
+            _check_shape(feats, (None, *self.feature_shape), name)
+            flat = feats.to(mean).transpose(0, 1).reshape(self.feature_shape[0], -1)
+            mean.copy_(flat.mean(1))
+            std.copy_(safe(flat.std(1)))
+
+    # -- evaluation -----------------------------------------------------------------------------
+
+    def project_terrain(self, elev: Tensor, sem: Tensor) -> TerrainTokens:
+        """Terrain feature maps (N, C, H, W) each -> keys and values (N, H*W, D) of both branches.
+
+        Per-pixel affine (channel normalisation, then a linear map), hence commutes with resampling.
+        """
+        c, h, w = self.feature_shape
+        _check_shape(elev, (None, c, h, w), "elevation features")
+        _check_shape(sem, (elev.shape[0], c, h, w), "semantic features")
+        d = self.feature_dim
+
+        def tokens(feats: Tensor, mean: Tensor, std: Tensor, proj: nn.Linear) -> tuple[Tensor, Tensor]:
+            # The channel normalisation is folded into the projection: one pass over the tokens.
+            weight = proj.weight / std  # (2D, C)
+            bias = proj.bias - weight @ mean
+            kv = F.linear(feats.to(mean).flatten(2).transpose(1, 2), weight, bias)  # (N, H*W, 2D)
+            return kv[..., :d], kv[..., d:]
+
+        ek, ev = tokens(elev, self.elev_mean, self.elev_std, self.elev_kv)
+        sk, sv = tokens(sem, self.sem_mean, self.sem_std, self.sem_kv)
+        return TerrainTokens(ek, ev, sk, sv)
+
+    def features(self, x: Tensor, u: Tensor, terrain: TerrainTokens) -> Tensor:
+        """h = [state features, control features, fused terrain feature] (N, 3 * feature_dim)."""
+        _check_shape(x, (None, STATE_DIM), "x")
+        _check_shape(u, (x.shape[0], CONTROL_DIM), "u")
+        tokens = self.feature_shape[1] * self.feature_shape[2]
+        for t, name in zip(terrain, TerrainTokens._fields, strict=True):
+            _check_shape(t, (x.shape[0], tokens, self.feature_dim), name)
+        hx = torch.tanh(self.state_enc((x.to(self.x_mean) - self.x_mean) / self.x_std))
+        hu = torch.tanh(self.control_enc(u.to(self.x_mean)))
+        q_in = torch.cat([hx, hu], -1)
+        scale = 1.0 / math.sqrt(self.feature_dim)
+
+        def attend(query: nn.Linear, keys: Tensor, values: Tensor, pos: Tensor) -> Tensor:
+            q = query(q_in) * scale  # (N, D)
+            logits = torch.baddbmm(
+                (q @ pos.T).unsqueeze(1), q.unsqueeze(1), keys.mT
+            )  # q.(k + pos), (N, 1, HW)
+            return torch.bmm(torch.softmax(logits, dim=-1), values).squeeze(1)  # (N, D)
+
+        elev = attend(self.elev_query, terrain.elev_keys, terrain.elev_values, self.elev_pos)
+        sem = attend(self.sem_query, terrain.sem_keys, terrain.sem_values, self.sem_pos)
+        ht = torch.tanh(self.fuse(torch.cat([elev, sem], -1)))
+        return torch.cat([hx, hu, ht], -1)
+
+    def _folded_weights(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Per-call constants that fold the ODE-state normalisation and output scaling into the weights.
+
+        Returns w_s (K, 6, H) (zero rows for the translation, which must not enter), the trunk bias
+        (K, 1, H), and the block-diagonal output layer w_out (K, H, 6), b_out (K, 1, 6) that keeps the
+        motion head [dx, dy, dz, dyaw] on columns [:half] and the attitude head [roll, pitch] on [half:].
+        """
+        k, hid, half = self.n_basis, self.hidden, self._half
+        w_ode = self.w_in_s / self.ode_std[:, None]  # (K, 3, H)
+        b_trunk = self.b_in - ((self.ode_mean / self.ode_std) @ self.w_in_s).unsqueeze(1)
+        w_s = torch.cat([w_ode.new_zeros(k, 3, hid), w_ode], 1)
+        motion = [0, 1, 2, _DYAW]
+        attitude = [_ROLL, _PITCH]
+        w_out = self.w_motion.new_zeros(k, hid, NEXT_STATE_DIM)
+        w_out[:, :half, motion] = self.w_motion * self.rate_scale[motion]
+        w_out[:, half:, attitude] = self.w_attitude * self.rate_scale[attitude]
+        b_out = self.b_motion.new_zeros(k, 1, NEXT_STATE_DIM)
+        b_out[..., motion] = self.b_motion * self.rate_scale[motion]
+        b_out[..., attitude] = self.b_attitude * self.rate_scale[attitude]
+        return w_s, b_trunk, w_out, b_out
+
+    def increments(self, x: Tensor, h: Tensor) -> Tensor:
+        """Basis outputs G (N, 6, K_b) from x_t (N, 8) and features h (N, 3 * feature_dim)."""
+        _check_shape(h, (x.shape[0], 3 * self.feature_dim), "h")
+        k = self.n_basis
+        w_s, b_trunk, w_out, b_out = self._folded_weights()
+        # The h-part of the trunk is constant over the step: computed once, not at every RK4 stage.
+        h_in = torch.baddbmm(b_trunk, h.unsqueeze(0).expand(k, -1, -1), self.w_in_h)  # (K, N, H)
+
+        def rates(s: Tensor) -> Tensor:  # (K, N, 6) -> ds/dt (K, N, 6), m/s and rad/s
+            z = torch.tanh(torch.baddbmm(h_in, s, w_s))
+            z = torch.tanh(torch.baddbmm(self.b_head, z, self.w_head))
+            return torch.baddbmm(b_out, z, w_out)
+
+        s0 = initial_state(x.to(h)).unsqueeze(0).expand(k, -1, -1)
+        s1 = integrate(rates, s0, self.dt, self.integrator)
+        return (s1 - s0).permute(1, 2, 0)
+
+    def forward(self, x: Tensor, u: Tensor, elev: Tensor, sem: Tensor) -> Tensor:
+        """x (N, 8), u (N, 2), terrain feature maps (N, C, H, W) -> G (N, 6, K_b) (m, rad)."""
+        return self.increments(x, self.features(x, u, self.project_terrain(elev, sem)))
+
+
+# --- Coefficients ---------------------------------------------------------------------------------
+
+
+def ridge_coefficients(G: Tensor, y: Tensor, lam: float) -> Tensor:
+    """Eqn. 2: alpha* = (G^T G + lam I)^{-1} G^T y, by a Cholesky solve in float64.
+
+    G (..., R, K) stacks the basis outputs of R target rows (n transitions x 6 components), y (..., R)
+    the true increments; leading dims are batched. Returns alpha* (..., K) in G's dtype, differentiable.
+    """
+    if G.ndim < 2:
+        raise ValueError(f"G must be (..., R, K), got shape {tuple(G.shape)}")
+    if y.shape != G.shape[:-1]:
+        raise ValueError(
+            f"y must have shape {tuple(G.shape[:-1])} to match G {tuple(G.shape)}, got {tuple(y.shape)}"
+        )
+    if not lam >= 0:
+        raise ValueError(f"ridge lambda must be >= 0, got {lam}")
+    Gd, yd = G.double(), y.double()
+    A = Gd.mT @ Gd + lam * torch.eye(G.shape[-1], dtype=torch.float64, device=G.device)
+    chol, info = torch.linalg.cholesky_ex(A)
+    if bool((info != 0).any()):
+        raise ValueError("G^T G + lam I is not positive definite: G is rank-deficient and lam too small")
+    return torch.cholesky_solve((Gd.mT @ yd.unsqueeze(-1)), chol).squeeze(-1).to(G.dtype)
+
+
+def alpha_prior(weights: Tensor | np.ndarray, alphas: Tensor | np.ndarray) -> Tensor:
+    """alpha_prior = sum_k w_k alpha*_k over the retained descriptors (paper Sec. III-D).
+
+    weights (k,) non-negative, alphas (k, K_b) -> (K_b,). The paper normalises w_k over all K
+    descriptors and then keeps the top set with cumulative weight > 0.9; the retained weights are
+    renormalised to sum to 1 here, since a shortfall would shrink every predicted increment.
+    """
+    a = torch.as_tensor(alphas)
+    w = torch.as_tensor(weights, dtype=a.dtype if a.is_floating_point() else torch.float64)
+    if a.ndim != 2 or w.shape != (a.shape[0],):
+        raise ValueError(f"need weights (k,) and alphas (k, K_b); got {tuple(w.shape)} and {tuple(a.shape)}")
+    if a.shape[0] == 0:
+        raise ValueError("alpha_prior needs at least one descriptor")
+    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or not float(w.sum()) > 0:
+        raise ValueError(
+            f"descriptor weights must be finite, non-negative and not all zero, got {w.tolist()}"
+        )
+    return (w / w.sum()) @ a.to(w.dtype)
+
+
+# --- Prediction -----------------------------------------------------------------------------------
+
+
+def combine(G: Tensor, alpha: Tensor) -> Tensor:
+    """sum_i alpha_i G_i: G (N, 6, K_b) with alpha (K_b,) shared or (N, K_b) per sample -> (N, 6)."""
+    _check_shape(G, (None, NEXT_STATE_DIM, None), "G")
+    n, _, k = G.shape
+    alpha = alpha.to(G)
+    if alpha.shape == (k,):
+        return G @ alpha
+    if alpha.shape == (n, k):
+        return torch.bmm(G, alpha.unsqueeze(-1)).squeeze(-1)
+    raise ValueError(f"alpha must be ({k},) or ({n}, {k}), got {tuple(alpha.shape)}")
+
+
+def predict(
+    basis: TerrainConditionedBasis, alpha: Tensor, x: Tensor, u: Tensor, terrain: TerrainFeatures
+) -> Tensor:
+    """One step: x_t (N, 8), u_t (N, 2), terrain feature maps -> x_{t+1} (N, 6) = s0 + sum_i alpha_i G_i."""
+    G = basis(x, u, *terrain)
+    return initial_state(x.to(G)) + combine(G, alpha)
+
+
+class Rollout(NamedTuple):
+    x_next: Tensor  # (N, T, 6) predicted x_{t+1} of every step, each in the body frame of its own step
+    poses: Tensor  # (N, T + 1, 6) world poses, poses[:, 0] = pose0 (m, rad)
+
+
+def rollout(
+    basis: TerrainConditionedBasis,
+    alpha: Tensor,
+    x0: Tensor,
+    pose0: Tensor,
+    u_seq: Tensor,
+    terrain_fn: TerrainFn,
+    terrain0: TerrainFeatures | None = None,
+) -> Rollout:
+    """Autoregressive T-step prediction with the terrain re-read at every predicted pose.
+
+    x0 (N, 8) and pose0 (N, 6) at the start, u_seq (N, T, 2); ``terrain_fn(poses (N, 6))`` returns the
+    feature maps of patches cropped at those poses (``terrain0`` may supply the first step's). Each step
+    predicts x_{t+1}, composes the world pose with :func:`vertiakd.frames.compose`, and forms the next
+    state with :func:`next_state`. Poses reach ``terrain_fn`` detached: the map lookup is an observation.
+    """
+    _check_shape(x0, (None, STATE_DIM), "x0")
+    n = x0.shape[0]
+    _check_shape(pose0, (n, 6), "pose0")
+    _check_shape(u_seq, (n, None, CONTROL_DIM), "u_seq")
+    if u_seq.shape[1] < 1:
+        raise ValueError("u_seq must hold at least one step")
+    x, pose = x0, pose0
+    preds, poses = [], [pose0]
+    for t in range(u_seq.shape[1]):
+        terrain = terrain0 if t == 0 and terrain0 is not None else terrain_fn(pose.detach())
+        x_next = predict(basis, alpha, x, u_seq[:, t], terrain)
+        pose = compose(pose, x_next)
+        x = next_state(x_next, basis.dt)
+        preds.append(x_next)
+        poses.append(pose)
+    return Rollout(torch.stack(preds, 1), torch.stack(poses, 1))
+
+
+# --- Training data --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrajectorySegments:
+    """M segments of T consecutive transitions (one descriptor's data, or evaluation windows).
+
+    Terrain features are those of the patches recorded at the true poses.
+    """
+
+    x: Tensor  # (M, T, 8) x_t
+    u: Tensor  # (M, T, 2) u_t, normalised
+    x_next: Tensor  # (M, T, 6) x_{t+1} (m, rad)
+    poses: Tensor  # (M, T, 6) world pose at t (m, rad)
+    world_ids: tuple[str, ...]  # (M,) world each segment was driven in
+    elev: Tensor  # (M, T, C, H, W) elevation features at the true poses
+    sem: Tensor  # (M, T, C, H, W) semantic features at the true poses
+
+    def __post_init__(self) -> None:
+        _check_shape(self.x, (None, None, STATE_DIM), "segments.x")
+        m, t = self.x.shape[:2]
+        _check_shape(self.u, (m, t, CONTROL_DIM), "segments.u")
+        _check_shape(self.x_next, (m, t, NEXT_STATE_DIM), "segments.x_next")
+        _check_shape(self.poses, (m, t, 6), "segments.poses")
+        _check_shape(self.elev, (m, t, None, None, None), "segments.elev")
+        _check_shape(self.sem, tuple(self.elev.shape), "segments.sem")
+        if len(self.world_ids) != m:
+            raise ValueError(f"segments.world_ids must have {m} entries, got {len(self.world_ids)}")
+        if t < 1:
+            raise ValueError("segments must hold at least one transition each")
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        """T, transitions per segment."""
+        return int(self.x.shape[1])
+
+    @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        c, h, w = self.elev.shape[2:]
+        return int(c), int(h), int(w)
+
+    def select(self, rows: Tensor | slice) -> TrajectorySegments:
+        idx = torch.arange(len(self))[rows]
+        ids = tuple(self.world_ids[i] for i in idx.reshape(-1).tolist())
+        return TrajectorySegments(
+            self.x[idx], self.u[idx], self.x_next[idx], self.poses[idx], ids, self.elev[idx], self.sem[idx]
+        )
+
+
+def _concat(parts: Sequence[TrajectorySegments]) -> TrajectorySegments:
+    """Segments of several sets in order (equal T and feature shapes)."""
+    fields = ("x", "u", "x_next", "poses")
+    x, u, x_next, poses = (torch.cat([getattr(p, f) for p in parts]) for f in fields)
+    ids = tuple(w for p in parts for w in p.world_ids)
+    return TrajectorySegments(
+        x, u, x_next, poses, ids, torch.cat([p.elev for p in parts]), torch.cat([p.sem for p in parts])
+    )
+
+
+def _one_step_outputs(
+    basis: TerrainConditionedBasis, seg: TrajectorySegments, batch: int
+) -> tuple[Tensor, Tensor]:
+    """Basis outputs (M*T, 6, K_b) on the true transitions of ``seg`` and their targets y (M*T, 6)."""
+    x, u = seg.x.reshape(-1, STATE_DIM), seg.u.reshape(-1, CONTROL_DIM)
+    elev, sem = seg.elev.flatten(0, 1), seg.sem.flatten(0, 1)
+    G = torch.cat(
+        [
+            basis(x[i : i + batch], u[i : i + batch], elev[i : i + batch], sem[i : i + batch])
+            for i in range(0, x.shape[0], batch)
+        ]
+    )
+    return G, increment_targets(x.to(G), seg.x_next.reshape(-1, NEXT_STATE_DIM).to(G))
+
+
+def fit_coefficients(
+    basis: TerrainConditionedBasis, segments: TrajectorySegments, lam: float, batch: int = 4096
+) -> Tensor:
+    """alpha*_k (K_b,) of one descriptor: one-step basis outputs over all its transitions, then Eqn. 2."""
+    with torch.no_grad():
+        G, y = _one_step_outputs(basis, segments, batch)
+    return ridge_coefficients(G.reshape(-1, basis.n_basis), y.reshape(-1), lam)
+
+
+@dataclass
+class TrainResult:
+    basis: TerrainConditionedBasis
+    losses: list[float]  # rollout loss of every step (dimensionless, per-component normalised MSE)
+    seconds: float  # wall time of the training loop, s
+
+
+def _bind_worlds(terrain_fn: WorldTerrainFn, world_ids: tuple[str, ...]) -> TerrainFn:
+    """The poses-only terrain function of a batch whose samples live in ``world_ids`` (no gradients)."""
+
+    def fn(poses: Tensor) -> TerrainFeatures:
+        with torch.no_grad():
+            return terrain_fn(world_ids, poses)
+
+    return fn
+
+
+def _normalization_sample(
+    groups: Mapping[str, TrajectorySegments], limit: int, gen: torch.Generator
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Up to ``limit`` random transitions of all groups: x (n, 8), x_next (n, 6), elev, sem (n, C, H, W)."""
+    per_group = max(1, limit // len(groups))
+    parts: list[list[Tensor]] = [[], [], [], []]
+    for seg in groups.values():
+        rows = torch.randperm(len(seg) * seg.horizon, generator=gen)[:per_group]
+        for part, t in zip(parts, (seg.x, seg.x_next, seg.elev, seg.sem), strict=True):
+            part.append(t.flatten(0, 1)[rows])
+    x, x_next, elev, sem = (torch.cat(p) for p in parts)
+    return x, x_next, elev, sem
+
+
+def train_function_encoder(
+    groups: Mapping[str, TrajectorySegments],
+    terrain_fn: WorldTerrainFn,
+    cfg: FunctionEncoderConfig,
+    seed: int,
+    progress: ProgressFn | None = None,
+    basis: TerrainConditionedBasis | None = None,
+) -> TrainResult:
+    """Train the basis as in the paper (Sec. IV-C).
+
+    Every step samples ``cfg.descriptors_per_step`` descriptors (all, if fewer exist) and
+    ``cfg.traj_per_descriptor`` segments from each; the first ``cfg.example_traj`` give alpha by Eqn. 2
+    on their one-step basis outputs, the rest are rolled out for ``cfg.rollout_steps`` steps with the
+    terrain re-cropped and re-encoded at the predicted poses by ``terrain_fn(world_ids, poses)`` (called
+    without gradients). The loss is the MSE of the predicted x_{t+1} over the rollout, each component
+    divided by its standard deviation in the data. Adam with ``cfg.lr`` for ``cfg.steps`` steps.
+    ``basis`` continues training a given model; otherwise one is built and its normalisation fitted.
+    """
+    if not groups:
+        raise ValueError("train_function_encoder needs at least one descriptor group")
+    for name, seg in groups.items():
+        if len(seg) < cfg.traj_per_descriptor:
+            raise ValueError(
+                f"descriptor {name!r} has {len(seg)} segments, fewer than traj_per_descriptor="
+                f"{cfg.traj_per_descriptor}"
+            )
+        if seg.horizon < cfg.rollout_steps:
+            raise ValueError(
+                f"descriptor {name!r} segments hold {seg.horizon} steps < rollout_steps={cfg.rollout_steps}"
+            )
+    if cfg.example_traj >= cfg.traj_per_descriptor:
+        raise ValueError(f"example_traj={cfg.example_traj} leaves no trajectory for the rollout loss")
+    shapes = {seg.feature_shape for seg in groups.values()}
+    if len(shapes) != 1:
+        raise ValueError(f"descriptor groups disagree on the terrain feature shape: {sorted(shapes)}")
+
+    names = sorted(groups)
+    gen = torch.Generator().manual_seed(seed)
+    if basis is None:
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            basis = TerrainConditionedBasis.from_config(cfg, shapes.pop())
+        basis.fit_normalization(*_normalization_sample(groups, 20000, gen))
+    all_next = torch.cat([seg.x_next.flatten(0, 1) for seg in groups.values()])
+    loss_scale = all_next.std(0).clamp_min(1e-4).to(basis.x_mean)  # m, rad per x_{t+1} component
+    optimizer = torch.optim.Adam(basis.parameters(), lr=cfg.lr)
+    n_desc = min(cfg.descriptors_per_step, len(names))
+    n_ex, n_q, steps = cfg.example_traj, cfg.traj_per_descriptor - cfg.example_traj, cfg.rollout_steps
+
+    losses: list[float] = []
+    basis.train()
+    start = time.perf_counter()
+    for step in range(cfg.steps):
+        chosen = [names[i] for i in torch.randperm(len(names), generator=gen)[:n_desc].tolist()]
+        batches = [
+            groups[c].select(torch.randperm(len(groups[c]), generator=gen)[: cfg.traj_per_descriptor])
+            for c in chosen
+        ]
+        # Example sets of all chosen descriptors in one basis call, then Eqn. 2 batched per descriptor.
+        examples = [seg.select(slice(0, n_ex)) for seg in batches]
+        G, y = _one_step_outputs(basis, _concat(examples), batch=1 << 30)
+        alphas = ridge_coefficients(
+            G.reshape(n_desc, -1, basis.n_basis), y.reshape(n_desc, -1), cfg.ridge_lambda
+        )  # (n_desc, K_b)
+        q = _concat([seg.select(slice(n_ex, None)) for seg in batches])
+        pred = rollout(
+            basis,
+            alphas.repeat_interleave(n_q, 0),
+            q.x[:, 0],
+            q.poses[:, 0],
+            q.u[:, :steps],
+            _bind_worlds(terrain_fn, q.world_ids),
+            (q.elev[:, 0], q.sem[:, 0]),
+        ).x_next
+        loss = ((pred - q.x_next[:, :steps].to(pred)) / loss_scale).square().mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+        if progress is not None:
+            progress(step + 1, cfg.steps, losses[-1])
+    basis.eval()
+    return TrainResult(basis, losses, time.perf_counter() - start)
+
+
+# --- Evaluation -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PredictionErrors:
+    """Squared errors of an autoregressive prediction over W windows of T steps.
+
+    ``step_sq`` (W, T, 6): the predicted x_{t+1} = [dx, dy, dz (m^2), roll', pitch', dyaw (rad^2)] of
+    each step against the truth. ``pose_sq`` (W, T, 6): the predicted pose after each step relative to
+    the window's start pose, [x, y, z (m^2) in the start frame, roll, pitch, yaw (rad^2)].
+    """
+
+    step_sq: np.ndarray
+    pose_sq: np.ndarray
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able MSE +- std over windows: overall, per component (6,), per horizon step (T, 6)."""
+
+        def stats(sq: np.ndarray) -> dict[str, Any]:
+            per_window = sq.mean(axis=(1, 2))
+            per_comp = sq.mean(axis=1)  # (W, 6)
+            return {
+                "mse": float(per_window.mean()),
+                "std": float(per_window.std()),
+                "component_mse": per_comp.mean(0).tolist(),
+                "component_std": per_comp.std(0).tolist(),
+                "step_mse": sq.mean(0).tolist(),
+                "step_std": sq.std(0).tolist(),
+            }
+
+        return {
+            "windows": int(self.step_sq.shape[0]),
+            "step": stats(self.step_sq),
+            "pose": stats(self.pose_sq),
+        }
+
+
+def prediction_errors(
+    basis: TerrainConditionedBasis,
+    alpha: Tensor,
+    windows: TrajectorySegments,
+    terrain_fn: WorldTerrainFn,
+    horizon: int | None = None,
+    batch: int = 256,
+) -> PredictionErrors:
+    """Roll out ``horizon`` steps (default: the windows' length; preset ``eval.horizon``) from the true
+    start of every window with its recorded controls, re-reading terrain at predicted poses.
+
+    alpha (K_b,) for all windows or (W, K_b) per window.
+    """
+    horizon = windows.horizon if horizon is None else horizon
+    if not 1 <= horizon <= windows.horizon:
+        raise ValueError(f"horizon must be in [1, {windows.horizon}] (the window length), got {horizon}")
+    per_window = alpha.ndim == 2
+    if per_window and alpha.shape[0] != len(windows):
+        raise ValueError(f"alpha (W, K_b) must have W={len(windows)} rows, got {tuple(alpha.shape)}")
+    step_sq, pose_sq = [], []
+    with torch.no_grad():
+        for i in range(0, len(windows), batch):
+            w = windows.select(slice(i, i + batch))
+            a = alpha[i : i + batch] if per_window else alpha
+            out = rollout(
+                basis,
+                a,
+                w.x[:, 0],
+                w.poses[:, 0],
+                w.u[:, :horizon],
+                _bind_worlds(terrain_fn, w.world_ids),
+                (w.elev[:, 0], w.sem[:, 0]),
+            )
+            truth = w.x_next[:, :horizon].to(out.x_next)
+            step_err = out.x_next - truth
+            step_err[..., _DYAW] = wrap_angle(step_err[..., _DYAW])
+            true_pose = compose(w.poses[:, :horizon].to(out.poses), truth)  # (N, T, 6) pose at t+1
+            start = w.poses[:, :1].to(out.poses).expand_as(true_pose)
+            pose_err = relative_motion(start, out.poses[:, 1:]) - relative_motion(start, true_pose)
+            pose_err[..., 5] = wrap_angle(pose_err[..., 5])
+            step_sq.append(step_err.square().cpu().numpy())
+            pose_sq.append(pose_err.square().cpu().numpy())
+    return PredictionErrors(
+        np.concatenate(step_sq).astype(np.float64), np.concatenate(pose_sq).astype(np.float64)
+    )
