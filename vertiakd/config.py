@@ -196,6 +196,8 @@ class RLSConfig(_Section):
     forgetting: float = 0.98  # gamma in (0, 1]
     noise: float = 1e-2  # Q = noise * I
     p_max: float = 1e6  # bound on the covariance trace under forgetting
+    # Reject a transition whose innovation has chi-square (6 dof) above this; inf disables the gate.
+    outlier_chi2: float = 50.0
 
 
 class CollectConfig(_Section):
