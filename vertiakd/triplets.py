@@ -1,0 +1,531 @@
+"""Terrain-aware triplet training of the mobility encoder (paper, Secs. III-B and IV-B).
+
+* :class:`WindowDataset`: trajectory windows (L consecutive transitions within one episode) with their
+  terrain embeddings, vehicle configuration, vehicle index and world index.
+* Gaussian terrain signatures and their symmetric KL divergence (:func:`terrain_signature`,
+  :func:`symmetric_kl`).
+* :class:`TripletSampler`: a candidate pool, precomputed and refreshed every ``pool_refresh``
+  iterations; for each anchor ``candidates`` windows from the pool (half from the anchor's vehicle, half
+  from the others) pick the positive and the negative by the KL rule stated on the class.
+* Losses ``L_u``, ``L_c`` (:func:`triplet_loss`), ``L_var`` (:func:`variance_loss`) and their weighted sum
+  (:func:`mobility_loss`).
+* :func:`train_mobility_encoder`: Adam, early stopping on the held-out *conditional embedding
+  separation* (:func:`embedding_separation`: silhouette of z^c by vehicle-world group).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from rich.progress import Progress
+from sklearn.metrics import silhouette_score
+
+from vertiakd.config import TOKEN_DIM, EncoderConfig
+from vertiakd.logs import Log
+from vertiakd.mobility import CONFIG_DIM, MobilityEncoder
+
+KL_VAR_EPS = 1e-3  # variance floor of a signature, in units of the dimension's global variance
+
+
+@dataclass(frozen=True)
+class WindowDataset:
+    """Trajectory windows of ``window`` consecutive transitions, each inside one episode.
+
+    Transitions are stored once per row and windows index into them, so overlapping windows (stride 1)
+    cost no extra memory.
+
+    Rows (N):
+        tokens: (N, 16) float32 ``[x_t, u_t, x_{t+1}]``.
+        terrain: (N, De) float32 terrain embeddings e_t.
+        episode: (N,) int64 episode key, unique across the dataset; an episode's rows are contiguous.
+    Windows (M):
+        starts: (M,) int64 first row of each window.
+        config: (M, 3) float32 min-max normalised configuration, or None when unknown (new vehicles).
+        vehicle: (M,) int64 index into ``vehicle_names``.
+        world: (M,) int64 index into ``world_names``.
+    """
+
+    tokens: torch.Tensor
+    terrain: torch.Tensor
+    episode: np.ndarray
+    starts: np.ndarray
+    config: torch.Tensor | None
+    vehicle: np.ndarray
+    world: np.ndarray
+    window: int
+    vehicle_names: tuple[str, ...] = field(default=())
+    world_names: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        n, m, length = self.tokens.shape[0], self.starts.shape[0], self.window
+        if self.tokens.ndim != 2 or self.tokens.shape[1] != TOKEN_DIM:
+            raise ValueError(f"tokens must be (N, {TOKEN_DIM}), got {tuple(self.tokens.shape)}")
+        if self.terrain.ndim != 2 or self.terrain.shape[0] != n:
+            raise ValueError(f"terrain must be (N={n}, De), got {tuple(self.terrain.shape)}")
+        if self.episode.shape != (n,):
+            raise ValueError(f"episode must be (N={n},), got {self.episode.shape}")
+        if length < 1:
+            raise ValueError(f"window length must be positive, got {length}")
+        for name in ("starts", "vehicle", "world"):
+            if getattr(self, name).shape != (m,):
+                raise ValueError(f"{name} must be (M={m},), got {getattr(self, name).shape}")
+        if self.config is not None and tuple(self.config.shape) != (m, CONFIG_DIM):
+            raise ValueError(f"config must be (M={m}, {CONFIG_DIM}) or None, got {tuple(self.config.shape)}")
+        if m:
+            if self.starts.min() < 0 or self.starts.max() + length > n:
+                raise ValueError(f"window starts must lie in [0, N - L] = [0, {n - length}]")
+            if np.any(self.episode[self.starts] != self.episode[self.starts + length - 1]):
+                raise ValueError("every window must lie inside one episode")
+            if self.vehicle_names and self.vehicle.max() >= len(self.vehicle_names):
+                raise ValueError("vehicle index beyond vehicle_names")
+            if self.world_names and self.world.max() >= len(self.world_names):
+                raise ValueError("world index beyond world_names")
+
+    def __len__(self) -> int:
+        return int(self.starts.shape[0])
+
+    @property
+    def terrain_dim(self) -> int:
+        return int(self.terrain.shape[1])
+
+    @property
+    def window_episode(self) -> np.ndarray:
+        """(M,) episode key of each window."""
+        return self.episode[self.starts]
+
+    @property
+    def group(self) -> np.ndarray:
+        """(M,) vehicle-world group index ``vehicle * n_worlds + world``."""
+        n_worlds = max(len(self.world_names), int(self.world.max(initial=0)) + 1)
+        return self.vehicle * n_worlds + self.world
+
+    @classmethod
+    def from_logs(
+        cls, logs: Sequence[Log], terrain: Sequence[torch.Tensor], window: int, stride: int
+    ) -> WindowDataset:
+        """Windows of every log (``Log.window_starts(window, stride)``).
+
+        Args:
+            logs: one log per vehicle and world; the vehicle is named by ``meta.vehicle_id`` (or its
+                configuration when there is no id) and the world by ``meta.world_id``.
+            terrain: per log, its terrain embeddings (N_i, De) (:meth:`TerrainFeatures.vector`).
+        """
+        if len(logs) != len(terrain) or not logs:
+            raise ValueError(
+                f"need one terrain tensor per log, got {len(logs)} logs and {len(terrain)} tensors"
+            )
+        has_config = {log.meta.vehicle_config is not None for log in logs}
+        if len(has_config) > 1:
+            raise ValueError("either every log or no log must carry a vehicle configuration")
+        vehicles: dict[str, int] = {}
+        worlds: dict[str, int] = {}
+        tokens: list[torch.Tensor] = []
+        terr: list[torch.Tensor] = []
+        episode, starts, config, vehicle, world = [], [], [], [], []
+        rows = episodes = 0
+        for log, e in zip(logs, terrain, strict=True):
+            de = terr[0].shape[1] if terr else (e.shape[-1] if e.ndim else 0)
+            if e.ndim != 2 or tuple(e.shape) != (len(log), de):
+                raise ValueError(
+                    f"terrain of the log in world {log.meta.world_id} must be ({len(log)}, De={de}), "
+                    f"got {tuple(e.shape)}"
+                )
+            cfg = log.meta.vehicle_config
+            name = log.meta.vehicle_id or (cfg.label() if cfg is not None else "unknown")
+            v = vehicles.setdefault(name, len(vehicles))
+            w = worlds.setdefault(log.meta.world_id, len(worlds))
+            s = log.window_starts(window, stride)
+            _, ep = np.unique(log.episode, return_inverse=True)
+            tokens.append(torch.from_numpy(np.concatenate([log.x, log.u, log.x_next], axis=1)).float())
+            terr.append(e.float())
+            episode.append(ep.astype(np.int64) + episodes)
+            starts.append(s + rows)
+            if cfg is not None:
+                config.append(np.repeat(cfg.normalized()[None], len(s), axis=0))
+            vehicle.append(np.full(len(s), v, dtype=np.int64))
+            world.append(np.full(len(s), w, dtype=np.int64))
+            rows += len(log)
+            episodes += int(ep.max(initial=-1)) + 1
+        return cls(
+            tokens=torch.cat(tokens),
+            terrain=torch.cat(terr),
+            episode=np.concatenate(episode),
+            starts=np.concatenate(starts).astype(np.int64),
+            config=torch.from_numpy(np.concatenate(config)).float() if config else None,
+            vehicle=np.concatenate(vehicle),
+            world=np.concatenate(world),
+            window=window,
+            vehicle_names=tuple(vehicles),
+            world_names=tuple(worlds),
+        )
+
+    def rows(self, index: np.ndarray) -> np.ndarray:
+        """(B, L) row indices of the windows ``index`` (B,)."""
+        return self.starts[index][:, None] + np.arange(self.window)
+
+    def gather(self, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Windows ``index`` (B,) -> tokens (B, L, 16), terrain (B, L, De), config (B, 3) or None."""
+        rows = torch.from_numpy(self.rows(np.asarray(index, dtype=np.int64)))
+        config = None if self.config is None else self.config[torch.as_tensor(index)]
+        return self.tokens[rows], self.terrain[rows], config
+
+    def subset(self, index: np.ndarray) -> WindowDataset:
+        """The windows ``index`` (sharing the rows)."""
+        index = np.asarray(index, dtype=np.int64)
+        return WindowDataset(
+            tokens=self.tokens,
+            terrain=self.terrain,
+            episode=self.episode,
+            starts=self.starts[index],
+            config=None if self.config is None else self.config[torch.from_numpy(index)],
+            vehicle=self.vehicle[index],
+            world=self.world[index],
+            window=self.window,
+            vehicle_names=self.vehicle_names,
+            world_names=self.world_names,
+        )
+
+    def split(self, val_fraction: float, seed: int) -> tuple[WindowDataset, WindowDataset]:
+        """(train, held-out) by whole episodes, stratified by vehicle-world group: each group with at least
+        two episodes holds out ``max(1, round(val_fraction * episodes))`` of them, so held-out windows never
+        overlap training windows."""
+        rng = np.random.default_rng(seed)
+        ep, group = self.window_episode, self.group
+        held: list[int] = []
+        for g in np.unique(group):
+            eps = np.unique(ep[group == g])
+            if len(eps) >= 2:
+                k = min(len(eps) - 1, max(1, round(val_fraction * len(eps))))
+                held += rng.choice(eps, size=k, replace=False).tolist()
+        if not held:
+            raise ValueError("no vehicle-world group has two episodes; cannot hold out whole episodes")
+        is_val = np.isin(ep, held)
+        return self.subset(np.flatnonzero(~is_val)), self.subset(np.flatnonzero(is_val))
+
+
+def terrain_signature(e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Paper, Sec. III-B: Gaussian terrain signature of windows e (B, L, De) -> mean, variance (B, De),
+    ``mu = 1/L sum_t e_t`` and ``sigma^2 = 1/L sum_t (e_t - mu)^2``."""
+    if e.ndim != 3:
+        raise ValueError(f"terrain windows must be (B, L, De), got {tuple(e.shape)}")
+    return e.mean(dim=1), e.var(dim=1, unbiased=False)
+
+
+def symmetric_kl(
+    mu1: torch.Tensor, var1: torch.Tensor, mu2: torch.Tensor, var2: torch.Tensor, eps: float = KL_VAR_EPS
+) -> torch.Tensor:
+    """Paper, Sec. III-B: symmetric KL divergence between diagonal Gaussian terrain signatures, averaged
+    over the De dimensions, for every pair of rows: (A, De) x2 and (B, De) x2 -> (A, B) float64.
+
+    Per dimension ``KL(p||q) + KL(q||p) = ((v1 + (m1 - m2)^2) / v2 + (v2 + (m1 - m2)^2) / v1) / 2 - 1``
+    (the log terms cancel), with ``v = var + eps`` so constant dimensions stay finite. Expanding the
+    square turns the sum over dimensions into one matrix product, so a whole pool costs one GEMM.
+    """
+    if mu1.ndim != 2 or mu2.ndim != 2 or mu1.shape != var1.shape or mu2.shape != var2.shape:
+        raise ValueError(
+            f"signatures must be (A, De) and (B, De) mean/variance pairs, got {tuple(mu1.shape)}, "
+            f"{tuple(var1.shape)}, {tuple(mu2.shape)}, {tuple(var2.shape)}"
+        )
+    if mu1.shape[1] != mu2.shape[1]:
+        raise ValueError(f"signature widths differ: {mu1.shape[1]} and {mu2.shape[1]}")
+    m1, m2 = mu1.double(), mu2.double()
+    v1, v2 = var1.double() + eps, var2.double() + eps
+    i1, i2 = 1.0 / v1, 1.0 / v2
+    left = torch.cat([v1, i1, m1 * m1, i1, -2 * m1 * i1, -2 * m1], dim=1)
+    right = torch.cat([i2, v2, i2, m2 * m2, m2, m2 * i2], dim=1)
+    total = left @ right.T + (m1 * m1 * i1).sum(1, keepdim=True) + (m2 * m2 * i2).sum(1)[None]
+    return (0.5 * total / mu1.shape[1] - 1.0).clamp_min(0.0)
+
+
+@dataclass(frozen=True)
+class Triplets:
+    """One batch of triplets (indices into the sampled dataset) and the evidence behind them.
+
+    ``negative_kind``: 0 = other vehicle, similar terrain; 1 = same vehicle, dissimilar terrain;
+    2 = other vehicle, dissimilar terrain. ``valid`` is False where the anchor had no similar-terrain
+    candidate from its own vehicle (no positive); such rows are left out of the loss.
+    """
+
+    anchor: np.ndarray  # (B,)
+    positive: np.ndarray  # (B,)
+    negative: np.ndarray  # (B,)
+    negative_kind: np.ndarray  # (B,)
+    valid: np.ndarray  # (B,) bool
+    candidates: np.ndarray  # (B, K) dataset window indices
+    same_vehicle: np.ndarray  # (B, K) bool
+    kl: np.ndarray  # (B, K) symmetric KL of each candidate to its anchor
+    threshold: float  # the pool's "similar terrain" KL threshold
+
+
+class TripletSampler:
+    """Terrain-aware triplet sampling (paper, Secs. III-B and IV-B).
+
+    :meth:`refresh` draws a pool of ``cfg.pool_size`` windows and precomputes their terrain signatures
+    (on terrain embeddings standardised per dimension over the dataset, which the KL is invariant to
+    except through its variance floor), their pairwise symmetric KL, and the threshold ``tau`` = median
+    KL over all pairs of distinct pool windows of the same vehicle. :meth:`sample` draws anchors from
+    the pool and, for each, ``cfg.candidates`` candidates from the pool: half from the anchor's vehicle
+    (never the anchor itself), half from the other vehicles. Then
+
+    * positive: the same-vehicle candidate with the lowest KL; it must have ``KL <= tau`` (similar
+      terrain), else the anchor is marked invalid;
+    * negative: one of the categories present among the candidates, chosen uniformly -- other vehicle
+      with ``KL <= tau``, same vehicle with ``KL > tau``, other vehicle with ``KL > tau`` -- and a
+      uniformly random candidate of that category.
+    """
+
+    def __init__(self, data: WindowDataset, cfg: EncoderConfig, rng: np.random.Generator):
+        if len(np.unique(data.vehicle)) < 2:
+            raise ValueError("triplet sampling needs windows of at least two vehicles")
+        if cfg.candidates < 2:
+            raise ValueError(f"need at least 2 candidates per anchor, got {cfg.candidates}")
+        self.data = data
+        self.cfg = cfg
+        self.rng = rng
+        std = data.terrain.std(dim=0)
+        self._mean = data.terrain.mean(dim=0)
+        self._std = torch.where(std > 1e-6, std, torch.ones_like(std))
+        self.refresh()
+
+    def _signatures(self, index: np.ndarray, chunk: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+        mus, vs = [], []
+        for a in range(0, len(index), chunk):
+            rows = torch.from_numpy(self.data.rows(index[a : a + chunk]))
+            mu, var = terrain_signature((self.data.terrain[rows] - self._mean) / self._std)
+            mus.append(mu)
+            vs.append(var)
+        return torch.cat(mus), torch.cat(vs)
+
+    def refresh(self) -> None:
+        """Draw a new candidate pool; precompute its signatures, pairwise KL and KL threshold."""
+        m = len(self.data)
+        size = min(self.cfg.pool_size, m)
+        pool = np.sort(self.rng.choice(m, size=size, replace=False))
+        vehicle = self.data.vehicle[pool]
+        order = np.argsort(vehicle, kind="stable")
+        self.pool = pool[order]  # pool windows grouped by vehicle
+        self.pool_vehicle = vehicle[order]
+        vehicles, self._offset, self._count = np.unique(
+            self.pool_vehicle, return_index=True, return_counts=True
+        )
+        if len(vehicles) < 2 or self._count.min() < 2:
+            raise ValueError(
+                f"the candidate pool of {size} windows needs two or more windows of each of two or more "
+                f"vehicles; got counts {dict(zip(vehicles.tolist(), self._count.tolist(), strict=True))}"
+            )
+        self._slot = np.searchsorted(vehicles, np.arange(int(vehicles.max()) + 1))
+        mu, var = self._signatures(self.pool)
+        self.kl = symmetric_kl(mu, var, mu, var).numpy()  # (P, P)
+        same = self.pool_vehicle[:, None] == self.pool_vehicle[None, :]
+        np.fill_diagonal(same, False)
+        self.threshold = float(np.median(self.kl[same]))
+
+    def _same_vehicle(self, pos: np.ndarray, k: int) -> np.ndarray:
+        """(B, k) pool positions of the anchors' vehicles, never the anchor position ``pos`` (B,)."""
+        slot = self._slot[self.pool_vehicle[pos]]
+        off, cnt = self._offset[slot][:, None], self._count[slot][:, None]
+        r = self.rng.integers(0, cnt - 1, size=(len(pos), k))
+        r = r + (r >= pos[:, None] - off)
+        return off + r
+
+    def _other_vehicle(self, pos: np.ndarray, k: int) -> np.ndarray:
+        slot = self._slot[self.pool_vehicle[pos]]
+        off, cnt = self._offset[slot][:, None], self._count[slot][:, None]
+        r = self.rng.integers(0, len(self.pool) - cnt, size=(len(pos), k))
+        return r + cnt * (r >= off)
+
+    def sample(self, batch: int) -> Triplets:
+        """``batch`` triplets (dataset window indices) by the rule in the class docstring."""
+        k = self.cfg.candidates
+        a = self.rng.integers(len(self.pool), size=batch)
+        n_same = k // 2
+        cand = np.concatenate([self._same_vehicle(a, n_same), self._other_vehicle(a, k - n_same)], axis=1)
+        same = np.zeros((batch, k), dtype=bool)
+        same[:, :n_same] = True
+        kl = self.kl[a[:, None], cand]
+        similar = kl <= self.threshold
+        pos_col = np.argmin(np.where(same, kl, np.inf), axis=1)
+        rows = np.arange(batch)
+        valid = similar[rows, pos_col]
+        kinds = np.stack([~same & similar, same & ~similar, ~same & ~similar])  # (3, B, K)
+        present = kinds.any(axis=2).T  # (B, 3); the other-vehicle half always supplies one kind
+        kind = np.argmax(np.where(present, self.rng.random((batch, 3)), -1.0), axis=1)
+        chosen = kinds[kind, rows]  # (B, K)
+        neg_col = np.argmax(np.where(chosen, self.rng.random((batch, k)), -1.0), axis=1)
+        return Triplets(
+            anchor=self.pool[a],
+            positive=self.pool[cand[rows, pos_col]],
+            negative=self.pool[cand[rows, neg_col]],
+            negative_kind=kind,
+            valid=valid,
+            candidates=self.pool[cand],
+            same_vehicle=same,
+            kl=kl,
+            threshold=self.threshold,
+        )
+
+
+def triplet_loss(za: torch.Tensor, zp: torch.Tensor, zn: torch.Tensor, margin: float) -> torch.Tensor:
+    """Paper, Sec. III-B, L_u and L_c: ``max(||z_a - z_p||_2 - ||z_a - z_n||_2 + delta, 0)``, averaged
+    over the batch of (B, D) embeddings."""
+    return torch.relu((za - zp).norm(dim=-1) - (za - zn).norm(dim=-1) + margin).mean()
+
+
+def variance_loss(z: torch.Tensor, target: float, eps: float = 1e-4) -> torch.Tensor:
+    """Paper, Sec. III-B, L_var: ``1/D sum_d max(0, rho - sqrt(Var(z_d) + eps))`` over embeddings (N, D)."""
+    return torch.relu(target - torch.sqrt(z.var(dim=0) + eps)).mean()
+
+
+def mobility_loss(
+    z_u: torch.Tensor, z_c: torch.Tensor, cfg: EncoderConfig
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Paper, Sec. III-B: ``L = w_u L_u + w_c L_c + w_v L_var``.
+
+    ``z_u``, ``z_c`` (3, B, D) stack anchor, positive and negative embeddings; L_var is taken over all
+    3B embeddings of each kind and averaged over the two kinds.
+    """
+    if z_u.ndim != 3 or z_u.shape[0] != 3 or z_u.shape != z_c.shape:
+        raise ValueError(f"z_u and z_c must both be (3, B, D), got {tuple(z_u.shape)} and {tuple(z_c.shape)}")
+    l_u = triplet_loss(z_u[0], z_u[1], z_u[2], cfg.margin)
+    l_c = triplet_loss(z_c[0], z_c[1], z_c[2], cfg.margin)
+    l_var = 0.5 * (
+        variance_loss(z_u.flatten(0, 1), cfg.var_target) + variance_loss(z_c.flatten(0, 1), cfg.var_target)
+    )
+    total = cfg.w_u * l_u + cfg.w_c * l_c + cfg.w_v * l_var
+    parts = {"loss": total, "l_u": l_u, "l_c": l_c, "l_var": l_var}
+    return total, {k: float(v.detach()) for k, v in parts.items()}
+
+
+def embedding_separation(z: np.ndarray, groups: np.ndarray) -> float:
+    """Separation of embeddings z (M, D) by group (M,): the mean silhouette coefficient (Euclidean),
+    in [-1, 1]; 1 when every group is tight and far from the others, about 0 when they overlap."""
+    if len(np.unique(groups)) < 2 or len(np.unique(groups)) >= len(groups):
+        raise ValueError("separation needs at least two groups and fewer groups than embeddings")
+    return float(silhouette_score(z, groups))
+
+
+@torch.no_grad()
+def encode_windows(
+    model: MobilityEncoder,
+    data: WindowDataset,
+    conditional: bool,
+    index: np.ndarray | None = None,
+    batch: int = 256,
+) -> torch.Tensor:
+    """Embeddings (M, d) of the windows ``index`` (all when None): z^c if ``conditional`` else z^u."""
+    if conditional and data.config is None:
+        raise ValueError("conditional embeddings need the dataset's vehicle configurations")
+    index = np.arange(len(data)) if index is None else np.asarray(index, dtype=np.int64)
+    was_training = model.training
+    model.eval()
+    out = [torch.zeros(0, model.d)]
+    for a in range(0, len(index), batch):
+        tokens, terrain, config = data.gather(index[a : a + batch])
+        out.append(model(tokens, terrain, config if conditional else None))
+    model.train(was_training)
+    return torch.cat(out)
+
+
+@dataclass
+class EncoderTraining:
+    """Outcome of :func:`train_mobility_encoder`; ``model`` holds the best evaluated weights."""
+
+    model: MobilityEncoder
+    history: list[dict[str, float]]  # per iteration: loss, l_u, l_c, l_var, valid (fraction of anchors)
+    evaluations: list[tuple[int, float]]  # (iteration, held-out conditional separation)
+    best_iteration: int
+    stopped_early: bool
+    train: WindowDataset
+    val: WindowDataset
+
+
+def train_mobility_encoder(
+    data: WindowDataset,
+    cfg: EncoderConfig,
+    *,
+    seed: int,
+    val: WindowDataset | None = None,
+    progress: Progress | None = None,
+) -> EncoderTraining:
+    """Train E_psi with the terrain-aware triplet objective (paper, Secs. III-B and IV-B).
+
+    Each iteration draws ``cfg.batch`` triplets, computes z^u (null embedding) and z^c (configuration,
+    replaced by the null embedding with probability ``cfg.null_p``) and takes an Adam step on
+    :func:`mobility_loss`. Every ``cfg.eval_every`` iterations (and at 0 and the end) the conditional
+    separation (:func:`embedding_separation` by vehicle-world group) is measured on up to
+    ``cfg.eval_windows`` held-out windows; training stops after ``cfg.patience`` evaluations without
+    improvement and the best weights are kept.
+
+    Args:
+        data: training windows with configurations; when ``val`` is None, whole episodes are held out
+            (:meth:`WindowDataset.split` with ``cfg.val_fraction``).
+        seed: initialisation, split, pool, triplets and null masks.
+        progress: optional rich progress display; one task advances per iteration.
+    """
+    if data.config is None:
+        raise ValueError("training the mobility encoder needs every window's vehicle configuration")
+    if val is None:
+        data, val = data.split(cfg.val_fraction, seed)
+    if val.config is None or val.terrain_dim != data.terrain_dim:
+        raise ValueError("the held-out windows need configurations and the training terrain dimension")
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = MobilityEncoder(cfg, data.terrain_dim)
+    used = np.unique(data.rows(np.arange(len(data))))
+    model.fit_normalization(data.tokens[used], data.terrain[used])
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sampler = TripletSampler(data, cfg, rng)
+    eval_index = np.sort(rng.choice(len(val), size=min(cfg.eval_windows, len(val)), replace=False))
+    eval_groups = val.group[eval_index]
+
+    def evaluate() -> float:
+        z = encode_windows(model, val, conditional=True, index=eval_index).numpy()
+        return embedding_separation(z, eval_groups)
+
+    best = evaluate()
+    evaluations = [(0, best)]
+    best_state, best_iteration, stale, stopped = copy.deepcopy(model.state_dict()), 0, 0, False
+    history: list[dict[str, float]] = []
+    task = progress.add_task("mobility encoder", total=cfg.max_iters) if progress is not None else None
+    model.train()
+    for it in range(1, cfg.max_iters + 1):
+        if it > 1 and (it - 1) % cfg.pool_refresh == 0:
+            sampler.refresh()
+        trip = sampler.sample(cfg.batch)
+        keep = np.flatnonzero(trip.valid)
+        if len(keep) >= 2:  # L_var needs two embeddings; a batch without positives is skipped
+            index = np.concatenate([trip.anchor[keep], trip.positive[keep], trip.negative[keep]])
+            tokens, terrain, config = data.gather(index)
+            assert config is not None  # checked on entry
+            use_null = torch.rand(len(index), generator=gen) < cfg.null_p
+            z_u, z_c = model.forward_pair(tokens, terrain, config, use_null)
+            loss, parts = mobility_loss(z_u.view(3, len(keep), -1), z_c.view(3, len(keep), -1), cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            history.append({**parts, "valid": len(keep) / cfg.batch})
+        if it % cfg.eval_every == 0 or it == cfg.max_iters:
+            score = evaluate()
+            model.train()
+            evaluations.append((it, score))
+            if score > best:
+                best, best_state, best_iteration, stale = score, copy.deepcopy(model.state_dict()), it, 0
+            else:
+                stale += 1
+        if progress is not None and task is not None:
+            loss_text = f"{history[-1]['loss']:.3f}" if history else "-"
+            progress.update(
+                task, advance=1, description=f"mobility encoder loss {loss_text} sep {evaluations[-1][1]:.3f}"
+            )
+        if stale >= cfg.patience:
+            stopped = True
+            break
+    model.load_state_dict(best_state)
+    model.eval()
+    return EncoderTraining(model, history, evaluations, best_iteration, stopped, data, val)
