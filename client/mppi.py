@@ -1,0 +1,195 @@
+"""Model predictive path integral control (Williams et al., 2017), batched over samples.
+
+The controller knows nothing of the vehicle model: the dynamics and the costs are plain callables on
+batched tensors, in the spirit of ``pytorch_mppi``. With K samples, horizon T, state size n and control
+size m (m = 2 for the vehicle, ``u = [steer, speed]`` normalised to [-1, 1]):
+
+* ``dynamics(state (K, n), u (K, m), t) -> state (K, n)`` advances every sample by one control period,
+* ``running_cost(state (K, n), u (K, m), t) -> (K,)`` scores the state reached by applying ``u`` at step t,
+* ``terminal_cost(state (K, n)) -> (K,)`` (optional) scores the state at the end of the horizon.
+
+The state is whatever the dynamics carries (the vehicle client packs ``[world pose (6), x_t (8)]``; a
+model may append columns, e.g. a per-sample predictive variance that the cost turns into caution).
+Callables must not modify their inputs in place: the initial state is shared across samples.
+
+Each :meth:`MPPI.command` samples K control sequences around the warm-started nominal plan (sample 0 is
+the nominal itself), clamps them to the bounds, rolls all samples out together (one batched call per
+step, no loop over samples), weights them by ``softmax(-(cost - min) / lambda)``, replaces the nominal
+by the weighted mean of the sampled sequences, returns its first control and shifts the plan by one step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from torch import Tensor
+
+Dynamics = Callable[[Tensor, Tensor, int], Tensor]  # (state (K, n), u (K, m), t) -> next state (K, n)
+RunningCost = Callable[[Tensor, Tensor, int], Tensor]  # (state (K, n) after step t, u (K, m), t) -> (K,)
+TerminalCost = Callable[[Tensor], Tensor]  # state at the horizon end (K, n) -> (K,)
+
+
+class MPPIConfig(BaseModel):
+    """All MPPI parameters in one place; the defaults are the vehicle client's (u = [steer, speed])."""
+
+    model_config = ConfigDict(frozen=True)
+
+    samples: int = Field(default=256, ge=2, description="K, sampled control sequences per command")
+    horizon: int = Field(default=20, ge=1, description="T, control periods per rollout (2 s at dt = 0.1 s)")
+    temperature: float = Field(default=1.0, gt=0, description="lambda, in cost units; smaller is greedier")
+    noise_sigma: tuple[float, ...] = Field(
+        default=(0.4, 0.3),
+        description="standard deviation of the sampling noise per control (normalised units)",
+    )
+    u_min: tuple[float, ...] = Field(
+        default=(-1.0, -1.0), description="lower control bounds (normalised units)"
+    )
+    u_max: tuple[float, ...] = Field(
+        default=(1.0, 1.0), description="upper control bounds (normalised units)"
+    )
+    noise_smoothing: float = Field(
+        default=0.5,
+        ge=0,
+        lt=1,
+        description="beta of AR(1) sampling noise along the horizon, 0 for white noise; the per-step "
+        "standard deviation stays noise_sigma while consecutive controls of a sample correlate by beta",
+    )
+    seed: int = Field(default=0, description="seed of the controller's own random generator")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> MPPIConfig:
+        m = len(self.noise_sigma)
+        if m == 0 or len(self.u_min) != m or len(self.u_max) != m:
+            raise ValueError(
+                "noise_sigma, u_min and u_max need one entry per control, got lengths "
+                f"{len(self.noise_sigma)}, {len(self.u_min)}, {len(self.u_max)}"
+            )
+        if not all(s > 0 for s in self.noise_sigma):
+            raise ValueError(f"noise_sigma must be positive, got {self.noise_sigma}")
+        if not all(lo < hi for lo, hi in zip(self.u_min, self.u_max, strict=True)):
+            raise ValueError(f"need u_min < u_max for every control, got {self.u_min} and {self.u_max}")
+        return self
+
+    @property
+    def control_dim(self) -> int:
+        """m, the number of controls."""
+        return len(self.noise_sigma)
+
+
+class MPPIStep(NamedTuple):
+    """What one :meth:`MPPI.command` sampled and decided, for plotting and diagnostics."""
+
+    states: Tensor  # (K, T, n) state after each step of every sample
+    controls: Tensor  # (K, T, m) sampled control sequences, clamped to the bounds
+    costs: Tensor  # (K,) total cost of every sample (+inf where it was not finite)
+    weights: Tensor  # (K,) softmax weights, summing to 1
+    nominal: Tensor  # (T, m) the updated plan before the shift; nominal[0] is the returned control
+
+
+class MPPI:
+    """Sampling-based model predictive control around a warm-started nominal control sequence.
+
+    ``command(state (n,)) -> u (m,)``. Deterministic for ``config.seed``: the controller owns its
+    random generator, and :meth:`reset` restores the state right after construction.
+    """
+
+    def __init__(
+        self,
+        dynamics: Dynamics,
+        running_cost: RunningCost,
+        terminal_cost: TerminalCost | None = None,
+        config: MPPIConfig | None = None,
+    ) -> None:
+        self.config = config or MPPIConfig()
+        self.dynamics = dynamics
+        self.running_cost = running_cost
+        self.terminal_cost = terminal_cost
+        self._sigma = torch.tensor(self.config.noise_sigma)
+        self._u_min = torch.tensor(self.config.u_min)
+        self._u_max = torch.tensor(self.config.u_max)
+        self._filter = _ar1_filter(self.config.horizon, self.config.noise_smoothing)
+        self._generator = torch.Generator()
+        self.last: MPPIStep | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the plan (start from zero controls, clamped to the bounds) and reseed the generator."""
+        self._generator.manual_seed(self.config.seed)
+        rest = torch.zeros(self.config.control_dim).clamp(self._u_min, self._u_max)
+        self._nominal = rest.expand(self.config.horizon, -1).clone()
+        self.last = None
+
+    @property
+    def nominal(self) -> Tensor:
+        """The warm start of the next command (T, m): the last plan shifted by one step."""
+        return self._nominal.clone()
+
+    @torch.inference_mode()
+    def command(self, state: Tensor) -> Tensor:
+        """One control step from the current state (n,) -> the control to apply now (m,), within bounds."""
+        state = torch.as_tensor(state)
+        if state.ndim != 1 or state.shape[0] == 0:
+            raise ValueError(f"state must have shape (n,), got {tuple(state.shape)}")
+        if not state.is_floating_point():
+            state = state.float()
+        if not bool(torch.isfinite(state).all()):
+            raise ValueError(f"state must be finite, got {state.tolist()}")
+        k, horizon, m = self.config.samples, self.config.horizon, self.config.control_dim
+        dtype = state.dtype
+        nominal = self._nominal.to(dtype)
+        u_min, u_max = self._u_min.to(dtype), self._u_max.to(dtype)
+
+        noise = torch.randn(k, horizon, m, generator=self._generator, dtype=dtype)
+        if self.config.noise_smoothing > 0:
+            noise = torch.einsum("ts,ksm->ktm", self._filter.to(dtype), noise)
+        noise = noise * self._sigma.to(dtype)
+        noise[0] = 0.0  # the current plan always competes, so an update never discards it for worse
+        controls = (nominal + noise).clamp(u_min, u_max)
+
+        x = state.expand(k, -1)
+        states = state.new_empty(k, horizon, state.shape[0])
+        costs = state.new_zeros(k)
+        for t in range(horizon):
+            x = self.dynamics(x, controls[:, t], t)
+            if x.shape != (k, state.shape[0]):
+                raise ValueError(
+                    f"dynamics must return ({k}, {state.shape[0]}) at step {t}, got {tuple(x.shape)}"
+                )
+            c = self.running_cost(x, controls[:, t], t)
+            if c.shape != (k,):
+                raise ValueError(f"running_cost must return ({k},) at step {t}, got {tuple(c.shape)}")
+            costs += c
+            states[:, t] = x
+        if self.terminal_cost is not None:
+            c = self.terminal_cost(x)
+            if c.shape != (k,):
+                raise ValueError(f"terminal_cost must return ({k},), got {tuple(c.shape)}")
+            costs += c
+
+        costs = torch.nan_to_num(costs, nan=torch.inf, posinf=torch.inf)
+        if not bool(torch.isfinite(costs).any()):
+            raise ValueError("every sampled rollout has a non-finite cost: check the dynamics and costs")
+        weights = torch.softmax(-(costs - costs.min()) / self.config.temperature, 0)
+        # The weighted mean of clamped sequences is a convex combination, hence within bounds; the
+        # clamp only removes rounding.
+        plan = torch.einsum("k,ktm->tm", weights, controls).clamp(u_min, u_max)
+
+        self.last = MPPIStep(states, controls, costs, weights, plan)
+        u = plan[0].clone()
+        # Shift: the last step repeats the final control rather than zero, which would plan a stop.
+        self._nominal = torch.cat([plan[1:], plan[-1:]])
+        return u
+
+
+def _ar1_filter(horizon: int, beta: float) -> Tensor:
+    """Lower-triangular L (T, T) such that L @ z, z white with unit variance, is AR(1) noise with
+    coefficient beta and unit variance at every step: e_0 = z_0, e_t = beta e_(t-1) + sqrt(1 - beta^2) z_t.
+    """
+    t = torch.arange(horizon)
+    lag = (t[:, None] - t[None, :]).clamp(min=0)
+    gain = torch.full((horizon,), (1.0 - beta**2) ** 0.5)
+    gain[0] = 1.0
+    return (beta**lag).tril() * gain
