@@ -139,7 +139,7 @@ def test_state_payload_is_compact() -> None:
 # --- Refusals ------------------------------------------------------------------------------------
 
 
-def refuse(cls: type, payload: bytes, field: str, *words: str) -> None:
+def refuse(cls: Any, payload: bytes, field: str, *words: str) -> None:
     with pytest.raises(WireError) as info:
         cls.decode(payload)
     assert info.value.field == field, str(info.value)
