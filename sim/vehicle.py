@@ -1,0 +1,217 @@
+"""The 1/10-scale four-wheeler in MuJoCo, built from code in exactly one place (:func:`build_mjcf`).
+
+Layout: a box chassis on a free joint (it touches the terrain through three belly spheres); at each
+corner a suspension carrier on a vertical slide joint (spring ``spring_stiffness * spring_scale`` plus a
+damper; joint position = compression in m, 0 at full droop, bump stop at ``suspension_travel``); front
+carriers hold a steering knuckle on a vertical hinge (position servo, both front wheels at the same
+angle); every wheel is a sphere on a spin hinge driven by a torque-limited velocity servo (four-wheel
+drive). The speed controller that sets the servo targets lives in :mod:`sim.env`.
+
+Controls (``vertiakd.config``): ``u = [steer, speed]`` in [-1, 1]; ``steer * MAX_STEER_RAD`` (0.45 rad)
+is the front wheel angle (positive steers left) and ``speed * MAX_SPEED_MPS`` (5 m/s) the commanded
+longitudinal speed (negative drives backwards).
+
+How the configuration ``c = [mass_scale, tire_friction, spring_scale]`` enters:
+
+* ``mass_scale`` scales the chassis mass (and its inertia with it). The wheel motors have a fixed
+  torque limit, so a heavier car accelerates, brakes and climbs more slowly and sags more.
+* ``tire_friction`` is the tyre friction coefficient; :mod:`sim.env` multiplies it by the friction of
+  the surface class under each wheel.
+* ``spring_scale`` scales the suspension stiffness: soft springs sag, roll and pitch more and bottom out.
+
+Wheel contact. Each wheel touches its own ground plane (a mocap body and an explicit contact ``pair``,
+whose friction :mod:`sim.env` sets), placed before every physics step where a sphere resting at the
+wheel's (x, y) would touch the terrain (:class:`sim.terrain.WheelSurface`). MuJoCo's own
+sphere-heightfield collision creates and drops per-triangle contacts at cell edges, and those kicks
+made a 1 micrometre start offset grow to decimetres within 4 s even on flat ground; the smooth contact
+keeps it at micrometres there (see ``vertiakd study divergence``).
+
+Terrain. The heightfield still carries the belly contacts. MuJoCo rescales a heightfield's own data to
+[0, 1], so the MJCF only declares its grid (``nrow``/``ncol``) and :func:`build_model` writes the
+normalised elevation into ``model.hfield_data``, with the height scale as the heightfield's z size and
+the geom placed at the lowest point.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from sim.terrain import World
+from vertiakd.config import MAX_SPEED_MPS, MAX_STEER_RAD, VehicleConfig
+
+# Wheel order used everywhere (suspension(), actuators, tyre pairs): front-left, front-right, rear-left,
+# rear-right.
+WHEELS = ("fl", "fr", "rl", "rr")
+FRONT = ("fl", "fr")
+
+
+class VehicleParams(BaseModel):
+    """Nominal physical constants of the four-wheeler (before the configuration scales them)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    # Geometry
+    wheelbase: float = Field(default=0.33, gt=0)  # m, front to rear axle
+    track: float = Field(default=0.28, gt=0)  # m, left to right wheel centres
+    wheel_radius: float = Field(default=0.06, gt=0)  # m
+    chassis_size: tuple[float, float, float] = (0.40, 0.20, 0.07)  # m, box length, width, height
+    wheel_drop: float = Field(default=0.06, gt=0)  # m, wheel centre below chassis centre at full droop
+    # Masses
+    chassis_mass: float = Field(default=1.5, gt=0)  # kg, at mass_scale = 1
+    carrier_mass: float = Field(default=0.05, gt=0)  # kg, each suspension carrier (unsprung)
+    knuckle_mass: float = Field(default=0.05, gt=0)  # kg, each front steering knuckle
+    wheel_mass: float = Field(default=0.12, gt=0)  # kg, each wheel
+    # Suspension (per corner)
+    spring_stiffness: float = Field(default=245.0, gt=0)  # N/m at spring_scale = 1 (about 15 mm static sag)
+    spring_damping: float = Field(default=6.0, ge=0)  # N s/m
+    suspension_travel: float = Field(default=0.06, gt=0)  # m, droop to bump stop
+    # Drive: a torque-limited velocity servo per wheel
+    wheel_torque_limit: float = Field(default=0.21, gt=0)  # N m per wheel (4 wheels: ~14 N of traction)
+    wheel_servo_gain: float = Field(default=0.05, gt=0)  # N m s/rad
+    wheel_armature: float = Field(default=3e-4, ge=0)  # kg m^2, motor and gearbox inertia at the wheel
+    wheel_damping: float = Field(default=2e-4, ge=0)  # N m s/rad, drivetrain losses
+    # Steering servo
+    steer_kp: float = Field(default=3.0, gt=0)  # N m/rad
+    steer_torque_limit: float = Field(default=0.6, gt=0)  # N m
+    steer_damping: float = Field(default=0.15, ge=0)  # N m s/rad
+    steer_armature: float = Field(default=2e-3, ge=0)  # kg m^2
+    # Speed controller: PI on wheel speed; the servo gain above is its P part, this adds the I part
+    speed_ki: float = Field(default=2.0, ge=0)  # 1/s
+    speed_integral_limit: float = Field(default=0.25, ge=0)  # m, anti-windup bound on the error integral
+    # Contacts and solver
+    chassis_friction: float = Field(default=0.4, gt=0)  # skid plate on terrain
+    skid_radius: float = Field(default=0.04, gt=0)  # m, the three belly spheres that touch the terrain
+    contact_timeconst: float = Field(default=0.01, gt=0)  # s, contact spring time constant (solref)
+    timestep: float = Field(default=0.004, gt=0)  # s, physics step
+    control_substeps: int = Field(default=5, ge=1)  # physics steps per controller/friction update
+    solver_iterations: int = Field(default=20, ge=1)
+    solver_ls_iterations: int = Field(default=10, ge=1)
+    # Episode
+    settle_s: float = Field(default=0.5, ge=0)  # s, simulated after a reset before time starts
+    rollover_up_z: float = Field(default=0.3)  # rolled over when the chassis up-axis z falls below this
+
+
+def default_config() -> VehicleParams:
+    """The nominal vehicle."""
+    return VehicleParams()
+
+
+def _wheel_body(name: str, params: VehicleParams) -> str:
+    """MJCF of the wheel body (spin hinge and sphere geom)."""
+    return f"""
+        <body name="wheel_{name}">
+          <joint name="wheel_{name}" type="hinge" axis="0 1 0" damping="{params.wheel_damping}"
+                 armature="{params.wheel_armature}"/>
+          <geom name="wheel_{name}" type="sphere" size="{params.wheel_radius}" mass="{params.wheel_mass}"
+                contype="0" conaffinity="0" rgba="0.1 0.1 0.1 1"/>
+        </body>"""
+
+
+def _corner(name: str, pos: tuple[float, float, float], params: VehicleParams, vehicle: VehicleConfig) -> str:
+    """MJCF of one corner: suspension carrier, (front) steering knuckle, wheel."""
+    stiffness = params.spring_stiffness * vehicle.spring_scale
+    wheel = _wheel_body(name, params)
+    if name in FRONT:
+        wheel = f"""
+        <body name="knuckle_{name}">
+          <joint name="steer_{name}" type="hinge" axis="0 0 1" range="{-MAX_STEER_RAD} {MAX_STEER_RAD}"
+                 damping="{params.steer_damping}" armature="{params.steer_armature}"/>
+          <inertial pos="0 0 0" mass="{params.knuckle_mass}" diaginertia="2e-5 2e-5 2e-5"/>
+          {wheel}
+        </body>"""
+    return f"""
+      <body name="carrier_{name}" pos="{pos[0]} {pos[1]} {pos[2]}">
+        <joint name="susp_{name}" type="slide" axis="0 0 1" range="0 {params.suspension_travel}"
+               stiffness="{stiffness}" springref="0" damping="{params.spring_damping}"
+               solreflimit="{params.contact_timeconst} 1"/>
+        <inertial pos="0 0 0" mass="{params.carrier_mass}" diaginertia="2e-5 2e-5 2e-5"/>
+        {wheel}
+      </body>"""
+
+
+def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | None = None) -> str:
+    """MJCF of the vehicle of configuration ``vehicle`` on ``world``'s heightfield (grid only, no data)."""
+    p = params or default_config()
+    spec = world.spec
+    half = spec.size_m / 2
+    zmin = float(world.elevation.min())
+    zrange = max(float(world.elevation.max()) - zmin, 1e-3)  # m; MuJoCo needs a positive height scale
+    length, width, height = p.chassis_size
+    corners = {
+        "fl": (p.wheelbase / 2, p.track / 2, -p.wheel_drop),
+        "fr": (p.wheelbase / 2, -p.track / 2, -p.wheel_drop),
+        "rl": (-p.wheelbase / 2, p.track / 2, -p.wheel_drop),
+        "rr": (-p.wheelbase / 2, -p.track / 2, -p.wheel_drop),
+    }
+    bodies = "".join(_corner(name, corners[name], p, vehicle) for name in WHEELS)
+    max_wheel_speed = 1.5 * MAX_SPEED_MPS / p.wheel_radius  # rad/s, servo target range
+    steer = "".join(
+        f'<position name="steer_{n}" joint="steer_{n}" kp="{p.steer_kp}" '
+        f'ctrlrange="{-MAX_STEER_RAD} {MAX_STEER_RAD}" '
+        f'forcerange="{-p.steer_torque_limit} {p.steer_torque_limit}"/>'
+        for n in FRONT
+    )
+    drive = "".join(
+        f'<velocity name="drive_{n}" joint="wheel_{n}" kv="{p.wheel_servo_gain}" '
+        f'ctrlrange="{-max_wheel_speed} {max_wheel_speed}" '
+        f'forcerange="{-p.wheel_torque_limit} {p.wheel_torque_limit}"/>'
+        for n in WHEELS
+    )
+    # The belly collides through spheres: sphere-heightfield collisions are cheap, a box's are not.
+    skid_r = p.skid_radius
+    skids = "".join(
+        f'<geom name="skid_{i}" type="sphere" size="{skid_r}" pos="{x} 0 {skid_r - height / 2}" mass="0" '
+        f'contype="2" conaffinity="1" condim="3" friction="{p.chassis_friction} 0.005 0.0001" '
+        f'solref="{p.contact_timeconst} 1" group="3"/>'
+        for i, x in enumerate((-(length / 2 - skid_r), 0.0, length / 2 - skid_r))
+    )
+    grounds = "".join(
+        f'<body name="ground_{n}" mocap="true"><geom name="ground_{n}" type="plane" size="0 0 1" '
+        f'contype="0" conaffinity="0" rgba="0.5 0.5 0.5 0"/></body>'
+        for n in WHEELS
+    )
+    mu = vehicle.tire_friction
+    tyres = "".join(
+        f'<pair name="tyre_{n}" geom1="wheel_{n}" geom2="ground_{n}" condim="3" '
+        f'friction="{mu} {mu} 0.005 0.0001 0.0001" solref="{p.contact_timeconst} 1"/>'
+        for n in WHEELS
+    )
+    return f"""<mujoco model="vertiakd-four-wheeler">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{p.timestep}" integrator="implicitfast" iterations="{p.solver_iterations}"
+          ls_iterations="{p.solver_ls_iterations}"/>
+  <asset>
+    <hfield name="terrain" nrow="{spec.cells}" ncol="{spec.cells}" size="{half} {half} {zrange} 0.1"/>
+  </asset>
+  <worldbody>
+    <geom name="terrain" type="hfield" hfield="terrain" pos="0 0 {zmin}" contype="1" conaffinity="1"
+          friction="{p.chassis_friction} 0.005 0.0001" solref="{p.contact_timeconst} 1"/>
+    {grounds}
+    <body name="chassis" pos="0 0 {p.wheel_drop + p.wheel_radius + zmin + zrange}">
+      <freejoint name="chassis"/>
+      <geom name="chassis" type="box" size="{length / 2} {width / 2} {height / 2}"
+            mass="{p.chassis_mass * vehicle.mass_scale}" contype="0" conaffinity="0" rgba="0.8 0.3 0.1 1"/>
+      {skids}
+      {bodies}
+    </body>
+  </worldbody>
+  <contact>
+    {tyres}
+  </contact>
+  <actuator>
+    {steer}
+    {drive}
+  </actuator>
+</mujoco>
+"""
+
+
+def build_model(vehicle: VehicleConfig, world: World, params: VehicleParams | None = None) -> mujoco.MjModel:
+    """Compile :func:`build_mjcf` and load the world's elevation into the heightfield."""
+    model = mujoco.MjModel.from_xml_string(build_mjcf(vehicle, world, params))
+    zmin = float(world.elevation.min())
+    zrange = float(model.hfield_size[0, 2])
+    model.hfield_data[:] = ((world.elevation.astype(np.float64) - zmin) / zrange).ravel()
+    return model
