@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from sim.process import local_map, run_vehicle_process
+from sim.process import LocalMapper, run_vehicle_process
 from sim.terrain import WorldSpec, generate
 from vertiakd.config import DT, MAX_SPEED_MPS, VehicleConfig, preset
 from vertiakd.patches import GridMap
@@ -248,7 +248,8 @@ def test_local_map_is_a_snapped_world_aligned_window() -> None:
     grid = GridMap.from_arrays(
         (xs + 10 * ys).astype(np.float32), np.zeros((n, n, 3), np.uint8), (-1.0, -1.0), res
     )
-    elevation, rgb, (ox, oy) = local_map(grid, x=0.23, y=-0.31, size=8, resolution=0.1)
+    mapper = LocalMapper(grid, resolution=0.1, size=8)
+    elevation, rgb, (ox, oy) = mapper.window(x=0.23, y=-0.31)
     assert elevation.shape == (8, 8) and elevation.dtype == np.float32
     assert rgb.shape == (8, 8, 3) and rgb.dtype == np.uint8
     # Snapped to the 0.1 m lattice from the grid origin, with the vehicle in cell (size // 2).
@@ -256,7 +257,7 @@ def test_local_map_is_a_snapped_world_aligned_window() -> None:
     for i, j in [(0, 0), (4, 4), (2, 7)]:
         np.testing.assert_allclose(elevation[i, j], (ox + j * 0.1) + 10 * (oy + i * 0.1), atol=1e-4)
     # Off the map, the border value repeats.
-    edge, _, _ = local_map(grid, x=0.95, y=0.0, size=8, resolution=0.1)
+    edge, _, _ = mapper.window(x=0.95, y=0.0)
     np.testing.assert_allclose(edge[4, -1], 1.0 + 10 * 0.0, atol=1e-4)
 
 
