@@ -42,9 +42,9 @@ from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, Function
 from vertiakd.frames import compose, relative_motion, state_vector, wrap_angle
 from vertiakd.integrators import get_step, integrate
 
-TerrainFeatures = tuple[Tensor, Tensor]  # (elevation (N, C, H, W), semantic (N, C, H, W)) feature maps
-TerrainFn = Callable[[Tensor], TerrainFeatures]  # world poses (N, 6) -> features of patches at those poses
-WorldTerrainFn = Callable[[Sequence[str], Tensor], TerrainFeatures]  # (world ids (N,), poses (N, 6))
+TerrainMaps = tuple[Tensor, Tensor]  # (elevation (N, C, H, W), semantic (N, C, H, W)) feature maps
+TerrainFn = Callable[[Tensor], TerrainMaps]  # world poses (N, 6) -> features of patches at those poses
+WorldTerrainFn = Callable[[Sequence[str], Tensor], TerrainMaps]  # (world ids (N,), poses (N, 6))
 ProgressFn = Callable[[int, int, float], None]  # (steps done, total steps, last loss)
 
 _ROLL, _PITCH, _DYAW = 3, 4, 5  # columns of s and x_{t+1}; roll and pitch are also columns 3, 4 of x_t
@@ -393,7 +393,7 @@ def combine(G: Tensor, alpha: Tensor) -> Tensor:
 
 
 def predict(
-    basis: TerrainConditionedBasis, alpha: Tensor, x: Tensor, u: Tensor, terrain: TerrainFeatures
+    basis: TerrainConditionedBasis, alpha: Tensor, x: Tensor, u: Tensor, terrain: TerrainMaps
 ) -> Tensor:
     """One step: x_t (N, 8), u_t (N, 2), terrain feature maps -> x_{t+1} (N, 6) = s0 + sum_i alpha_i G_i."""
     G = basis(x, u, *terrain)
@@ -412,7 +412,7 @@ def rollout(
     pose0: Tensor,
     u_seq: Tensor,
     terrain_fn: TerrainFn,
-    terrain0: TerrainFeatures | None = None,
+    terrain0: TerrainMaps | None = None,
 ) -> Rollout:
     """Autoregressive T-step prediction with the terrain re-read at every predicted pose.
 
@@ -535,7 +535,7 @@ class TrainResult:
 def _bind_worlds(terrain_fn: WorldTerrainFn, world_ids: tuple[str, ...]) -> TerrainFn:
     """The poses-only terrain function of a batch whose samples live in ``world_ids`` (no gradients)."""
 
-    def fn(poses: Tensor) -> TerrainFeatures:
+    def fn(poses: Tensor) -> TerrainMaps:
         with torch.no_grad():
             return terrain_fn(world_ids, poses)
 
@@ -592,13 +592,18 @@ def train_function_encoder(
     if len(shapes) != 1:
         raise ValueError(f"descriptor groups disagree on the terrain feature shape: {sorted(shapes)}")
 
+    (feature_shape,) = shapes
     names = sorted(groups)
     gen = torch.Generator().manual_seed(seed)
     if basis is None:
         with torch.random.fork_rng():
             torch.manual_seed(seed)
-            basis = TerrainConditionedBasis.from_config(cfg, shapes.pop())
+            basis = TerrainConditionedBasis.from_config(cfg, feature_shape)
         basis.fit_normalization(*_normalization_sample(groups, 20000, gen))
+    elif basis.feature_shape != feature_shape:
+        raise ValueError(
+            f"basis expects terrain features {basis.feature_shape}, the data hold {feature_shape}"
+        )
     all_next = torch.cat([seg.x_next.flatten(0, 1) for seg in groups.values()])
     loss_scale = all_next.std(0).clamp_min(1e-4).to(basis.x_mean)  # m, rad per x_{t+1} component
     optimizer = torch.optim.Adam(basis.parameters(), lr=cfg.lr)
