@@ -169,7 +169,7 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
     )
     grounds = "".join(
         f'<body name="ground_{n}" mocap="true"><geom name="ground_{n}" type="plane" size="0 0 1" '
-        f'contype="0" conaffinity="0" rgba="0.5 0.5 0.5 0"/></body>'
+        f'contype="0" conaffinity="0" group="4" rgba="0.5 0.5 0.5 0"/></body>'
         for n in WHEELS
     )
     mu = vehicle.tire_friction

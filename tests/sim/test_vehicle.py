@@ -1,0 +1,64 @@
+import itertools
+
+import mujoco
+import numpy as np
+import pytest
+
+from sim.env import VehicleSim
+from sim.terrain import World, WorldSpec, generate
+from sim.vehicle import WHEELS, build_mjcf, build_model, default_config
+from vertiakd.config import CONFIG_FIELDS, CONFIG_RANGES, ConfigRangeError, VehicleConfig, preset
+
+PATCH = preset("quick").patch
+
+
+@pytest.fixture(scope="module")
+def rough() -> World:
+    return generate(WorldSpec(seed=2, difficulty="high", size_m=8.0))
+
+
+@pytest.mark.parametrize("corner", list(itertools.product(*(CONFIG_RANGES[f] for f in CONFIG_FIELDS))))
+def test_builds_for_every_corner_of_the_config_box(corner, rough):
+    vehicle = VehicleConfig.from_array(corner)
+    params = default_config()
+    model = mujoco.MjModel.from_xml_string(build_mjcf(vehicle, rough))
+    chassis = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "chassis")
+    assert model.body_mass[chassis] == pytest.approx(params.chassis_mass * vehicle.mass_scale)
+    for name in WHEELS:
+        joint = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"susp_{name}")
+        assert model.jnt_stiffness[joint] == pytest.approx(params.spring_stiffness * vehicle.spring_scale)
+        pair = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_PAIR, f"tyre_{name}")
+        assert model.pair_friction[pair, 0] == pytest.approx(vehicle.tire_friction)
+    assert model.nu == 6  # two steering servos and four wheel drives
+
+
+@pytest.mark.parametrize(
+    ("values", "field"),
+    [
+        ((0.4, 0.75, 1.2), "mass_scale"),
+        ((1.0, 0.95, 1.2), "tire_friction"),
+        ((1.0, 0.75, 2.0), "spring_scale"),
+    ],
+)
+def test_refuses_configs_outside_the_training_ranges(values, field, rough):
+    with pytest.raises(ConfigRangeError, match=f"{field}=.* outside"):
+        VehicleSim(VehicleConfig.from_array(values), rough, PATCH)
+
+
+def test_heightfield_reproduces_the_elevation(rough):
+    model = build_model(VehicleConfig.parse("1,0.75,1.2"), rough)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    zmin = float(rough.elevation.min())
+    heights = zmin + model.hfield_data.reshape(rough.elevation.shape) * model.hfield_size[0, 2]
+    np.testing.assert_allclose(heights, rough.elevation, atol=1e-5)
+    # Rows follow +y and columns +x, as in the world maps: cast rays down onto a few cells.
+    terrain = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "terrain")
+    for i, j in [(10, 140), (70, 120), (150, 20)]:  # away from the car at (0, 0)
+        x, y = rough.origin[0] + j * rough.resolution, rough.origin[1] + i * rough.resolution
+        geomid = np.zeros(1, dtype=np.int32)
+        top = np.array([x, y, 5.0])
+        geomgroup = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # group 0 only: the terrain
+        dist = mujoco.mj_ray(model, data, top, np.array([0.0, 0.0, -1.0]), geomgroup, 1, -1, geomid)
+        assert geomid[0] == terrain
+        assert 5.0 - dist == pytest.approx(float(rough.elevation[i, j]), abs=1e-4)
