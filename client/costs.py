@@ -111,10 +111,12 @@ class ReferencePath:
         a = self._start[seg].to(points.dtype)  # (S, 2)
         d = self._delta[seg].to(points.dtype)
         seg_len = self._seg_len[seg].to(points.dtype)
-        p = points.reshape(-1, 1, 2)  # (N, 1, 2)
-        rel = p - a  # (N, S, 2)
-        frac = ((rel * d).sum(-1) / seg_len.square()).clamp(0.0, 1.0)  # (N, S) position along each segment
-        dist2 = (rel - frac.unsqueeze(-1) * d).square().sum(-1)  # (N, S)
+        # x and y kept apart: plain (N, S) elementwise ops, no reductions over a trailing pair.
+        rx = points[..., 0].reshape(-1, 1) - a[:, 0]  # (N, S)
+        ry = points[..., 1].reshape(-1, 1) - a[:, 1]
+        frac = ((rx * d[:, 0] + ry * d[:, 1]) / seg_len.square()).clamp_(0.0, 1.0)  # along each segment
+        ex, ey = rx - frac * d[:, 0], ry - frac * d[:, 1]
+        dist2 = ex * ex + ey * ey
         # argmin + gather: Tensor.min(dim) with indices is orders of magnitude slower on CPU threads.
         idx = dist2.argmin(1, keepdim=True)  # (N, 1)
         best = dist2.gather(1, idx).squeeze(1).sqrt()
@@ -146,12 +148,12 @@ class ReferencePath:
         return ReferencePath(self.point_at(torch.linspace(0.0, self.length, n)))
 
     @classmethod
-    def named(cls, name: str, length: float = 20.0, spacing: float = 0.25) -> ReferencePath:
-        """A path of arc length ``length`` (m) from the origin, heading +x, waypoints every ``spacing`` m.
+    def named(cls, name: str, length: float = 20.0, spacing: float = 0.5) -> ReferencePath:
+        """A polyline of arc length ``length`` (m) from the origin, heading +x, waypoints about every
+        ``spacing`` m (the chords of a curve are stretched a little to keep the length).
 
         ``straight``: along +x. ``s-curve``: a smooth lane change to the left by a quarter of the forward
         extent, heading +x at both ends. ``loop``: a circle turning left, back to the start (closed).
-        The arc length of the resampled polyline falls short of ``length`` by the chord error (< 0.1%).
         """
         if not length > 0:
             raise ValueError(f"length must be positive, got {length}")
@@ -166,7 +168,8 @@ class ReferencePath:
         else:
             raise ValueError(f"unknown path {name!r}; choose one of {', '.join(NAMED_PATHS)} or give a file")
         dense = shape.diff(dim=0).norm(dim=1).sum()
-        return cls((shape * (length / dense)).float()).resample(spacing)
+        coarse = cls((shape * (length / dense)).float()).resample(spacing)
+        return cls(coarse.waypoints * (length / coarse.length))
 
     @classmethod
     def from_file(cls, path: str | Path) -> ReferencePath:
@@ -242,7 +245,11 @@ class NavigationCostConfig(BaseModel):
     uncertainty_weight: float = Field(
         default=1.0, ge=0, description="per unit of the uncertainty term, per step"
     )
-    lookahead: float = Field(default=15.0, gt=0, description="m of arc length ahead of the vehicle searched")
+    lookahead: float = Field(
+        default=12.0,
+        gt=0,
+        description="m of arc length searched ahead of the vehicle (2 s at 5 m/s, and some)",
+    )
     lookbehind: float = Field(default=2.0, ge=0, description="m of arc length behind the vehicle searched")
 
     @model_validator(mode="after")

@@ -88,11 +88,11 @@ def test_duplicate_waypoints_are_dropped_and_degenerate_paths_refused() -> None:
 @pytest.mark.parametrize("name", ["straight", "s-curve", "loop"])
 def test_named_paths_have_the_asked_length_and_start_at_the_origin_heading_x(name: str) -> None:
     path = ReferencePath.named(name, length=30.0, spacing=0.5)
-    assert path.length == pytest.approx(30.0, rel=1e-3)
+    assert path.length == pytest.approx(30.0, rel=1e-5)
     assert torch.allclose(path.waypoints[0], torch.zeros(2), atol=1e-6)
     heading = path.waypoints[1] - path.waypoints[0]
     assert abs(math.atan2(float(heading[1]), float(heading[0]))) < 0.06  # a loop's first chord turns
-    assert path.arc_length.diff().max() <= 0.5 + 1e-5
+    assert float(path.arc_length.diff().max()) == pytest.approx(0.5, rel=0.01)
     assert path.closed == (name == "loop")
 
 
@@ -112,7 +112,7 @@ def test_paths_load_from_csv_and_json(tmp_path: Path) -> None:
     no_header.write_text("0,0\n2,0\n2,2\n")
     for f in (csv_file, json_list, json_obj, no_header):
         assert torch.equal(ReferencePath.load(f).waypoints, ELL.waypoints)
-    assert ReferencePath.load("loop", length=12.0).length == pytest.approx(12.0, rel=1e-3)
+    assert ReferencePath.load("loop", length=12.0).length == pytest.approx(12.0, rel=1e-5)
 
 
 def test_bad_path_files_are_refused_naming_the_file(tmp_path: Path) -> None:
@@ -216,7 +216,7 @@ def test_on_a_loop_reversing_from_the_start_is_not_arriving() -> None:
     behind = loop.point_at(torch.tensor([19.0]))  # 1 m behind the start, along the loop
     ahead = loop.point_at(torch.tensor([1.0]))
     end = states(torch.cat([behind, ahead]).tolist())
-    length = loop.length  # the polyline's, a little under 20 m
+    length = loop.length
     remaining = cost.terminal(end) / cost.config.progress_weight
     assert torch.allclose(remaining, torch.tensor([length + (length - 19.0), length - 1.0]), atol=1e-3)
     # Near the end of the loop the start region is the goal, and beyond it nothing is left.
