@@ -130,7 +130,7 @@ class VehicleSim:
         corners = np.array([(fx * p.wheelbase / 2, fy * p.track / 2) for fx in (1, -1) for fy in (1, -1)])
         wx = x + c * corners[:, 0] - s * corners[:, 1]
         wy = y + s * corners[:, 0] + c * corners[:, 1]
-        rest = float(self._surface.query(wx, wy)[:, 0].max())  # m, highest wheel-centre rest height
+        rest = float(self._surface.query(np.stack([wx, wy], axis=1))[:, 0].max())  # m, highest wheel rest
         z = rest + p.wheel_drop + 0.01  # m, chassis centre 1 cm above its resting height at full droop
         self.data.qpos[:3] = (x, y, z)
         self.data.qpos[3:7] = rpy_to_quat(np.array([0.0, 0.0, yaw]))
@@ -181,20 +181,20 @@ class VehicleSim:
         """Put each wheel's ground plane where a sphere resting at the wheel's (x, y) would touch the
         terrain (:class:`sim.terrain.WheelSurface`)."""
         centre = self.data.xpos[self._wheel_bodies]  # (4, 3) m
-        surface = self._surface.query(centre[:, 0], centre[:, 1])  # (4, 3) [Z, dZ/dx, dZ/dy]
+        surface = self._surface.query(centre[:, :2])  # (4, 3) [Z, dZ/dx, dZ/dy]
+        n_z = 1.0 / np.sqrt(1.0 + (surface[:, 1:] ** 2).sum(axis=1))  # normal ~ (-dZ/dx, -dZ/dy, 1)
         normal = np.empty((4, 3))
-        normal[:, :2] = -surface[:, 1:]
-        normal[:, 2] = 1.0
-        normal /= np.sqrt((normal * normal).sum(axis=1))[:, None]
-        rest = centre.copy()
-        rest[:, 2] = surface[:, 0]
-        self.data.mocap_pos[self._ground] = rest - self._params.wheel_radius * normal
-        # Quaternion turning the plane's z-axis onto the normal: normalised [1 + n_z, -n_y, n_x, 0].
+        normal[:, :2] = surface[:, 1:] * -n_z[:, None]
+        normal[:, 2] = n_z
+        contact = centre.copy()
+        contact[:, 2] = surface[:, 0]
+        self.data.mocap_pos[self._ground] = contact - self._params.wheel_radius * normal
+        # Quaternion turning the plane's z-axis onto n: [1 + n_z, -n_y, n_x, 0] / sqrt(2 (1 + n_z)).
         quat = np.zeros((4, 4))
-        quat[:, 0] = 1.0 + normal[:, 2]
+        quat[:, 0] = 1.0 + n_z
         quat[:, 1] = -normal[:, 1]
         quat[:, 2] = normal[:, 0]
-        self.data.mocap_quat[self._ground] = quat / np.sqrt((quat * quat).sum(axis=1))[:, None]
+        self.data.mocap_quat[self._ground] = quat / np.sqrt(2.0 * quat[:, :1])
 
     # --- observations -------------------------------------------------------------------------
     def pose(self) -> np.ndarray:

@@ -363,20 +363,22 @@ class WheelSurface:
             np.ascontiguousarray(np.stack([height, grad_x, grad_y], axis=-1)), world.origin, res, radius
         )
 
-    def query(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """(N, 3) bilinear ``[Z, dZ/dx, dZ/dy]`` at world points ``x, y`` (N,) float64 m, border-clamped.
+    def query(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 3) bilinear ``[Z, dZ/dx, dZ/dy]`` at world points ``xy`` (N, 2) float64 m, border-clamped.
 
         Called for every wheel at every physics step, hence the few, plain numpy operations.
         """
         h, w = self.maps.shape[:2]
-        fx = np.minimum(np.maximum((x - self.origin[0]) / self.resolution, 0.0), w - 1.000001)
-        fy = np.minimum(np.maximum((y - self.origin[1]) / self.resolution, 0.0), h - 1.000001)
-        j, i = fx.astype(np.intp), fy.astype(np.intp)
-        tx, ty = (fx - j)[:, None], (fy - i)[:, None]
-        flat = self.maps.reshape(-1, 3)
-        k = i * w + j
-        low = flat[k] + (flat[k + 1] - flat[k]) * tx
-        high = flat[k + w] + (flat[k + w + 1] - flat[k + w]) * tx
+        cells = np.minimum(
+            np.maximum((xy - self.origin) / self.resolution, 0.0), (w - 1.000001, h - 1.000001)
+        )
+        corner = cells.astype(np.intp)
+        frac = cells - corner
+        k = corner[:, 1] * w + corner[:, 0]
+        c = self.maps.reshape(-1, 3)[k[:, None] + (0, 1, w, w + 1)]  # (N, 4, 3)
+        tx, ty = frac[:, :1], frac[:, 1:]
+        low = c[:, 0] + (c[:, 1] - c[:, 0]) * tx
+        high = c[:, 2] + (c[:, 3] - c[:, 2]) * tx
         return low + (high - low) * ty
 
 

@@ -161,9 +161,9 @@ def test_wheel_surface_rests_a_sphere_on_the_terrain():
     elevation[38:43, 38:43] = 0.1  # a 0.2 m square ledge centred on (x, y) = (0, 0)
     ledge = World(spec, elevation, flat.classes, flat.rgb, flat.origin)
     radius = 0.06
-    far = flat.wheel_surface(radius).query(np.array([1.0]), np.array([-1.0]))
+    far = flat.wheel_surface(radius).query(np.array([[1.0, -1.0]]))
     np.testing.assert_allclose(far, [[radius, 0.0, 0.0]], atol=1e-9)
-    top, side, away = ledge.wheel_surface(radius).query(np.array([0.0, 0.15, 0.5]), np.zeros(3))
+    top, side, away = ledge.wheel_surface(radius).query(np.array([[0.0, 0.0], [0.15, 0.0], [0.5, 0.0]]))
     assert top[0] == pytest.approx(0.1 + radius, abs=1e-3)
     assert radius + 0.01 < side[0] < top[0] - 0.01 and side[1] < -0.5  # off the ledge's +x edge it falls away
     np.testing.assert_allclose(away, [radius, 0.0, 0.0], atol=1e-5)
