@@ -1,0 +1,77 @@
+"""The active library's prior engine, loaded once per version and swapped atomically.
+
+Requests read one immutable :class:`Loaded` (a single attribute read, so a request never mixes two
+libraries). A switch through this process's API installs the new engine at once; a switch made by
+another worker or process is noticed within ``check_s`` seconds by the next request.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from fleet_registry import Registry
+from vertiakd.bundle import Bundle
+from vertiakd.prior import PriorEngine
+
+log = logging.getLogger("server")
+
+
+@dataclass(frozen=True)
+class Loaded:
+    version: str
+    engine: PriorEngine
+
+
+class ActiveLibrary:
+    def __init__(self, registry: Registry, check_s: float):
+        self._registry = registry
+        self._check_s = check_s
+        self._lock = threading.Lock()  # one refresh at a time
+        self._loaded: Loaded | None = None
+        self._checked = float("-inf")
+        self.error: str | None = None  # why the active library could not be loaded, if it could not
+
+    def load(self, version: str) -> PriorEngine:
+        """An engine for a published library, from its verified files (BundleError if unusable)."""
+        with tempfile.TemporaryDirectory(prefix="vertiakd-library-") as tmp:
+            path = self._registry.export_bundle(version, Path(tmp) / "bundle")
+            return PriorEngine.from_bundle(Bundle.open(path))
+
+    def install(self, version: str, engine: PriorEngine) -> None:
+        with self._lock:
+            self._loaded = Loaded(version, engine)
+            self._checked = time.monotonic()
+            self.error = None
+
+    def current(self) -> Loaded | None:
+        """The loaded library, after a refresh if the last check is older than ``check_s``; a request
+        that finds another one refreshing serves the library loaded so far."""
+        if time.monotonic() - self._checked >= self._check_s:
+            self.refresh(wait=self._loaded is None)
+        return self._loaded
+
+    def refresh(self, *, wait: bool = True) -> None:
+        """Load the registry's active library if it is not the one loaded."""
+        if not self._lock.acquire(blocking=wait):
+            return
+        try:
+            self._checked = time.monotonic()
+            active = self._registry.active_library()
+            if active is None:
+                self._loaded, self.error = None, None
+            elif self._loaded is None or self._loaded.version != active.version:
+                try:
+                    self._loaded = Loaded(active.version, self.load(active.version))
+                    self.error = None
+                    log.info("loaded library %s", active.version)
+                except Exception as exc:
+                    self._loaded = None
+                    self.error = f"library {active.version} cannot serve priors: {exc}"
+                    log.exception("%s", self.error)
+        finally:
+            self._lock.release()

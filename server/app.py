@@ -1,0 +1,69 @@
+"""``create_app(settings) -> FastAPI``: the fleet server. ``uvicorn --factory server.app:create_app``
+(what ``vertiakd serve`` runs) builds it from the environment.
+
+The lifespan opens the registry (upgrading its schema) and loads the active library's prior engine
+once; routes under ``/v1`` (OpenAPI at ``/docs``), probes and metrics at the root.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
+
+from fleet_registry import open_registry
+from server.active import ActiveLibrary
+from server.errors import install_error_handlers
+from server.limits import BodyLimit, RequestLimits
+from server.metrics import Metrics, MetricsMiddleware
+from server.routes import descriptors, health, libraries, priors, vehicles
+from server.settings import Settings
+from vertiakd import __version__
+from vertiakd.api import API_PREFIX
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        registry = await run_in_threadpool(open_registry, settings.registry_url, settings.artifact_dir)
+        active = ActiveLibrary(registry, settings.active_check_s)
+        await run_in_threadpool(active.refresh)
+        app.state.registry = registry
+        app.state.active = active
+        try:
+            yield
+        finally:
+            registry.close()
+
+    app = FastAPI(
+        title="VertiAKD fleet server",
+        summary="alpha_prior for a new vehicle's one-minute log, from the fleet library in the registry",
+        version=__version__,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = Metrics()
+    install_error_handlers(app)
+    # Each router carries its full prefix, so a route's template (a metrics label) is its whole path.
+    for resource in (health, priors, vehicles, libraries, descriptors):
+        app.include_router(resource.router)
+    # The last added is the outermost: metrics count the limits' 413s and timeouts too.
+    app.add_middleware(
+        RequestLimits,
+        default=BodyLimit(settings.max_json_bytes, "body", "VERTIAKD_MAX_JSON_BYTES"),
+        routes={
+            ("POST", f"{API_PREFIX}/priors"): BodyLimit(
+                settings.max_upload_bytes, "log", "VERTIAKD_MAX_UPLOAD_BYTES"
+            ),
+            ("POST", f"{API_PREFIX}/libraries"): BodyLimit(
+                settings.max_bundle_bytes, "bundle", "VERTIAKD_MAX_BUNDLE_BYTES"
+            ),
+        },
+        timeout_s=settings.request_timeout_s,
+    )
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    return app

@@ -1,0 +1,121 @@
+"""Dependency aliases for the routes: the settings, the registry, the active library and API keys.
+
+Keys come in the ``X-API-Key`` header; the registry stores only their hashes and compares in constant
+time. Scopes: ``vehicle`` requests priors and registers vehicles, ``admin`` publishes and switches
+libraries (and registers vehicles); any valid key reads. 401 without a key or with a bad or revoked
+one, 403 with a valid key that lacks the scope.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Annotated
+
+from fastapi import Depends, Request, Security
+from fastapi.security import APIKeyHeader
+
+from fleet_registry import ApiKeyRecord, Registry
+from server.active import ActiveLibrary, Loaded
+from server.errors import ApiProblem
+from server.metrics import Metrics
+from server.settings import Settings
+from vertiakd.api import API_KEY_HEADER
+
+_key_header = APIKeyHeader(
+    name=API_KEY_HEADER, auto_error=False, description="a key from `vertiakd keys create`"
+)
+
+
+async def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+async def get_registry(request: Request) -> Registry:
+    return request.app.state.registry
+
+
+async def get_active(request: Request) -> ActiveLibrary:
+    return request.app.state.active
+
+
+async def get_metrics(request: Request) -> Metrics:
+    return request.app.state.metrics
+
+
+# Plain attribute reads: async, so they cost no thread hop.
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+RegistryDep = Annotated[Registry, Depends(get_registry)]
+ActiveDep = Annotated[ActiveLibrary, Depends(get_active)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+
+
+def get_engine(active: ActiveDep) -> Loaded:
+    """The active library's engine; 409 when no library is active, 503 when it failed to load."""
+    loaded = active.current()
+    if loaded is not None:
+        return loaded
+    if active.error is not None:
+        raise ApiProblem(503, "library_unavailable", active.error, field="library")
+    raise ApiProblem(
+        409, "no_active_library", "no library is active: publish one with activation", field="library"
+    )
+
+
+EngineDep = Annotated[Loaded, Depends(get_engine)]
+
+
+def authenticate(registry: RegistryDep, token: Annotated[str | None, Security(_key_header)]) -> ApiKeyRecord:
+    if not token:
+        raise ApiProblem(
+            401,
+            "unauthorized",
+            f"missing {API_KEY_HEADER} header",
+            field=API_KEY_HEADER,
+            headers={"WWW-Authenticate": API_KEY_HEADER},
+        )
+    key = registry.authenticate(token)
+    if key is None:
+        raise ApiProblem(
+            401,
+            "unauthorized",
+            "unknown, malformed or revoked API key",
+            field=API_KEY_HEADER,
+            headers={"WWW-Authenticate": API_KEY_HEADER},
+        )
+    return key
+
+
+ApiKeyDep = Annotated[ApiKeyRecord, Depends(authenticate)]
+
+
+def require_scope(*scopes: str) -> Callable[[ApiKeyRecord], ApiKeyRecord]:
+    """A dependency admitting keys that hold any of ``scopes``."""
+
+    def check(key: ApiKeyDep) -> ApiKeyRecord:
+        if not any(key.has_scope(s) for s in scopes):
+            raise ApiProblem(
+                403,
+                "forbidden",
+                f"key {key.id} ({key.name}) has scopes {list(key.scopes)}; this needs {' or '.join(scopes)}",
+                field=API_KEY_HEADER,
+            )
+        return key
+
+    return check
+
+
+AdminKeyDep = Annotated[ApiKeyRecord, Depends(require_scope("admin"))]
+VehicleKeyDep = Annotated[ApiKeyRecord, Depends(require_scope("vehicle"))]
+RegisterKeyDep = Annotated[ApiKeyRecord, Depends(require_scope("vehicle", "admin"))]
+
+
+def reader(
+    settings: SettingsDep, registry: RegistryDep, token: Annotated[str | None, Security(_key_header)]
+) -> ApiKeyRecord | None:
+    """Any valid key, or none with ``VERTIAKD_ALLOW_UNAUTHENTICATED_READS`` (a key sent is checked)."""
+    if not token and settings.allow_unauthenticated_reads:
+        return None
+    return authenticate(registry, token)
+
+
+ReaderDep = Annotated[ApiKeyRecord | None, Depends(reader)]

@@ -1,0 +1,126 @@
+"""Every error leaves the server as ``vertiakd.api.ErrorResponse`` JSON ``{"error", "field", "detail"}``.
+
+Bad input is always a 4xx naming the field: registry errors (NotFound 404, Conflict 409, InvalidInput
+422), malformed logs (422, ``log`` or ``log.<array>``), prior inputs the engine refuses (422), request
+validation (422). Only the server's own faults are 5xx: a corrupted artifact, a bug.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from http import HTTPStatus
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException
+
+from fleet_registry import Conflict, CorruptArtifactError, InvalidInput, NotFound
+from vertiakd.api import ErrorResponse
+from vertiakd.logs import LogFormatError
+from vertiakd.prior import PriorInputError
+
+log = logging.getLogger("server")
+
+# The request field that names each kind of registry record.
+_NOT_FOUND_FIELD = {
+    "vehicle": "vehicle_id",
+    "library": "version",
+    "prior request": "request_id",
+    "api key": "key_id",
+}
+# Where a validation error sits ("body", "query", ...) is not part of the field's name.
+_LOCATIONS = {"body", "query", "path", "header", "cookie", "form"}
+
+
+class ApiProblem(HTTPException):
+    """An HTTP error with the code and field of :class:`ErrorResponse`; raise it from routes."""
+
+    def __init__(
+        self,
+        status: int,
+        error: str,
+        detail: str,
+        *,
+        field: str | None = None,
+        headers: dict[str, str] | None = None,
+    ):
+        super().__init__(status_code=status, detail=detail, headers=headers)
+        self.error = error
+        self.field = field
+
+
+def problem_response(
+    status: int, error: str, detail: str, field: str | None = None, headers: Mapping[str, str] | None = None
+) -> JSONResponse:
+    body = ErrorResponse(error=error, field=field, detail=detail)
+    return JSONResponse(body.model_dump(), status_code=status, headers=headers)
+
+
+def _code(status: int) -> str:
+    return HTTPStatus(status).phrase.lower().replace(" ", "_").replace("-", "_")
+
+
+async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, HTTPException)
+    if isinstance(exc, ApiProblem):
+        return problem_response(exc.status_code, exc.error, str(exc.detail), exc.field, exc.headers)
+    return problem_response(exc.status_code, _code(exc.status_code), str(exc.detail), headers=exc.headers)
+
+
+async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    first = exc.errors()[0]
+    loc = [str(part) for part in first.get("loc", ())]
+    if loc and loc[0] in _LOCATIONS:
+        loc = loc[1:]
+    field = ".".join(loc) or "body"
+    return problem_response(422, "invalid_request", f"{field}: {first.get('msg', 'invalid')}", field)
+
+
+async def _not_found(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, NotFound)
+    return problem_response(404, "not_found", str(exc), _NOT_FOUND_FIELD.get(exc.kind, exc.kind))
+
+
+async def _conflict(_request: Request, exc: Exception) -> JSONResponse:
+    return problem_response(409, "conflict", str(exc))
+
+
+async def _invalid_input(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, InvalidInput)
+    return problem_response(422, "invalid_input", str(exc), exc.field)
+
+
+async def _invalid_log(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, LogFormatError)
+    field = "log" if exc.field == "file" else f"log.{exc.field}"
+    return problem_response(422, "invalid_log", exc.problem, field)
+
+
+async def _prior_input(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, PriorInputError)
+    return problem_response(422, "invalid_prior_input", exc.problem, exc.field)
+
+
+async def _corrupt_artifact(_request: Request, exc: Exception) -> JSONResponse:
+    log.error("refusing a corrupted artifact: %s", exc)
+    return problem_response(500, "corrupt_artifact", str(exc))
+
+
+async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    log.exception("unhandled error in %s %s", request.method, request.url.path, exc_info=exc)
+    return problem_response(500, "internal_error", "the server failed; its log says why")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(HTTPException, _http_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(NotFound, _not_found)
+    app.add_exception_handler(Conflict, _conflict)
+    app.add_exception_handler(InvalidInput, _invalid_input)
+    app.add_exception_handler(LogFormatError, _invalid_log)
+    app.add_exception_handler(PriorInputError, _prior_input)
+    app.add_exception_handler(CorruptArtifactError, _corrupt_artifact)
+    app.add_exception_handler(Exception, _unexpected)

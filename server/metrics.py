@@ -1,0 +1,85 @@
+"""Prometheus metrics of one server process (``GET /metrics``), in a registry of the app's own so that
+several apps in one process (the tests) never share counters. With ``--workers N`` each worker keeps
+its own figures and ``/metrics`` shows the worker that answered."""
+
+from __future__ import annotations
+
+import time
+
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+_LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+_BYTES_BUCKETS = tuple(float(1 << k) for k in range(10, 31, 2))  # 1 KiB .. 1 GiB
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        self.requests = Counter(
+            "vertiakd_http_requests",
+            "HTTP requests answered, by route template and status",
+            ["method", "route", "status"],
+            registry=self.registry,
+        )
+        self.latency = Histogram(
+            "vertiakd_http_request_duration_seconds",
+            "Time from the request's arrival to the end of its response",
+            ["method", "route"],
+            buckets=_LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.upload_bytes = Histogram(
+            "vertiakd_http_request_body_bytes",
+            "Request body bytes received, by route template",
+            ["route"],
+            buckets=_BYTES_BUCKETS,
+            registry=self.registry,
+        )
+        self.prior_seconds = Histogram(
+            "vertiakd_prior_compute_seconds",
+            "Time the prior engine took for one log",
+            buckets=_LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+
+
+class MetricsMiddleware:
+    """Counts and times every HTTP request under its route template (``/v1/vehicles/{vehicle_id}``, not
+    the raw path, so ids never become labels); requests that match no route count as ``unmatched``."""
+
+    def __init__(self, app: ASGIApp, *, metrics: Metrics):
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = 500  # what the client sees if the app fails before answering
+        received = 0
+
+        async def counting_receive() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+            return message
+
+        async def recording_send(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, counting_receive, recording_send)
+        finally:
+            route = scope.get("route")
+            template = getattr(route, "path", "unmatched")
+            method = scope["method"]
+            self.metrics.requests.labels(method, template, str(status)).inc()
+            self.metrics.latency.labels(method, template).observe(time.perf_counter() - start)
+            if received:
+                self.metrics.upload_bytes.labels(template).observe(received)

@@ -1,0 +1,23 @@
+"""One router per resource: priors, vehicles, libraries, descriptors, health."""
+
+from typing import Annotated, Any
+
+from fastapi import Query
+
+from vertiakd.api import ErrorResponse
+
+# The error statuses a /v1 route may answer, each with the ErrorResponse body (for the OpenAPI page).
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorResponse, "description": text}
+    for code, text in {
+        401: "no API key, or a bad or revoked one",
+        403: "the key lacks the scope",
+        404: "an id that names nothing",
+        409: "conflicts with the registry's state (e.g. no active library)",
+        413: "request body over the limit",
+        422: "invalid input; `field` names it",
+    }.items()
+}
+
+Limit = Annotated[int, Query(ge=1, le=1000, description="at most this many")]
+Offset = Annotated[int, Query(ge=0, description="skip this many")]

@@ -1,0 +1,52 @@
+"""The fleet server's settings: one pydantic-settings class. Every field reads ``VERTIAKD_<NAME>`` (e.g.
+``VERTIAKD_REGISTRY_URL``, ``VERTIAKD_MAX_UPLOAD_BYTES``) and a ``.env`` file in the working directory;
+the registry location shares its names and defaults with ``vertiakd keys`` (``fleet_registry.defaults``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from fleet_registry.defaults import DEFAULT_ARTIFACT_DIR, DEFAULT_REGISTRY_URL
+
+MiB = 1 << 20
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="VERTIAKD_", env_file=".env", extra="ignore")
+
+    registry_url: str = DEFAULT_REGISTRY_URL
+    artifact_dir: Path = Path(DEFAULT_ARTIFACT_DIR)
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    workers: int = Field(default=1, ge=1)
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+
+    # Bodies are counted while they stream in, whatever Content-Length says.
+    max_upload_bytes: int = Field(default=64 * MiB, gt=0, description="largest log upload")
+    max_bundle_bytes: int = Field(default=1024 * MiB, gt=0, description="largest bundle archive")
+    max_json_bytes: int = Field(default=1 * MiB, gt=0, description="largest body of any other request")
+    # None: the active library's window L, the fewest transitions that make one embedding window.
+    min_transitions: int | None = Field(default=None, gt=0)
+    max_transitions: int = Field(default=36_000, gt=0, description="one hour at 10 Hz")
+    request_timeout_s: float = Field(default=30.0, gt=0, description="until the response starts")
+    # How stale a worker's view of the active library may get when another worker switched it.
+    active_check_s: float = Field(default=2.0, ge=0)
+
+    allow_unauthenticated_reads: bool = False
+    # A configuration outside the training ranges (CONFIG_RANGES): "warn" serves the prior (the
+    # conditional embedding extrapolates) with a warning in the response; "reject" answers 422.
+    out_of_range_config: Literal["warn", "reject"] = "warn"
+
+    @model_validator(mode="after")
+    def _transition_bounds(self) -> Settings:
+        if self.min_transitions is not None and self.min_transitions > self.max_transitions:
+            raise ValueError(
+                f"min_transitions {self.min_transitions} exceeds max_transitions {self.max_transitions}"
+            )
+        return self

@@ -1,0 +1,230 @@
+"""Fixtures for tests that talk to a live fleet server over real HTTP (tests/server, tests/client):
+uvicorn on a free 127.0.0.1 port in a background thread, over a SQLite registry under tmp_path with
+one API key per role and, unless asked otherwise, an active library. Loaded by tests/conftest.py."""
+
+from __future__ import annotations
+
+import importlib.util
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+if importlib.util.find_spec("vertiakd.prior") is None:  # until the real engine lands
+    from tests import fake_prior
+
+    sys.modules["vertiakd.prior"] = fake_prior
+
+WINDOW = 16  # transitions per embedding window of the test library
+PATCH = 8
+N_BASIS = 8
+
+
+def make_test_bundle(path: Path, seed: int = 0, *, servable: bool = True, descriptors: bool = True) -> Path:
+    """A small library bundle; ``servable=False`` leaves out what the prior engine needs."""
+    from fleet_registry import DESCRIPTOR_DOCUMENT
+    from tests.fake_prior import DOCUMENT
+    from vertiakd.bundle import BundleWriter
+
+    g = torch.Generator().manual_seed(seed)
+    writer = BundleWriter()
+    writer.add_tensors("basis", {"weight": torch.randn(4, 3, generator=g)})
+    if servable:
+        writer.add_tensors(
+            DOCUMENT,
+            {
+                "centroids": 0.05 * torch.randn(3, 6, generator=g, dtype=torch.float64),
+                "alphas": torch.randn(3, N_BASIS, generator=g, dtype=torch.float64),
+            },
+        )
+        writer.add_document(DOCUMENT, {"window": WINDOW, "ood_threshold": 0.5})
+    if descriptors:
+        writer.add_document(
+            DESCRIPTOR_DOCUMENT,
+            {
+                "clusters": [
+                    {"id": k, "size": 10 + k, "vehicles": {"v0": 10}, "worlds": {"1:low": 10}}
+                    for k in range(3)
+                ]
+            },
+        )
+    writer.write(path, preset="quick", config_digest=f"digest-{seed}", metrics={"seed": seed})
+    return path
+
+
+def make_test_log(n: int = 600, *, seed: int = 0, episodes: int = 1, patch: int = PATCH) -> Any:
+    """A valid log of ``n`` transitions in ``episodes`` equal episodes."""
+    from vertiakd.logs import LogMeta, make_log
+
+    rng = np.random.default_rng(seed)
+    x = np.zeros((n, 8), np.float32)
+    x[:, 3:5] = rng.normal(0, 0.1, (n, 2))
+    x[:, 6:8] = rng.normal(0, 1, (n, 2))
+    episode = np.repeat(np.arange(episodes), -(-n // episodes))[:n].astype(np.int32)
+    t = np.concatenate([np.arange(np.count_nonzero(episode == e)) for e in range(episodes)]) * 0.1
+    meta = LogMeta(world_id="w9-mid", patch_size=patch, patch_resolution=0.1, vehicle_id="novel")
+    return make_log(
+        meta,
+        x=x,
+        u=rng.uniform(-1, 1, (n, 2)),
+        x_next=rng.normal(0, 0.05, (n, 6)),
+        pose=rng.normal(0, 3, (n, 6)),
+        elev_patch=rng.normal(0, 0.1, (n, patch, patch)),
+        rgb_patch=rng.integers(0, 256, (n, patch, patch, 3), dtype=np.uint8),
+        episode=episode,
+        t=t.astype(np.float32),
+    )
+
+
+class LocalServer:
+    """``app`` under uvicorn on a free loopback port, in a daemon thread, until the context exits."""
+
+    def __init__(self, app: Any):
+        import uvicorn
+
+        self._sock = socket.socket()
+        self._sock.bind(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self._sock.getsockname()[1]}"
+        self._server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+        self._thread = threading.Thread(
+            target=self._server.run, kwargs={"sockets": [self._sock]}, daemon=True
+        )
+
+    def __enter__(self) -> LocalServer:
+        self._thread.start()
+        deadline = time.monotonic() + 30
+        while not self._server.started:
+            if not self._thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError("the test server did not start (see its log above)")
+            time.sleep(0.01)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self._server.should_exit = True
+        self._thread.join(timeout=30)
+        self._sock.close()
+
+
+@dataclass
+class Fleet:
+    """A running server and direct access to its registry (for set-up and for checking effects)."""
+
+    url: str
+    registry: Any
+    settings: Any
+    keys: dict[str, str]  # role -> token: admin, vehicle, both, revoked
+    key_ids: dict[str, str]
+    bundles: list[Path] = field(default_factory=list)
+
+    def client(self, role: str | None = "vehicle", headers: dict[str, str] | None = None) -> httpx.Client:
+        """An HTTP client sending the key of ``role`` (none for None), and ``headers``."""
+        sent = {} if role is None else {"X-API-Key": self.keys[role]}
+        return httpx.Client(base_url=self.url, headers={**sent, **(headers or {})}, timeout=30)
+
+    @property
+    def active_version(self) -> str | None:
+        active = self.registry.active_library()
+        return None if active is None else active.version
+
+
+@pytest.fixture
+def make_fleet(tmp_path: Path) -> Iterator[Callable[..., Fleet]]:
+    """``make_fleet(active=True, bundles=2, **settings)``: a live server; the first bundle is active."""
+    from fleet_registry import open_registry
+    from server.app import create_app
+    from server.settings import Settings
+
+    stack: list[tuple[LocalServer, Any]] = []
+
+    def make(*, active: bool = True, bundles: int = 2, **overrides: Any) -> Fleet:
+        root = tmp_path / f"fleet{len(stack)}"
+        values: dict[str, Any] = dict(
+            registry_url=f"sqlite:///{root}/registry.db",
+            artifact_dir=root / "artifacts",
+            max_upload_bytes=2 << 20,
+            max_transitions=4000,
+            active_check_s=0.0,
+        )
+        values.update(overrides)
+        settings = Settings(**values)
+        registry = open_registry(settings.registry_url, settings.artifact_dir)
+        keys, ids = {}, {}
+        for role, scopes in {
+            "admin": ["admin"],
+            "vehicle": ["vehicle"],
+            "both": ["admin", "vehicle"],
+            "revoked": ["admin", "vehicle"],
+        }.items():
+            ids[role], keys[role] = registry.create_api_key(f"test-{role}", scopes)
+        registry.revoke_api_key(ids["revoked"])
+        paths = [make_test_bundle(root / f"bundle{i}", seed=i) for i in range(bundles)]
+        if active and paths:
+            registry.publish_library(paths[0], activate=True)
+        server = LocalServer(create_app(settings)).__enter__()
+        stack.append((server, registry))
+        return Fleet(server.url, registry, settings, keys, ids, paths)
+
+    yield make
+    for server, registry in reversed(stack):
+        server.__exit__()
+        registry.close()
+
+
+@pytest.fixture
+def fleet(make_fleet: Callable[..., Fleet]) -> Fleet:
+    """A live server with an active library."""
+    return make_fleet()
+
+
+def raw_log_bytes(log: Any, **replace: np.ndarray) -> bytes:
+    """A log file's bytes with some arrays replaced, bypassing validation (for malformed uploads)."""
+    import io
+
+    payload: dict[str, Any] = {**log.arrays(), **replace}
+    payload["metadata"] = np.frombuffer(log.meta.model_dump_json().encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **payload)
+    return buf.getvalue()
+
+
+def post_prior(client: httpx.Client, log: Any, **fields: str) -> httpx.Response:
+    """POST /v1/priors with a Log (or raw bytes) as the ``log`` file and ``fields`` as form fields."""
+    from vertiakd.logs import log_bytes
+
+    data = log if isinstance(log, bytes) else log_bytes(log)
+    return client.post("/v1/priors", files={"log": ("run.npz", data)}, data=fields)
+
+
+def chunked_upload(client: httpx.Client, path: str, field: str, chunks: Iterator[bytes]) -> httpx.Response:
+    """A multipart upload sent with chunked transfer encoding: no Content-Length for the server to check."""
+    boundary = "vertiakd-test-boundary"
+
+    def body() -> Iterator[bytes]:
+        yield (
+            f'--{boundary}\r\nContent-Disposition: form-data; name="{field}"; filename="f"\r\n'
+            "Content-Type: application/octet-stream\r\n\r\n"
+        ).encode()
+        yield from chunks
+        yield f"\r\n--{boundary}--\r\n".encode()
+
+    headers = {"Content-Type": f"multipart/form-data; boundary={boundary}"}
+    return client.post(path, content=body(), headers=headers)
+
+
+def assert_error(response: httpx.Response, status: int, error: str, field: str | None) -> dict[str, Any]:
+    """The response is the JSON error of that status, code and field; returns its body."""
+    assert response.status_code == status, response.text
+    body = response.json()
+    assert set(body) == {"error", "field", "detail"}, body
+    assert (body["error"], body["field"]) == (error, field), body
+    assert body["detail"]
+    return body

@@ -1,0 +1,223 @@
+"""POST/GET /v1/priors over real HTTP: the prior, its record, and every kind of bad input."""
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from tests.fleet_server_fixtures import (
+    WINDOW,
+    assert_error,
+    chunked_upload,
+    make_test_log,
+    post_prior,
+    raw_log_bytes,
+)
+from vertiakd.bundle import Bundle
+from vertiakd.config import VehicleConfig
+from vertiakd.logs import log_bytes, read_log
+from vertiakd.prior import PriorEngine
+
+
+def test_prior_equals_the_engine_in_process_and_is_recorded(fleet):
+    log = make_test_log(600, seed=3)
+    with fleet.client() as client:
+        response = post_prior(client, log, config="1.2,0.7,1.1")
+        assert response.status_code == 201, response.text
+        body = response.json()
+        stored = client.get(f"/v1/priors/{body['request_id']}")
+
+    engine = PriorEngine.from_bundle(Bundle.open(fleet.bundles[0]))
+    local = engine.prior(read_log(log_bytes(log)), VehicleConfig.parse("1.2,0.7,1.1"))
+    np.testing.assert_array_equal(body["alpha_prior"], local.alpha_prior)
+    assert body["descriptors"] == [
+        {"descriptor": d.descriptor, "swd": d.swd, "weight": d.weight, "retained": d.retained}
+        for d in local.descriptors
+    ]
+    assert body["retained"] == [d.descriptor for d in local.descriptors if d.retained]
+    assert body["library_version"] == fleet.active_version == engine.version
+    assert body["conditional"] is True and body["config_source"] == "request"
+    assert body["configuration"] == {"mass_scale": 1.2, "tire_friction": 0.7, "spring_scale": 1.1}
+    assert (body["transitions"], body["windows"]) == (600, local.windows)
+    assert body["out_of_distribution"] == local.out_of_distribution
+    assert body["ood_score"] == local.ood_score
+    assert body["requested_by"] == "test-vehicle"
+
+    assert stored.status_code == 200
+    assert stored.json() == {k: v for k, v in body.items() if k in stored.json()}
+    record = fleet.registry.get_prior(body["request_id"])
+    assert record.api_key_id == fleet.key_ids["vehicle"] and record.alpha_prior == tuple(body["alpha_prior"])
+
+
+def test_config_forms_and_the_vehicles_own_configuration(fleet):
+    log = make_test_log(200)
+    fleet.registry.create_vehicle("rover-7", "Rover 7", VehicleConfig.parse("0.9,0.8,1.5"))
+    fleet.registry.create_vehicle("bare", "No config")
+    with fleet.client() as client:
+        text = post_prior(client, log, config="0.9, 0.8, 1.5").json()
+        as_list = post_prior(client, log, config="[0.9, 0.8, 1.5]").json()
+        as_object = post_prior(
+            client, log, config='{"mass_scale": 0.9, "tire_friction": 0.8, "spring_scale": 1.5}'
+        ).json()
+        from_vehicle = post_prior(client, log, vehicle_id="rover-7").json()
+        overridden = post_prior(client, log, vehicle_id="rover-7", config="1,0.7,1").json()
+        unconditional = post_prior(client, log, vehicle_id="bare").json()
+        history = client.get("/v1/priors", params={"vehicle_id": "rover-7"}).json()
+    assert (
+        text["alpha_prior"]
+        == as_list["alpha_prior"]
+        == as_object["alpha_prior"]
+        == from_vehicle["alpha_prior"]
+    )
+    assert from_vehicle["config_source"] == "vehicle" and from_vehicle["vehicle_id"] == "rover-7"
+    assert overridden["config_source"] == "request" and overridden["alpha_prior"] != text["alpha_prior"]
+    assert unconditional["conditional"] is False and unconditional["configuration"] is None
+    assert unconditional["config_source"] is None
+    assert [p["request_id"] for p in history] == [overridden["request_id"], from_vehicle["request_id"]]
+
+
+def test_out_of_range_config_is_served_with_a_warning(fleet):
+    with fleet.client() as client:
+        body = post_prior(client, make_test_log(100), config="2.5,0.7,1").json()
+    assert body["conditional"] is True
+    assert any("mass_scale=2.5 outside [0.5, 2]" in w for w in body["warnings"]), body["warnings"]
+    assert fleet.registry.get_prior(body["request_id"]).warnings == tuple(body["warnings"])
+
+
+def test_out_of_range_config_is_refused_when_the_policy_says_so(make_fleet):
+    fleet = make_fleet(out_of_range_config="reject")
+    with fleet.client() as client:
+        assert_error(
+            post_prior(client, make_test_log(100), config="1,0.95,1"), 422, "config_out_of_range", "config"
+        )
+        assert post_prior(client, make_test_log(100), config="1,0.9,1").status_code == 201
+
+
+@pytest.mark.parametrize(
+    "text", ["1,2", "a,b,c", "[1, 2, 3, 4]", '{"mass_scale": 1}', "1,nan,1", "-1,0.7,1", "{oops"]
+)
+def test_bad_config_text_names_config(fleet, text):
+    with fleet.client() as client:
+        assert_error(post_prior(client, make_test_log(100), config=text), 422, "invalid_config", "config")
+
+
+def _bad_logs():
+    log = make_test_log(100)
+    x_nan = log.x.copy()
+    x_nan[5, 3] = np.nan
+    inf_next = log.x_next.copy()
+    inf_next[0, 0] = np.inf
+    return {
+        "not an archive": (b"this is not a log", "log"),
+        "empty file": (b"", "log"),
+        "truncated": (log_bytes(log)[:500], "log"),
+        "NaN in x": (raw_log_bytes(log, x=x_nan), "log.x"),
+        "Inf in x_next": (raw_log_bytes(log, x_next=inf_next), "log.x_next"),
+        "wrong shape of u": (raw_log_bytes(log, u=np.zeros((100, 3), np.float32)), "log.u"),
+        "rows disagree": (raw_log_bytes(log, t=np.zeros(99, np.float32)), "log.t"),
+        "patch shape": (raw_log_bytes(log, elev_patch=np.zeros((100, 4, 4), np.float16)), "log.elev_patch"),
+    }
+
+
+@pytest.mark.parametrize("case", sorted(_bad_logs()))
+def test_malformed_logs_are_422_naming_the_field(fleet, case):
+    data, field = _bad_logs()[case]
+    with fleet.client() as client:
+        assert_error(post_prior(client, data), 422, "invalid_log", field)
+    assert fleet.registry.list_priors() == []
+
+
+def test_transition_bounds(make_fleet):
+    fleet = make_fleet(max_transitions=1000)
+    with fleet.client() as client:
+        too_few = assert_error(
+            post_prior(client, make_test_log(WINDOW - 1)), 422, "transitions_out_of_range", "log"
+        )
+        assert f"L={WINDOW}" in too_few["detail"]
+        assert post_prior(client, make_test_log(WINDOW)).status_code == 201
+        assert post_prior(client, make_test_log(1000)).status_code == 201
+        assert_error(post_prior(client, make_test_log(1001)), 422, "transitions_out_of_range", "log")
+        # Enough transitions in all, but no episode long enough for one window: the engine says so.
+        assert_error(
+            post_prior(client, make_test_log(4 * WINDOW - 4, episodes=4)), 422, "invalid_prior_input", "log"
+        )
+
+
+def test_uploads_over_the_limit_are_413_while_streaming(make_fleet):
+    fleet = make_fleet(max_upload_bytes=256 << 10)
+    chunk = b"\0" * (64 << 10)
+    with fleet.client() as client:
+        declared = client.post("/v1/priors", files={"log": ("big.npz", chunk * 8)})
+        body = assert_error(declared, 413, "too_large", "log")
+        assert "262144 bytes" in body["detail"]
+        streamed = chunked_upload(client, "/v1/priors", "log", iter([chunk] * 1000))  # 64 MiB, no length
+        assert streamed.request.headers.get("transfer-encoding") == "chunked"
+        assert "content-length" not in streamed.request.headers
+        assert_error(streamed, 413, "too_large", "log")
+        assert post_prior(client, make_test_log(100)).status_code == 201  # the server is fine
+
+
+def test_unknown_vehicle_is_404_naming_vehicle_id(fleet):
+    with fleet.client() as client:
+        body = assert_error(
+            post_prior(client, make_test_log(100), vehicle_id="ghost"), 404, "not_found", "vehicle_id"
+        )
+        assert "ghost" in body["detail"]
+        assert_error(client.get("/v1/priors/0123abcd"), 404, "not_found", "request_id")
+        assert_error(client.get("/v1/priors", params={"vehicle_id": "ghost"}), 404, "not_found", "vehicle_id")
+        assert_error(client.get("/v1/priors", params={"limit": 0}), 422, "invalid_request", "limit")
+
+
+def test_missing_log_field(fleet):
+    with fleet.client() as client:
+        assert_error(client.post("/v1/priors", data={"config": "1,0.7,1"}), 422, "invalid_request", "log")
+
+
+def test_no_active_library_is_409(make_fleet):
+    fleet = make_fleet(active=False)
+    with fleet.client() as client:
+        assert_error(post_prior(client, make_test_log(100)), 409, "no_active_library", "library")
+
+
+@pytest.mark.parametrize(
+    ("role", "headers", "status"),
+    [
+        (None, {}, 401),
+        (None, {"X-API-Key": "vak_000000000000_not-a-real-secret"}, 401),
+        (None, {"X-API-Key": "garbage"}, 401),
+        ("revoked", {}, 401),
+        ("admin", {}, 403),
+    ],
+)
+def test_prior_auth_failures(fleet, role, headers, status):
+    with fleet.client(role, headers=headers) as client:
+        response = post_prior(client, make_test_log(100))
+    assert_error(response, status, "unauthorized" if status == 401 else "forbidden", "X-API-Key")
+    assert fleet.registry.list_priors() == []
+
+
+def test_32_concurrent_requests_all_succeed(fleet):
+    data = log_bytes(make_test_log(600, seed=5))
+    with fleet.client() as client, ThreadPoolExecutor(32) as pool:
+        responses = list(pool.map(lambda _: post_prior(client, data), range(32)))
+    assert [r.status_code for r in responses] == [201] * 32
+    bodies = [r.json() for r in responses]
+    assert len({b["request_id"] for b in bodies}) == 32
+    assert all(b["alpha_prior"] == bodies[0]["alpha_prior"] for b in bodies)
+    assert len(fleet.registry.list_priors()) == 32
+
+
+def test_a_request_over_the_timeout_is_503_and_the_server_recovers(make_fleet, monkeypatch):
+    fleet = make_fleet(request_timeout_s=0.3)
+    fast = PriorEngine.prior
+
+    def slow(self, log, config=None):
+        time.sleep(1.0)
+        return fast(self, log, config)
+
+    monkeypatch.setattr(PriorEngine, "prior", slow)
+    with fleet.client() as client:
+        assert_error(post_prior(client, make_test_log(100)), 503, "timeout", None)
+        monkeypatch.setattr(PriorEngine, "prior", fast)
+        assert post_prior(client, make_test_log(100)).status_code == 201
