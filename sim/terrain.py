@@ -31,6 +31,8 @@ WORLD_FORMAT = "vertiakd-world"
 WORLD_FORMAT_VERSION = 1
 Difficulty = Literal["flat", "low", "mid", "high"]
 _SPEC_TEXT = re.compile(r"^\s*(\d+)\s*:\s*([a-z]+)\s*$")
+# Independent random streams per layer, so that e.g. repainting never shifts the relief.
+_RELIEF_STREAM, _CLASS_STREAM, _PAINT_STREAM = 0, 1, 2
 
 
 class WorldFormatError(ValueError):
@@ -287,8 +289,8 @@ class World:
         """The same relief covered by one surface class (repainted), e.g. to compare rock with mud."""
         index = self.spec.class_index(name)
         classes = np.full_like(self.classes, index)
-        rng = np.random.default_rng([self.spec.seed, 2])
-        return World(self.spec, self.elevation, classes, _paint(self.spec, classes, rng), self.origin)
+        rgb = _paint(self.spec, classes, np.random.default_rng([self.spec.seed, _PAINT_STREAM]))
+        return World(self.spec, self.elevation, classes, rgb, self.origin)
 
     def save_maps(self, path: str | Path) -> None:
         """Compressed npz of the three maps and the spec JSON (no pickle)."""
@@ -355,7 +357,7 @@ class WheelSurface:
                 if d2 <= radius * radius:
                     shifted = padded[reach + di : reach + di + size, reach + dj : reach + dj + size]
                     height = np.maximum(height, shifted + np.sqrt(radius * radius - d2))
-        # One fine cell of blur makes the normal continuous across the kinks of the max.
+        # A fine cell of blur evens out the kinks the discrete max leaves; they would kick the wheels.
         pad = 4 * upsample
         height = smooth(np.pad(height, pad, mode="edge"), res, res)[pad:-pad, pad:-pad]
         grad_y, grad_x = np.gradient(height, res)
@@ -514,7 +516,7 @@ def generate(spec: WorldSpec) -> World:
     def count(density: float) -> int:
         return round(density * area)
 
-    relief_rng = np.random.default_rng([spec.seed, 0])
+    relief_rng = np.random.default_rng([spec.seed, _RELIEF_STREAM])
     # Hills level out over a wider ramp so the blend never becomes the steepest slope.
     hills = _hills(spec, relief, relief_rng, _start_mask(spec, xs, ys, ramp_m=3.0))
     platforms = np.zeros((n, n))
@@ -530,6 +532,6 @@ def generate(spec: WorldSpec) -> World:
     obstacles *= mask
     elevation = (hills + platforms * mask + obstacles).astype(np.float32)
 
-    classes = _classes(spec, np.random.default_rng([spec.seed, 1]), obstacles)
-    rgb = _paint(spec, classes, np.random.default_rng([spec.seed, 2]))
+    classes = _classes(spec, np.random.default_rng([spec.seed, _CLASS_STREAM]), obstacles)
+    rgb = _paint(spec, classes, np.random.default_rng([spec.seed, _PAINT_STREAM]))
     return World(spec, elevation, classes, rgb, origin)
