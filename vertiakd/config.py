@@ -236,8 +236,11 @@ def _quick() -> Preset:
     return Preset(
         name="quick",
         patch=PatchConfig(size=32, resolution=0.1, local_map_size=128),
-        autoencoder=AutoencoderConfig(feature_shape=(8, 8, 8), hidden=16, steps=1500),
-        encoder=EncoderConfig(pool_refresh=200, max_iters=3000, eval_every=250),
+        # Measured on the shared 2-core machine (one torch thread, others busy): an autoencoder step at
+        # batch 64 costs ~60 ms and an encoder iteration at batch 128, L = 64 ~0.6-0.9 s, so these
+        # budgets are ~1 min per autoencoder and ~4-5 min for the encoder.
+        autoencoder=AutoencoderConfig(feature_shape=(8, 8, 8), hidden=16, steps=800),
+        encoder=EncoderConfig(pool_refresh=100, max_iters=300, eval_every=30, eval_windows=512),
         descriptors=DescriptorConfig(pca_dims=8, k_max=8, swd_projections=64, window_stride=16),
         function_encoder=FunctionEncoderConfig(hidden=64, steps=600),
         rls=RLSConfig(),
