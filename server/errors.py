@@ -75,7 +75,8 @@ async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
     loc = [str(part) for part in first.get("loc", ())]
     if loc and loc[0] in _LOCATIONS:
         loc = loc[1:]
-    field = ".".join(loc) or "body"
+    # Malformed JSON is located by character offset, which names no field: the body is at fault.
+    field = "body" if first.get("type") == "json_invalid" else ".".join(loc) or "body"
     return problem_response(422, "invalid_request", f"{field}: {first.get('msg', 'invalid')}", field)
 
 

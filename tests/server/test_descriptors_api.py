@@ -1,0 +1,30 @@
+"""GET /v1/descriptors over real HTTP: the active library's descriptor document, or a given version's."""
+
+from tests.fleet_server_fixtures import assert_error, make_test_bundle
+from vertiakd.bundle import Bundle
+
+
+def test_descriptors_of_the_active_library_and_of_a_version(fleet):
+    other = fleet.registry.publish_library(fleet.bundles[1]).library.version
+    with fleet.client("vehicle") as client:
+        active = client.get("/v1/descriptors").json()
+        chosen = client.get("/v1/descriptors", params={"version": other[:9]}).json()
+        assert_error(
+            client.get("/v1/descriptors", params={"version": "ab" * 32}), 404, "not_found", "version"
+        )
+    document = Bundle.open(fleet.bundles[0]).document("descriptors")
+    assert active == {"library_version": fleet.active_version, "descriptors": document}
+    assert chosen["library_version"] == other
+    assert [c["size"] for c in active["descriptors"]["clusters"]] == [10, 11, 12]
+
+
+def test_a_library_without_descriptors_and_no_active_library(make_fleet, tmp_path):
+    fleet = make_fleet(active=False)
+    bare = fleet.registry.publish_library(
+        make_test_bundle(tmp_path / "bare", descriptors=False)
+    ).library.version
+    with fleet.client("vehicle") as client:
+        assert_error(client.get("/v1/descriptors"), 409, "no_active_library", "version")
+        assert_error(client.get("/v1/descriptors", params={"version": bare}), 404, "not_found", "descriptors")
+    with fleet.client(None) as anonymous:
+        assert_error(anonymous.get("/v1/descriptors"), 401, "unauthorized", "X-API-Key")
