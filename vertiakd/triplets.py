@@ -29,6 +29,8 @@ from vertiakd.logs import Log
 from vertiakd.mobility import CONFIG_DIM, MobilityEncoder
 
 KL_VAR_EPS = 1e-3  # variance floor of a signature, in units of the dimension's global variance
+_KL_DIM_CHUNK = 1024  # embedding dimensions per pairwise-KL product
+_GATHER_ELEMENTS = 1 << 24  # floats gathered at once when computing pool signatures (64 MB)
 
 
 @dataclass(frozen=True)
@@ -232,13 +234,17 @@ def symmetric_kl(
         )
     if mu1.shape[1] != mu2.shape[1]:
         raise ValueError(f"signature widths differ: {mu1.shape[1]} and {mu2.shape[1]}")
-    m1, m2 = mu1.double(), mu2.double()
-    v1, v2 = var1.double() + eps, var2.double() + eps
-    i1, i2 = 1.0 / v1, 1.0 / v2
-    left = torch.cat([v1, i1, m1 * m1, i1, -2 * m1 * i1, -2 * m1], dim=1)
-    right = torch.cat([i2, v2, i2, m2 * m2, m2, m2 * i2], dim=1)
-    total = left @ right.T + (m1 * m1 * i1).sum(1, keepdim=True) + (m2 * m2 * i2).sum(1)[None]
-    return (0.5 * total / mu1.shape[1] - 1.0).clamp_min(0.0)
+    de = mu1.shape[1]
+    total = torch.zeros(mu1.shape[0], mu2.shape[0], dtype=torch.float64)
+    for a in range(0, de, _KL_DIM_CHUNK):  # bounded memory for wide embeddings (paper: De = 9216)
+        cols = slice(a, a + _KL_DIM_CHUNK)
+        m1, m2 = mu1[:, cols].double(), mu2[:, cols].double()
+        v1, v2 = var1[:, cols].double() + eps, var2[:, cols].double() + eps
+        i1, i2 = 1.0 / v1, 1.0 / v2
+        left = torch.cat([v1, i1, m1 * m1, i1, -2 * m1 * i1, -2 * m1], dim=1)
+        right = torch.cat([i2, v2, i2, m2 * m2, m2, m2 * i2], dim=1)
+        total += left @ right.T + (m1 * m1 * i1).sum(1, keepdim=True) + (m2 * m2 * i2).sum(1)[None]
+    return (0.5 * total / de - 1.0).clamp_min(0.0)
 
 
 @dataclass(frozen=True)
@@ -291,7 +297,8 @@ class TripletSampler:
         self._std = torch.where(std > 1e-6, std, torch.ones_like(std))
         self.refresh()
 
-    def _signatures(self, index: np.ndarray, chunk: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    def _signatures(self, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        chunk = max(1, _GATHER_ELEMENTS // (self.data.window * self.data.terrain_dim))
         mus, vs = [], []
         for a in range(0, len(index), chunk):
             rows = torch.from_numpy(self.data.rows(index[a : a + chunk]))

@@ -64,6 +64,13 @@ def test_symmetric_kl_is_symmetric_and_zero_on_identical_signatures():
     v1, v2, d2 = var[0] + 1e-3, var[3] + 1e-3, (mu[0] - mu[3]) ** 2
     direct = (0.5 * ((v1 + d2) / v2 + (v2 + d2) / v1) - 1).mean()
     assert float(kl[0, 3]) == pytest.approx(float(direct), rel=1e-5)
+    # Wide signatures (paper: De = 9216) are summed in dimension chunks with the same result.
+    wide_mu, wide_var = torch.randn(2, 2500, generator=g), torch.rand(2, 2500, generator=g) + 0.1
+    v1, v2, d2 = wide_var[0] + 1e-3, wide_var[1] + 1e-3, (wide_mu[0] - wide_mu[1]) ** 2
+    direct = (0.5 * ((v1 + d2) / v2 + (v2 + d2) / v1) - 1).mean()
+    assert float(symmetric_kl(wide_mu, wide_var, wide_mu, wide_var)[0, 1]) == pytest.approx(
+        float(direct), rel=1e-5
+    )
     with pytest.raises(ValueError, match="signature"):
         symmetric_kl(mu, var, mu[:, :3], var[:, :3])
 
