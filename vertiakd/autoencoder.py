@@ -119,6 +119,7 @@ def train_autoencoder(
     *,
     seed: int,
     progress: Progress | None = None,
+    device: str | torch.device = "cpu",
 ) -> tuple[ConvAutoencoder, list[float]]:
     """Train one autoencoder with Adam (``cfg.lr``), batches of ``cfg.batch`` for ``cfg.steps`` steps.
 
@@ -128,9 +129,10 @@ def train_autoencoder(
         kind: which autoencoder.
         seed: initialisation and batch sampling.
         progress: optional rich progress display; one task advances per step.
+        device: where the steps run; patches stay on the CPU and the model is returned there.
 
     Returns:
-        the trained model (eval mode) and the training loss (MSE) of every step.
+        the trained model (eval mode, on the CPU) and the training loss (MSE) of every step.
     """
     n = int(patches.shape[0])
     if n == 0:
@@ -141,7 +143,7 @@ def train_autoencoder(
     normalize_patches(patches[:1], kind, patch.elevation_scale)  # shape check before any work
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = ConvAutoencoder(kind, size, cfg)
+        model = ConvAutoencoder(kind, size, cfg).to(device)
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     task = progress.add_task(f"{kind} autoencoder", total=cfg.steps) if progress is not None else None
@@ -149,7 +151,7 @@ def train_autoencoder(
     model.train()
     for _ in range(cfg.steps):
         idx = torch.randint(n, (min(cfg.batch, n),), generator=gen).numpy()
-        x = normalize_patches(patches[idx], kind, patch.elevation_scale)
+        x = normalize_patches(patches[idx], kind, patch.elevation_scale).to(device)
         loss = reconstruction_loss(model, x)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -158,7 +160,7 @@ def train_autoencoder(
         if progress is not None and task is not None:
             progress.update(task, advance=1, description=f"{kind} autoencoder mse {history[-1]:.4f}")
     model.eval()
-    return model, history
+    return model.cpu(), history
 
 
 @dataclass(frozen=True)
@@ -221,7 +223,7 @@ class TerrainEncoder(nn.Module):
     def embed_raw(
         self, elev_patch: np.ndarray | torch.Tensor, rgb_patch: np.ndarray | torch.Tensor, batch: int = 1024
     ) -> TerrainFeatures:
-        """Raw stored patches -> features, in batches, without gradients.
+        """Raw stored patches -> features on the CPU, in batches on the encoder's device, without gradients.
 
         Args:
             elev_patch: (N, S, S) elevation in metres relative to the ground under the vehicle.
@@ -231,13 +233,14 @@ class TerrainEncoder(nn.Module):
             raise ValueError(f"{elev_patch.shape[0]} elevation patches but {rgb_patch.shape[0]} RGB patches")
         was_training = self.training
         self.eval()
+        device = next(self.parameters()).device
         elev_out, sem_out = [], []
         for a in range(0, int(elev_patch.shape[0]), batch):
             e = normalize_patches(elev_patch[a : a + batch], "elevation", self.elevation_scale)
             r = normalize_patches(rgb_patch[a : a + batch], "rgb", self.elevation_scale)
-            out = self(e, r)
-            elev_out.append(out.elev)
-            sem_out.append(out.sem)
+            out = self(e.to(device), r.to(device))
+            elev_out.append(out.elev.cpu())
+            sem_out.append(out.sem.cpu())
         self.train(was_training)
         if not elev_out:
             c, h, w = self.feature_shape

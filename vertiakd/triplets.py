@@ -423,16 +423,19 @@ def encode_windows(
     index: np.ndarray | None = None,
     batch: int = 256,
 ) -> torch.Tensor:
-    """Embeddings (M, d) of the windows ``index`` (all when None): z^c if ``conditional`` else z^u."""
+    """Embeddings (M, d) on the CPU of the windows ``index`` (all when None): z^c if ``conditional`` else
+    z^u; batches run on the model's device."""
     if conditional and data.config is None:
         raise ValueError("conditional embeddings need the dataset's vehicle configurations")
     index = np.arange(len(data)) if index is None else np.asarray(index, dtype=np.int64)
+    device = model.null.device
     was_training = model.training
     model.eval()
     out = [torch.zeros(0, model.d)]
     for a in range(0, len(index), batch):
         tokens, terrain, config = data.gather(index[a : a + batch])
-        out.append(model(tokens, terrain, config if conditional else None))
+        cond = config.to(device) if conditional and config is not None else None
+        out.append(model(tokens.to(device), terrain.to(device), cond).cpu())
     model.train(was_training)
     return torch.cat(out)
 
@@ -457,6 +460,7 @@ def train_mobility_encoder(
     seed: int,
     val: WindowDataset | None = None,
     progress: Progress | None = None,
+    device: str | torch.device = "cpu",
 ) -> EncoderTraining:
     """Train E_psi with the terrain-aware triplet objective (paper, Secs. III-B and IV-B).
 
@@ -472,6 +476,7 @@ def train_mobility_encoder(
             (:meth:`WindowDataset.split` with ``cfg.val_fraction``).
         seed: initialisation, split, pool, triplets and null masks.
         progress: optional rich progress display; one task advances per iteration.
+        device: where the steps run; windows are gathered on the CPU and the model is returned there.
     """
     if data.config is None:
         raise ValueError("training the mobility encoder needs every window's vehicle configuration")
@@ -486,6 +491,7 @@ def train_mobility_encoder(
         model = MobilityEncoder(cfg, data.terrain_dim)
     used = np.unique(data.rows(np.arange(len(data))))
     model.fit_normalization(data.tokens[used], data.terrain[used])
+    model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sampler = TripletSampler(data, cfg, rng)
     eval_index = np.sort(rng.choice(len(val), size=min(cfg.eval_windows, len(val)), replace=False))
@@ -511,7 +517,9 @@ def train_mobility_encoder(
             tokens, terrain, config = data.gather(index)
             assert config is not None  # checked on entry
             use_null = torch.rand(len(index), generator=gen) < cfg.null_p
-            z_u, z_c = model.forward_pair(tokens, terrain, config, use_null)
+            z_u, z_c = model.forward_pair(
+                tokens.to(device), terrain.to(device), config.to(device), use_null.to(device)
+            )
             loss, parts = mobility_loss(z_u.view(3, len(keep), -1), z_c.view(3, len(keep), -1), cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -535,4 +543,4 @@ def train_mobility_encoder(
             break
     model.load_state_dict(best_state)
     model.eval()
-    return EncoderTraining(model, history, evaluations, best_iteration, stopped, data, val)
+    return EncoderTraining(model.cpu(), history, evaluations, best_iteration, stopped, data, val)
