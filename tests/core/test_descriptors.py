@@ -1,5 +1,6 @@
 import json
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -180,7 +181,7 @@ def test_identify_uses_conditional_embeddings_only_with_a_configuration():
     assert with_config.conditional
     np.testing.assert_allclose(emb, z_c[:10], rtol=1e-5, atol=1e-6)
     blind = data.subset(np.arange(10))
-    blind = type(blind)(**{**blind.__dict__, "config": None})
+    blind = replace(blind, config=None)
     without, emb_u = identify(desc, model, blind)
     assert not without.conditional
     np.testing.assert_allclose(emb_u, z_u[:10], rtol=1e-5, atol=1e-6)

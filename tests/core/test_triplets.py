@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -146,9 +147,9 @@ def test_losses():
 def test_dataset_refuses_windows_across_episodes_and_splits_by_episode():
     data = synthetic_windows()
     with pytest.raises(ValueError, match="one episode"):
-        WindowDataset(**{**data.__dict__, "starts": np.concatenate([[33], data.starts[1:]])})
+        replace(data, starts=np.concatenate([[33], data.starts[1:]]))
     with pytest.raises(ValueError, match="config must be"):
-        WindowDataset(**{**data.__dict__, "config": data.config[:-1]})
+        replace(data, config=data.config[:-1])
     train, val = data.split(0.34, seed=0)
     assert len(train) + len(val) == len(data)
     assert not set(train.window_episode.tolist()) & set(val.window_episode.tolist())
@@ -223,4 +224,4 @@ def test_training_is_deterministic_for_a_seed_and_stops_early():
     frozen = train_mobility_encoder(data, cfg.model_copy(update={"lr": 0.0, "patience": 1}), seed=3)
     assert frozen.stopped_early and len(frozen.history) == 2 and frozen.best_iteration == 0
     with pytest.raises(ValueError, match="configuration"):
-        train_mobility_encoder(WindowDataset(**{**data.__dict__, "config": None}), cfg, seed=0)
+        train_mobility_encoder(replace(data, config=None), cfg, seed=0)
