@@ -215,8 +215,12 @@ def collect(
     seed: int = 0,
     workers: int = 2,
     show_progress: bool = True,
+    episode_seconds: float | None = None,
 ) -> DatasetManifest:
-    """Collect every vehicle on every world in parallel processes and write a dataset to ``out``."""
+    """Collect every vehicle on every world in parallel processes and write a dataset to ``out``.
+
+    ``minutes`` and ``episode_seconds`` default to the preset's ``collect`` values.
+    """
     cfg = preset(preset_name)
     if not vehicles or not worlds:
         raise ValueError("collect needs at least one vehicle and one world")
@@ -231,8 +235,9 @@ def collect(
     mins = cfg.collect.minutes if minutes is None else minutes
     if mins <= 0:
         raise ValueError(f"minutes must be positive, got {mins}")
+    episode = cfg.collect.episode_seconds if episode_seconds is None else episode_seconds
     jobs = [
-        CollectJob(config, vid, spec, mins, job_seed(seed, vid, spec.world_id), cfg.collect.episode_seconds)
+        CollectJob(config, vid, spec, mins, job_seed(seed, vid, spec.world_id), episode)
         for vid, config in vehicles
         for spec in worlds
     ]

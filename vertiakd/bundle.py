@@ -18,6 +18,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -83,7 +84,7 @@ class BundleWriter:
     def __init__(self) -> None:
         self._files: dict[str, bytes] = {}
 
-    def add_tensors(self, name: str, tensors: dict[str, torch.Tensor | np.ndarray]) -> None:
+    def add_tensors(self, name: str, tensors: Mapping[str, torch.Tensor | np.ndarray]) -> None:
         """A group of named tensors -> ``<name>.safetensors``."""
         _check_name(name)
         if not tensors:

@@ -1,0 +1,73 @@
+import numpy as np
+import torch
+
+from tests.tiny import TINY_VEHICLES, tiny_preset
+from vertiakd.bundle import Bundle
+from vertiakd.dataset import Dataset
+from vertiakd.pipeline import TrainedModels, chunk_starts, train
+from vertiakd.prior import PriorEngine
+
+
+def test_chunks_tile_each_window():
+    assert chunk_starts(np.array([0, 100]), 64, 16).tolist() == [0, 16, 32, 48, 100, 116, 132, 148]
+
+
+def test_bundle_round_trip_gives_identical_predictions(tiny_library):
+    data, bundle_dir = tiny_library
+    bundle = Bundle.open(bundle_dir)
+    a = TrainedModels.from_bundle(bundle)
+    b = TrainedModels.from_bundle(Bundle.open(bundle_dir))
+    assert a.version == bundle.version
+    ds = Dataset.load(data)
+    log = ds.logs[0]
+    fa = a.terrain.embed_raw(log.elev_patch[:50], log.rgb_patch[:50])
+    fb = b.terrain.embed_raw(log.elev_patch[:50], log.rgb_patch[:50])
+    assert torch.equal(fa.elev, fb.elev)
+    x, u = torch.from_numpy(log.x[:50]), torch.from_numpy(log.u[:50])
+    with torch.no_grad():
+        assert torch.equal(a.basis(x, u, fa.elev, fa.sem), b.basis(x, u, fb.elev, fb.sem))
+    assert a.alphas.shape == (a.descriptors.k, a.preset.function_encoder.n_basis)
+    assert torch.isfinite(a.alphas).all()
+    meta = bundle.manifest
+    assert meta.preset == "quick" and meta.config_digest == tiny_preset().digest
+    assert set(meta.provenance["vehicles"]) == {v for v, _ in TINY_VEHICLES}
+    assert set(meta.metrics["stage_seconds"]) >= {
+        "autoencoders",
+        "encoder",
+        "descriptors",
+        "function_encoder",
+    }
+    table = bundle.document("descriptors")
+    assert table["k"] == a.descriptors.k and sum(c["size"] for c in table["clusters"]) == int(
+        a.descriptors.sizes.sum()
+    )
+
+
+def test_rerun_reuses_every_stage_and_reproduces_the_bundle(tiny_library, tmp_path):
+    data, bundle_dir = tiny_library
+    train_dir = bundle_dir.parent
+    again = train(data, train_dir, tiny_preset())
+    assert again.reused == ["autoencoders", "encoder", "descriptors", "function_encoder"]
+    assert again.manifest.version == Bundle.open(bundle_dir).version
+
+
+def test_prior_weights_and_retention(tiny_library):
+    data, bundle_dir = tiny_library
+    engine = PriorEngine.from_bundle(Bundle.open(bundle_dir))
+    log = Dataset.load(data).logs[1]
+    config = TINY_VEHICLES[1][1]
+    res = engine.prior(log, config)
+    weights = np.array([d.weight for d in res.descriptors])
+    assert abs(weights.sum() - 1) < 1e-9 and np.all(np.diff(weights) <= 0)
+    retained = [d for d in res.descriptors if d.retained]
+    assert retained and retained == res.descriptors[: len(retained)]
+    assert weights[: len(retained)].sum() > engine.models.preset.descriptors.retain_weight - 1e-9 or len(
+        retained
+    ) == len(weights)
+    # The prior is the retained alphas weighted by their renormalised weights.
+    idx = [d.descriptor for d in retained]
+    w = torch.tensor([d.weight for d in retained], dtype=torch.float64)
+    expected = (w[:, None] / w.sum() * engine.models.alphas[idx].double()).sum(0)
+    np.testing.assert_allclose(res.alpha_prior, expected.numpy(), rtol=1e-12, atol=1e-12)
+    assert res.conditional and not engine.prior(log, None).conditional
+    assert res.windows > 0 and np.isfinite(res.ood_score)

@@ -1,0 +1,572 @@
+"""The training pipeline: fleet dataset -> bundle, one resumable stage at a time.
+
+Stages (each checkpointed under ``<out>/stages`` with a key that hashes the preset, the dataset manifest
+and the previous stage's key, so a rerun skips every stage whose inputs did not change):
+
+1. ``autoencoders``: elevation and RGB autoencoders on every recorded patch (Sec. IV-A).
+2. ``encoder``: the mobility encoder on windows of L transitions with terrain-aware triplets (III-B).
+3. ``descriptors``: PCA + KMeans of the training windows' embeddings, SWD calibration (III-C).
+4. ``function_encoder``: the terrain-conditioned basis trained per descriptor group (III-D, IV-C), then
+   the coefficient library alpha*_k of every descriptor (Eqn. 2).
+
+:func:`train` writes the bundle (``<out>/bundle``) that the server and the client load through
+:class:`TrainedModels`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from safetensors.torch import load_file, save_file
+
+from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder, normalize_patches, train_autoencoder
+from vertiakd.bundle import Bundle, BundleManifest, BundleWriter
+from vertiakd.config import Preset
+from vertiakd.dataset import Dataset
+from vertiakd.descriptors import Descriptors
+from vertiakd.function_encoder import (
+    TerrainConditionedBasis,
+    TerrainMaps,
+    TrajectorySegments,
+    fit_coefficients,
+    train_function_encoder,
+)
+from vertiakd.logs import Log
+from vertiakd.mobility import MobilityEncoder
+from vertiakd.patches import GridMap, crop_patches
+from vertiakd.triplets import WindowDataset, encode_windows, train_mobility_encoder
+
+DESCRIPTOR_DOCUMENT = "descriptors"  # the registry reads this bundle document as the descriptor table
+MAX_SEGMENTS_PER_DESCRIPTOR = 2000  # caps the function encoder's in-memory terrain features per group
+
+
+# --- Terrain features -----------------------------------------------------------------------------
+
+
+def log_features(encoder: TerrainEncoder, logs: Sequence[Log]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per log, the (elev, sem) feature maps (N_i, C, H, W) of its recorded patches."""
+    out = []
+    for log in logs:
+        f = encoder.embed_raw(log.elev_patch, log.rgb_patch)
+        out.append((f.elev, f.sem))
+    return out
+
+
+class MapTerrain:
+    """``terrain_fn(world_ids, poses)``: re-crop patches at (predicted) poses from the world maps and
+    encode them with the terrain autoencoders, as the paper does during rollouts (Sec. IV-C)."""
+
+    def __init__(self, encoder: TerrainEncoder, maps: dict[str, GridMap], patch_size: int, resolution: float):
+        self.encoder = encoder
+        self.maps = maps
+        self.patch_size = patch_size
+        self.resolution = resolution
+
+    @torch.no_grad()
+    def __call__(self, world_ids: Sequence[str], poses: torch.Tensor) -> TerrainMaps:
+        """world_ids (N,), poses (N, 6) -> (elev, sem) features (N, C, H, W)."""
+        if len(world_ids) != poses.shape[0]:
+            raise ValueError(f"{len(world_ids)} world ids for {poses.shape[0]} poses")
+        c, h, w = self.encoder.feature_shape
+        elev = torch.empty(poses.shape[0], c, h, w)
+        sem = torch.empty(poses.shape[0], c, h, w)
+        ids = np.asarray(world_ids)
+        for world in np.unique(ids):
+            if world not in self.maps:
+                raise KeyError(f"no terrain map for world {world!r}")
+            rows = torch.from_numpy(np.flatnonzero(ids == world))
+            e, rgb = crop_patches(self.maps[world], poses[rows].detach(), self.patch_size, self.resolution)
+            scale = self.encoder.elevation_scale
+            f = self.encoder(normalize_patches(e, "elevation", scale), normalize_patches(rgb, "rgb", scale))
+            elev[rows], sem[rows] = f.elev, f.sem
+        return elev, sem
+
+
+# --- Segments for the function encoder ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Rows:
+    """All logs' transitions concatenated in WindowDataset row order."""
+
+    x: torch.Tensor  # (N, 8)
+    u: torch.Tensor  # (N, 2)
+    x_next: torch.Tensor  # (N, 6)
+    pose: torch.Tensor  # (N, 6)
+    elev: torch.Tensor  # (N, C, H, W)
+    sem: torch.Tensor  # (N, C, H, W)
+    world: tuple[str, ...]  # (N,) world id of each row
+
+    @classmethod
+    def build(cls, logs: Sequence[Log], feats: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> Rows:
+        def cat(name: str) -> torch.Tensor:
+            return torch.from_numpy(np.concatenate([getattr(log, name) for log in logs])).float()
+
+        world = tuple(w for log in logs for w in [log.meta.world_id] * len(log))
+        return cls(
+            x=cat("x"),
+            u=cat("u"),
+            x_next=cat("x_next"),
+            pose=torch.from_numpy(np.concatenate([log.pose for log in logs])).float(),
+            elev=torch.cat([f[0] for f in feats]),
+            sem=torch.cat([f[1] for f in feats]),
+            world=world,
+        )
+
+    def segments(self, starts: np.ndarray, length: int) -> TrajectorySegments:
+        """Segments of ``length`` rows from each start (M,)."""
+        idx = torch.from_numpy(starts[:, None] + np.arange(length))
+        return TrajectorySegments(
+            x=self.x[idx],
+            u=self.u[idx],
+            x_next=self.x_next[idx],
+            poses=self.pose[idx],
+            world_ids=tuple(self.world[int(s)] for s in starts),
+            elev=self.elev[idx],
+            sem=self.sem[idx],
+        )
+
+
+def chunk_starts(window_starts: np.ndarray, window: int, length: int) -> np.ndarray:
+    """Non-overlapping segment starts of ``length`` inside each window of ``window`` rows."""
+    offsets = np.arange(0, window - length + 1, length)
+    return (window_starts[:, None] + offsets).reshape(-1)
+
+
+def descriptor_groups(
+    rows: Rows, starts: np.ndarray, labels: np.ndarray, window: int, length: int, seed: int
+) -> dict[str, TrajectorySegments]:
+    """Each descriptor's training segments: its windows cut into segments of ``length`` (capped)."""
+    rng = np.random.default_rng(seed)
+    groups = {}
+    for k in np.unique(labels):
+        seg = chunk_starts(starts[labels == k], window, length)
+        if len(seg) > MAX_SEGMENTS_PER_DESCRIPTOR:
+            seg = np.sort(rng.choice(seg, MAX_SEGMENTS_PER_DESCRIPTOR, replace=False))
+        groups[str(int(k))] = rows.segments(seg, length)
+    return groups
+
+
+# --- The trained models, as a bundle -------------------------------------------------------------
+
+
+@dataclass
+class TrainedModels:
+    """Everything a bundle holds, as live objects."""
+
+    preset: Preset
+    terrain: TerrainEncoder
+    autoencoders: tuple[ConvAutoencoder, ConvAutoencoder]
+    encoder: MobilityEncoder
+    descriptors: Descriptors
+    basis: TerrainConditionedBasis
+    alphas: torch.Tensor  # (K, K_b) float64, alpha*_k of every descriptor
+    fleet_alpha: torch.Tensor  # (K_b,) float64, size-weighted mean of the alphas (fallback prior)
+    version: str = ""
+
+    def write(
+        self, directory: str | os.PathLike[str], provenance: dict[str, Any], metrics: dict[str, Any]
+    ) -> BundleManifest:
+        w = BundleWriter()
+        elev_ae, rgb_ae = self.autoencoders
+        w.add_tensors("autoencoder_elevation", elev_ae.state_dict())
+        w.add_tensors("autoencoder_rgb", rgb_ae.state_dict())
+        w.add_tensors("mobility_encoder", self.encoder.state_dict())
+        w.add_tensors("function_encoder", self.basis.state_dict())
+        arrays, meta = self.descriptors.to_arrays()
+        w.add_tensors("descriptor_arrays", arrays)
+        w.add_tensors("coefficients", {"alphas": self.alphas, "fleet_alpha": self.fleet_alpha})
+        w.add_document(
+            "model",
+            {
+                "preset": self.preset.model_dump(mode="json"),
+                "terrain_dim": self.terrain.vector_dim,
+                "basis": self.basis.spec,
+                "descriptor_meta": meta,
+            },
+        )
+        w.add_document(DESCRIPTOR_DOCUMENT, descriptor_table(self.descriptors, self.alphas))
+        manifest = w.write(
+            directory,
+            preset=self.preset.name,
+            config_digest=self.preset.digest,
+            provenance=provenance,
+            metrics=metrics,
+        )
+        self.version = manifest.version
+        return manifest
+
+    @classmethod
+    def from_bundle(cls, bundle: Bundle) -> TrainedModels:
+        doc = bundle.document("model")
+        cfg = Preset.model_validate(doc["preset"])
+        elev_ae = ConvAutoencoder("elevation", cfg.patch.size, cfg.autoencoder)
+        rgb_ae = ConvAutoencoder("rgb", cfg.patch.size, cfg.autoencoder)
+        elev_ae.load_state_dict(bundle.tensors("autoencoder_elevation"))
+        rgb_ae.load_state_dict(bundle.tensors("autoencoder_rgb"))
+        encoder = MobilityEncoder(cfg.encoder, int(doc["terrain_dim"]))
+        encoder.load_state_dict(bundle.tensors("mobility_encoder"))
+        spec = dict(doc["basis"])
+        basis = TerrainConditionedBasis(tuple(spec.pop("feature_shape")), **spec)
+        basis.load_state_dict(bundle.tensors("function_encoder"))
+        arrays = {k: v.numpy() for k, v in bundle.tensors("descriptor_arrays").items()}
+        coefficients = bundle.tensors("coefficients")
+        models = cls(
+            preset=cfg,
+            terrain=TerrainEncoder(elev_ae, rgb_ae, cfg.patch.elevation_scale),
+            autoencoders=(elev_ae, rgb_ae),
+            encoder=encoder,
+            descriptors=Descriptors.from_arrays(arrays, doc["descriptor_meta"]),
+            basis=basis,
+            alphas=coefficients["alphas"],
+            fleet_alpha=coefficients["fleet_alpha"],
+            version=bundle.version,
+        )
+        for module in (elev_ae, rgb_ae, encoder, basis):
+            module.eval()
+        return models
+
+
+def descriptor_table(descriptors: Descriptors, alphas: torch.Tensor) -> dict[str, Any]:
+    """The registry's descriptor document: sizes, PCA centroids, member vehicles and worlds, alpha*_k."""
+    centroids = descriptors.arrays["centroids"]
+    clusters = []
+    for entry in descriptors.composition():
+        k = entry["descriptor"]
+        clusters.append(
+            {**entry, "centroid": [float(v) for v in centroids[k]], "alpha": [float(v) for v in alphas[k]]}
+        )
+    return {
+        "k": descriptors.k,
+        "pca_dims": int(centroids.shape[1]),
+        "silhouette": {
+            str(int(k)): float(s)
+            for k, s in zip(descriptors.arrays["silhouette_k"], descriptors.arrays["silhouette"], strict=True)
+        },
+        "clusters": clusters,
+    }
+
+
+# --- Stage checkpoints -----------------------------------------------------------------------------
+
+
+class Checkpoints:
+    """``<root>/<stage>.safetensors`` + ``<stage>.json``, valid only for the matching key."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        root.mkdir(parents=True, exist_ok=True)
+
+    def load(self, stage: str, key: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]] | None:
+        meta_path, tensor_path = self.root / f"{stage}.json", self.root / f"{stage}.safetensors"
+        if not (meta_path.is_file() and tensor_path.is_file()):
+            return None
+        meta = json.loads(meta_path.read_text())
+        if meta.get("key") != key:
+            return None
+        return load_file(tensor_path), meta
+
+    def save(self, stage: str, key: str, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+        # Tensors first, metadata (holding the key) last: a stage interrupted between the two reruns.
+        tmp = self.root / f".{stage}.safetensors.tmp"
+        save_file({k: v.contiguous() for k, v in tensors.items()}, tmp)
+        os.replace(tmp, self.root / f"{stage}.safetensors")
+        tmp_meta = self.root / f".{stage}.json.tmp"
+        tmp_meta.write_text(json.dumps({**meta, "key": key}, indent=1))
+        os.replace(tmp_meta, self.root / f"{stage}.json")
+
+
+def _key(*parts: str) -> str:
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()
+
+
+def _prefixed(prefix: str, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {f"{prefix}.{k}": v for k, v in tensors.items()}
+
+
+def _unprefixed(prefix: str, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    p = f"{prefix}."
+    return {k[len(p) :]: v for k, v in tensors.items() if k.startswith(p)}
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+            cwd=Path(__file__).resolve().parent,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+# --- The pipeline ------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainReport:
+    bundle: Path
+    manifest: BundleManifest
+    stage_seconds: dict[str, float]  # wall time of every stage (0 when reused from a checkpoint)
+    reused: list[str]  # stages loaded from checkpoints
+
+
+def _progress(console: Console | None) -> Progress:
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        disable=console is None,
+    )
+
+
+@contextmanager
+def _timed(seconds: dict[str, float], stage: str) -> Iterator[None]:
+    start = time.perf_counter()
+    yield
+    seconds[stage] = round(time.perf_counter() - start, 2)
+
+
+def training_windows(
+    logs: Sequence[Log], feats: Sequence[tuple[torch.Tensor, torch.Tensor]], cfg: Preset
+) -> WindowDataset:
+    """The fleet's windows of L transitions with their terrain embeddings e_t (stride from the preset)."""
+    vectors = [torch.cat([e.flatten(1), s.flatten(1)], dim=1) for e, s in feats]
+    return WindowDataset.from_logs(logs, vectors, cfg.encoder.window, cfg.descriptors.window_stride)
+
+
+def train(
+    data_dir: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    cfg: Preset,
+    *,
+    console: Console | None = None,
+    extra_provenance: dict[str, Any] | None = None,
+) -> TrainReport:
+    """Run every stage on the dataset at ``data_dir`` and write ``<out_dir>/bundle``."""
+    dataset = Dataset.load(data_dir)
+    if dataset.manifest.patch_size != cfg.patch.size:
+        raise ValueError(
+            f"dataset patches are {dataset.manifest.patch_size} px but preset {cfg.name!r} uses "
+            f"{cfg.patch.size} px; collect with the same preset"
+        )
+    out = Path(out_dir)
+    ckpt = Checkpoints(out / "stages")
+    data_key = hashlib.sha256((Path(data_dir) / "dataset.json").read_bytes()).hexdigest()
+    seconds: dict[str, float] = {}
+    reused: list[str] = []
+    logs = dataset.logs
+    seed = cfg.seed
+    progress_cm = _progress(console)
+    with progress_cm as progress:
+        prog = progress if console is not None else None
+
+        # 1. terrain autoencoders
+        key = _key(
+            "autoencoders",
+            cfg.patch.model_dump_json(),
+            cfg.autoencoder.model_dump_json(),
+            str(seed),
+            data_key,
+        )
+        elev_ae = ConvAutoencoder("elevation", cfg.patch.size, cfg.autoencoder)
+        rgb_ae = ConvAutoencoder("rgb", cfg.patch.size, cfg.autoencoder)
+        with _timed(seconds, "autoencoders"):
+            hit = ckpt.load("autoencoders", key)
+            if hit is None:
+                elev_patches = np.concatenate([log.elev_patch for log in logs])
+                rgb_patches = np.concatenate([log.rgb_patch for log in logs])
+                elev_ae, elev_hist = train_autoencoder(
+                    elev_patches, "elevation", cfg.autoencoder, cfg.patch, seed=seed, progress=prog
+                )
+                rgb_ae, rgb_hist = train_autoencoder(
+                    rgb_patches, "rgb", cfg.autoencoder, cfg.patch, seed=seed + 1, progress=prog
+                )
+                ae_meta = {"elevation_mse": elev_hist[-1], "rgb_mse": rgb_hist[-1]}
+                ckpt.save(
+                    "autoencoders",
+                    key,
+                    _prefixed("elev", elev_ae.state_dict()) | _prefixed("rgb", rgb_ae.state_dict()),
+                    ae_meta,
+                )
+            else:
+                tensors, ae_meta = hit
+                elev_ae.load_state_dict(_unprefixed("elev", tensors))
+                rgb_ae.load_state_dict(_unprefixed("rgb", tensors))
+                reused.append("autoencoders")
+        elev_ae.eval()
+        rgb_ae.eval()
+        terrain = TerrainEncoder(elev_ae, rgb_ae, cfg.patch.elevation_scale)
+        with _timed(seconds, "terrain_features"):
+            feats = log_features(terrain, logs)
+        windows = training_windows(logs, feats, cfg)
+
+        # 2. mobility encoder
+        key = _key("encoder", key, cfg.encoder.model_dump_json(), cfg.descriptors.model_dump_json())
+        encoder = MobilityEncoder(cfg.encoder, windows.terrain_dim)
+        train_w, val_w = windows.split(cfg.encoder.val_fraction, seed)
+        with _timed(seconds, "encoder"):
+            hit = ckpt.load("encoder", key)
+            if hit is None:
+                result = train_mobility_encoder(train_w, cfg.encoder, seed=seed, val=val_w, progress=prog)
+                encoder = result.model
+                enc_meta = {
+                    "best_iteration": result.best_iteration,
+                    "stopped_early": result.stopped_early,
+                    "iterations": len(result.history),
+                    "separation": [list(e) for e in result.evaluations],
+                    "final_loss": result.history[-1]["loss"] if result.history else None,
+                }
+                ckpt.save("encoder", key, encoder.state_dict(), enc_meta)
+            else:
+                tensors, enc_meta = hit
+                encoder.load_state_dict(tensors)
+                reused.append("encoder")
+        encoder.eval()
+
+        # 3. descriptors
+        key = _key("descriptors", key)
+        with _timed(seconds, "descriptors"):
+            hit = ckpt.load("descriptors", key)
+            if hit is None:
+                z_c = encode_windows(encoder, train_w, conditional=True).numpy()
+                z_u = encode_windows(encoder, train_w, conditional=False).numpy()
+                held = (
+                    encode_windows(encoder, val_w, conditional=True).numpy(),
+                    encode_windows(encoder, val_w, conditional=False).numpy(),
+                    val_w.window_episode,
+                )
+                descriptors = Descriptors.fit(
+                    z_c,
+                    z_u,
+                    train_w.vehicle,
+                    train_w.world,
+                    cfg.descriptors,
+                    seed=seed,
+                    vehicle_names=windows.vehicle_names,
+                    world_names=windows.world_names,
+                    heldout=held,
+                    progress=prog,
+                )
+                arrays, desc_meta = descriptors.to_arrays()
+                ckpt.save(
+                    "descriptors",
+                    key,
+                    {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
+                    {"meta": desc_meta},
+                )
+            else:
+                tensors, saved = hit
+                descriptors = Descriptors.from_arrays(
+                    {k: v.numpy() for k, v in tensors.items()}, saved["meta"]
+                )
+                reused.append("descriptors")
+
+        # 4. function encoder and the coefficient library
+        key = _key("function_encoder", key, cfg.function_encoder.model_dump_json())
+        rows = Rows.build(logs, feats)
+        groups = descriptor_groups(
+            rows,
+            train_w.starts,
+            descriptors.arrays["labels"],
+            cfg.encoder.window,
+            cfg.function_encoder.rollout_steps,
+            seed,
+        )
+        map_terrain = MapTerrain(terrain, dataset.maps, cfg.patch.size, cfg.patch.resolution)
+        basis = TerrainConditionedBasis.from_config(cfg.function_encoder, terrain.feature_shape)
+        with _timed(seconds, "function_encoder"):
+            hit = ckpt.load("function_encoder", key)
+            if hit is None:
+                task = (
+                    progress.add_task("function encoder", total=cfg.function_encoder.steps) if prog else None
+                )
+
+                def on_step(done: int, total: int, loss: float) -> None:
+                    if task is not None:
+                        progress.update(task, completed=done, description=f"function encoder loss {loss:.4f}")
+
+                # A descriptor with fewer segments than one training draw still gets its alpha*_k below.
+                trainable = {
+                    k: g for k, g in groups.items() if len(g) >= cfg.function_encoder.traj_per_descriptor
+                }
+                if not trainable:
+                    raise ValueError(
+                        f"no descriptor holds {cfg.function_encoder.traj_per_descriptor} segments of "
+                        f"{cfg.function_encoder.rollout_steps} steps: collect more data"
+                    )
+                trained = train_function_encoder(trainable, map_terrain, cfg.function_encoder, seed, on_step)
+                basis = trained.basis
+                fe_meta = {
+                    "final_loss": trained.losses[-1],
+                    "first_loss": trained.losses[0],
+                    "trained_descriptors": sorted(trainable),
+                }
+                alphas = torch.stack(
+                    [
+                        fit_coefficients(basis, groups[str(k)], cfg.function_encoder.ridge_lambda)
+                        for k in range(descriptors.k)
+                    ]
+                )
+                ckpt.save(
+                    "function_encoder",
+                    key,
+                    _prefixed("basis", basis.state_dict()) | {"alphas": alphas},
+                    fe_meta,
+                )
+            else:
+                tensors, fe_meta = hit
+                basis.load_state_dict(_unprefixed("basis", tensors))
+                alphas = tensors["alphas"]
+                reused.append("function_encoder")
+        basis.eval()
+
+    sizes = torch.from_numpy(descriptors.sizes).to(alphas)
+    models = TrainedModels(
+        preset=cfg,
+        terrain=terrain,
+        autoencoders=(elev_ae, rgb_ae),
+        encoder=encoder,
+        descriptors=descriptors,
+        basis=basis,
+        alphas=alphas,
+        fleet_alpha=(sizes[:, None] * alphas).sum(0) / sizes.sum(),
+    )
+    provenance = {
+        "commit": git_commit(),
+        "seed": seed,
+        "config_digest": cfg.digest,
+        "dataset_sha256": data_key,
+        "vehicles": {v.vehicle_id: v.config.label() for v in dataset.manifest.vehicles},
+        "worlds": [w.world_id for w in dataset.manifest.worlds],
+        **(extra_provenance or {}),
+    }
+    metrics = {
+        "stage_seconds": seconds,
+        "autoencoders": ae_meta,
+        "encoder": enc_meta,
+        "function_encoder": fe_meta,
+        "descriptors": {"k": descriptors.k, "sizes": descriptors.sizes.tolist()},
+        "windows": {"train": len(train_w), "heldout": len(val_w)},
+    }
+    manifest = models.write(out / "bundle", provenance, metrics)
+    return TrainReport(out / "bundle", manifest, seconds, reused)

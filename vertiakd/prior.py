@@ -1,0 +1,143 @@
+"""The coefficient prior for a new vehicle's log: the serving path of the fleet server.
+
+log -> terrain features (autoencoders) -> windows of L transitions -> mobility embeddings (conditional
+when the configuration is given, unconditional when not) -> PCA -> SWD to every descriptor -> weights
+(``w_k ~ SWD^-2``) -> retained set (cumulative weight > 0.9) -> ``alpha_prior = sum_k w_k alpha*_k``
+over the retained descriptors (weights renormalised over that set, see
+:func:`vertiakd.function_encoder.alpha_prior`).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from vertiakd.bundle import Bundle
+from vertiakd.config import VehicleConfig
+from vertiakd.function_encoder import alpha_prior
+from vertiakd.logs import Log
+from vertiakd.pipeline import TrainedModels
+from vertiakd.triplets import WindowDataset, encode_windows
+
+
+class PriorInputError(ValueError):
+    """The log cannot give a prior; ``field`` names the request field at fault."""
+
+    def __init__(self, field: str, problem: str):
+        self.field = field
+        self.problem = problem
+        super().__init__(f"{field}: {problem}")
+
+
+@dataclass(frozen=True)
+class DescriptorScore:
+    descriptor: int
+    swd: float
+    weight: float
+    retained: bool
+
+
+@dataclass(frozen=True)
+class PriorResult:
+    alpha_prior: np.ndarray  # (K_b,) float64
+    descriptors: list[DescriptorScore]  # every descriptor, ranked by weight (descending)
+    conditional: bool  # configuration given -> conditional embeddings
+    windows: int  # embedding windows used
+    ood_score: float
+    ood_threshold: float
+    out_of_distribution: bool
+    warnings: list[str] = field(default_factory=list)
+    embeddings: np.ndarray | None = None  # (windows, d) the mobility embeddings, for plots
+
+    @property
+    def retained(self) -> list[int]:
+        return [d.descriptor for d in self.descriptors if d.retained]
+
+
+class PriorEngine:
+    """A loaded library that answers prior requests; thread-safe (torch modules are used read-only)."""
+
+    def __init__(self, models: TrainedModels):
+        self.models = models
+        self.version = models.version
+        self.window = models.preset.encoder.window
+        self.stride = models.preset.descriptors.window_stride
+        self._lock = threading.Lock()  # guards the descriptors' lazily filled OOD calibration cache
+
+    @classmethod
+    def from_bundle(cls, bundle: Bundle) -> PriorEngine:
+        return cls(TrainedModels.from_bundle(bundle))
+
+    def windows(self, log: Log, config: VehicleConfig | None) -> WindowDataset:
+        """The log's embedding windows (stride from the preset), with ``config`` (or none) attached."""
+        cfg = self.models.preset
+        if log.meta.patch_size != cfg.patch.size:
+            raise PriorInputError(
+                "log.elev_patch",
+                f"patches are {log.meta.patch_size} px but this library uses {cfg.patch.size} px",
+            )
+        if abs(log.meta.patch_resolution - cfg.patch.resolution) > 1e-9:
+            raise PriorInputError(
+                "log.metadata.patch_resolution",
+                f"{log.meta.patch_resolution:g} m/px but this library uses {cfg.patch.resolution:g} m/px",
+            )
+        log = replace(log, meta=log.meta.model_copy(update={"vehicle_config": config}))
+        starts = log.window_starts(self.window, self.stride)
+        if len(starts) == 0:
+            longest = max((s.stop - s.start for s in log.episode_slices()), default=0)
+            raise PriorInputError(
+                "log",
+                f"no episode holds one window of {self.window} consecutive transitions "
+                f"(longest episode: {longest})",
+            )
+        feats = self.models.terrain.embed_raw(log.elev_patch, log.rgb_patch)
+        return WindowDataset.from_logs([log], [feats.vector()], self.window, self.stride)
+
+    def embed(self, log: Log, config: VehicleConfig | None) -> np.ndarray:
+        """Mobility embeddings (n_windows, d) of the log: z^c with a configuration, z^u without."""
+        data = self.windows(log, config)
+        with torch.inference_mode():
+            return encode_windows(self.models.encoder, data, conditional=config is not None).numpy()
+
+    def prior(self, log: Log, config: VehicleConfig | None = None) -> PriorResult:
+        """alpha_prior for the vehicle that drove ``log`` (paper, Secs. III-C and III-D)."""
+        warnings = []
+        if config is not None and config.out_of_range():
+            warnings.append(
+                "configuration outside the training ranges (" + "; ".join(config.out_of_range()) + "): "
+                "conditional embeddings extrapolate"
+            )
+        z = self.embed(log, config)
+        conditional = config is not None
+        descriptors = self.models.descriptors
+        match = descriptors.match(z, conditional)
+        with self._lock:
+            ood = descriptors.ood(z, conditional)
+        retained = [int(k) for k in match.retained]
+        alpha = alpha_prior(
+            torch.from_numpy(match.weights[match.retained]), self.models.alphas[match.retained].double()
+        )
+        order = np.argsort(-match.weights, kind="stable")
+        scores = [
+            DescriptorScore(int(k), float(match.swd[k]), float(match.weights[k]), int(k) in retained)
+            for k in order
+        ]
+        if ood.out_of_distribution:
+            warnings.append(
+                f"embeddings lie farther from every descriptor than the fleet's own data "
+                f"(score {ood.score:.2f} > 1): the prior is an extrapolation"
+            )
+        return PriorResult(
+            alpha_prior=alpha.detach().double().numpy(),
+            descriptors=scores,
+            conditional=conditional,
+            windows=len(z),
+            ood_score=float(ood.score),
+            ood_threshold=float(ood.threshold),
+            out_of_distribution=bool(ood.out_of_distribution),
+            warnings=warnings,
+            embeddings=z,
+        )
