@@ -1,0 +1,59 @@
+"""``vertiakd train``: the whole pipeline, data collection included when the data folder is empty."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from vertiakd.cli import app
+
+
+@app.command()
+def train(
+    data: Path = typer.Option(Path("runs/quick/data"), "--data", help="fleet dataset (collected if missing)"),
+    out: Path = typer.Option(
+        Path("runs/quick"), "--out", help="training folder; the bundle goes to OUT/bundle"
+    ),
+    preset_name: str = typer.Option("quick", "--preset", help="quick (2 CPU cores) or paper (GPU)"),
+    seed: int = typer.Option(0, "--seed", help="seed of collection and every training stage"),
+    workers: int = typer.Option(2, "--workers", help="parallel collection processes"),
+) -> None:
+    """Train autoencoders, mobility encoder, descriptors, function encoder and coefficient library."""
+    import time
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from vertiakd.config import preset
+    from vertiakd.dataset import MANIFEST
+    from vertiakd.pipeline import train as run_train
+
+    console = Console()
+    cfg = preset(preset_name).model_copy(update={"seed": seed})
+    seconds: dict[str, float] = {}
+    if not (data / MANIFEST).is_file():
+        from sim.collect import collect, sample_fleet
+        from sim.terrain import WorldSpec
+
+        console.rule(f"collect the {cfg.name} fleet dataset")
+        start = time.perf_counter()
+        fleet = [(f"train-{i}", c) for i, c in enumerate(sample_fleet(cfg.collect.fleet_size, seed))]
+        worlds = [WorldSpec.parse(w) for w in cfg.collect.worlds]
+        collect(fleet, worlds, data, preset_name=cfg.name, seed=seed, workers=workers)
+        seconds["collect"] = round(time.perf_counter() - start, 2)
+    console.rule(f"train ({cfg.name} preset, seed {seed})")
+    try:
+        report = run_train(data, out, cfg, console=console, extra_provenance={"command": "vertiakd train"})
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    seconds |= report.stage_seconds
+    table = Table(title="stage wall times (s)")
+    table.add_column("stage")
+    table.add_column("s", justify="right")
+    table.add_column("note")
+    for stage, s in seconds.items():
+        table.add_row(stage, f"{s:.1f}", "reused checkpoint" if stage in report.reused else "")
+    table.add_row("total", f"{sum(seconds.values()):.1f}", "")
+    console.print(table)
+    console.print(f"bundle {report.manifest.version[:12]} written to {report.bundle}")
