@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import torch
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
@@ -29,6 +30,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        torch.set_num_threads(settings.torch_threads)
         registry = await run_in_threadpool(open_registry, settings.registry_url, settings.artifact_dir)
         active = ActiveLibrary(registry, settings.active_check_s)
         await run_in_threadpool(active.refresh)

@@ -26,6 +26,10 @@ class Settings(BaseSettings):
     port: int = Field(default=8000, ge=0, le=65535)
     workers: int = Field(default=1, ge=1)
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+    # Torch threads per computation. Requests run in parallel threads, so one each keeps the cores
+    # busy without oversubscribing them: with 2 per request on a 2-core machine that is also busy,
+    # OpenMP's waiting threads made one prior about 5x slower.
+    torch_threads: int = Field(default=1, ge=1)
 
     # Bodies are counted while they stream in, whatever Content-Length says.
     max_upload_bytes: int = Field(default=64 * MiB, gt=0, description="largest log upload")

@@ -1,12 +1,10 @@
 """Fixtures for tests that talk to a live fleet server over real HTTP (tests/server, tests/client):
 uvicorn on a free 127.0.0.1 port in a background thread, over a SQLite registry under tmp_path with
-one API key per role and, unless asked otherwise, an active library. Loaded by tests/conftest.py."""
+one API key per role and, unless asked otherwise, an active library. Loaded by the root conftest.py."""
 
 from __future__ import annotations
 
-import importlib.util
 import socket
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -19,50 +17,38 @@ import numpy as np
 import pytest
 import torch
 
-if importlib.util.find_spec("vertiakd.prior") is None:  # until the real engine lands
-    from tests import fake_prior
+from tests.tiny import tiny_preset
 
-    sys.modules["vertiakd.prior"] = fake_prior
-
-WINDOW = 16  # transitions per embedding window of the test library
-PATCH = 8
-N_BASIS = 8
+WINDOW = tiny_preset().encoder.window  # L of the test library: transitions per embedding window
+PATCH = tiny_preset().patch.size  # px, patch side of the test library
 
 
-def make_test_bundle(path: Path, seed: int = 0, *, servable: bool = True, descriptors: bool = True) -> Path:
-    """A small library bundle; ``servable=False`` leaves out what the prior engine needs."""
+def variant_library(bundle_dir: Path, dest: Path) -> Path:
+    """The library at ``bundle_dir`` with negated coefficients: another real version to switch to."""
+    from vertiakd.bundle import Bundle
+    from vertiakd.pipeline import TrainedModels
+
+    models = TrainedModels.from_bundle(Bundle.open(bundle_dir))
+    models.alphas = -models.alphas
+    models.write(dest, provenance={"variant_of": models.version}, metrics={})
+    return dest
+
+
+def make_test_bundle(path: Path, seed: int = 0, *, descriptors: bool = True) -> Path:
+    """A bundle that is no library (no models): the engine refuses to serve it."""
     from fleet_registry import DESCRIPTOR_DOCUMENT
-    from tests.fake_prior import DOCUMENT
     from vertiakd.bundle import BundleWriter
 
-    g = torch.Generator().manual_seed(seed)
     writer = BundleWriter()
-    writer.add_tensors("basis", {"weight": torch.randn(4, 3, generator=g)})
-    if servable:
-        writer.add_tensors(
-            DOCUMENT,
-            {
-                "centroids": 0.05 * torch.randn(3, 6, generator=g, dtype=torch.float64),
-                "alphas": torch.randn(3, N_BASIS, generator=g, dtype=torch.float64),
-            },
-        )
-        writer.add_document(DOCUMENT, {"window": WINDOW, "ood_threshold": 0.5})
+    writer.add_tensors("basis", {"weight": torch.randn(4, 3, generator=torch.Generator().manual_seed(seed))})
     if descriptors:
-        writer.add_document(
-            DESCRIPTOR_DOCUMENT,
-            {
-                "clusters": [
-                    {"id": k, "size": 10 + k, "vehicles": {"v0": 10}, "worlds": {"1:low": 10}}
-                    for k in range(3)
-                ]
-            },
-        )
+        writer.add_document(DESCRIPTOR_DOCUMENT, {"clusters": [{"descriptor": 0, "size": 10}]})
     writer.write(path, preset="quick", config_digest=f"digest-{seed}", metrics={"seed": seed})
     return path
 
 
 def make_test_log(n: int = 600, *, seed: int = 0, episodes: int = 1, patch: int = PATCH) -> Any:
-    """A valid log of ``n`` transitions in ``episodes`` equal episodes."""
+    """A valid log of a novel vehicle: ``n`` random transitions in ``episodes`` equal episodes."""
     from vertiakd.logs import LogMeta, make_log
 
     rng = np.random.default_rng(seed)
@@ -123,7 +109,7 @@ class Fleet:
     settings: Any
     keys: dict[str, str]  # role -> token: admin, vehicle, both, revoked
     key_ids: dict[str, str]
-    bundles: list[Path] = field(default_factory=list)
+    bundles: list[Path] = field(default_factory=list)  # the libraries; the first is active by default
 
     def client(self, role: str | None = "vehicle", headers: dict[str, str] | None = None) -> httpx.Client:
         """An HTTP client sending the key of ``role`` (none for None), and ``headers``."""
@@ -136,21 +122,27 @@ class Fleet:
         return None if active is None else active.version
 
 
+@pytest.fixture(scope="session")
+def libraries(tiny_library: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Two real library bundles: the session's tiny library and a variant of it (another version)."""
+    _data, bundle = tiny_library
+    return [bundle, variant_library(bundle, tmp_path_factory.mktemp("variant") / "bundle")]
+
+
 @pytest.fixture
-def make_fleet(tmp_path: Path) -> Iterator[Callable[..., Fleet]]:
-    """``make_fleet(active=True, bundles=2, **settings)``: a live server; the first bundle is active."""
+def make_fleet(tmp_path: Path, libraries: list[Path]) -> Iterator[Callable[..., Fleet]]:
+    """``make_fleet(active=True, **settings)``: a live server; the first library is active unless not."""
     from fleet_registry import open_registry
     from server.app import create_app
     from server.settings import Settings
 
     stack: list[tuple[LocalServer, Any]] = []
 
-    def make(*, active: bool = True, bundles: int = 2, **overrides: Any) -> Fleet:
+    def make(*, active: bool = True, **overrides: Any) -> Fleet:
         root = tmp_path / f"fleet{len(stack)}"
         values: dict[str, Any] = dict(
             registry_url=f"sqlite:///{root}/registry.db",
             artifact_dir=root / "artifacts",
-            max_upload_bytes=2 << 20,
             max_transitions=4000,
             active_check_s=0.0,
         )
@@ -166,12 +158,11 @@ def make_fleet(tmp_path: Path) -> Iterator[Callable[..., Fleet]]:
         }.items():
             ids[role], keys[role] = registry.create_api_key(f"test-{role}", scopes)
         registry.revoke_api_key(ids["revoked"])
-        paths = [make_test_bundle(root / f"bundle{i}", seed=i) for i in range(bundles)]
-        if active and paths:
-            registry.publish_library(paths[0], activate=True)
+        if active:
+            registry.publish_library(libraries[0], activate=True)
         server = LocalServer(create_app(settings)).__enter__()
         stack.append((server, registry))
-        return Fleet(server.url, registry, settings, keys, ids, paths)
+        return Fleet(server.url, registry, settings, keys, ids, libraries)
 
     yield make
     for server, registry in reversed(stack):

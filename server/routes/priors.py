@@ -71,15 +71,14 @@ def request_prior(
         if configuration is None and vehicle.configuration is not None:
             configuration, source = vehicle.configuration, "vehicle"
 
-    warnings: list[str] = []
-    if configuration is not None and (problems := configuration.out_of_range()):
-        detail = "; ".join(problems)
-        if settings.out_of_range_config == "reject":
-            raise ApiProblem(
-                422, "config_out_of_range", f"outside the training ranges: {detail}", field="config"
-            )
-        warnings.append(
-            f"config {detail}: outside the training ranges, the conditional embedding extrapolates"
+    # "warn": the engine serves it and says so in its warnings.
+    if (
+        settings.out_of_range_config == "reject"
+        and configuration
+        and (problems := configuration.out_of_range())
+    ):
+        raise ApiProblem(
+            422, "config_out_of_range", f"outside the training ranges: {'; '.join(problems)}", field="config"
         )
 
     data = log.file.read()
@@ -112,7 +111,7 @@ def request_prior(
             latency_ms=latency_s * 1e3,
             vehicle_id=vehicle_id,
             configuration=configuration if result.conditional else None,
-            warnings=(*warnings, *result.warnings),
+            warnings=tuple(result.warnings),
             ood=result.out_of_distribution,
             api_key_id=key.id,
             requested_by=key.name,

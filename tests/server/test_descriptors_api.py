@@ -1,6 +1,7 @@
 """GET /v1/descriptors over real HTTP: the active library's descriptor document, or a given version's."""
 
 from tests.fleet_server_fixtures import assert_error, make_test_bundle
+from tests.tiny import TINY_VEHICLES
 from vertiakd.bundle import Bundle
 
 
@@ -15,7 +16,12 @@ def test_descriptors_of_the_active_library_and_of_a_version(fleet):
     document = Bundle.open(fleet.bundles[0]).document("descriptors")
     assert active == {"library_version": fleet.active_version, "descriptors": document}
     assert chosen["library_version"] == other
-    assert [c["size"] for c in active["descriptors"]["clusters"]] == [10, 11, 12]
+    clusters = active["descriptors"]["clusters"]
+    assert len(clusters) == active["descriptors"]["k"] >= 2
+    for cluster in clusters:  # what a person reads: size, centroid in PCA space, members
+        assert cluster["size"] == sum(cluster["vehicles"].values()) > 0
+        assert set(cluster["vehicles"]) <= {name for name, _ in TINY_VEHICLES}
+        assert len(cluster["centroid"]) == active["descriptors"]["pca_dims"]
 
 
 def test_a_library_without_descriptors_and_no_active_library(make_fleet, tmp_path):

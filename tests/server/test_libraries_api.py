@@ -92,18 +92,18 @@ def test_invalid_bundles_are_refused_and_leave_nothing(fleet, tmp_path):
     with tarfile.open(fileobj=io.BytesIO(bundle_tar.pack_dir(fleet.bundles[1]))) as tar:
         for info in tar:
             members[info.name] = tar.extractfile(info).read()
-    members["basis.safetensors"] = members["basis.safetensors"][:-1] + b"!"
+    members["coefficients.safetensors"] = members["coefficients.safetensors"][:-1] + b"!"
     tampered = io.BytesIO()
     with tarfile.open(fileobj=tampered, mode="w") as tar:
         for name, data in members.items():
             info = tarfile.TarInfo(name)
             info.size = len(data)
             tar.addfile(info, io.BytesIO(data))
-    unservable = make_test_bundle(tmp_path / "unservable", seed=7, servable=False)
+    unservable = make_test_bundle(tmp_path / "unservable", seed=7)
     with fleet.client("admin") as admin:
         assert_error(_publish(admin, None, data=b"not a tar"), 422, "invalid_bundle", "bundle")
         body = assert_error(_publish(admin, None, data=tampered.getvalue()), 422, "invalid_bundle", "bundle")
-        assert "basis.safetensors" in body["detail"]
+        assert "coefficients.safetensors" in body["detail"]
         body = assert_error(_publish(admin, unservable, activate=True), 422, "invalid_bundle", "bundle")
         assert "cannot serve priors" in body["detail"]
         assert_error(admin.post("/v1/libraries", data={"activate": "true"}), 422, "invalid_request", "bundle")
@@ -117,7 +117,7 @@ def test_invalid_bundles_are_refused_and_leave_nothing(fleet, tmp_path):
 
 
 def test_switching_to_a_library_the_engine_refuses_is_422(fleet, tmp_path):
-    unservable = make_test_bundle(tmp_path / "unservable", seed=7, servable=False)
+    unservable = make_test_bundle(tmp_path / "unservable", seed=7)
     version = fleet.registry.publish_library(unservable).library.version  # stored by other means
     with fleet.client("admin") as admin:
         body = assert_error(

@@ -129,28 +129,36 @@ def test_malformed_logs_are_422_naming_the_field(fleet, case):
 
 
 def test_transition_bounds(make_fleet):
-    fleet = make_fleet(max_transitions=1000)
+    fleet = make_fleet(max_transitions=300)
     with fleet.client() as client:
         too_few = assert_error(
             post_prior(client, make_test_log(WINDOW - 1)), 422, "transitions_out_of_range", "log"
         )
         assert f"L={WINDOW}" in too_few["detail"]
         assert post_prior(client, make_test_log(WINDOW)).status_code == 201
-        assert post_prior(client, make_test_log(1000)).status_code == 201
-        assert_error(post_prior(client, make_test_log(1001)), 422, "transitions_out_of_range", "log")
+        assert post_prior(client, make_test_log(300)).status_code == 201
+        assert_error(post_prior(client, make_test_log(301)), 422, "transitions_out_of_range", "log")
         # Enough transitions in all, but no episode long enough for one window: the engine says so.
         assert_error(
             post_prior(client, make_test_log(4 * WINDOW - 4, episodes=4)), 422, "invalid_prior_input", "log"
         )
 
 
+def test_a_log_the_library_cannot_read_names_the_field(fleet):
+    with fleet.client() as client:
+        body = assert_error(
+            post_prior(client, make_test_log(100, patch=4)), 422, "invalid_prior_input", "log.elev_patch"
+        )
+    assert "4 px" in body["detail"]
+
+
 def test_uploads_over_the_limit_are_413_while_streaming(make_fleet):
-    fleet = make_fleet(max_upload_bytes=256 << 10)
+    fleet = make_fleet(max_upload_bytes=1 << 20)
     chunk = b"\0" * (64 << 10)
     with fleet.client() as client:
-        declared = client.post("/v1/priors", files={"log": ("big.npz", chunk * 8)})
+        declared = client.post("/v1/priors", files={"log": ("big.npz", chunk * 32)})
         body = assert_error(declared, 413, "too_large", "log")
-        assert "262144 bytes" in body["detail"]
+        assert "1048576 bytes" in body["detail"]
         streamed = chunked_upload(client, "/v1/priors", "log", iter([chunk] * 1000))  # 64 MiB, no length
         assert streamed.request.headers.get("transfer-encoding") == "chunked"
         assert "content-length" not in streamed.request.headers
