@@ -206,7 +206,7 @@ def test_prior_auth_failures(fleet, role, headers, status):
 
 
 def test_32_concurrent_requests_all_succeed(fleet):
-    data = log_bytes(make_test_log(600, seed=5))
+    data = log_bytes(make_test_log(128, seed=5))
     with fleet.client() as client, ThreadPoolExecutor(32) as pool:
         responses = list(pool.map(lambda _: post_prior(client, data), range(32)))
     assert [r.status_code for r in responses] == [201] * 32

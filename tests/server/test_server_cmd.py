@@ -1,0 +1,100 @@
+"""``vertiakd serve``, ``publish`` and ``prior`` as a user runs them: the CLI against a live server,
+and ``serve`` as a real process."""
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+from typer.testing import CliRunner
+
+from tests.fleet_server_fixtures import make_test_log
+from vertiakd.api import PriorResponse
+from vertiakd.bundle import Bundle
+from vertiakd.cli import app
+from vertiakd.logs import write_log
+
+runner = CliRunner()
+
+
+def test_publish_then_prior(make_fleet, tmp_path):
+    fleet = make_fleet(active=False)
+    version = Bundle.open(fleet.bundles[0]).version
+    server = ["--server", fleet.url]
+    published = runner.invoke(
+        app,
+        ["publish", str(fleet.bundles[0]), *server, "--activate"],
+        env={"VERTIAKD_API_KEY": fleet.keys["admin"]},
+    )
+    assert published.exit_code == 0, published.output
+    assert f"published: library {version}" in published.output and "active: yes" in published.output
+    again = runner.invoke(
+        app, ["publish", str(fleet.bundles[0]), *server], env={"VERTIAKD_API_KEY": fleet.keys["admin"]}
+    )
+    assert "already published" in again.output
+
+    log = write_log(tmp_path / "novel.npz", make_test_log(128))
+    vehicle = {"VERTIAKD_API_KEY": fleet.keys["vehicle"]}
+    shown = runner.invoke(app, ["prior", str(log), *server, "--config", "1.2,0.7,1.1"], env=vehicle)
+    assert shown.exit_code == 0, shown.output
+    text = " ".join(shown.output.split())  # rich wraps at the terminal's width
+    assert f"library {version[:12]}" in text
+    assert "conditional on [1.2, 0.7, 1.1] (from the request)" in text
+    assert "alpha_prior = [" in text and "retained" in text
+    as_json = runner.invoke(
+        app, ["prior", str(log), "--json"], env={**vehicle, "VERTIAKD_SERVER_URL": fleet.url}
+    )
+    body = PriorResponse.model_validate_json(as_json.output)
+    assert body.library_version == version and not body.conditional
+    assert fleet.registry.get_prior(body.request_id).requested_by == "test-vehicle"
+
+
+def test_cli_errors_are_one_line_and_an_exit_status(fleet, tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a log")
+    vehicle = {"VERTIAKD_API_KEY": fleet.keys["vehicle"]}
+    refused = runner.invoke(app, ["prior", str(bad), "--server", fleet.url], env=vehicle)
+    assert refused.exit_code == 1 and "error: 422 invalid_log (log):" in refused.output
+    forbidden = runner.invoke(app, ["publish", str(fleet.bundles[1]), "--server", fleet.url], env=vehicle)
+    assert forbidden.exit_code == 1 and "403 forbidden" in forbidden.output
+    no_key = runner.invoke(app, ["prior", str(bad), "--server", fleet.url], env={"VERTIAKD_API_KEY": ""})
+    assert no_key.exit_code == 2 and "set VERTIAKD_API_KEY" in no_key.output
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        closed = f"http://127.0.0.1:{sock.getsockname()[1]}"  # bound, never listening
+        unreachable = runner.invoke(app, ["prior", str(bad), "--server", closed], env=vehicle)
+    assert unreachable.exit_code == 2 and "cannot reach the fleet server" in unreachable.output
+
+
+def test_serve_runs_the_server(tmp_path):
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    vertiakd = Path(sys.executable).parent / "vertiakd"  # the installed console script
+    command = [
+        str(vertiakd), "serve", "--port", str(port),
+        "--registry-url", f"sqlite:///{tmp_path}/registry.db", "--artifacts", str(tmp_path / "artifacts"),
+    ]  # fmt: skip
+    process = subprocess.Popen(
+        command, cwd=tmp_path, env={**os.environ, "PYTHONUNBUFFERED": "1"}, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                ready = httpx.get(f"http://127.0.0.1:{port}/readyz")
+                break
+            except httpx.TransportError:
+                assert process.poll() is None, process.stderr.read()
+                assert time.monotonic() < deadline, "the server did not start within 60 s"
+                time.sleep(0.2)
+        assert ready.status_code == 503 and "no library is active" in ready.json()["reason"]
+        assert httpx.get(f"http://127.0.0.1:{port}/healthz").json()["status"] == "ok"
+        assert (tmp_path / "registry.db").is_file()  # the registry it was told to open
+    finally:
+        process.terminate()
+        _, err = process.communicate(timeout=30)
+    assert "Uvicorn running" in err or "Application startup complete" in err
