@@ -1,0 +1,224 @@
+"""``POST /v1/priors`` end to end over real HTTP: the fleet server as deployed (``vertiakd serve``, its
+own process, loopback) and httpx clients in this process, with a novel vehicle's one-minute log (600
+transitions, recorded in the simulator) on the quick preset.
+
+Figures: latency p50/p90/p99 with one client (targets: p50 <= 30 ms, p99 <= 100 ms), requests per
+second with 1, 8 and 32 concurrent clients, the engine's own time (the server's
+``vertiakd_prior_compute_seconds``) and the same prior computed in this process, so that the HTTP,
+upload, parsing and registry share is the difference.
+
+The library is ``--bundle DIR`` (``python -m bench.server --bundle DIR``) or ``$VERTIAKD_BENCH_BUNDLE``,
+by default ``runs/quick/bundle``, where ``vertiakd train`` writes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import torch
+from prometheus_client.parser import text_string_to_metric_families
+
+from client.sdk import FleetClient
+from fleet_registry import open_registry
+from sim.collect import CollectJob, record
+from sim.env import VehicleSim
+from sim.terrain import WorldSpec, generate
+from vertiakd.bundle import Bundle
+from vertiakd.config import VehicleConfig, preset
+from vertiakd.logs import Log, log_bytes
+from vertiakd.prior import PriorEngine
+
+BUNDLE_ENV = "VERTIAKD_BENCH_BUNDLE"
+DEFAULT_BUNDLE = Path("runs/quick/bundle")
+TRANSITIONS = 600  # one minute at 10 Hz
+NOVEL_VEHICLE = "1.7,0.62,0.7"  # heavy, slippery, soft: no training vehicle has this configuration
+NOVEL_WORLD = "7:mid"
+WARMUP = 5
+SEQUENTIAL = 100  # requests for the one-client latency figures
+CONCURRENCY = (1, 8, 32)
+PER_CLIENT = 4  # requests each client sends in the throughput runs
+TARGET_P50_MS, TARGET_P99_MS = 30.0, 100.0
+
+
+def novel_log() -> Log:
+    """A novel vehicle's one-minute drive (sinusoidal exploration) on a world outside the training set."""
+    cfg = preset("quick")
+    world = generate(WorldSpec.parse(NOVEL_WORLD))
+    vehicle = VehicleConfig.parse(NOVEL_VEHICLE)
+    job = CollectJob(vehicle, "bench-novel", world.spec, TRANSITIONS / 600, 0, cfg.collect.episode_seconds)
+    log = record(VehicleSim(vehicle, world, cfg.patch), job, cfg.patch)
+    return log.select(slice(0, TRANSITIONS))
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _wait_ready(url: str, process: subprocess.Popen[bytes], timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError(f"the server exited with status {process.returncode}")
+        try:
+            if httpx.get(f"{url}/readyz").status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.25)
+    raise RuntimeError(f"the server was not ready within {timeout_s:g} s")
+
+
+def _percentiles(ms: list[float]) -> dict[str, float]:
+    p50, p90, p99 = np.percentile(ms, [50, 90, 99])
+    return {
+        "p50": round(float(p50), 1),
+        "p90": round(float(p90), 1),
+        "p99": round(float(p99), 1),
+        "mean": round(statistics.fmean(ms), 1),
+        "n": len(ms),
+    }
+
+
+def _throughput(url: str, key: str, data: bytes, clients: int) -> dict[str, float]:
+    """Requests per second with ``clients`` threads, each with its own connection, sending PER_CLIENT."""
+    errors: list[str] = []
+    latencies: list[float] = []
+    barrier = threading.Barrier(clients + 1)
+
+    def client() -> None:
+        with FleetClient(url, key, timeout=120) as fleet:
+            barrier.wait()
+            for _ in range(PER_CLIENT):
+                start = time.perf_counter()
+                try:
+                    fleet.request_prior(data)
+                except Exception as exc:  # counted, not raised: the figure is how many succeed
+                    errors.append(repr(exc))
+                latencies.append((time.perf_counter() - start) * 1e3)
+
+    threads = [threading.Thread(target=client) for _ in range(clients)]
+    for thread in threads:
+        thread.start()
+    barrier.wait()
+    start = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    wall = time.perf_counter() - start
+    done = clients * PER_CLIENT - len(errors)
+    return {
+        "requests": clients * PER_CLIENT,
+        "errors": len(errors),
+        "requests_per_s": round(done / wall, 2),
+        "latency_p50_ms": round(float(np.percentile(latencies, 50)), 1),
+    }
+
+
+def _engine_seconds(url: str) -> tuple[float, float]:
+    """(sum, count) of the server's prior compute histogram."""
+    values = {
+        s.name: s.value
+        for family in text_string_to_metric_families(httpx.get(f"{url}/metrics").text)
+        for s in family.samples
+        if s.name.startswith("vertiakd_prior_compute_seconds_")
+    }
+    return values["vertiakd_prior_compute_seconds_sum"], values["vertiakd_prior_compute_seconds_count"]
+
+
+def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    bundle_path = Path(bundle_dir or os.environ.get(BUNDLE_ENV) or DEFAULT_BUNDLE)
+    if not bundle_path.is_dir():
+        raise SystemExit(
+            f"no bundle at {bundle_path}: train one (`vertiakd train`) or pass --bundle DIR / ${BUNDLE_ENV}"
+        )
+    bundle = Bundle.open(bundle_path)
+    log = novel_log()
+    data = log_bytes(log)
+
+    torch.set_num_threads(1)  # as the server computes each prior
+    engine = PriorEngine.from_bundle(bundle)
+    engine.prior(log)
+    in_process = []
+    for _ in range(20):
+        start = time.perf_counter()
+        engine.prior(log)
+        in_process.append((time.perf_counter() - start) * 1e3)
+
+    with tempfile.TemporaryDirectory(prefix="vertiakd-bench-") as tmp:
+        registry_url = f"sqlite:///{tmp}/registry.db"
+        with open_registry(registry_url, Path(tmp) / "artifacts") as registry:
+            registry.publish_library(bundle_path, activate=True)
+            _, key = registry.create_api_key("bench", ["vehicle"])
+        port = _free_port()
+        url = f"http://127.0.0.1:{port}"
+        command = [str(Path(sys.executable).parent / "vertiakd"), "serve", "--port", str(port)]
+        command += [
+            "--registry-url",
+            registry_url,
+            "--artifacts",
+            f"{tmp}/artifacts",
+            "--log-level",
+            "warning",
+        ]
+        server = subprocess.Popen(command, cwd=tmp)
+        try:
+            _wait_ready(url, server)
+            with FleetClient(url, key, timeout=120) as fleet:
+                for _ in range(WARMUP):
+                    fleet.request_prior(data)
+                engine_before = _engine_seconds(url)
+                sequential = []
+                for _ in range(SEQUENTIAL):
+                    start = time.perf_counter()
+                    fleet.request_prior(data)
+                    sequential.append((time.perf_counter() - start) * 1e3)
+                engine_after = _engine_seconds(url)
+            throughput = {str(n): _throughput(url, key, data, n) for n in CONCURRENCY}
+        finally:
+            server.terminate()
+            server.wait(timeout=30)
+
+    engine_ms = (engine_after[0] - engine_before[0]) / (engine_after[1] - engine_before[1]) * 1e3
+    latency = _percentiles(sequential)
+    return {
+        "bundle_version": bundle.version,
+        "preset": bundle.manifest.preset,
+        "log": {
+            "transitions": len(log),
+            "upload_bytes": len(data),
+            "vehicle": NOVEL_VEHICLE,
+            "world": NOVEL_WORLD,
+        },
+        "latency_ms": latency,
+        "server_engine_ms_mean": round(engine_ms, 1),
+        "in_process_engine_ms": _percentiles(in_process),
+        "overhead_ms_p50": round(latency["p50"] - statistics.median(in_process), 1),
+        "throughput": throughput,
+        "targets_ms": {"p50": TARGET_P50_MS, "p99": TARGET_P99_MS},
+        "meets_targets": latency["p50"] <= TARGET_P50_MS and latency["p99"] <= TARGET_P99_MS,
+    }
+
+
+if __name__ == "__main__":
+    import json
+
+    from bench.common import write
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bundle", help=f"bundle directory (default: ${BUNDLE_ENV} or {DEFAULT_BUNDLE})")
+    figures = run(parser.parse_args().bundle)
+    print(json.dumps(figures, indent=2))
+    print(f"wrote {write('server', figures)}")
