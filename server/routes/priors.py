@@ -51,6 +51,8 @@ def parse_config(text: str) -> VehicleConfig:
     responses=ERROR_RESPONSES,
     summary="Compute alpha_prior for a new vehicle's one-minute log",
 )
+# A plain ``def``: FastAPI runs it in its threadpool, so parsing, the engine's CPU work and the
+# registry write never block the event loop, and concurrent requests use every core.
 def request_prior(
     key: VehicleKeyDep,  # first: a request without the right key learns nothing else
     settings: SettingsDep,
