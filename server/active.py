@@ -47,6 +47,7 @@ class ActiveLibrary:
             self._loaded = Loaded(version, engine)
             self._checked = time.monotonic()
             self.error = None
+        log.info("serving library %s", version)
 
     def current(self) -> Loaded | None:
         """The loaded library, after a refresh if the last check is older than ``check_s``; a request
@@ -68,7 +69,7 @@ class ActiveLibrary:
                 try:
                     self._loaded = Loaded(active.version, self.load(active.version))
                     self.error = None
-                    log.info("loaded library %s", active.version)
+                    log.info("serving library %s", active.version)
                 except Exception as exc:
                     self._loaded = None
                     self.error = f"library {active.version} cannot serve priors: {exc}"
