@@ -10,6 +10,7 @@ over the retained descriptors (weights renormalised over that set, see
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -71,46 +72,50 @@ class PriorEngine:
     def from_bundle(cls, bundle: Bundle) -> PriorEngine:
         return cls(TrainedModels.from_bundle(bundle))
 
-    def windows(self, log: Log, config: VehicleConfig | None) -> WindowDataset:
-        """The log's embedding windows (stride from the preset), with ``config`` (or none) attached."""
+    def windows(self, logs: Log | Sequence[Log], config: VehicleConfig | None) -> WindowDataset:
+        """The embedding windows (stride from the preset) of a log, or of one log per world the vehicle
+        drove, with ``config`` (or none) attached."""
         cfg = self.models.preset
-        if log.meta.patch_size != cfg.patch.size:
-            raise PriorInputError(
-                "log.elev_patch",
-                f"patches are {log.meta.patch_size} px but this library uses {cfg.patch.size} px",
-            )
-        if abs(log.meta.patch_resolution - cfg.patch.resolution) > 1e-9:
-            raise PriorInputError(
-                "log.metadata.patch_resolution",
-                f"{log.meta.patch_resolution:g} m/px but this library uses {cfg.patch.resolution:g} m/px",
-            )
-        log = replace(log, meta=log.meta.model_copy(update={"vehicle_config": config}))
-        starts = log.window_starts(self.window, self.stride)
-        if len(starts) == 0:
-            longest = max((s.stop - s.start for s in log.episode_slices()), default=0)
+        logs = [logs] if isinstance(logs, Log) else list(logs)
+        if not logs:
+            raise PriorInputError("log", "no log given")
+        for log in logs:
+            if log.meta.patch_size != cfg.patch.size:
+                raise PriorInputError(
+                    "log.elev_patch",
+                    f"patches are {log.meta.patch_size} px but this library uses {cfg.patch.size} px",
+                )
+            if abs(log.meta.patch_resolution - cfg.patch.resolution) > 1e-9:
+                raise PriorInputError(
+                    "log.metadata.patch_resolution",
+                    f"{log.meta.patch_resolution:g} m/px but this library uses {cfg.patch.resolution:g} m/px",
+                )
+        logs = [replace(log, meta=log.meta.model_copy(update={"vehicle_config": config})) for log in logs]
+        if not any(len(log.window_starts(self.window, self.stride)) for log in logs):
+            longest = max((s.stop - s.start for log in logs for s in log.episode_slices()), default=0)
             raise PriorInputError(
                 "log",
                 f"no episode holds one window of {self.window} consecutive transitions "
                 f"(longest episode: {longest})",
             )
-        feats = self.models.terrain.embed_raw(log.elev_patch, log.rgb_patch)
-        return WindowDataset.from_logs([log], [feats.vector()], self.window, self.stride)
+        vectors = [self.models.terrain.embed_raw(log.elev_patch, log.rgb_patch).vector() for log in logs]
+        return WindowDataset.from_logs(logs, vectors, self.window, self.stride)
 
-    def embed(self, log: Log, config: VehicleConfig | None) -> np.ndarray:
-        """Mobility embeddings (n_windows, d) of the log: z^c with a configuration, z^u without."""
-        data = self.windows(log, config)
+    def embed(self, logs: Log | Sequence[Log], config: VehicleConfig | None) -> np.ndarray:
+        """Mobility embeddings (n_windows, d) of the log(s): z^c with a configuration, z^u without."""
+        data = self.windows(logs, config)
         with torch.inference_mode():
             return encode_windows(self.models.encoder, data, conditional=config is not None).numpy()
 
-    def prior(self, log: Log, config: VehicleConfig | None = None) -> PriorResult:
-        """alpha_prior for the vehicle that drove ``log`` (paper, Secs. III-C and III-D)."""
+    def prior(self, logs: Log | Sequence[Log], config: VehicleConfig | None = None) -> PriorResult:
+        """alpha_prior for the vehicle that drove ``logs`` (one per world; paper, Secs. III-C and III-D)."""
         warnings = []
         if config is not None and config.out_of_range():
             warnings.append(
                 "configuration outside the training ranges (" + "; ".join(config.out_of_range()) + "): "
                 "conditional embeddings extrapolate"
             )
-        z = self.embed(log, config)
+        z = self.embed(logs, config)
         conditional = config is not None
         descriptors = self.models.descriptors
         match = descriptors.match(z, conditional)
