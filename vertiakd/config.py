@@ -210,7 +210,8 @@ class CollectConfig(_Section):
 
 class EvalConfig(_Section):
     horizon: int = 64  # steps of autoregressive prediction
-    scratch_trajectories: int  # trajectories of the From Scratch baseline
+    scratch_trajectories: int  # trajectories of `horizon` steps that train the From Scratch baseline
+    heldout_windows: int = 100  # held-out windows of `horizon` steps scored per novel vehicle (at most)
 
 
 class Preset(_Section):
@@ -245,7 +246,7 @@ def _quick() -> Preset:
         function_encoder=FunctionEncoderConfig(hidden=64, steps=600),
         rls=RLSConfig(),
         collect=CollectConfig(
-            worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=8.0
+            worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=28.0
         ),
         eval=EvalConfig(scratch_trajectories=100),
     )
@@ -264,9 +265,9 @@ def _paper() -> Preset:
             worlds=("1:low", "2:mid", "3:high", "4:mid", "5:high"),
             minutes=30.0,
             episode_seconds=120.0,
-            novel_minutes=45.0,
+            novel_minutes=90.0,
         ),
-        eval=EvalConfig(scratch_trajectories=400),
+        eval=EvalConfig(scratch_trajectories=400, heldout_windows=200),
     )
 
 
