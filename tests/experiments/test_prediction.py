@@ -1,0 +1,156 @@
+"""`vertiakd eval prediction` on the tiny library: one novel vehicle, one short world, 16-step windows."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from sim.terrain import WorldSpec
+from tests.tiny import TINY_VEHICLES, tiny_preset
+from vertiakd.bundle import Bundle
+from vertiakd.cli import app
+from vertiakd.config import VehicleConfig
+from vertiakd.dataset import Dataset
+from vertiakd.experiments.prediction import (
+    PredictionSettings,
+    nearest_training_vehicle,
+    run_prediction,
+    split_episodes,
+    training_vehicles,
+)
+
+NOVEL = VehicleConfig.parse("0.9,0.7,1.0")
+SETTINGS = PredictionSettings.from_preset(
+    tiny_preset(),
+    horizon=16,
+    adapt_minutes=0.5,
+    scratch_trajectories=12,
+    heldout_windows=6,
+    scratch_steps=2,
+    minutes=2.0,
+    episode_seconds=20.0,
+    path_windows=2,
+)
+
+
+@pytest.fixture(scope="module")
+def table(tiny_library, tmp_path_factory):
+    _, bundle_dir = tiny_library
+    out = tmp_path_factory.mktemp("eval_prediction")
+    # One torch thread, as the command runs: two contending threads make these small batches crawl.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        results = run_prediction(bundle_dir, [NOVEL], out, SETTINGS, [WorldSpec.parse("1:low")])
+    finally:
+        torch.set_num_threads(threads)
+    return out, results
+
+
+def _floats(node):
+    if isinstance(node, dict):
+        for v in node.values():
+            yield from _floats(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _floats(v)
+    elif isinstance(node, float):
+        yield node
+
+
+def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
+    out, results = table
+    for name in ("error_vs_horizon.png", "paths.png", "latent.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads((out / "results.json").read_text()) == results
+    (vehicle,) = results["vehicles"]
+    k = Bundle.open(tiny_library[1]).document("descriptors")["k"]
+    expected = {f"vertiakd/{m}/{s}" for m in "cu" for s in ("trajectories", "minute")}
+    expected |= {f"descriptor{i}" for i in range(k)} | {"scratch", "fleet_mean", "zero_motion"}
+    assert set(vehicle["models"]) == expected
+    for model in vehicle["models"].values():
+        assert model["errors"]["windows"] == SETTINGS.heldout_windows
+        assert len(model["errors"]["pose"]["step_mse"]) == SETTINGS.horizon
+    assert all(math.isfinite(v) for v in _floats(results))
+    report = (out / "report.md").read_text()
+    assert "From Scratch" in report and NOVEL.label() in report
+    assert {"collect", "priors", "scratch_training", "evaluation"} <= set(vehicle["wall_s"])
+
+
+def test_priors_from_trajectories_and_from_more_data(table):
+    priors = table[1]["vehicles"][0]["priors"]
+    for mode in "cu":
+        few, more = priors[f"trajectories/{mode}"], priors[f"minute/{mode}"]
+        # Each adaptation trajectory is its own episode: exactly one embedding window each.
+        assert few["windows"] == SETTINGS.adapt_trajectories
+        assert more["windows"] > few["windows"]
+        assert few["conditional"] == (mode == "c") and few["retained"]
+        assert abs(sum(d["weight"] for d in more["descriptors"]) - 1) < 1e-9
+
+
+def test_acceptance_matches_the_table(table):
+    vehicle = table[1]["vehicles"][0]
+    mse = {key: m["errors"]["pose"]["mse"] for key, m in vehicle["models"].items()}
+    for mode, a in vehicle["acceptance"].items():
+        retained = vehicle["priors"][f"trajectories/{mode}"]["retained"]
+        assert a["best_retained_mse"] == min(mse[f"descriptor{k}"] for k in retained)
+        assert a["vertiakd_beats_best_retained"] == (
+            mse[f"vertiakd/{mode}/trajectories"] < a["best_retained_mse"]
+        )
+        assert a["scratch_beats_vertiakd"] == (mse["scratch"] < mse[f"vertiakd/{mode}/trajectories"])
+
+
+def test_split_keeps_evaluation_episodes_apart(table):
+    out, results = table
+    logs = Dataset.load(out / "novel" / "novel-0").logs
+    split = split_episodes(
+        logs,
+        window=tiny_preset().encoder.window,
+        horizon=SETTINGS.horizon,
+        adapt_rows=300,
+        adapt_trajectories=SETTINGS.adapt_trajectories,
+        scratch=SETTINGS.scratch_trajectories,
+        heldout=SETTINGS.heldout_windows,
+        seed=SETTINGS.seed,
+    )
+    h, w = SETTINGS.horizon, tiny_preset().encoder.window
+
+    def rows(starts, length):
+        return (starts[:, None] + np.arange(length)).reshape(-1)
+
+    ep = split.row_episode
+    eval_eps = set(ep[rows(split.eval_starts, h)])
+    assert eval_eps and not eval_eps & set(ep[split.adapt_rows])
+    assert not eval_eps & set(ep[rows(split.scratch_starts, h)])
+    assert not set(ep[split.adapt_rows]) & set(ep[rows(split.scratch_starts, h)])
+    assert set(rows(split.adapt_starts, w)) <= set(split.adapt_rows)
+    # Every trajectory lies inside one episode.
+    for starts, length in ((split.eval_starts, h), (split.scratch_starts, h), (split.adapt_starts, w)):
+        assert np.all(ep[starts] == ep[starts + length - 1])
+    assert len(split.adapt_rows) >= 300
+    # The run recorded the same assignment: no episode has two roles.
+    roles = results["vehicles"][0]["split"]["episodes"]
+    keys = [(e["log"], e["episode"]) for refs in roles.values() for e in refs]
+    assert len(keys) == len(set(keys))
+
+
+def test_split_refuses_too_little_data(table):
+    logs = Dataset.load(table[0] / "novel" / "novel-0").logs
+    with pytest.raises(ValueError, match="collect more minutes"):
+        split_episodes(
+            logs, window=64, horizon=16, adapt_rows=10**6, adapt_trajectories=3, scratch=1, heldout=1, seed=0
+        )
+
+
+def test_a_training_vehicle_is_refused(tiny_library, tmp_path):
+    fleet = training_vehicles(Bundle.open(tiny_library[1]))
+    assert set(fleet) == {v for v, _ in TINY_VEHICLES}
+    with pytest.raises(ValueError, match="equals training vehicle"):
+        nearest_training_vehicle(TINY_VEHICLES[0][1], fleet)
+    assert nearest_training_vehicle(NOVEL, fleet)["normalized_distance"] > 0
+    args = ["eval", "prediction", "--bundle", str(tiny_library[1]), "--out", str(tmp_path)]
+    result = CliRunner().invoke(app, [*args, "--novel", "0.6,0.65,0.8"])
+    assert result.exit_code == 2 and "equals training vehicle" in result.output

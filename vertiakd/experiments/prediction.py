@@ -1,0 +1,789 @@
+"""``vertiakd eval prediction``: the paper's Table I (Sec. V-A.1, kinodynamic prediction accuracy) on our
+simulator.
+
+For every novel vehicle configuration: collect its sinusoidal exploration in the given worlds (default:
+the bundle's training worlds plus one unseen world, :func:`default_worlds`), assign whole episodes to one
+role each (:func:`split_episodes`): adaptation data, a From Scratch training set and held-out evaluation
+windows; then score ``horizon``-step autoregressive predictions (terrain re-read at predicted poses) of
+
+* **VertiAKD**: ``alpha_prior`` from :class:`vertiakd.prior.PriorEngine` on ``adapt_trajectories``
+  trajectories (paper: three) and on ``adapt_minutes`` of driving, with the configuration given
+  (conditional embeddings) and without (unconditional);
+* **Descriptor k**: each descriptor's ``alpha*_k`` transferred directly, with its SWD to the new vehicle;
+* **From Scratch**: a function encoder trained on that vehicle's ``scratch_trajectories`` only (its own
+  basis, trained as one group, and its own alpha by Eqn. 2 over all of them);
+* references: the fleet's size-weighted mean alpha, and alpha = 0 (zero motion, roll and pitch held).
+
+Metric (:class:`vertiakd.function_encoder.PredictionErrors`): the headline **pose MSE** compares the
+predicted pose after every step, relative to the window's start pose, with the true one:
+``[x, y, z]`` in m^2 and ``[roll, pitch, yaw]`` in rad^2, averaged over the 6 components and the horizon
+within a window, then mean +- std over the held-out windows. The per-step ``x_{t+1}`` MSE (the same
+components, each step in its own body frame) is reported beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from sim.collect import collect
+from sim.terrain import WorldSpec
+from vertiakd.bundle import Bundle
+from vertiakd.config import Preset, VehicleConfig
+from vertiakd.dataset import Dataset
+from vertiakd.frames import compose, relative_motion
+from vertiakd.function_encoder import (
+    TerrainConditionedBasis,
+    TrajectorySegments,
+    fit_coefficients,
+    prediction_errors,
+    rollout,
+    train_function_encoder,
+)
+from vertiakd.logs import Log
+from vertiakd.pipeline import MapTerrain, Rows, TrainedModels, chunk_starts, log_features
+from vertiakd.prior import PriorEngine, PriorResult
+
+# The unseen world added to the training worlds by default: the next seed, at this difficulty.
+UNSEEN_DIFFICULTY = "mid"
+_WORLD_ID = re.compile(r"^w(\d+)-(flat|low|mid|high)$")
+ROLES = ("adaptation", "scratch", "evaluation", "unused")
+PRIOR_SETS = ("trajectories", "minute")  # the adaptation subsets a prior is built from
+MODES = {"c": "config given", "u": "no config"}
+
+
+# --- Settings --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PredictionSettings:
+    """Sizes of one Table I run (defaults: :meth:`from_preset`)."""
+
+    horizon: int  # steps of autoregressive prediction (and of every scratch / held-out trajectory)
+    adapt_trajectories: int  # trajectories of L steps behind the main prior (paper: three)
+    adapt_minutes: float  # minutes of driving behind the second prior
+    scratch_trajectories: int  # From Scratch training trajectories (paper: 400)
+    heldout_windows: int  # held-out windows scored per vehicle (at most)
+    scratch_steps: int  # gradient steps of the From Scratch function encoder
+    minutes: float  # simulated minutes collected per novel vehicle, spread evenly over the worlds
+    episode_seconds: float  # s, longest collected episode
+    seed: int = 0
+    workers: int = 2  # parallel collection processes
+    path_windows: int = 3  # held-out windows drawn in the path plot
+
+    @classmethod
+    def from_preset(cls, cfg: Preset, **overrides: Any) -> PredictionSettings:
+        """Sizes from the preset's ``eval``, ``collect`` and ``function_encoder`` sections."""
+        base: dict[str, Any] = {
+            "horizon": cfg.eval.horizon,
+            "adapt_trajectories": 3,
+            "adapt_minutes": 1.0,
+            "scratch_trajectories": cfg.eval.scratch_trajectories,
+            "heldout_windows": cfg.eval.heldout_windows,
+            "scratch_steps": cfg.function_encoder.steps,
+            "minutes": cfg.collect.novel_minutes,
+            "episode_seconds": cfg.collect.episode_seconds,
+            "seed": cfg.seed,
+        }
+        return cls(**(base | overrides))
+
+    def __post_init__(self) -> None:
+        counts = ("horizon", "adapt_trajectories", "scratch_trajectories", "heldout_windows", "scratch_steps")
+        bad = [n for n in counts if getattr(self, n) < 1]
+        bad += [n for n in ("adapt_minutes", "minutes", "episode_seconds") if not getattr(self, n) > 0]
+        if bad:
+            raise ValueError(f"prediction settings must be positive: {', '.join(bad)}")
+
+
+# --- Worlds and vehicles ---------------------------------------------------------------------------
+
+
+def training_worlds(bundle: Bundle) -> list[WorldSpec]:
+    """The bundle's training worlds from its provenance; refuses ids that are not ``w<seed>-<difficulty>``
+    (a custom world spec: pass the worlds explicitly)."""
+    specs = []
+    for world_id in bundle.manifest.provenance.get("worlds", []):
+        match = _WORLD_ID.match(world_id)
+        if match is None:
+            raise ValueError(f"training world {world_id!r} has a custom spec; name the worlds with --world")
+        specs.append(WorldSpec.parse(f"{match.group(1)}:{match.group(2)}"))
+    if not specs:
+        raise ValueError("the bundle's provenance names no training worlds; name the worlds with --world")
+    return specs
+
+
+def default_worlds(bundle: Bundle) -> list[WorldSpec]:
+    """The training worlds plus one unseen world (the next unused seed at ``UNSEEN_DIFFICULTY``)."""
+    train = training_worlds(bundle)
+    unseen = WorldSpec.parse(f"{max(w.seed for w in train) + 1}:{UNSEEN_DIFFICULTY}")
+    return [*train, unseen]
+
+
+def training_vehicles(bundle: Bundle) -> dict[str, VehicleConfig]:
+    """Training fleet configurations by vehicle id, from the bundle's provenance labels ``[m, f, s]``."""
+    labels = bundle.manifest.provenance.get("vehicles", {})
+    return {vid: VehicleConfig.parse(label.strip("[]")) for vid, label in labels.items()}
+
+
+def nearest_training_vehicle(config: VehicleConfig, fleet: dict[str, VehicleConfig]) -> dict[str, Any]:
+    """The training vehicle closest in the normalised configuration space; refuses an identical one."""
+    if not fleet:
+        return {}
+    dist = {vid: float(np.linalg.norm(config.normalized() - c.normalized())) for vid, c in fleet.items()}
+    vid = min(dist, key=dist.__getitem__)
+    if dist[vid] < 1e-9:
+        raise ValueError(
+            f"novel vehicle {config.label()} equals training vehicle {vid}: it would not test transfer"
+        )
+    return {"vehicle": vid, "config": fleet[vid].label(), "normalized_distance": dist[vid]}
+
+
+# --- Split -----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpisodeRef:
+    log: int  # index of the log (one per world)
+    episode: int  # episode id inside that log
+    world: str
+    rows: int  # transitions of the episode
+
+
+@dataclass(frozen=True)
+class Split:
+    """A novel vehicle's data by role. Rows and starts are global: rows of the logs concatenated in order
+    (as :meth:`vertiakd.pipeline.Rows.build` stacks them)."""
+
+    adapt_rows: np.ndarray  # (A,) rows of the adaptation set (adapt_minutes of driving)
+    adapt_starts: np.ndarray  # (n,) starts of the adaptation trajectories of L rows (inside adapt_rows)
+    scratch_starts: np.ndarray  # (S,) starts of the From Scratch trajectories of `horizon` rows
+    eval_starts: np.ndarray  # (E,) starts of the held-out windows of `horizon` rows
+    row_episode: np.ndarray  # (N,) global episode index of every row
+    roles: dict[str, list[EpisodeRef]]  # role -> its whole episodes
+    shortfalls: list[str] = field(default_factory=list)
+
+
+def split_episodes(
+    logs: Sequence[Log],
+    *,
+    window: int,
+    horizon: int,
+    adapt_rows: int,
+    adapt_trajectories: int,
+    scratch: int,
+    heldout: int,
+    seed: int,
+) -> Split:
+    """Assign whole episodes to roles, so that no held-out window shares an episode with the data a model
+    adapted or trained on.
+
+    Episodes long enough for one trajectory (``max(window, horizon)`` rows) are shuffled per log (world)
+    and interleaved across worlds. Adaptation takes them first, up to ``adapt_rows`` rows (at least one
+    window of each), and its trajectories are the windows of ``window`` rows at offsets 0, window, ...
+    of those episodes, first windows first, so the ``adapt_trajectories`` come from distinct episodes
+    where possible. Every later episode goes to whichever of the From Scratch set and the held-out set is
+    the less filled, each cut into non-overlapping trajectories of ``horizon`` rows, until both are full.
+    """
+    need = max(window, horizon)
+    rng = np.random.default_rng(seed)
+    offsets = np.cumsum([0, *(len(log) for log in logs)])
+    local_episode = [np.unique(log.episode, return_inverse=True)[1].astype(np.int64) for log in logs]
+    base = np.cumsum([0, *(int(e.max(initial=-1)) + 1 for e in local_episode)])
+    row_episode = np.concatenate([e + b for e, b in zip(local_episode, base, strict=False)])
+
+    per_log: list[list[tuple[int, slice]]] = []
+    for i, log in enumerate(logs):
+        eps = [(i, s) for s in log.episode_slices() if s.stop - s.start >= need]
+        per_log.append([eps[j] for j in rng.permutation(len(eps))])
+    queue = [p[k] for k in range(max(map(len, per_log), default=0)) for p in per_log if k < len(p)]
+
+    def ref(i: int, s: slice) -> EpisodeRef:
+        log = logs[i]
+        return EpisodeRef(i, int(log.episode[s.start]), log.meta.world_id, s.stop - s.start)
+
+    roles: dict[str, list[EpisodeRef]] = {r: [] for r in ROLES}
+    parts: list[np.ndarray] = []
+    remaining = adapt_rows
+    while remaining > 0 and queue:
+        i, s = queue.pop(0)
+        take = min(s.stop - s.start, max(window, remaining))
+        parts.append(offsets[i] + np.arange(s.start, s.start + take))
+        roles["adaptation"].append(ref(i, s))
+        remaining -= take
+    chunks = [(k, j, int(p[0]) + k * window) for j, p in enumerate(parts) for k in range(len(p) // window)]
+    adapt_starts = np.array([start for _, _, start in sorted(chunks)][:adapt_trajectories], dtype=np.int64)
+    if len(adapt_starts) < adapt_trajectories or remaining > 0:
+        raise ValueError(
+            f"the collected data hold {len(adapt_starts)} adaptation trajectories of {window} steps and "
+            f"{adapt_rows - remaining} of {adapt_rows} adaptation transitions: collect more minutes"
+        )
+
+    sets: dict[str, list[int]] = {"scratch": [], "evaluation": []}
+    target = {"scratch": scratch, "evaluation": heldout}
+    for i, s in queue:
+        fill = {r: len(sets[r]) / target[r] for r in sets}
+        role = min(fill, key=fill.__getitem__)
+        if fill[role] >= 1:
+            roles["unused"].append(ref(i, s))
+            continue
+        sets[role] += (offsets[i] + np.arange(s.start, s.stop - horizon + 1, horizon)).tolist()
+        roles[role].append(ref(i, s))
+    shortfalls = [
+        f"{role}: {len(sets[role])} of {target[role]} trajectories of {horizon} steps"
+        for role in sets
+        if len(sets[role]) < target[role]
+    ]
+    if not sets["scratch"] or not sets["evaluation"]:
+        raise ValueError(f"no data left for {' and '.join(shortfalls)}: collect more minutes")
+    return Split(
+        adapt_rows=np.concatenate(parts),
+        adapt_starts=adapt_starts,
+        scratch_starts=np.array(sets["scratch"][:scratch], dtype=np.int64),
+        eval_starts=np.array(sets["evaluation"][:heldout], dtype=np.int64),
+        row_episode=row_episode,
+        roles=roles,
+        shortfalls=shortfalls,
+    )
+
+
+def rows_as_logs(logs: Sequence[Log], rows: np.ndarray, length: int | None = None) -> list[Log]:
+    """The global ``rows`` as one log per source log that holds any. With ``length``, ``rows`` are
+    trajectory starts instead, and each trajectory of ``length`` rows becomes its own episode, so that
+    windows never straddle two trajectories that happen to be adjacent in their episode."""
+    offsets = np.cumsum([0, *(len(log) for log in logs)])
+    out = []
+    for i, log in enumerate(logs):
+        local = np.sort(rows[(rows >= offsets[i]) & (rows < offsets[i + 1])]) - offsets[i]
+        if not len(local):
+            continue
+        if length is None:
+            out.append(log.select(local))
+            continue
+        picked = log.select((local[:, None] + np.arange(length)).reshape(-1))
+        out.append(replace(picked, episode=np.repeat(np.arange(len(local), dtype=np.int32), length)))
+    return out
+
+
+# --- One novel vehicle -----------------------------------------------------------------------------
+
+
+@dataclass
+class VehicleRun:
+    """A novel vehicle's results: ``record`` (JSON) and the arrays behind the plots."""
+
+    record: dict[str, Any]
+    step_curves: dict[str, np.ndarray]  # model key -> (T,) pose MSE per horizon step
+    paths: dict[str, np.ndarray]  # "truth" and model keys -> (P, T + 1, 2) x, y in the start frame (m)
+    latent: dict[str, np.ndarray]  # "<set>_<mode>" -> (n, p) the vehicle's PCA coordinates
+
+
+@contextmanager
+def _timed(seconds: dict[str, float], phase: str) -> Iterator[None]:
+    start = time.perf_counter()
+    yield
+    seconds[phase] = round(time.perf_counter() - start, 2)
+
+
+def _prior_record(res: PriorResult) -> dict[str, Any]:
+    return {
+        "conditional": res.conditional,
+        "windows": res.windows,
+        "retained": res.retained,
+        "descriptors": [asdict(d) for d in res.descriptors],
+        "alpha_prior": res.alpha_prior.tolist(),
+        "ood_score": res.ood_score,
+        "out_of_distribution": res.out_of_distribution,
+        "warnings": res.warnings,
+    }
+
+
+def _model_key(family: str, mode: str = "", subset: str = "") -> str:
+    return "/".join(p for p in (family, mode, subset) if p)
+
+
+def evaluate_vehicle(
+    engine: PriorEngine,
+    vehicle_id: str,
+    config: VehicleConfig,
+    data_dir: Path,
+    settings: PredictionSettings,
+    progress: Progress | None = None,
+) -> VehicleRun:
+    """Split, priors, From Scratch and every model's prediction errors for one collected novel vehicle."""
+    models: TrainedModels = engine.models
+    cfg = models.preset
+    seconds: dict[str, float] = {}
+    with _timed(seconds, "load_and_features"):
+        dataset = Dataset.load(data_dir)
+        if (dataset.manifest.patch_size, dataset.manifest.patch_resolution) != (
+            cfg.patch.size,
+            cfg.patch.resolution,
+        ):
+            raise ValueError(
+                f"novel data patches are {dataset.manifest.patch_size} px at "
+                f"{dataset.manifest.patch_resolution} m/px; the library uses {cfg.patch.size} px at "
+                f"{cfg.patch.resolution} m/px"
+            )
+        logs = dataset.logs
+        rows = Rows.build(logs, log_features(models.terrain, logs))
+        terrain_fn = MapTerrain(models.terrain, dataset.maps, cfg.patch.size, cfg.patch.resolution)
+    window = cfg.encoder.window
+    split = split_episodes(
+        logs,
+        window=window,
+        horizon=settings.horizon,
+        adapt_rows=round(settings.adapt_minutes * 60 / cfg.function_encoder.dt),
+        adapt_trajectories=settings.adapt_trajectories,
+        scratch=settings.scratch_trajectories,
+        heldout=settings.heldout_windows,
+        seed=settings.seed,
+    )
+    adaptation = {
+        "trajectories": rows_as_logs(logs, split.adapt_starts, window),
+        "minute": rows_as_logs(logs, split.adapt_rows),
+    }
+
+    # VertiAKD: the served prior from each adaptation subset, with and without the configuration.
+    priors: dict[str, PriorResult] = {}
+    with _timed(seconds, "priors"):
+        for subset, subset_logs in adaptation.items():
+            for mode in MODES:
+                priors[f"{subset}/{mode}"] = engine.prior(subset_logs, config if mode == "c" else None)
+
+    # From Scratch: the vehicle's own basis, trained as the fleet's is, on its trajectories alone.
+    fe = cfg.function_encoder.model_copy(update={"steps": settings.scratch_steps})
+    seg_starts = chunk_starts(split.scratch_starts, settings.horizon, fe.rollout_steps)
+    scratch_segments = rows.segments(seg_starts, fe.rollout_steps)
+    task = progress.add_task(f"{vehicle_id} From Scratch", total=fe.steps) if progress else None
+
+    def on_step(done: int, total: int, loss: float) -> None:
+        if progress is not None and task is not None:
+            progress.update(task, completed=done, description=f"{vehicle_id} From Scratch loss {loss:.4f}")
+
+    with _timed(seconds, "scratch_training"):
+        scratch = train_function_encoder(
+            {"scratch": scratch_segments}, terrain_fn, fe, settings.seed, on_step
+        )
+        scratch_alpha = fit_coefficients(scratch.basis, scratch_segments, fe.ridge_lambda)
+
+    candidates: dict[str, tuple[str, TerrainConditionedBasis, torch.Tensor]] = {}
+    for key, res in priors.items():
+        subset, mode = key.split("/")
+        label = f"VertiAKD ({MODES[mode]}, {_subset_label(subset, settings)})"
+        candidates[_model_key("vertiakd", mode, subset)] = (
+            label,
+            models.basis,
+            torch.from_numpy(res.alpha_prior),
+        )
+    for k in range(models.descriptors.k):
+        candidates[_model_key(f"descriptor{k}")] = (f"Descriptor {k}", models.basis, models.alphas[k])
+    candidates["scratch"] = ("From Scratch", scratch.basis, scratch_alpha)
+    candidates["fleet_mean"] = ("Fleet mean alpha", models.basis, models.fleet_alpha)
+    candidates["zero_motion"] = (
+        "Zero motion (alpha = 0)",
+        models.basis,
+        torch.zeros_like(models.fleet_alpha),
+    )
+
+    windows = rows.segments(split.eval_starts, settings.horizon)
+    eval_task = progress.add_task(f"{vehicle_id} evaluate", total=len(candidates)) if progress else None
+    results: dict[str, dict[str, Any]] = {}
+    curves: dict[str, np.ndarray] = {}
+    with _timed(seconds, "evaluation"):
+        for key, (label, basis, alpha) in candidates.items():
+            errors = prediction_errors(basis, alpha, windows, terrain_fn, settings.horizon)
+            results[key] = {"label": label, "alpha": alpha.double().tolist(), "errors": errors.summary()}
+            curves[key] = errors.pose_sq.mean(axis=(0, 2))
+            if progress is not None and eval_task is not None:
+                progress.advance(eval_task)
+
+    paths = _paths(candidates, windows.select(slice(0, settings.path_windows)), terrain_fn, split, priors)
+    latent = {
+        key.replace("/", "_"): models.descriptors.project(res.embeddings)
+        for key, res in priors.items()
+        if res.embeddings is not None
+    }
+
+    record = {
+        "vehicle_id": vehicle_id,
+        "config": config.as_array().tolist(),
+        "label": config.label(),
+        "out_of_training_range": config.out_of_range(),
+        "data": {
+            "dir": str(data_dir),
+            "logs": [
+                {"world": log.meta.world_id, "transitions": len(log), "episodes": len(log.meta.episode_end)}
+                for log in logs
+            ],
+        },
+        "split": {
+            "adaptation_transitions": len(split.adapt_rows),
+            "adaptation_trajectories": len(split.adapt_starts),
+            "scratch_trajectories": len(split.scratch_starts),
+            "scratch_segments": len(seg_starts),
+            "heldout_windows": len(split.eval_starts),
+            "shortfalls": split.shortfalls,
+            "episodes": {role: [asdict(e) for e in refs] for role, refs in split.roles.items()},
+        },
+        "priors": {key: _prior_record(res) for key, res in priors.items()},
+        "scratch_training": {"first_loss": scratch.losses[0], "final_loss": scratch.losses[-1]},
+        "models": results,
+        "acceptance": _acceptance(results, priors),
+        "wall_s": seconds,
+    }
+    return VehicleRun(record, curves, paths, latent)
+
+
+def _subset_label(subset: str, settings: PredictionSettings) -> str:
+    if subset == "trajectories":
+        return f"{settings.adapt_trajectories} traj"
+    return f"{settings.adapt_minutes:g} min"
+
+
+def _paths(
+    candidates: dict[str, tuple[str, TerrainConditionedBasis, torch.Tensor]],
+    windows: TrajectorySegments,
+    terrain_fn: MapTerrain,
+    split: Split,
+    priors: dict[str, PriorResult],
+) -> dict[str, np.ndarray]:
+    """Planar paths (P, T + 1, 2) in each window's start frame: the truth, VertiAKD (config given, main
+    prior), its best-weighted descriptor and From Scratch."""
+    best = priors["trajectories/c"].retained[0]
+    keys = [_model_key("vertiakd", "c", "trajectories"), _model_key(f"descriptor{best}"), "scratch"]
+    start = windows.poses[:, :1].double()
+    # The pose after the last step is the last recorded pose composed with its x_{t+1}.
+    last = compose(windows.poses[:, -1:].double(), windows.x_next[:, -1:].double())
+    truth = torch.cat([windows.poses.double(), last], 1)
+    out = {"truth": relative_motion(start.expand_as(truth), truth)[..., :2].numpy()}
+    for key in keys:
+        _, basis, alpha = candidates[key]
+        with torch.no_grad():
+            pred = rollout(
+                basis,
+                alpha,
+                windows.x[:, 0],
+                windows.poses[:, 0],
+                windows.u,
+                lambda poses: terrain_fn(windows.world_ids, poses),
+                (windows.elev[:, 0], windows.sem[:, 0]),
+            ).poses.double()
+        out[key] = relative_motion(start.expand_as(pred), pred)[..., :2].numpy()
+    return out
+
+
+def _acceptance(results: dict[str, dict[str, Any]], priors: dict[str, PriorResult]) -> dict[str, Any]:
+    """Issue 3's acceptance for the main prior (adaptation trajectories), in both modes: VertiAKD beats the
+    best retained descriptor, and From Scratch beats VertiAKD (pose MSE)."""
+
+    def mse(key: str) -> float:
+        return float(results[key]["errors"]["pose"]["mse"])
+
+    out = {}
+    scratch = mse("scratch")
+    every = [mse(_model_key(f"descriptor{k}")) for k in range(len(priors["trajectories/c"].descriptors))]
+    for mode in MODES:
+        ours = mse(_model_key("vertiakd", mode, "trajectories"))
+        retained = priors[f"trajectories/{mode}"].retained
+        best_k = min(retained, key=lambda k: mse(_model_key(f"descriptor{k}")))
+        best = mse(_model_key(f"descriptor{best_k}"))
+        out[mode] = {
+            "vertiakd_mse": ours,
+            "best_retained_descriptor": best_k,
+            "best_retained_mse": best,
+            "best_any_descriptor_mse": min(every),
+            "gain_over_best_retained": 1.0 - ours / best,
+            "vertiakd_beats_best_retained": ours < best,
+            "scratch_mse": scratch,
+            "scratch_beats_vertiakd": scratch < ours,
+        }
+    return out
+
+
+# --- The whole run ---------------------------------------------------------------------------------
+
+
+def run_prediction(
+    bundle_dir: str | Path,
+    novel: Sequence[VehicleConfig],
+    out_dir: str | Path,
+    settings: PredictionSettings,
+    worlds: Sequence[WorldSpec] | None = None,
+    console: Console | None = None,
+) -> dict[str, Any]:
+    """Table I for every ``novel`` configuration: collect (under ``out_dir/novel``), evaluate, then write
+    ``report.md``, ``results.json`` and the PNG plots to ``out_dir``. Returns the results document.
+    ``worlds`` default to :func:`default_worlds`.
+    """
+    if not novel:
+        raise ValueError("name at least one novel vehicle configuration")
+    start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    bundle = Bundle.open(bundle_dir)
+    engine = PriorEngine.from_bundle(bundle)
+    cfg = engine.models.preset
+    worlds = list(worlds) if worlds else default_worlds(bundle)
+    fleet = training_vehicles(bundle)
+    nearest = [nearest_training_vehicle(c, fleet) for c in novel]
+    trained_on = set(bundle.manifest.provenance.get("worlds", []))
+
+    runs: list[VehicleRun] = []
+    collect_s: list[float] = []
+    progress = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        disable=console is None,
+    )
+    with progress:
+        overall = progress.add_task("novel vehicles", total=len(novel))
+        for i, config in enumerate(novel):
+            vid = f"novel-{i}"
+            progress.update(overall, description=f"novel vehicles: collecting {vid} {config.label()}")
+            t0 = time.perf_counter()
+            collect(
+                [(vid, config)],
+                worlds,
+                out / "novel" / vid,
+                preset_name=cfg.name,
+                minutes=settings.minutes / len(worlds),
+                seed=settings.seed,
+                workers=settings.workers,
+                show_progress=False,
+                episode_seconds=settings.episode_seconds,
+            )
+            collect_s.append(round(time.perf_counter() - t0, 2))
+            progress.update(overall, description=f"novel vehicles: evaluating {vid} {config.label()}")
+            run = evaluate_vehicle(engine, vid, config, out / "novel" / vid, settings, progress)
+            run.record["wall_s"] = {"collect": collect_s[-1], **run.record["wall_s"]}
+            run.record["nearest_training_vehicle"] = nearest[i]
+            runs.append(run)
+            progress.advance(overall)
+
+    with_plots = time.perf_counter()
+    plot_error_vs_horizon(runs, out / "error_vs_horizon.png")
+    plot_paths(runs, out / "paths.png")
+    plot_latent(engine, runs, out / "latent.png")
+    results = {
+        "bundle": {"dir": str(bundle_dir), "version": bundle.version, "preset": cfg.name},
+        "settings": asdict(settings),
+        "worlds": [{"world_id": w.world_id, "in_training": w.world_id in trained_on} for w in worlds],
+        "metric": {
+            "headline": "predicted vs true pose after each step, relative to the window's start pose, "
+            "[x, y, z] m^2 and [roll, pitch, yaw] rad^2, mean over the 6 components and "
+            f"{settings.horizon} steps per window; mean and std over held-out windows",
+            "step": "[dx, dy, dz] m^2, [roll', pitch', dyaw] rad^2 of every step in its own "
+            "body frame, same averaging",
+            "acceptance": "on the prior from the adaptation trajectories, per mode (c: config given, "
+            "u: not): VertiAKD < best retained descriptor, From Scratch < VertiAKD (pose MSE)",
+        },
+        "vehicles": [r.record for r in runs],
+        "acceptance": {
+            "vertiakd_beats_best_retained": all(
+                a["vertiakd_beats_best_retained"] for r in runs for a in r.record["acceptance"].values()
+            ),
+            "scratch_beats_vertiakd": all(
+                a["scratch_beats_vertiakd"] for r in runs for a in r.record["acceptance"].values()
+            ),
+        },
+        "wall_s": {},
+    }
+    results["wall_s"] = {
+        "plots": round(time.perf_counter() - with_plots, 2),
+        "total": round(time.perf_counter() - start, 2),
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    (out / "report.md").write_text(render_report(results))
+    return results
+
+
+# --- Report and plots ------------------------------------------------------------------------------
+
+
+def _fmt(summary: dict[str, Any], part: str) -> str:
+    return f"{summary[part]['mse']:.4f} ± {summary[part]['std']:.4f}"
+
+
+def render_report(results: dict[str, Any]) -> str:
+    """``report.md``: the Table I blocks per vehicle and mode, references, acceptance and wall times."""
+    s = results["settings"]
+    lines = [
+        "# Kinodynamic prediction accuracy on novel vehicles (paper Table I)",
+        "",
+        f"Bundle `{results['bundle']['version'][:12]}` ({results['bundle']['preset']} preset). Worlds: "
+        + ", ".join(w["world_id"] + ("" if w["in_training"] else " (unseen)") for w in results["worlds"])
+        + f". {s['horizon']}-step autoregressive prediction from the true start of every held-out window "
+        "with its recorded controls, terrain re-read at predicted poses.",
+        "",
+        f"**Pose MSE** (headline): {results['metric']['headline']}. **x_{{t+1}} MSE**: "
+        f"{results['metric']['step']}.",
+        "",
+        f"VertiAKD's prior comes from {s['adapt_trajectories']} trajectories of the new vehicle (and, below, "
+        f"from {s['adapt_minutes']:g} min); From Scratch trains a function encoder on "
+        f"{s['scratch_trajectories']} of its trajectories ({s['scratch_steps']} steps). Adaptation, From "
+        "Scratch and held-out data never share an episode.",
+        "",
+    ]
+    for v in results["vehicles"]:
+        models, priors = v["models"], v["priors"]
+        split = v["split"]
+        lines += [
+            f"## {v['label']}",
+            "",
+            f"{split['heldout_windows']} held-out windows; adaptation {split['adaptation_transitions']} "
+            f"transitions; From Scratch {split['scratch_trajectories']} trajectories. Wall time (s): "
+            + ", ".join(f"{k} {t:.1f}" for k, t in v["wall_s"].items())
+            + ".",
+            "",
+            "| Configuration | Model | SWD | Weight | Pose MSE ± std | x_{t+1} MSE ± std |",
+            "|---|---|---|---|---|---|",
+        ]
+        for mode, mode_label in MODES.items():
+            prior = priors[f"trajectories/{mode}"]
+            main = models[_model_key("vertiakd", mode, "trajectories")]
+            lines.append(
+                f"| {v['label']} {mode_label} | **{main['label']}** | – | – | "
+                f"**{_fmt(main['errors'], 'pose')}** | {_fmt(main['errors'], 'step')} |"
+            )
+            for d in prior["descriptors"]:
+                if d["retained"]:
+                    m = models[_model_key(f"descriptor{d['descriptor']}")]
+                    lines.append(
+                        f"| | {m['label']} | {d['swd']:.4f} | {d['weight']:.3f} | "
+                        f"{_fmt(m['errors'], 'pose')} | {_fmt(m['errors'], 'step')} |"
+                    )
+        scratch = models["scratch"]
+        lines.append(
+            f"| | **From Scratch** | – | – | **{_fmt(scratch['errors'], 'pose')}** | "
+            f"{_fmt(scratch['errors'], 'step')} |"
+        )
+        lines += ["", "Other priors and references:", "", "| Model | Pose MSE ± std | x_{t+1} MSE ± std |"]
+        lines.append("|---|---|---|")
+        others = [k for k in models if k.startswith("vertiakd/") and k.endswith("/minute")]
+        others += [k for k in models if k.startswith("descriptor")] + ["fleet_mean", "zero_motion"]
+        for key in others:
+            m = models[key]
+            lines.append(f"| {m['label']} | {_fmt(m['errors'], 'pose')} | {_fmt(m['errors'], 'step')} |")
+        lines += ["", "Acceptance (prior from the adaptation trajectories):", ""]
+        for mode, a in v["acceptance"].items():
+            lines.append(
+                f"- {MODES[mode]}: VertiAKD {a['vertiakd_mse']:.4f} vs best retained descriptor "
+                f"{a['best_retained_descriptor']} {a['best_retained_mse']:.4f} "
+                f"(gain {100 * a['gain_over_best_retained']:+.1f}%, "
+                f"{'beats' if a['vertiakd_beats_best_retained'] else 'does NOT beat'} it); From Scratch "
+                f"{a['scratch_mse']:.4f} {'beats' if a['scratch_beats_vertiakd'] else 'does NOT beat'} "
+                "VertiAKD"
+            )
+        if split["shortfalls"]:
+            lines += ["", "Data shortfalls: " + "; ".join(split["shortfalls"])]
+        lines.append("")
+    acc = results["acceptance"]
+    lines += [
+        "## Summary",
+        "",
+        f"- VertiAKD beats the best retained descriptor on every vehicle and mode: "
+        f"{'yes' if acc['vertiakd_beats_best_retained'] else 'no'}",
+        f"- From Scratch beats VertiAKD on every vehicle and mode: "
+        f"{'yes' if acc['scratch_beats_vertiakd'] else 'no'}",
+        f"- Total wall time {results['wall_s']['total']:.1f} s.",
+        "",
+        "Plots: `error_vs_horizon.png`, `paths.png`, `latent.png`; every number in `results.json`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _curve_keys(run: VehicleRun) -> list[str]:
+    retained = run.record["priors"]["trajectories/c"]["retained"]
+    return [
+        _model_key("vertiakd", "c", "trajectories"),
+        _model_key("vertiakd", "u", "trajectories"),
+        *(_model_key(f"descriptor{k}") for k in retained),
+        "scratch",
+        "zero_motion",
+    ]
+
+
+def plot_error_vs_horizon(runs: Sequence[VehicleRun], path: Path) -> None:
+    """Pose MSE per horizon step (log scale), one panel per vehicle."""
+    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 4), squeeze=False)
+    for ax, run in zip(axes[0], runs, strict=True):
+        steps = np.arange(1, len(run.step_curves["scratch"]) + 1)
+        for key in _curve_keys(run):
+            style = {"scratch": "k-", "zero_motion": ":"}.get(key, "--" if key.startswith("desc") else "-")
+            ax.plot(steps, run.step_curves[key], style, label=run.record["models"][key]["label"], lw=1.4)
+        ax.set_yscale("log")
+        ax.set_xlabel("horizon step")
+        ax.set_ylabel("pose MSE (m², rad²)")
+        ax.set_title(run.record["label"])
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_paths(runs: Sequence[VehicleRun], path: Path) -> None:
+    """Predicted vs true planar paths of a few held-out windows, in each window's start frame."""
+    cols = max(len(r.paths["truth"]) for r in runs)
+    fig, axes = plt.subplots(len(runs), cols, figsize=(3.6 * cols, 3.4 * len(runs)), squeeze=False)
+    for row, run in zip(axes, runs, strict=True):
+        for j, ax in enumerate(row):
+            if j >= len(run.paths["truth"]):
+                ax.axis("off")
+                continue
+            for key, xy in run.paths.items():
+                label = "truth" if key == "truth" else run.record["models"][key]["label"]
+                ax.plot(xy[j, :, 0], xy[j, :, 1], "k-" if key == "truth" else "-", label=label, lw=1.3)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_title(f"{run.record['label']} window {j}", fontsize=8)
+            ax.set_xlabel("x (m)")
+            ax.set_ylabel("y (m)")
+        row[0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_latent(engine: PriorEngine, runs: Sequence[VehicleRun], path: Path) -> None:
+    """PCA (first two components) of the training embeddings coloured by descriptor, with each novel
+    vehicle's embeddings (adaptation minute: crosses, adaptation trajectories: stars); conditional and
+    unconditional spaces."""
+    arrays = engine.models.descriptors.arrays
+    labels = arrays["labels"]
+    fig, axes = plt.subplots(2, len(runs), figsize=(4.5 * len(runs), 8), squeeze=False)
+    cmap = plt.get_cmap("tab10")
+    for col, run in enumerate(runs):
+        for row, mode in enumerate(MODES):
+            ax = axes[row][col]
+            coords = arrays[f"coords_{mode}"]
+            for k in range(engine.models.descriptors.k):
+                member = coords[labels == k]
+                ax.scatter(member[:, 0], member[:, 1], s=4, alpha=0.35, color=cmap(k % 10), label=f"D{k}")
+            minute, traj = run.latent[f"minute_{mode}"], run.latent[f"trajectories_{mode}"]
+            ax.scatter(minute[:, 0], minute[:, 1], marker="x", color="k", s=18, label="new: minute")
+            ax.scatter(traj[:, 0], traj[:, 1], marker="*", color="red", s=90, label="new: trajectories")
+            ax.set_title(f"{run.record['label']} ({MODES[mode]})", fontsize=9)
+            ax.set_xlabel("PC 1")
+            ax.set_ylabel("PC 2")
+        axes[0][col].legend(fontsize=6, markerscale=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
