@@ -8,7 +8,7 @@ import sys
 
 from bench.common import write
 
-BENCHMARKS = ("sim", "server")
+BENCHMARKS = ("sim", "mppi", "server")
 
 
 def main(names: list[str]) -> None:

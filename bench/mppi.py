@@ -1,0 +1,304 @@
+"""One MPPI control step on the CPU: ``client.mppi.MPPI`` against ``pytorch_mppi.MPPI`` driving the same
+dynamics and cost, and against the floor set by the step's floating-point work.
+
+Target: K = 256 samples, T = 20 steps in at most 50 ms median (20 Hz) on 2 threads, terrain
+conditioning included. Everything is measured on 2 threads and again on 1, with the load average
+recorded: on a machine whose cores are busy elsewhere, 1 thread is often the faster setting.
+
+Both controllers get the same callables, K, T, lambda, noise sigma (white, as pytorch_mppi samples it)
+and bounds; the cost is :class:`client.costs.NavigationCost` on a 20 m s-curve. Rows:
+
+* ``proxy``: dynamics representative of the learned model: 8 tanh MLPs 32-64-64-6 (stacked weights,
+  batched ``baddbmm``) on [ODE state (6), x_t (8), u (2), terrain features (16)], integrated with RK4
+  over dt = 0.1 s and combined with a coefficient vector alpha (8,). Per step the terrain features are
+  sampled bilinearly at the predicted (x, y) from a precomputed (16, 128, 128) feature grid
+  (``GridMap.sample``, i.e. ``grid_sample``). As in the real model, the part of the first layer fed by
+  the inputs held over the step (x_t, u, terrain) is computed once per step, not at every RK4 stage.
+* ``function_encoder``: :class:`vertiakd.function_encoder.TerrainConditionedBasis` at the quick preset's
+  sizes (random weights), with the cheap terrain path its docstring describes: the map-wide terrain
+  tokens are projected once, and each step crops K rotated token patches at the predicted poses.
+* ``proxy_traced``: the proxy through ``torch.jit.trace`` (one trace per K), MPPI unchanged.
+
+K = 256, 512 and 1024 on 2 threads; K = 256 on 1 thread and for the traced proxy.
+
+The floor: FLOPs of the proxy's MLP matmuls per step (x K x T x 4 RK4 stages x 8 bases) at the matmul
+rate measured here with a large ``torch.mm`` on the same threads. ``floor_ms`` counts the full 32-input
+first layer at every stage; ``executed_floor_ms`` counts what the proxy computes (that layer split).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import statistics
+import time
+import warnings
+from collections.abc import Callable
+from functools import partial
+from typing import Any
+
+import pytorch_mppi
+import torch
+from torch import Tensor
+
+from client.costs import NavigationCost, ReferencePath
+from client.mppi import MPPI, Dynamics, MPPIConfig
+from vertiakd.config import DT, NEXT_STATE_DIM, STATE_DIM, preset
+from vertiakd.frames import compose
+from vertiakd.function_encoder import TerrainConditionedBasis, TerrainTokens, initial_state, next_state
+from vertiakd.integrators import rk4_step
+from vertiakd.patches import GridMap, patch_offsets
+
+# 2: all of this machine's cores (the target's setting). 1: the client shares the cores with the
+# simulator, and with every core busy, intra-op threads wait on each other (several times slower).
+TARGET_THREADS = 2
+THREADS = (TARGET_THREADS, 1)
+HORIZON = 20
+SAMPLES = (256, 512, 1024)
+WARMUP = 3
+REPEATS = 20
+TARGET_MS = 50.0
+N_BASIS = 8
+HIDDEN = 64
+TERRAIN_CHANNELS = 16
+MAP_CELLS = 128  # per side of the local feature map
+MAP_RESOLUTION = 0.2  # m per cell: a 25.6 m map around the vehicle covers a 2 s horizon at 5 m/s
+POSE_DIM = 6
+PACKED_DIM = POSE_DIM + STATE_DIM  # the client's sample state [world pose (6), x_t (8)]
+HELD_INPUTS = STATE_DIM + 2 + TERRAIN_CHANNELS  # x_t, u, terrain: held over a step (zero-order hold)
+MLP_INPUTS = NEXT_STATE_DIM + HELD_INPUTS  # 32
+
+
+def _linear(n_basis: int, fan_in: int, fan_out: int, gen: torch.Generator) -> Tensor:
+    """Stacked (n_basis, fan_in, fan_out) weights initialised like nn.Linear."""
+    bound = 1.0 / math.sqrt(fan_in)
+    return (torch.rand(n_basis, fan_in, fan_out, generator=gen) * 2 - 1) * bound
+
+
+def _split(state: Tensor) -> tuple[Tensor, Tensor]:
+    return state[:, :POSE_DIM], state[:, POSE_DIM:]
+
+
+def _advance(pose: Tensor, x_next: Tensor) -> Tensor:
+    """Packed next state (K, 14) from the world pose (K, 6) and the predicted x_{t+1} (K, 6)."""
+    return torch.cat([compose(pose, x_next), next_state(x_next, DT)], 1)
+
+
+class ProxyDynamics:
+    """``(state (K, 14), u (K, 2), t) -> state (K, 14)``: 8 batched tanh MLPs 32-64-64-6 with RK4."""
+
+    def __init__(self, seed: int = 0) -> None:
+        gen = torch.Generator().manual_seed(seed)
+        w_in = _linear(N_BASIS, MLP_INPUTS, HIDDEN, gen)
+        self.w_ode, self.w_held = w_in[:, :NEXT_STATE_DIM], w_in[:, NEXT_STATE_DIM:]
+        self.b_in = torch.zeros(N_BASIS, 1, HIDDEN)
+        self.w_hidden, self.b_hidden = _linear(N_BASIS, HIDDEN, HIDDEN, gen), torch.zeros(N_BASIS, 1, HIDDEN)
+        self.w_out, self.b_out = _linear(N_BASIS, HIDDEN, NEXT_STATE_DIM, gen), torch.zeros(N_BASIS, 1, 6)
+        self.alpha = torch.rand(N_BASIS, generator=gen) / N_BASIS
+        features = torch.randn(TERRAIN_CHANNELS, MAP_CELLS, MAP_CELLS, generator=gen)
+        half = MAP_CELLS * MAP_RESOLUTION / 2
+        self.terrain = GridMap(features, (-half, -half), MAP_RESOLUTION)
+
+    def __call__(self, state: Tensor, u: Tensor, t: int) -> Tensor:
+        pose, x = _split(state)
+        e = self.terrain.sample(pose[:, 0], pose[:, 1])  # (K, 16) at the predicted positions
+        held = torch.cat([x, u, e], 1).expand(N_BASIS, -1, -1)  # (8, K, 26)
+        h_in = torch.baddbmm(self.b_in, held, self.w_held)  # (8, K, 64), once per step
+
+        def rates(s: Tensor) -> Tensor:  # ODE state (8, K, 6) -> ds/dt (8, K, 6)
+            z = torch.tanh(torch.baddbmm(h_in, s, self.w_ode))
+            z = torch.tanh(torch.baddbmm(self.b_hidden, z, self.w_hidden))
+            return torch.baddbmm(self.b_out, z, self.w_out)
+
+        s0 = initial_state(x)  # (K, 6)
+        increments = rk4_step(rates, s0.expand(N_BASIS, -1, -1), DT) - s0  # (8, K, 6)
+        x_next = s0 + torch.einsum("b,bkj->kj", self.alpha, increments)
+        return _advance(pose, x_next)
+
+    @staticmethod
+    def flops_per_sample_step() -> tuple[int, int]:
+        """(full, executed) matmul FLOPs of one dynamics call for one sample, all bases and RK4 stages."""
+        per_eval = 2 * (MLP_INPUTS * HIDDEN + HIDDEN * HIDDEN + HIDDEN * NEXT_STATE_DIM)
+        full = 4 * N_BASIS * per_eval
+        per_stage = 2 * (NEXT_STATE_DIM * HIDDEN + HIDDEN * HIDDEN + HIDDEN * NEXT_STATE_DIM)
+        executed = N_BASIS * (4 * per_stage + 2 * HELD_INPUTS * HIDDEN)
+        return full, executed
+
+
+class EncoderDynamics:
+    """The function encoder as MPPI dynamics, terrain tokens cropped per step from a projected map."""
+
+    def __init__(self, seed: int = 0) -> None:
+        torch.manual_seed(seed)  # the module's own initialisation draws from the global generator
+        cfg = preset("quick")
+        self.feature_shape = cfg.autoencoder.feature_shape
+        self.basis = TerrainConditionedBasis.from_config(cfg.function_encoder, self.feature_shape).eval()
+        self.alpha = torch.rand(self.basis.n_basis) / self.basis.n_basis
+        c, h, w = self.feature_shape
+        # Each token pixel spans patch side / feature side; the map-wide token grid has that spacing and
+        # twice the local map's extent, so that rollouts stay on it.
+        res = cfg.patch.size * cfg.patch.resolution / h
+        tiles = 2 * math.ceil(cfg.patch.local_map_size * cfg.patch.resolution / (h * res))
+        maps = torch.randn(2, tiles * tiles, c, h, w)  # elevation and semantic features, tile by tile
+        # The projection is per pixel, so projecting tiles of the feature shape projects the whole map.
+        tokens = torch.cat(list(self.basis.project_terrain(maps[0], maps[1])), -1)  # (tiles^2, h*w, 4D)
+        hwc = tokens.reshape(tiles, tiles, h, w, -1).permute(0, 2, 1, 3, 4).reshape(tiles * h, tiles * w, -1)
+        half = tiles * h * res / 2
+        # Channels-last storage: grid_sample then reads each point's channels from one place (~25% faster).
+        self.tokens = GridMap(hwc.contiguous().permute(2, 0, 1), (-half, -half), res)
+        self.forward, self.left = patch_offsets(h, res)
+
+    def _crop(self, pose: Tensor) -> TerrainTokens:
+        """Token patches (K, h*w, D) x 4 at the poses, rows forward and columns left of each vehicle."""
+        yaw = pose[:, 5, None, None]
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        wx = pose[:, 0, None, None] + c * self.forward - s * self.left
+        wy = pose[:, 1, None, None] + s * self.forward + c * self.left
+        values = self.tokens.sample(wx, wy).flatten(1, 2)  # (K, h*w, 4D)
+        return TerrainTokens(*values.chunk(4, -1))
+
+    def __call__(self, state: Tensor, u: Tensor, t: int) -> Tensor:
+        pose, x = _split(state)
+        h = self.basis.features(x, u, self._crop(pose))
+        G = self.basis.increments(x, h)  # (K, 6, K_b)
+        return _advance(pose, initial_state(x) + G @ self.alpha)
+
+
+def _times_ms(*fns: Callable[[], object]) -> list[list[float]]:
+    """Wall times (ms) of REPEATS calls of each function after WARMUP, interleaved so that a change
+    in the machine's load hits every function alike."""
+    for _ in range(WARMUP):
+        for fn in fns:
+            fn()
+    out: list[list[float]] = [[] for _ in fns]
+    for _ in range(REPEATS):
+        for fn, times in zip(fns, out, strict=True):
+            start = time.perf_counter()
+            fn()
+            times.append((time.perf_counter() - start) * 1e3)
+    return out
+
+
+def _stats(ms: list[float]) -> dict[str, float]:
+    ordered = sorted(ms)
+    return {
+        "median_ms": round(statistics.median(ordered), 2),
+        "p90_ms": round(ordered[math.ceil(0.9 * len(ordered)) - 1], 2),
+    }
+
+
+def matmul_gflops(n: int = 2048) -> float:
+    """Measured float32 matmul rate (GFLOP/s) of an n x n torch.mm: the median of 10 after warm-up."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(2):
+        torch.mm(a, b)
+    seconds = []
+    for _ in range(10):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        seconds.append(time.perf_counter() - start)
+    return 2 * n**3 / statistics.median(seconds) / 1e9
+
+
+def _controllers(dynamics: Dynamics, cost: NavigationCost, k: int) -> tuple[MPPI, pytorch_mppi.MPPI]:
+    cfg = MPPIConfig(samples=k, horizon=HORIZON, noise_smoothing=0.0)
+    ours = MPPI(dynamics, cost.running, cost.terminal, cfg)
+    sigma = torch.tensor(cfg.noise_sigma)
+    theirs = pytorch_mppi.MPPI(
+        dynamics,
+        cost.running,
+        nx=PACKED_DIM,
+        noise_sigma=torch.diag(sigma.square()),
+        num_samples=k,
+        horizon=HORIZON,
+        lambda_=cfg.temperature,
+        u_min=torch.tensor(cfg.u_min),
+        u_max=torch.tensor(cfg.u_max),
+        step_dependent_dynamics=True,
+        terminal_state_cost=lambda states, actions: cost.terminal(states[0, :, -1]),
+    )
+    return ours, theirs
+
+
+def _traced(dynamics: Dynamics, k: int) -> Dynamics:
+    """``dynamics`` traced with torch.jit for K samples (the trace holds the shapes it saw)."""
+    example = (torch.zeros(k, PACKED_DIM), torch.zeros(k, 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks frozen for this K
+        traced = torch.jit.trace(lambda state, u: dynamics(state, u, 0), example, check_trace=False)
+    return lambda state, u, t: traced(state, u)
+
+
+def _rollout(dynamics: Dynamics, cost: NavigationCost, x: Tensor) -> None:
+    """The work any MPPI must do: T dynamics and cost calls on the samples x (K, n), and the terminal."""
+    u = torch.zeros(x.shape[0], 2)
+    for t in range(HORIZON):
+        x = dynamics(x, u, t)
+        cost.running(x, u, t)
+    cost.terminal(x)
+
+
+def _row(
+    make_dynamics: Callable[[int], Dynamics], path: ReferencePath, samples: tuple[int, ...] = SAMPLES
+) -> dict[str, Any]:
+    """Our and pytorch_mppi's step time for each K, with the rollout alone for reference."""
+    state = torch.zeros(PACKED_DIM)
+    out: dict[str, Any] = {}
+    for k in samples:
+        dynamics, cost = make_dynamics(k), NavigationCost(path)
+        cost.anchor(state)
+        ours, theirs = _controllers(dynamics, cost, k)
+        mine, base, alone = _times_ms(
+            partial(ours.command, state),
+            partial(theirs.command, state),
+            partial(_rollout, dynamics, cost, state.expand(k, -1)),
+        )
+        out[f"K={k}"] = {
+            "ours": _stats(mine),
+            "pytorch_mppi": _stats(base),
+            "ratio_ours_to_pytorch_mppi": round(statistics.median(mine) / statistics.median(base), 3),
+            "rollout_median_ms": _stats(alone)["median_ms"],
+        }
+    return out
+
+
+def _with_floor(row: dict[str, Any], gflops: float) -> dict[str, Any]:
+    full, executed = ProxyDynamics.flops_per_sample_step()
+    for key in row:
+        k = int(key.removeprefix("K="))
+        steps = k * HORIZON
+        row[key]["floor_ms"] = round(full * steps / (gflops * 1e9) * 1e3, 2)
+        row[key]["executed_floor_ms"] = round(executed * steps / (gflops * 1e9) * 1e3, 2)
+    return row
+
+
+def run() -> dict[str, Any]:
+    load_before = os.getloadavg()[0]
+    path = ReferencePath.named("s-curve", 20.0)
+    proxy, encoder = ProxyDynamics(), EncoderDynamics()
+    out: dict[str, Any] = {"horizon": HORIZON, "repeats": REPEATS}
+    previous = torch.get_num_threads()
+    with torch.inference_mode():
+        for threads in THREADS:
+            torch.set_num_threads(threads)
+            gflops = matmul_gflops()
+            # The K sweep on the target's 2 threads; K = 256 alone otherwise, to keep the run short.
+            samples = SAMPLES if threads == TARGET_THREADS else (256,)
+            out[f"threads={threads}"] = {
+                "matmul_gflops": round(gflops, 1),
+                "proxy": _with_floor(_row(lambda k: proxy, path, samples), gflops),
+                "proxy_traced": _with_floor(_row(lambda k: _traced(proxy, k), path, (256,)), gflops),
+                "function_encoder": _row(lambda k: encoder, path, samples),
+            }
+    torch.set_num_threads(previous)
+    out["load_average_before_after"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
+    out["target_ms"] = TARGET_MS
+    out["k256_median_ms"] = {
+        f"threads={n}": {
+            row: out[f"threads={n}"][row]["K=256"]["ours"]["median_ms"]
+            for row in ("proxy", "proxy_traced", "function_encoder")
+        }
+        for n in THREADS
+    }
+    out["meets_target"] = out["k256_median_ms"][f"threads={TARGET_THREADS}"]["proxy"] <= TARGET_MS
+    return out
