@@ -145,6 +145,7 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
             f"no bundle at {bundle_path}: train one (`vertiakd train`) or pass --bundle DIR / ${BUNDLE_ENV}"
         )
     bundle = Bundle.open(bundle_path)
+    load_before = os.getloadavg()[0]  # other work on the machine inflates every figure: say how much
     log = novel_log()
     data = log_bytes(log)
 
@@ -209,6 +210,7 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         "throughput": throughput,
         "targets_ms": {"p50": TARGET_P50_MS, "p99": TARGET_P99_MS},
         "meets_targets": latency["p50"] <= TARGET_P50_MS and latency["p99"] <= TARGET_P99_MS,
+        "load_average_1m": {"before": round(load_before, 2), "after": round(os.getloadavg()[0], 2)},
     }
 
 
