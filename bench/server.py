@@ -4,8 +4,8 @@ transitions, recorded in the simulator) on the quick preset.
 
 Figures: latency p50/p90/p99 with one client (targets: p50 <= 30 ms, p99 <= 100 ms), requests per
 second with 1, 8 and 32 concurrent clients, the engine's own time (the server's
-``vertiakd_prior_compute_seconds``) and the same prior computed in this process, so that the HTTP,
-upload, parsing and registry share is the difference.
+``vertiakd_prior_compute_seconds``, whose difference from the end-to-end mean is the share of HTTP,
+upload, parsing and the registry) and the same prior computed in this process.
 
 The library is ``--bundle DIR`` (``python -m bench.server --bundle DIR``) or ``$VERTIAKD_BENCH_BUNDLE``,
 by default ``runs/quick/bundle``, where ``vertiakd train`` writes it.
@@ -206,7 +206,8 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         "latency_ms": latency,
         "server_engine_ms_mean": round(engine_ms, 1),
         "in_process_engine_ms": _percentiles(in_process),
-        "overhead_ms_p50": round(latency["p50"] - statistics.median(in_process), 1),
+        # Upload, parsing, auth, registry and HTTP: end to end minus the engine, over the same requests.
+        "overhead_ms_mean": round(latency["mean"] - engine_ms, 1),
         "throughput": throughput,
         "targets_ms": {"p50": TARGET_P50_MS, "p99": TARGET_P99_MS},
         "meets_targets": latency["p50"] <= TARGET_P50_MS and latency["p99"] <= TARGET_P99_MS,
