@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 
 from sim.env import VehicleSim
-from sim.explore import SinusoidalExploration, steer_home
 from sim.terrain import World, WorldSpec, generate
 from vertiakd.config import (
     CONFIG_FIELDS,
@@ -38,6 +37,7 @@ from vertiakd.dataset import (
     log_filename,
     write_manifest,
 )
+from vertiakd.exploration import SinusoidalExploration, steer_home
 from vertiakd.frames import relative_motion
 from vertiakd.logs import Log, LogMeta, make_log, write_log
 

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from sim.env import VehicleSim
-from sim.explore import SinusoidalExploration
 from sim.terrain import World
 from vertiakd.config import DT, PatchConfig, VehicleConfig
+from vertiakd.exploration import SinusoidalExploration
 
 HORIZONS_S = (1.0, 2.0, 4.0)
 NOMINAL = VehicleConfig(mass_scale=1.25, tire_friction=0.75, spring_scale=1.2)  # centre of the box

@@ -3,10 +3,10 @@ import pytest
 
 from sim.collect import CollectJob, collect, job_seed, record, sample_fleet
 from sim.env import VehicleSim
-from sim.explore import SinusoidalExploration, steer_home
 from sim.terrain import WorldSpec, generate
 from vertiakd.config import CONFIG_RANGES, MAX_SPEED_MPS, VehicleConfig, preset
 from vertiakd.dataset import Dataset
+from vertiakd.exploration import SinusoidalExploration, steer_home
 from vertiakd.logs import read_log
 
 PATCH = preset("quick").patch

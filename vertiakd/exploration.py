@@ -7,7 +7,9 @@ the frequencies in Hz, so the angular rate is ``2 pi f``. A random phase per epi
 all starting straight ahead at the same speed.
 
 Near the map edge the steering is overridden towards the map centre (the recorded control is always the
-one applied), so long collections stay on the terrain without teleporting the vehicle.
+one applied), so long collections stay on the terrain without teleporting the vehicle. Pure math, shared
+by the simulator's data collection and the vehicle client's one-minute adaptation drive (which keeps
+the vehicle within a square around its start by passing poses relative to it).
 """
 
 from __future__ import annotations
