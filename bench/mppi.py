@@ -41,7 +41,7 @@ import pytorch_mppi
 import torch
 from torch import Tensor
 
-from client.costs import NavigationCost, ReferencePath
+from client.costs import POSE_DIM, NavigationCost, ReferencePath
 from client.mppi import MPPI, Dynamics, MPPIConfig
 from vertiakd.config import DT, NEXT_STATE_DIM, STATE_DIM, preset
 from vertiakd.frames import compose
@@ -63,7 +63,6 @@ HIDDEN = 64
 TERRAIN_CHANNELS = 16
 MAP_CELLS = 128  # per side of the local feature map
 MAP_RESOLUTION = 0.2  # m per cell: a 25.6 m map around the vehicle covers a 2 s horizon at 5 m/s
-POSE_DIM = 6
 PACKED_DIM = POSE_DIM + STATE_DIM  # the client's sample state [world pose (6), x_t (8)]
 HELD_INPUTS = STATE_DIM + 2 + TERRAIN_CHANNELS  # x_t, u, terrain: held over a step (zero-order hold)
 MLP_INPUTS = NEXT_STATE_DIM + HELD_INPUTS  # 32
@@ -76,6 +75,7 @@ def _linear(n_basis: int, fan_in: int, fan_out: int, gen: torch.Generator) -> Te
 
 
 def _split(state: Tensor) -> tuple[Tensor, Tensor]:
+    """Packed states (K, 14) -> world poses (K, 6) and body states x_t (K, 8)."""
     return state[:, :POSE_DIM], state[:, POSE_DIM:]
 
 
@@ -93,7 +93,10 @@ class ProxyDynamics:
         self.w_ode, self.w_held = w_in[:, :NEXT_STATE_DIM], w_in[:, NEXT_STATE_DIM:]
         self.b_in = torch.zeros(N_BASIS, 1, HIDDEN)
         self.w_hidden, self.b_hidden = _linear(N_BASIS, HIDDEN, HIDDEN, gen), torch.zeros(N_BASIS, 1, HIDDEN)
-        self.w_out, self.b_out = _linear(N_BASIS, HIDDEN, NEXT_STATE_DIM, gen), torch.zeros(N_BASIS, 1, 6)
+        self.w_out, self.b_out = (
+            _linear(N_BASIS, HIDDEN, NEXT_STATE_DIM, gen),
+            torch.zeros(N_BASIS, 1, NEXT_STATE_DIM),
+        )
         self.alpha = torch.rand(N_BASIS, generator=gen) / N_BASIS
         features = torch.randn(TERRAIN_CHANNELS, MAP_CELLS, MAP_CELLS, generator=gen)
         half = MAP_CELLS * MAP_RESOLUTION / 2
