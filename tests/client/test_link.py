@@ -152,6 +152,7 @@ def test_a_stopped_stream_is_detected_and_resumes(vehicle: tuple[FakeVehicle, st
         assert link.stopped, "no state yet"
         until(lambda: (fake.publish(), link.stream_age < 0.05)[1])
         assert not link.stopped
+        time.sleep(0.1)  # states still in flight from the loop above arrive, then are drained
         link.states(timeout=0)
         time.sleep(0.3)
         assert link.stopped and link.states(timeout=0.1) == []
