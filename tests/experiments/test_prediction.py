@@ -16,6 +16,7 @@ from vertiakd.config import VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.experiments.prediction import (
     PredictionSettings,
+    minute_trajectories,
     nearest_training_vehicle,
     run_prediction,
     split_episodes,
@@ -26,11 +27,11 @@ NOVEL = VehicleConfig.parse("0.9,0.7,1.0")
 SETTINGS = PredictionSettings.from_preset(
     tiny_preset(),
     horizon=16,
-    adapt_minutes=0.5,
+    adapt_minutes=0.4,
     scratch_trajectories=12,
     heldout_windows=6,
     scratch_steps=2,
-    minutes=2.0,
+    minutes=3.0,
     episode_seconds=20.0,
     path_windows=2,
 )
@@ -69,11 +70,15 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     (vehicle,) = results["vehicles"]
     k = Bundle.open(tiny_library[1]).document("descriptors")["k"]
     expected = {f"vertiakd/{m}/{s}" for m in "cu" for s in ("trajectories", "minute")}
-    expected |= {f"descriptor{i}" for i in range(k)} | {"scratch", "fleet_mean", "zero_motion"}
+    expected |= {f"descriptor{i}" for i in range(k)}
+    expected |= {"scratch", "fleet_mean", "own_alpha", "oracle_alpha", "zero_motion"}
     assert set(vehicle["models"]) == expected
     for model in vehicle["models"].values():
         assert model["errors"]["windows"] == SETTINGS.heldout_windows
         assert len(model["errors"]["pose"]["step_mse"]) == SETTINGS.horizon
+        assert set(model["pose_mse_by_world"]) == {"w1-low"} and len(model["one_step_r2"]) == 6
+    # alpha = 0 predicts no motion at all: it cannot explain any forward displacement.
+    assert vehicle["models"]["zero_motion"]["one_step_r2"][0] < 0
     assert all(math.isfinite(v) for v in _floats(results))
     report = (out / "report.md").read_text()
     assert "From Scratch" in report and NOVEL.label() in report
@@ -86,7 +91,7 @@ def test_priors_from_trajectories_and_from_more_data(table):
         few, more = priors[f"trajectories/{mode}"], priors[f"minute/{mode}"]
         # Each adaptation trajectory is its own episode: exactly one embedding window each.
         assert few["windows"] == SETTINGS.adapt_trajectories
-        assert more["windows"] > few["windows"]
+        assert more["windows"] == minute_trajectories(SETTINGS, tiny_preset().encoder.window) > few["windows"]
         assert few["conditional"] == (mode == "c") and few["retained"]
         assert abs(sum(d["weight"] for d in more["descriptors"]) - 1) < 1e-9
 
@@ -106,32 +111,25 @@ def test_acceptance_matches_the_table(table):
 def test_split_keeps_evaluation_episodes_apart(table):
     out, results = table
     logs = Dataset.load(out / "novel" / "novel-0").logs
-    split = split_episodes(
-        logs,
-        window=tiny_preset().encoder.window,
-        horizon=SETTINGS.horizon,
-        adapt_rows=300,
-        adapt_trajectories=SETTINGS.adapt_trajectories,
-        scratch=SETTINGS.scratch_trajectories,
-        heldout=SETTINGS.heldout_windows,
-        seed=SETTINGS.seed,
-    )
     h, w = SETTINGS.horizon, tiny_preset().encoder.window
+    split = split_episodes(logs, window=w, horizon=h, adaptation=4, scratch=12, heldout=6, seed=SETTINGS.seed)
 
     def rows(starts, length):
         return (starts[:, None] + np.arange(length)).reshape(-1)
 
     ep = split.row_episode
-    eval_eps = set(ep[rows(split.eval_starts, h)])
-    assert eval_eps and not eval_eps & set(ep[split.adapt_rows])
-    assert not eval_eps & set(ep[rows(split.scratch_starts, h)])
-    assert not set(ep[split.adapt_rows]) & set(ep[rows(split.scratch_starts, h)])
-    assert set(rows(split.adapt_starts, w)) <= set(split.adapt_rows)
-    # Every trajectory lies inside one episode.
+    adapt, scratch, held = (
+        set(ep[rows(split.adapt_starts, w)]),
+        set(ep[rows(split.scratch_starts, h)]),
+        set(ep[rows(split.eval_starts, h)]),
+    )
+    assert held and not held & adapt and not held & scratch and not adapt & scratch
+    # One adaptation trajectory per episode, and every trajectory inside one episode.
+    assert len(adapt) == len(split.adapt_starts) == 4
     for starts, length in ((split.eval_starts, h), (split.scratch_starts, h), (split.adapt_starts, w)):
         assert np.all(ep[starts] == ep[starts + length - 1])
-    assert len(split.adapt_rows) >= 300
-    # The run recorded the same assignment: no episode has two roles.
+    assert len(split.scratch_starts) <= 12 and len(split.eval_starts) <= 6
+    # The run recorded its assignment: no episode has two roles.
     roles = results["vehicles"][0]["split"]["episodes"]
     keys = [(e["log"], e["episode"]) for refs in roles.values() for e in refs]
     assert len(keys) == len(set(keys))
@@ -140,9 +138,7 @@ def test_split_keeps_evaluation_episodes_apart(table):
 def test_split_refuses_too_little_data(table):
     logs = Dataset.load(table[0] / "novel" / "novel-0").logs
     with pytest.raises(ValueError, match="collect more minutes"):
-        split_episodes(
-            logs, window=64, horizon=16, adapt_rows=10**6, adapt_trajectories=3, scratch=1, heldout=1, seed=0
-        )
+        split_episodes(logs, window=64, horizon=16, adaptation=10**4, scratch=1, heldout=1, seed=0)
 
 
 def test_a_training_vehicle_is_refused(tiny_library, tmp_path):

@@ -24,6 +24,7 @@ components, each step in its own body frame) is reported beside it.
 from __future__ import annotations
 
 import json
+import math
 import re
 import time
 from collections.abc import Iterator, Sequence
@@ -44,13 +45,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from sim.collect import collect
 from sim.terrain import WorldSpec
 from vertiakd.bundle import Bundle
-from vertiakd.config import Preset, VehicleConfig
+from vertiakd.config import DT, Preset, VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.frames import compose, relative_motion
 from vertiakd.function_encoder import (
     TerrainConditionedBasis,
     TrajectorySegments,
     fit_coefficients,
+    increment_targets,
     prediction_errors,
     rollout,
     train_function_encoder,
@@ -166,13 +168,12 @@ class EpisodeRef:
 
 @dataclass(frozen=True)
 class Split:
-    """A novel vehicle's data by role. Rows and starts are global: rows of the logs concatenated in order
-    (as :meth:`vertiakd.pipeline.Rows.build` stacks them)."""
+    """A novel vehicle's data by role. Starts are global rows: rows of the logs concatenated in order (as
+    :meth:`vertiakd.pipeline.Rows.build` stacks them)."""
 
-    adapt_rows: np.ndarray  # (A,) rows of the adaptation set (adapt_minutes of driving)
-    adapt_starts: np.ndarray  # (n,) starts of the adaptation trajectories of L rows (inside adapt_rows)
-    scratch_starts: np.ndarray  # (S,) starts of the From Scratch trajectories of `horizon` rows
-    eval_starts: np.ndarray  # (E,) starts of the held-out windows of `horizon` rows
+    adapt_starts: np.ndarray  # (n,) adaptation trajectories of L rows, one per episode; any prefix is a set
+    scratch_starts: np.ndarray  # (S,) From Scratch trajectories of `horizon` rows
+    eval_starts: np.ndarray  # (E,) held-out windows of `horizon` rows
     row_episode: np.ndarray  # (N,) global episode index of every row
     roles: dict[str, list[EpisodeRef]]  # role -> its whole episodes
     shortfalls: list[str] = field(default_factory=list)
@@ -183,8 +184,7 @@ def split_episodes(
     *,
     window: int,
     horizon: int,
-    adapt_rows: int,
-    adapt_trajectories: int,
+    adaptation: int,
     scratch: int,
     heldout: int,
     seed: int,
@@ -193,11 +193,11 @@ def split_episodes(
     adapted or trained on.
 
     Episodes long enough for one trajectory (``max(window, horizon)`` rows) are shuffled per log (world)
-    and interleaved across worlds. Adaptation takes them first, up to ``adapt_rows`` rows (at least one
-    window of each), and its trajectories are the windows of ``window`` rows at offsets 0, window, ...
-    of those episodes, first windows first, so the ``adapt_trajectories`` come from distinct episodes
-    where possible. Every later episode goes to whichever of the From Scratch set and the held-out set is
-    the less filled, each cut into non-overlapping trajectories of ``horizon`` rows, until both are full.
+    and interleaved across worlds, so every role samples every world. The first ``adaptation`` episodes
+    give one adaptation trajectory of ``window`` rows each, at a random offset: a few trajectories of the
+    new vehicle are then as spread over worlds and episodes as the held-out windows they are scored on.
+    Every later episode goes to whichever of the From Scratch set and the held-out set is the less filled,
+    cut into non-overlapping trajectories of ``horizon`` rows, until both are full.
     """
     need = max(window, horizon)
     rng = np.random.default_rng(seed)
@@ -211,31 +211,26 @@ def split_episodes(
         eps = [(i, s) for s in log.episode_slices() if s.stop - s.start >= need]
         per_log.append([eps[j] for j in rng.permutation(len(eps))])
     queue = [p[k] for k in range(max(map(len, per_log), default=0)) for p in per_log if k < len(p)]
+    if len(queue) <= adaptation:
+        raise ValueError(
+            f"the collected data hold {len(queue)} episodes of at least {need} steps; {adaptation} "
+            "adaptation trajectories need as many, and more for the other roles: collect more minutes"
+        )
 
     def ref(i: int, s: slice) -> EpisodeRef:
         log = logs[i]
         return EpisodeRef(i, int(log.episode[s.start]), log.meta.world_id, s.stop - s.start)
 
     roles: dict[str, list[EpisodeRef]] = {r: [] for r in ROLES}
-    parts: list[np.ndarray] = []
-    remaining = adapt_rows
-    while remaining > 0 and queue:
-        i, s = queue.pop(0)
-        take = min(s.stop - s.start, max(window, remaining))
-        parts.append(offsets[i] + np.arange(s.start, s.start + take))
+    adapt_starts = []
+    for i, s in queue[:adaptation]:
+        offset = window * int(rng.integers((s.stop - s.start) // window))
+        adapt_starts.append(offsets[i] + s.start + offset)
         roles["adaptation"].append(ref(i, s))
-        remaining -= take
-    chunks = [(k, j, int(p[0]) + k * window) for j, p in enumerate(parts) for k in range(len(p) // window)]
-    adapt_starts = np.array([start for _, _, start in sorted(chunks)][:adapt_trajectories], dtype=np.int64)
-    if len(adapt_starts) < adapt_trajectories or remaining > 0:
-        raise ValueError(
-            f"the collected data hold {len(adapt_starts)} adaptation trajectories of {window} steps and "
-            f"{adapt_rows - remaining} of {adapt_rows} adaptation transitions: collect more minutes"
-        )
 
     sets: dict[str, list[int]] = {"scratch": [], "evaluation": []}
     target = {"scratch": scratch, "evaluation": heldout}
-    for i, s in queue:
+    for i, s in queue[adaptation:]:
         fill = {r: len(sets[r]) / target[r] for r in sets}
         role = min(fill, key=fill.__getitem__)
         if fill[role] >= 1:
@@ -251,8 +246,7 @@ def split_episodes(
     if not sets["scratch"] or not sets["evaluation"]:
         raise ValueError(f"no data left for {' and '.join(shortfalls)}: collect more minutes")
     return Split(
-        adapt_rows=np.concatenate(parts),
-        adapt_starts=adapt_starts,
+        adapt_starts=np.array(adapt_starts, dtype=np.int64),
         scratch_starts=np.array(sets["scratch"][:scratch], dtype=np.int64),
         eval_starts=np.array(sets["evaluation"][:heldout], dtype=np.int64),
         row_episode=row_episode,
@@ -261,21 +255,16 @@ def split_episodes(
     )
 
 
-def rows_as_logs(logs: Sequence[Log], rows: np.ndarray, length: int | None = None) -> list[Log]:
-    """The global ``rows`` as one log per source log that holds any. With ``length``, ``rows`` are
-    trajectory starts instead, and each trajectory of ``length`` rows becomes its own episode, so that
-    windows never straddle two trajectories that happen to be adjacent in their episode."""
+def trajectory_logs(logs: Sequence[Log], starts: np.ndarray, length: int) -> list[Log]:
+    """Trajectories of ``length`` rows from global ``starts``, as one log per source log that holds any;
+    each trajectory is its own episode, so that no embedding window straddles two of them."""
     offsets = np.cumsum([0, *(len(log) for log in logs)])
     out = []
     for i, log in enumerate(logs):
-        local = np.sort(rows[(rows >= offsets[i]) & (rows < offsets[i + 1])]) - offsets[i]
-        if not len(local):
-            continue
-        if length is None:
-            out.append(log.select(local))
-            continue
-        picked = log.select((local[:, None] + np.arange(length)).reshape(-1))
-        out.append(replace(picked, episode=np.repeat(np.arange(len(local), dtype=np.int32), length)))
+        local = np.sort(starts[(starts >= offsets[i]) & (starts < offsets[i + 1])]) - offsets[i]
+        if len(local):
+            picked = log.select((local[:, None] + np.arange(length)).reshape(-1))
+            out.append(replace(picked, episode=np.repeat(np.arange(len(local), dtype=np.int32), length)))
     return out
 
 
@@ -290,6 +279,26 @@ class VehicleRun:
     step_curves: dict[str, np.ndarray]  # model key -> (T,) pose MSE per horizon step
     paths: dict[str, np.ndarray]  # "truth" and model keys -> (P, T + 1, 2) x, y in the start frame (m)
     latent: dict[str, np.ndarray]  # "<set>_<mode>" -> (n, p) the vehicle's PCA coordinates
+
+
+@dataclass(frozen=True)
+class OneStep:
+    """Teacher-forced one-step outputs of a basis on every transition of some windows: does it fit at all?"""
+
+    G: torch.Tensor  # (n, 6, K_b) basis outputs at the true states
+    y: torch.Tensor  # (n, 6) true increments x_{t+1} - s0 (m, rad)
+
+    @classmethod
+    def of(cls, basis: TerrainConditionedBasis, windows: TrajectorySegments) -> OneStep:
+        x = windows.x.flatten(0, 1)
+        with torch.no_grad():
+            G = basis(x, windows.u.flatten(0, 1), windows.elev.flatten(0, 1), windows.sem.flatten(0, 1))
+        return cls(G, increment_targets(x, windows.x_next.flatten(0, 1)))
+
+    def r2(self, alpha: torch.Tensor) -> list[float]:
+        """(6,) 1 - MSE / variance of each increment component under ``alpha`` (K_b,)."""
+        residual = self.G @ alpha.to(self.G) - self.y
+        return (1 - residual.square().mean(0) / self.y.var(0)).tolist()
 
 
 @contextmanager
@@ -343,20 +352,17 @@ def evaluate_vehicle(
         rows = Rows.build(logs, log_features(models.terrain, logs))
         terrain_fn = MapTerrain(models.terrain, dataset.maps, cfg.patch.size, cfg.patch.resolution)
     window = cfg.encoder.window
+    sizes = {"trajectories": settings.adapt_trajectories, "minute": minute_trajectories(settings, window)}
     split = split_episodes(
         logs,
         window=window,
         horizon=settings.horizon,
-        adapt_rows=round(settings.adapt_minutes * 60 / cfg.function_encoder.dt),
-        adapt_trajectories=settings.adapt_trajectories,
+        adaptation=max(sizes.values()),
         scratch=settings.scratch_trajectories,
         heldout=settings.heldout_windows,
         seed=settings.seed,
     )
-    adaptation = {
-        "trajectories": rows_as_logs(logs, split.adapt_starts, window),
-        "minute": rows_as_logs(logs, split.adapt_rows),
-    }
+    adaptation = {name: trajectory_logs(logs, split.adapt_starts[:n], window) for name, n in sizes.items()}
 
     # VertiAKD: the served prior from each adaptation subset, with and without the configuration.
     priors: dict[str, PriorResult] = {}
@@ -393,21 +399,45 @@ def evaluate_vehicle(
     for k in range(models.descriptors.k):
         candidates[_model_key(f"descriptor{k}")] = (f"Descriptor {k}", models.basis, models.alphas[k])
     candidates["scratch"] = ("From Scratch", scratch.basis, scratch_alpha)
+    # References that bound what any prior on the fleet basis can do: the fleet's mean alpha, alpha fitted
+    # (Eqn. 2) on the From Scratch data, alpha fitted on the held-out windows themselves, and alpha = 0.
+    windows = rows.segments(split.eval_starts, settings.horizon)
+    lam = fe.ridge_lambda
     candidates["fleet_mean"] = ("Fleet mean alpha", models.basis, models.fleet_alpha)
+    candidates["own_alpha"] = (
+        "Fleet basis, alpha from the From Scratch data",
+        models.basis,
+        fit_coefficients(models.basis, scratch_segments, lam),
+    )
+    candidates["oracle_alpha"] = (
+        "Fleet basis, alpha fitted on the held-out windows",
+        models.basis,
+        fit_coefficients(models.basis, windows, lam),
+    )
     candidates["zero_motion"] = (
         "Zero motion (alpha = 0)",
         models.basis,
         torch.zeros_like(models.fleet_alpha),
     )
 
-    windows = rows.segments(split.eval_starts, settings.horizon)
     eval_task = progress.add_task(f"{vehicle_id} evaluate", total=len(candidates)) if progress else None
     results: dict[str, dict[str, Any]] = {}
     curves: dict[str, np.ndarray] = {}
+    one_step = {id(b): OneStep.of(b, windows) for b in (models.basis, scratch.basis)}
     with _timed(seconds, "evaluation"):
         for key, (label, basis, alpha) in candidates.items():
             errors = prediction_errors(basis, alpha, windows, terrain_fn, settings.horizon)
-            results[key] = {"label": label, "alpha": alpha.double().tolist(), "errors": errors.summary()}
+            per_window = errors.pose_sq.mean(axis=(1, 2))
+            results[key] = {
+                "label": label,
+                "alpha": alpha.double().tolist(),
+                "errors": errors.summary(),
+                "pose_mse_by_world": {
+                    world: float(per_window[np.asarray(windows.world_ids) == world].mean())
+                    for world in sorted(set(windows.world_ids))
+                },
+                "one_step_r2": one_step[id(basis)].r2(alpha),
+            }
             curves[key] = errors.pose_sq.mean(axis=(0, 2))
             if progress is not None and eval_task is not None:
                 progress.advance(eval_task)
@@ -432,8 +462,8 @@ def evaluate_vehicle(
             ],
         },
         "split": {
-            "adaptation_transitions": len(split.adapt_rows),
-            "adaptation_trajectories": len(split.adapt_starts),
+            "adaptation_trajectories": sizes,
+            "adaptation_transitions": {name: n * window for name, n in sizes.items()},
             "scratch_trajectories": len(split.scratch_starts),
             "scratch_segments": len(seg_starts),
             "heldout_windows": len(split.eval_starts),
@@ -447,6 +477,11 @@ def evaluate_vehicle(
         "wall_s": seconds,
     }
     return VehicleRun(record, curves, paths, latent)
+
+
+def minute_trajectories(settings: PredictionSettings, window: int) -> int:
+    """Trajectories of ``window`` steps that hold at least ``adapt_minutes`` of driving."""
+    return math.ceil(settings.adapt_minutes * 60 / DT / window)
 
 
 def _subset_label(subset: str, settings: PredictionSettings) -> str:
@@ -596,6 +631,7 @@ def run_prediction(
             "u: not): VertiAKD < best retained descriptor, From Scratch < VertiAKD (pose MSE)",
         },
         "vehicles": [r.record for r in runs],
+        "library": library_diagnostics(engine, bundle),
         "acceptance": {
             "vertiakd_beats_best_retained": all(
                 a["vertiakd_beats_best_retained"] for r in runs for a in r.record["acceptance"].values()
@@ -613,6 +649,20 @@ def run_prediction(
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "report.md").write_text(render_report(results))
     return results
+
+
+def library_diagnostics(engine: PriorEngine, bundle: Bundle) -> dict[str, Any]:
+    """What any prior has to work with: the encoder's held-out separation, the descriptors' make-up and how
+    far apart their coefficient vectors are."""
+    alphas = engine.models.alphas.double()
+    distance = torch.cdist(alphas, alphas) / alphas.norm(dim=1).mean()
+    separation = [s for _, s in bundle.manifest.metrics.get("encoder", {}).get("separation", [])]
+    return {
+        "encoder_best_separation": max(separation) if separation else None,
+        "descriptors": engine.models.descriptors.composition(),
+        "alpha_relative_distance": distance.tolist(),
+        "alpha_max_relative_distance": float(distance.max()),
+    }
 
 
 # --- Report and plots ------------------------------------------------------------------------------
@@ -648,8 +698,9 @@ def render_report(results: dict[str, Any]) -> str:
         lines += [
             f"## {v['label']}",
             "",
-            f"{split['heldout_windows']} held-out windows; adaptation {split['adaptation_transitions']} "
-            f"transitions; From Scratch {split['scratch_trajectories']} trajectories. Wall time (s): "
+            f"{split['heldout_windows']} held-out windows; adaptation trajectories "
+            + ", ".join(f"{n} ({k})" for k, n in split["adaptation_trajectories"].items())
+            + f"; From Scratch {split['scratch_trajectories']} trajectories. Wall time (s): "
             + ", ".join(f"{k} {t:.1f}" for k, t in v["wall_s"].items())
             + ".",
             "",
@@ -675,13 +726,23 @@ def render_report(results: dict[str, Any]) -> str:
             f"| | **From Scratch** | – | – | **{_fmt(scratch['errors'], 'pose')}** | "
             f"{_fmt(scratch['errors'], 'step')} |"
         )
-        lines += ["", "Other priors and references:", "", "| Model | Pose MSE ± std | x_{t+1} MSE ± std |"]
-        lines.append("|---|---|---|")
-        others = [k for k in models if k.startswith("vertiakd/") and k.endswith("/minute")]
-        others += [k for k in models if k.startswith("descriptor")] + ["fleet_mean", "zero_motion"]
-        for key in others:
-            m = models[key]
-            lines.append(f"| {m['label']} | {_fmt(m['errors'], 'pose')} | {_fmt(m['errors'], 'step')} |")
+        worlds = sorted(models["scratch"]["pose_mse_by_world"])
+        lines += [
+            "",
+            "Every model; one-step R² is teacher-forced on the held-out transitions (dx, dy, dyaw); pose MSE "
+            "by world:",
+            "",
+            "| Model | Pose MSE ± std | x_{t+1} MSE ± std | one-step R² | " + " | ".join(worlds) + " |",
+            "|---|---|---|---|" + "---|" * len(worlds),
+        ]
+        for m in models.values():
+            r2 = m["one_step_r2"]
+            lines.append(
+                f"| {m['label']} | {_fmt(m['errors'], 'pose')} | {_fmt(m['errors'], 'step')} | "
+                f"{r2[0]:.2f}, {r2[1]:.2f}, {r2[5]:.2f} | "
+                + " | ".join(f"{m['pose_mse_by_world'][w]:.3f}" for w in worlds)
+                + " |"
+            )
         lines += ["", "Acceptance (prior from the adaptation trajectories):", ""]
         for mode, a in v["acceptance"].items():
             lines.append(
@@ -695,6 +756,28 @@ def render_report(results: dict[str, Any]) -> str:
         if split["shortfalls"]:
             lines += ["", "Data shortfalls: " + "; ".join(split["shortfalls"])]
         lines.append("")
+    lib = results["library"]
+    sep = lib["encoder_best_separation"]
+    lines += [
+        "## What the prior works with",
+        "",
+        f"Mobility encoder held-out separation (silhouette of conditional embeddings by vehicle-world "
+        f"group, best evaluation): {'n/a' if sep is None else f'{sep:.3f}'}. {len(lib['descriptors'])} "
+        f"descriptors; largest distance between two descriptors' alpha*: "
+        f"{lib['alpha_max_relative_distance']:.3f} of the mean |alpha*|.",
+        "",
+        "| Descriptor | Windows | Worlds | Vehicles |",
+        "|---|---|---|---|",
+    ]
+    for d in lib["descriptors"]:
+        lines.append(
+            f"| {d['descriptor']} | {d['size']} | "
+            + ", ".join(f"{k} {n}" for k, n in d["worlds"].items())
+            + " | "
+            + ", ".join(f"{k} {n}" for k, n in d["vehicles"].items())
+            + " |"
+        )
+    lines.append("")
     acc = results["acceptance"]
     lines += [
         "## Summary",
