@@ -2,11 +2,14 @@
 
 The figure that matters is ``real_time_factor``: the median over repeats of recording exploration
 (physics, per-class friction, state extraction and both patches at 10 Hz) in one process with one
-torch thread. Target: at least 20.
+torch thread, in simulated seconds per wall second. Target: at least 20. On a shared machine the wall
+figure drops with the load, so ``real_time_factor_cpu`` (per second of this process's CPU time) and
+the load average are recorded beside it.
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from typing import Any
@@ -31,22 +34,25 @@ def run() -> dict[str, Any]:
         for world_text in ("1:low", "3:high"):
             world = generate(WorldSpec.parse(world_text))
             vehicle = VehicleConfig.parse("1.0,0.75,1.2")
-            rtfs = []
+            rtfs, cpu_rtfs = [], []
             for rep in range(REPEATS):
                 sim = VehicleSim(vehicle, world, cfg.patch)
                 job = CollectJob(
                     vehicle, "bench", world.spec, SIM_SECONDS / 60, rep, cfg.collect.episode_seconds
                 )
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), time.process_time()
                 log = record(sim, job, cfg.patch)
-                wall = time.perf_counter() - start
-                rtfs.append(log.duration / wall)
+                rtfs.append(log.duration / (time.perf_counter() - start))
+                cpu_rtfs.append(log.duration / (time.process_time() - cpu_start))
             per_world[world.spec.world_id] = {
                 "rtf_median": round(statistics.median(rtfs), 2),
+                "rtf_cpu_median": round(statistics.median(cpu_rtfs), 2),
                 "rtf_all": [round(r, 2) for r in rtfs],
             }
         out["presets"][name] = {"patch": f"{cfg.patch.size}x{cfg.patch.size}", "worlds": per_world}
     quick = out["presets"]["quick"]["worlds"]
     out["real_time_factor"] = round(statistics.median(w["rtf_median"] for w in quick.values()), 2)
+    out["real_time_factor_cpu"] = round(statistics.median(w["rtf_cpu_median"] for w in quick.values()), 2)
+    out["load_average_1min"] = os.getloadavg()[0]
     out["target"] = 20
     return out
