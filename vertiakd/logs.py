@@ -28,6 +28,7 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -249,15 +250,14 @@ def read_log(
             total = sum(info.file_size for info in zf.infolist())
             if total > max_uncompressed_bytes:
                 raise _fail("file", f"expands to {total} bytes, over the limit of {max_uncompressed_bytes}")
-            bad = zf.testzip()
-            if bad is not None:
-                raise _fail("file", f"is truncated or corrupt (member {bad} fails its CRC)")
         fh.seek(0)
+        # zipfile checks every member's CRC-32 as np.load reads it to the end, so corruption is caught
+        # here without decompressing the archive twice (that doubled the server's parse time).
         with np.load(fh, allow_pickle=False) as npz:
             contents = {k: npz[k] for k in npz.files}
     except LogFormatError:
         raise
-    except (zipfile.BadZipFile, EOFError, OSError) as exc:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
         raise _fail("file", f"is not a readable .npz archive (truncated or not a log): {exc}") from exc
     except ValueError as exc:
         raise _fail("file", f"holds data that cannot be read without pickle: {exc}") from exc

@@ -148,6 +148,14 @@ def test_reader_refuses_bad_files_naming_the_problem(kind, tmp_path):
         read_log(path)
 
 
+def test_corrupted_member_is_refused():
+    data = bytearray(log_bytes(make_log(_meta(), **_arrays())))
+    for offset in (len(data) // 3, len(data) // 2):
+        data[offset] ^= 0xFF
+    with pytest.raises(LogFormatError, match="file: "):
+        read_log(bytes(data))
+
+
 def test_archive_that_expands_too_far_is_refused():
     data = log_bytes(make_log(_meta(), **_arrays()))
     with pytest.raises(LogFormatError, match="over the limit"):
