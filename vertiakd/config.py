@@ -246,7 +246,7 @@ def _quick() -> Preset:
         function_encoder=FunctionEncoderConfig(hidden=64, steps=600),
         rls=RLSConfig(),
         collect=CollectConfig(
-            worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=28.0
+            worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=36.0
         ),
         eval=EvalConfig(scratch_trajectories=100),
     )
@@ -265,7 +265,7 @@ def _paper() -> Preset:
             worlds=("1:low", "2:mid", "3:high", "4:mid", "5:high"),
             minutes=30.0,
             episode_seconds=120.0,
-            novel_minutes=90.0,
+            novel_minutes=110.0,
         ),
         eval=EvalConfig(scratch_trajectories=400, heldout_windows=200),
     )
