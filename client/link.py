@@ -71,7 +71,7 @@ class VehicleLink:
         self._map: LocalMapMsg | None = None
         self._last_arrival = -math.inf  # s, time.monotonic() of the newest state
         self._alive = False
-        self._seq = 0
+        self.sent = 0  # commands published (also the next command's seq)
         self.invalid = 0  # payloads that did not decode
         self._session: zenoh.Session | None = None
         self._publisher: zenoh.Publisher | None = None
@@ -224,9 +224,9 @@ class VehicleLink:
         """Publish ``u`` (2,) = [steer, speed] in [-1, 1] answering state ``state_seq``; returns it."""
         if self._publisher is None:
             raise RuntimeError("the link is closed: use it as a context manager or call open()")
-        msg = CommandMsg(self._seq, time.time(), state_seq, np.asarray(u, dtype=np.float32))
+        msg = CommandMsg(self.sent, time.time(), state_seq, np.asarray(u, dtype=np.float32))
         self._publisher.put(msg.encode())
-        self._seq += 1
+        self.sent += 1
         return msg
 
     def reset(self, start: tuple[float, float, float] | None = None, timeout: float = 5.0) -> ResetReply:

@@ -50,4 +50,14 @@ def main() -> None:
 
 
 # Subcommand modules register themselves on `app` when imported.
-from vertiakd.cli import collect_cmd, demo_cmd, eval_cmd, keys_cmd, server_cmd, sim_cmd, study_cmd, train_cmd
+from vertiakd.cli import (
+    collect_cmd,
+    demo_cmd,
+    drive_cmd,
+    eval_cmd,
+    keys_cmd,
+    server_cmd,
+    sim_cmd,
+    study_cmd,
+    train_cmd,
+)

@@ -1,0 +1,174 @@
+"""From the vehicle's state stream to transitions, logs and online coefficient updates.
+
+:class:`TransitionRecorder` turns consecutive :class:`~vertiakd.wire.StateMsg` (seq ``n`` and ``n + 1`` of
+one episode) into transitions of the state contract, ``x_{t+1} = relative_motion(pose_t, pose_{t+1})``
+with ``u_t`` the control the vehicle applied during the step (``StateMsg.u`` of state ``n + 1``), and the
+terrain patches cropped at ``pose_t`` from the newest local map, so that a run is recorded in the log
+format the server and the trainer read. A missing state (a stopped stream) starts a new log episode.
+
+:class:`OnlineAdaptation` is Algorithm 1 on the vehicle: every transition's basis outputs G (6, K_b) on
+its own recorded patch (the exact terrain of training) and targets y go to :class:`vertiakd.rls.RLS`,
+which updates alpha every B accepted transitions. With ``enabled=False`` the prior stays fixed and
+only the one-step prediction error is tracked, so the two can be compared on the same stream.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from vertiakd.config import DT, PatchConfig
+from vertiakd.frames import relative_motion
+from vertiakd.function_encoder import combine, increment_targets
+from vertiakd.logs import Log, LogMeta, make_log
+from vertiakd.patches import GridMap, crop_patches
+from vertiakd.pipeline import TrainedModels
+from vertiakd.rls import RLS
+from vertiakd.wire import LocalMapMsg, StateMsg
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One step of the state contract with its terrain patches (see :mod:`vertiakd.logs`)."""
+
+    x: np.ndarray  # (8,) x_t
+    u: np.ndarray  # (2,) u_t applied during the step, normalised
+    x_next: np.ndarray  # (6,) x_{t+1} in the body frame of t (m, rad)
+    pose: np.ndarray  # (6,) world pose at t (m, rad)
+    elev_patch: np.ndarray  # (S, S) float32 m, relative to the ground under the vehicle at t
+    rgb_patch: np.ndarray  # (S, S, 3) uint8
+    episode: int  # log episode
+    t: float  # s, vehicle time of state t
+
+
+class TransitionRecorder:
+    """Consecutive states -> transitions (kept for :meth:`log`); see the module docstring."""
+
+    def __init__(self, patch: PatchConfig):
+        self.patch = patch
+        self.transitions: list[Transition] = []
+        self._previous: tuple[StateMsg, np.ndarray, np.ndarray] | None = None  # state, its patches
+        self._episode = -1
+        self._last_seq: int | None = None  # seq of the state that ended the last transition
+        self._map_seq: int | None = None
+        self._grid: GridMap | None = None
+
+    def push(self, state: StateMsg, local_map: LocalMapMsg | None) -> Transition | None:
+        """Take the next state received; returns the transition it ends, if its predecessor was the
+        previous state pushed (None for the first state, after a gap, a reset or a rollover)."""
+        previous = self._previous
+        self._previous = None
+        if local_map is not None and not state.rolled_over:
+            if self._grid is None or local_map.seq != self._map_seq:
+                self._map_seq, self._grid = local_map.seq, local_map.grid_map()
+            e, c = crop_patches(
+                self._grid, torch.tensor(state.pose[None]), self.patch.size, self.patch.resolution
+            )
+            rgb_u8 = np.clip(np.rint(c[0].numpy()), 0, 255).astype(np.uint8)
+            self._previous = (state, e[0].numpy(), rgb_u8)
+        if previous is None:
+            return None
+        before, elev, rgb = previous
+        if state.seq != before.seq + 1 or state.episode != before.episode or state.rolled_over:
+            return None
+        if before.seq != self._last_seq:  # not continuing the last transition: a new log episode
+            self._episode += 1
+        self._last_seq = state.seq
+        transition = Transition(
+            x=before.x.astype(np.float32),
+            u=state.u.astype(np.float32),
+            x_next=relative_motion(before.pose, state.pose).astype(np.float32),
+            pose=before.pose.copy(),
+            elev_patch=elev,
+            rgb_patch=rgb,
+            episode=self._episode,
+            t=before.t,
+        )
+        self.transitions.append(transition)
+        return transition
+
+    def __len__(self) -> int:
+        return len(self.transitions)
+
+    @property
+    def episodes(self) -> int:
+        """Log episodes so far."""
+        return self._episode + 1
+
+    def log(self, meta: LogMeta) -> Log:
+        """Every transition so far as a log (``meta`` gives the world, vehicle and source)."""
+        rows = self.transitions
+        if not rows:
+            raise ValueError("no transitions recorded: the vehicle streamed no consecutive states")
+        s = self.patch.size
+
+        def stack(name: str) -> np.ndarray:
+            return np.stack([getattr(r, name) for r in rows])
+
+        return make_log(
+            meta.model_copy(update={"patch_size": s, "patch_resolution": self.patch.resolution}),
+            x=stack("x"),
+            u=stack("u"),
+            x_next=stack("x_next"),
+            pose=stack("pose"),
+            elev_patch=stack("elev_patch"),
+            rgb_patch=stack("rgb_patch"),
+            episode=np.array([r.episode for r in rows], dtype=np.int32),
+            t=np.array([r.t for r in rows], dtype=np.float32),
+        )
+
+
+class OnlineAdaptation:
+    """RLS on the function-encoder coefficients from streamed transitions (Algorithm 1).
+
+    Args:
+        models: the library (its basis, terrain encoders, ``rls`` preset and ridge lambda).
+        alpha_prior: (K_b,) initial coefficients.
+        enabled: False keeps alpha at the prior (only the prediction error is tracked).
+    """
+
+    def __init__(self, models: TrainedModels, alpha_prior: Any, enabled: bool = True):
+        self.models, self.enabled = models, enabled
+        cfg = models.preset
+        self.rls = RLS.from_config(alpha_prior, cfg.rls, cfg.function_encoder.ridge_lambda)
+        self.errors: list[float] = []  # m, one-step position error of each transition before it is used
+
+    @property
+    def alpha(self) -> np.ndarray:
+        """Current coefficients (K_b,) float64."""
+        return self.rls.alpha
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Current covariance of alpha (K_b, K_b) float64."""
+        return self.rls.covariance
+
+    @torch.no_grad()
+    def observe(self, transition: Transition) -> bool:
+        """Score and (when enabled) learn from one transition; True when alpha changed."""
+        m = self.models
+        feats = m.terrain.embed_raw(transition.elev_patch[None], transition.rgb_patch[None])
+        x = torch.from_numpy(transition.x)[None]
+        G = m.basis(x, torch.from_numpy(transition.u)[None], feats.elev, feats.sem)  # (1, 6, K_b)
+        y = increment_targets(x.to(G), torch.from_numpy(transition.x_next)[None].to(G))
+        residual = combine(G, torch.from_numpy(self.rls.alpha)) - y
+        self.errors.append(float(residual[0, :3].norm()))
+        return self.enabled and self.rls.observe(G[0].numpy(), y[0].numpy())
+
+    def summary(self) -> dict[str, Any]:
+        """RLS counters and the one-step position error (m) over the first and last 10 s of the stream."""
+        window = round(10 / DT)
+        errors = np.asarray(self.errors)
+
+        def mean(a: np.ndarray) -> float | None:
+            return round(float(a.mean()), 4) if a.size else None
+
+        return {
+            "enabled": self.enabled,
+            **self.rls.stats(),
+            "one_step_error_m": {"first_10s": mean(errors[:window]), "last_10s": mean(errors[-window:])},
+            "alpha": [round(float(a), 6) for a in self.rls.alpha],
+        }

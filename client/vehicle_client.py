@@ -1,0 +1,589 @@
+"""The vehicle client: adaptation drive, prior from the fleet server, then MPPI with RLS along a path.
+
+:func:`drive` is what ``vertiakd drive`` runs, in four steps that are also usable on their own:
+
+1. :func:`explore`: about one minute of the paper's sinusoidal exploration, answering every state of the
+   vehicle with the exploration command and recording the transitions as a log.
+2. :func:`acquire_prior`: POST that log to the fleet server for ``alpha_prior`` (registering the vehicle
+   if the server does not know it) and download the library bundle (cached by version). The answer is
+   kept in a :class:`PriorCache`; when the server cannot be reached (or fails, 5xx) the client uses the
+   cached prior of the vehicle for that library, or else the bundle's fleet mean, and says which.
+3. :class:`Navigator`: MPPI (:mod:`client.mppi`) over the function encoder (:mod:`client.dynamics`) and
+   the navigation cost (:mod:`client.costs`), one control step per state received, RLS refining alpha
+   from the streamed transitions (:mod:`client.adapt`). When the stream stops it stops commanding (the
+   vehicle's watchdog brakes), and resumes with a fresh plan when the stream returns.
+4. The run is recorded as a log of the usual format and summarised as JSON.
+
+Everything runs on the caller's thread; :class:`~client.link.VehicleLink` queues what Zenoh delivers.
+Times in results are the vehicle's (``StateMsg.t``), so they do not depend on the simulator's rate.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import httpx
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from rich.console import Console
+
+from client.adapt import OnlineAdaptation, TransitionRecorder
+from client.costs import NavigationCost, NavigationCostConfig, ReferencePath
+from client.dynamics import FunctionEncoderDynamics, planar_variance
+from client.link import VehicleLink
+from client.mppi import MPPI, MPPIConfig
+from client.sdk import ApiError, FleetClient
+from vertiakd import api
+from vertiakd.bundle import Bundle
+from vertiakd.config import DT, MAX_SPEED_MPS, PatchConfig, VehicleConfig, preset
+from vertiakd.exploration import SinusoidalExploration, steer_home
+from vertiakd.logs import Log, LogMeta, read_log, write_log
+from vertiakd.pipeline import TrainedModels
+from vertiakd.wire import DEFAULT_ENDPOINT, StateMsg
+
+EXPLORE_S = 60.0  # s of vehicle time driven for the prior (the paper's one minute)
+EXPLORE_RADIUS_M = 8.0  # exploration stays in a square of this half side around its start
+EXPLORE_MARGIN_M = 2.0  # the guard steers back this close to that square's edge
+WAIT_S = 20.0  # s to wait for the vehicle (liveliness and a first state), and for a reset's first state
+BRAKE = np.zeros(2, dtype=np.float32)  # [steer, speed]: centred, stop
+PriorSource = Literal["server", "cache", "fleet_mean"]
+
+
+class NavigationConfig(BaseModel):
+    """What the navigator does and when a run ends; times are vehicle seconds."""
+
+    model_config = ConfigDict(frozen=True)
+
+    mppi: MPPIConfig = MPPIConfig()
+    cost: NavigationCostConfig = NavigationCostConfig()
+    yaw_bins: int = Field(default=4, ge=1, description="orientations of the terrain field (client.dynamics)")
+    cautious: bool = Field(
+        default=False,
+        description="carry the predictive variance diag(G P G^T) and add the cost's uncertainty term on "
+        "the planar part (client.dynamics.planar_variance)",
+    )
+    time_limit_s: float = Field(default=60.0, gt=0, description="s from the start to reach the goal")
+    goal_tolerance_m: float = Field(default=1.0, gt=0, description="m from the goal that counts as there")
+    stuck_window_s: float = Field(default=3.0, gt=0, description="stuck: over this window,")
+    stuck_distance_m: float = Field(default=0.2, ge=0, description="moved less than this")
+    stuck_command_mps: float = Field(default=0.5, ge=0, description="while commanded at least this speed")
+    lost_after_s: float = Field(default=30.0, gt=0, description="wall s without a state before giving up")
+
+
+# --- 1. Exploration ----------------------------------------------------------------------------------
+
+
+def explore(
+    link: VehicleLink,
+    patch: PatchConfig,
+    duration_s: float = EXPLORE_S,
+    *,
+    seed: int = 0,
+    world_id: str = "unknown",
+    vehicle_config: VehicleConfig | None = None,
+    console: Console | None = None,
+) -> Log:
+    """Drive ``duration_s`` of recorded transitions of sinusoidal exploration; returns them as a log.
+
+    A fresh exploration signal starts with every vehicle episode; the guard of
+    :func:`vertiakd.exploration.steer_home` keeps the vehicle near where it started. A rollover resets
+    the vehicle to that start.
+    """
+    console = console or Console(stderr=True)
+    recorder = TransitionRecorder(patch)
+    rng = np.random.default_rng(seed)
+    target = round(duration_s / DT)
+    first = link.wait_for_vehicle(WAIT_S)
+    home = first.pose[:2].copy()
+    episode, t0, signal = first.episode, first.t, SinusoidalExploration.sample(rng)
+    console.print(f"exploring for {duration_s:g} s of vehicle time (sinusoidal commands, seed {seed})")
+    lost_since: float | None = None
+    while len(recorder) < target:
+        states = link.states(timeout=link.stale_s)
+        if not states:
+            lost_since = lost_since or time.monotonic()
+            if time.monotonic() - lost_since > WAIT_S:
+                raise TimeoutError(f"vehicle {link.vehicle_id!r} stopped streaming during exploration")
+            continue
+        lost_since = None
+        for state in states:
+            recorder.push(state, link.local_map)
+        newest = states[-1]
+        if newest.rolled_over:
+            console.print("[yellow]rolled over while exploring: resetting to the start[/yellow]")
+            link.reset((float(home[0]), float(home[1]), float(newest.pose[5])))
+            continue
+        if newest.episode != episode:
+            episode, t0, signal = newest.episode, newest.t, SinusoidalExploration.sample(rng)
+        relative = newest.pose.copy()
+        relative[:2] -= home
+        u = steer_home(relative, EXPLORE_RADIUS_M, EXPLORE_MARGIN_M, signal.command(newest.t - t0))
+        link.command(np.clip(u, -1.0, 1.0), newest.seq)
+    link.command(BRAKE, None)
+    meta = LogMeta(
+        world_id=world_id,
+        patch_size=patch.size,
+        patch_resolution=patch.resolution,
+        vehicle_config=vehicle_config,
+        vehicle_id=link.vehicle_id,
+        source="client-exploration",
+        extra={"seed": seed},
+    )
+    return recorder.log(meta)
+
+
+# --- 2. The prior --------------------------------------------------------------------------------------
+
+
+class PriorCache:
+    """``root/bundles/<version>`` (downloaded libraries) and ``root/priors/<vehicle>/<version>.json``
+    (the server's last answer for that vehicle and library)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.bundles = self.root / "bundles"
+
+    def _path(self, vehicle_id: str, version: str) -> Path:
+        return self.root / "priors" / vehicle_id / f"{version}.json"
+
+    def save(self, vehicle_id: str, response: api.PriorResponse) -> Path:
+        path = self._path(vehicle_id, response.library_version)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(response.model_dump_json(indent=1))
+        tmp.replace(path)
+        return path
+
+    def load(self, vehicle_id: str, version: str) -> api.PriorResponse | None:
+        path = self._path(vehicle_id, version)
+        return api.PriorResponse.model_validate_json(path.read_text()) if path.is_file() else None
+
+    def latest(self, vehicle_id: str) -> api.PriorResponse | None:
+        """The newest cached prior of the vehicle whose library bundle is cached too."""
+        found = [
+            api.PriorResponse.model_validate_json(p.read_text())
+            for p in sorted((self.root / "priors" / vehicle_id).glob("*.json"))
+        ]
+        usable = [r for r in found if (self.bundles / r.library_version).is_dir()]
+        return max(usable, key=lambda r: r.created_at, default=None)
+
+
+@dataclass(frozen=True)
+class PriorChoice:
+    """The coefficients the client starts from, and where they came from."""
+
+    alpha: np.ndarray  # (K_b,) float64
+    source: PriorSource
+    bundle_dir: Path
+    library_version: str
+    response: api.PriorResponse | None  # the server's answer, fresh or cached (None for the fleet mean)
+    note: str  # why this source, for people
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "source": self.source,
+            "library_version": self.library_version,
+            "note": self.note,
+            "alpha": [round(float(a), 6) for a in self.alpha],
+        }
+        if self.response is not None:
+            r = self.response
+            out.update(
+                request_id=r.request_id,
+                conditional=r.conditional,
+                out_of_distribution=r.out_of_distribution,
+                retained=r.retained,
+                descriptors=[d.model_dump() for d in r.descriptors],
+                warnings=r.warnings,
+            )
+        return out
+
+
+def _request(
+    fleet: FleetClient, log: Log, vehicle_id: str, config: VehicleConfig | None
+) -> api.PriorResponse:
+    """POST the log for the vehicle, registering it first if the server does not know it."""
+    try:
+        return fleet.request_prior(log, config=config, vehicle_id=vehicle_id)
+    except ApiError as exc:
+        if exc.status != 404 or exc.field != "vehicle_id":
+            raise
+    fleet.create_vehicle(vehicle_id, vehicle_id, config)
+    return fleet.request_prior(log, config=config, vehicle_id=vehicle_id)
+
+
+def _unavailable(exc: Exception) -> bool:
+    """Whether ``exc`` means the server cannot serve now (unreachable or failing), not a refusal."""
+    return isinstance(exc, httpx.TransportError) or (isinstance(exc, ApiError) and exc.status >= 500)
+
+
+def acquire_prior(
+    server: str,
+    api_key: str | None,
+    vehicle_id: str,
+    get_log: Any,
+    cache: PriorCache,
+    *,
+    config: VehicleConfig | None = None,
+    bundle_dir: Path | None = None,
+    console: Console | None = None,
+) -> tuple[PriorChoice, Log | None]:
+    """The prior for the vehicle, and the log it was computed from (None when the server was not used).
+
+    ``get_log()`` returns the adaptation log (an exploration drive, or a given log); it is called only
+    once the server answered its health probe. A refusal (4xx: bad key, invalid log) raises
+    :class:`~client.sdk.ApiError`; unreachable or failing servers fall back as the module docstring says.
+    """
+    console = console or Console(stderr=True)
+    log: Log | None = None
+    try:
+        with FleetClient(server, api_key, timeout=60.0) as fleet:
+            fleet.health()
+            log = get_log()
+            response = _request(fleet, log, vehicle_id, config)
+            bundle = fleet.download_bundle(response.library_version, cache.bundles)
+        cache.save(vehicle_id, response)
+        note = f"from the fleet server at {server} (request {response.request_id})"
+        choice = PriorChoice(
+            np.asarray(response.alpha_prior), "server", bundle, response.library_version, response, note
+        )
+        return choice, log
+    except (httpx.TransportError, ApiError) as exc:
+        if not _unavailable(exc):
+            raise
+        reason = f"fleet server {server} unavailable ({type(exc).__name__}: {exc})"
+    console.print(f"[yellow]{reason}[/yellow]")
+    if bundle_dir is not None:
+        library = Bundle.open(bundle_dir).version
+        cached = cache.load(vehicle_id, library)
+    else:
+        cached = cache.latest(vehicle_id)
+        library = cached.library_version if cached is not None else ""
+        bundle_dir = cache.bundles / library if cached is not None else None
+    if cached is not None and bundle_dir is not None:
+        note = (
+            f"{reason}; using the cached prior of request {cached.request_id} ({cached.created_at:%Y-%m-%d})"
+        )
+        choice = PriorChoice(np.asarray(cached.alpha_prior), "cache", bundle_dir, library, cached, note)
+    elif bundle_dir is not None:
+        models = TrainedModels.from_bundle(Bundle.open(bundle_dir))
+        note = f"{reason}; no cached prior for {vehicle_id!r} and library {library[:12]}: the fleet mean"
+        alpha = models.fleet_alpha.double().numpy()
+        choice = PriorChoice(alpha, "fleet_mean", bundle_dir, library, None, note)
+    else:
+        raise RuntimeError(
+            f"{reason}, and no library to fall back on: nothing cached under {cache.root} for "
+            f"{vehicle_id!r}; give --bundle DIR"
+        )
+    console.print(f"[yellow]{choice.note}[/yellow]")
+    return choice, log
+
+
+# --- 3. Navigation ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NavigationResult:
+    success: bool
+    end: str  # goal, time_limit, rollover, stuck, vehicle_lost, vehicle_reset
+    summary: dict[str, Any]  # JSON-able (see Navigator.run)
+    log: Log | None  # the run's transitions (None when none were recorded)
+    poses: np.ndarray  # (N, 6) world pose of every state received, in order
+
+
+def path_start(path: ReferencePath) -> tuple[float, float, float]:
+    """(x m, y m, yaw rad) of the path's first waypoint, heading along its first segment."""
+    a, b = path.waypoints[0], path.waypoints[1]
+    return float(a[0]), float(a[1]), math.atan2(float(b[1] - a[1]), float(b[0] - a[0]))
+
+
+def hausdorff(points: np.ndarray, path: ReferencePath, spacing: float = 0.05) -> float:
+    """Hausdorff distance (m) between planar points (N, 2) and the path (resampled every ``spacing`` m)."""
+    ref = path.resample(spacing).waypoints.double()
+    d = torch.cdist(torch.from_numpy(points).double(), ref)
+    return float(max(d.min(1).values.max(), d.min(0).values.max()))
+
+
+class Navigator:
+    """MPPI with the function encoder along a path, RLS adapting alpha from the stream (module docstring).
+
+    Args:
+        link: an open link to the vehicle.
+        models: the library.
+        alpha_prior: (K_b,) starting coefficients.
+        adapt: False keeps alpha at the prior (``--no-adapt``).
+
+    RLS goes on from run to run of one navigator; a new one starts again from ``alpha_prior``.
+    """
+
+    def __init__(
+        self,
+        link: VehicleLink,
+        models: TrainedModels,
+        alpha_prior: Any,
+        *,
+        adapt: bool = True,
+        config: NavigationConfig | None = None,
+        console: Console | None = None,
+    ):
+        self.link, self.models, self.config = link, models, config or NavigationConfig()
+        self.console = console or Console(stderr=True)
+        self.adaptation = OnlineAdaptation(models, alpha_prior, enabled=adapt)
+        self.dynamics = FunctionEncoderDynamics(
+            models.basis,
+            models.terrain,
+            models.preset.patch,
+            torch.from_numpy(self.adaptation.alpha),
+            variance=self.config.cautious,
+            yaw_bins=self.config.yaw_bins,
+        )
+        self.steps = 0  # control steps of the current run, readable from another thread
+
+    def run(self, path: ReferencePath, *, reset: bool = True, world_id: str = "unknown") -> NavigationResult:
+        """Drive ``path`` (from its start when ``reset``) until the goal or another end of the run."""
+        cfg, link = self.config, self.link
+        cost = NavigationCost(path, cfg.cost, uncertainty=planar_variance if cfg.cautious else None)
+        controller = MPPI(self.dynamics, cost.running, cost.terminal, cfg.mppi)
+        recorder = TransitionRecorder(self.models.preset.patch)
+        self._warm_up(controller)
+        episode = None
+        if reset:
+            reply = link.reset(path_start(path))
+            if not reply.ok:
+                raise RuntimeError(f"the vehicle refused to reset to the path start: {reply.reason}")
+            episode = reply.episode
+        first = self._first_state(episode)
+        recorder.push(first, link.local_map)
+        received = [first]
+        step_ms: list[float] = []
+        gaps: list[float] = []
+        history: deque[tuple[float, float, float, float]] = deque()  # (t, x, y, commanded speed m/s)
+        lost_since: float | None = None
+        map_seq: int | None = None
+        end = ""
+        self.steps = 0
+        self.console.print(f"navigating {path.length:.1f} m (adapt={self.adaptation.enabled})")
+        while not end:
+            states = link.states(timeout=link.stale_s)
+            if not states:
+                if lost_since is None:
+                    lost_since = time.monotonic() - link.stream_age
+                    self.console.print("[yellow]vehicle stream stopped: holding commands[/yellow]")
+                if time.monotonic() - lost_since > cfg.lost_after_s:
+                    end = "vehicle_lost"
+                continue
+            if lost_since is not None:
+                gaps.append(time.monotonic() - lost_since)
+                self.console.print(f"vehicle stream back after {gaps[-1]:.1f} s: resuming with a fresh plan")
+                controller.reset()
+                lost_since = None
+            started = time.perf_counter()
+            for state in states:
+                if state.episode != first.episode:
+                    end = "vehicle_reset"
+                    break
+                received.append(state)
+                transition = recorder.push(state, link.local_map)
+                if transition is not None and self.adaptation.observe(transition):
+                    self.dynamics.alpha = torch.from_numpy(self.adaptation.alpha)
+                    self.dynamics.covariance = torch.from_numpy(self.adaptation.covariance)
+            newest = received[-1]
+            packed = self.dynamics.pack(torch.tensor(newest.pose), torch.tensor(newest.x))
+            cost.anchor(packed)
+            end = end or self._end(newest, first, cost, history)
+            local_map = link.local_map
+            if end or local_map is None:
+                continue
+            if local_map.seq != map_seq:
+                self.dynamics.set_map(local_map.grid_map(), packed[:6])
+                map_seq = local_map.seq
+            u = controller.command(packed).numpy()
+            link.command(u, newest.seq)
+            history.append(
+                (newest.t, float(newest.pose[0]), float(newest.pose[1]), float(u[1]) * MAX_SPEED_MPS)
+            )
+            step_ms.append((time.perf_counter() - started) * 1e3)
+            self.steps += 1
+        link.command(BRAKE, None)
+        poses = np.stack([s.pose for s in received])
+        summary = self._summary(end, path, received, step_ms, gaps)
+        meta = LogMeta(
+            world_id=world_id,
+            patch_size=self.models.preset.patch.size,
+            patch_resolution=self.models.preset.patch.resolution,
+            vehicle_id=link.vehicle_id,
+            source="client-navigation",
+            episode_end={str(e): "stream_gap" for e in range(recorder.episodes - 1)}
+            | {str(recorder.episodes - 1): end},
+            extra={"path_length_m": path.length, "adapt": self.adaptation.enabled},
+        )
+        log = recorder.log(meta) if len(recorder) else None
+        return NavigationResult(end == "goal", end, summary, log, poses)
+
+    def _warm_up(self, controller: MPPI) -> None:
+        """One command on the current state, not sent, so that the first real one is not the one that
+        traces the dynamics (seconds on a busy CPU)."""
+        state, local_map = self._first_state(None), self.link.local_map
+        if local_map is None:
+            return
+        packed = self.dynamics.pack(torch.tensor(state.pose), torch.tensor(state.x))
+        self.dynamics.set_map(local_map.grid_map(), packed[:6])
+        controller.command(packed)
+        controller.reset()
+
+    def _first_state(self, episode: int | None) -> StateMsg:
+        """The first state (of ``episode``, when given) after the queue is cleared."""
+        deadline = time.monotonic() + WAIT_S
+        self.link.states(timeout=0)
+        while time.monotonic() < deadline:
+            for state in self.link.states(timeout=self.link.stale_s):
+                if episode is None or state.episode == episode:
+                    return state
+        raise TimeoutError(f"no state from vehicle {self.link.vehicle_id!r} within {WAIT_S:g} s")
+
+    def _end(
+        self,
+        state: StateMsg,
+        first: StateMsg,
+        cost: NavigationCost,
+        history: deque[tuple[float, float, float, float]],
+    ) -> str:
+        """Why the run ends at ``state`` ("" while it goes on); ``history`` holds the control steps."""
+        cfg, limits = self.config, self.config.cost
+        goal = float(np.hypot(*(state.pose[:2] - cost.path.goal.numpy())))
+        if cost.remaining <= cfg.goal_tolerance_m and goal <= cfg.goal_tolerance_m:
+            return "goal"
+        if (
+            state.rolled_over
+            or abs(state.pose[3]) > limits.roll_hard
+            or abs(state.pose[4]) > limits.pitch_hard
+        ):
+            return "rollover"
+        if state.t - first.t > cfg.time_limit_s:
+            return "time_limit"
+        while len(history) > 1 and history[1][0] <= state.t - cfg.stuck_window_s:
+            history.popleft()
+        if history and state.t - history[0][0] >= cfg.stuck_window_s:
+            moved = math.hypot(state.pose[0] - history[0][1], state.pose[1] - history[0][2])
+            speed = sum(h[3] for h in history) / len(history)
+            if moved < cfg.stuck_distance_m and speed >= cfg.stuck_command_mps:
+                return "stuck"
+        return ""
+
+    def _summary(
+        self, end: str, path: ReferencePath, states: list[StateMsg], step_ms: list[float], gaps: list[float]
+    ) -> dict[str, Any]:
+        poses = np.stack([s.pose for s in states])
+        xy = poses[:, :2]
+        distance = path.distance(torch.from_numpy(xy).float()).numpy()
+        latency = [s.command_latency for s in states if s.command_latency is not None]
+
+        def angles(a: np.ndarray) -> dict[str, float]:
+            deg = np.degrees(np.abs(a))
+            return {"mean_abs": round(float(deg.mean()), 3), "max_abs": round(float(deg.max()), 3)}
+
+        def percentiles(values: list[float], scale: float = 1.0) -> dict[str, float] | None:
+            if not values:
+                return None
+            a = np.asarray(values) * scale
+            return {
+                "p50": round(float(np.percentile(a, 50)), 2),
+                "p99": round(float(np.percentile(a, 99)), 2),
+            }
+
+        return {
+            "success": end == "goal",
+            "end": end,
+            "time_s": round(float(states[-1].t - states[0].t), 2),
+            "path": {
+                "length_m": round(path.length, 3),
+                "mean_error_m": round(float(distance.mean()), 4),
+                "max_error_m": round(float(distance.max()), 4),
+                "hausdorff_m": round(hausdorff(xy, path), 4),
+                "final_distance_to_goal_m": round(float(np.hypot(*(xy[-1] - path.goal.numpy()))), 3),
+            },
+            "roll_deg": angles(poses[:, 3]),
+            "pitch_deg": angles(poses[:, 4]),
+            "rls": self.adaptation.summary(),
+            "stream": {"gaps": len(gaps), "gap_s": [round(g, 2) for g in gaps]},
+            "control": {
+                "steps": len(step_ms),
+                "step_ms": percentiles(step_ms),
+                "command_latency_ms": percentiles(latency, 1e3),
+                "samples": self.config.mppi.samples,
+                "horizon": self.config.mppi.horizon,
+            },
+        }
+
+
+# --- 4. The whole run ----------------------------------------------------------------------------------
+
+
+def drive(
+    server: str,
+    vehicle_id: str,
+    path: ReferencePath,
+    out: Path,
+    cache: PriorCache,
+    *,
+    api_key: str | None,
+    endpoint: str = DEFAULT_ENDPOINT,
+    adapt: bool = True,
+    log: Path | None = None,
+    config: VehicleConfig | None = None,
+    bundle_dir: Path | None = None,
+    preset_name: str = "quick",
+    explore_s: float = EXPLORE_S,
+    navigation: NavigationConfig | None = None,
+    console: Console | None = None,
+) -> dict[str, Any]:
+    """``vertiakd drive``: find the vehicle, get a prior (exploring ``explore_s`` unless ``log`` is
+    given), drive ``path``; writes ``out/explore.npz`` (when explored), ``out/run.npz`` and
+    ``out/summary.json``, and returns the summary.
+
+    The exploration log's patches follow the given bundle's preset, else the preset ``preset_name``
+    (they must match the server's library, which refuses other patch sizes).
+    """
+    console = console or Console(stderr=True)
+    models = TrainedModels.from_bundle(Bundle.open(bundle_dir)) if bundle_dir is not None else None
+    patch = models.preset.patch if models is not None else preset(preset_name).patch
+    files: dict[str, str] = {}
+    with VehicleLink(vehicle_id, endpoint) as link:
+        link.wait_for_vehicle(WAIT_S)
+        console.print(f"found vehicle [bold]{vehicle_id}[/bold] via {endpoint}")
+
+        def adaptation_log() -> Log:
+            if log is not None:
+                return read_log(log)
+            drive_log = explore(link, patch, explore_s, vehicle_config=config, console=console)
+            files["explore"] = str(write_log(out / "explore.npz", drive_log))
+            return drive_log
+
+        choice, _ = acquire_prior(
+            server,
+            api_key,
+            vehicle_id,
+            adaptation_log,
+            cache,
+            config=config,
+            bundle_dir=bundle_dir,
+            console=console,
+        )
+        if models is None or models.version != choice.library_version:
+            models = TrainedModels.from_bundle(Bundle.open(choice.bundle_dir))
+        console.print(f"prior: {choice.source} (library {choice.library_version[:12]})")
+        navigator = Navigator(link, models, choice.alpha, adapt=adapt, config=navigation, console=console)
+        result = navigator.run(path)
+    if result.log is not None:
+        files["run"] = str(write_log(out / "run.npz", result.log))
+    summary = {"vehicle_id": vehicle_id, **result.summary, "prior": choice.summary(), "files": files}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary

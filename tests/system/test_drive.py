@@ -1,0 +1,186 @@
+"""The vehicle client end to end on loopback: the fleet server (the tiny library, in this process), a
+simulated vehicle process and the client (`vertiakd drive` as a process, or the Navigator in this
+process). The client explores, gets a prior, and drives a short path to its end; a stream lost for a
+second stops the client's commands and they resume; a dead server falls back to the cached prior."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from client.costs import ReferencePath
+from client.link import VehicleLink
+from client.mppi import MPPIConfig
+from client.vehicle_client import NavigationConfig, NavigationResult, Navigator, PriorCache, acquire_prior
+from vertiakd.bundle import Bundle
+from vertiakd.logs import read_log
+from vertiakd.pipeline import TrainedModels
+
+pytest.importorskip("zenoh")
+pytest.importorskip("mujoco")
+
+VEHICLE = "drive-test-1"
+CONFIG = "0.8,0.7,1.0"  # not one of the tiny library's vehicles
+VERTIAKD = str(Path(sys.executable).with_name("vertiakd"))
+LIGHT = ("--samples", "64", "--horizon", "15")  # MPPI small enough for a busy 2-core machine
+PATH_M = 6.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class SimProcess:
+    def __init__(self, proc: subprocess.Popen[bytes], endpoint: str, log: Path):
+        self.proc, self.endpoint, self.log = proc, endpoint, log
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
+    """One simulated novel vehicle for the module's tests (each resets it to its path's start)."""
+    port = free_port()
+    log = tmp_path_factory.mktemp("sim") / "sim.log"
+    command = [VERTIAKD, "sim", "--vehicle", CONFIG, "--world", "1:low", "--id", VEHICLE]
+    with log.open("wb") as err:
+        proc = subprocess.Popen([*command, "--listen", f"tcp/127.0.0.1:{port}"], stdout=err, stderr=err)
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # connect only once it listens: a connector retries with a back-off of seconds
+            assert proc.poll() is None, f"sim exited early:\n{log.read_text()}"
+            assert time.monotonic() < deadline, f"sim never listened:\n{log.read_text()}"
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        yield SimProcess(proc, f"tcp/127.0.0.1:{port}", log)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGCONT)  # in case a test stopped it
+            proc.kill()
+            proc.wait()
+        print(f"--- vehicle process output ---\n{log.read_text()}")
+
+
+def run_drive(args: list[str], api_key: str, timeout: float = 150) -> tuple[dict[str, Any], str]:
+    """`vertiakd drive ARGS` to the end (killed at ``timeout``): its JSON summary and its stderr."""
+    env = {**os.environ, "VERTIAKD_API_KEY": api_key}
+    done = subprocess.run(
+        [VERTIAKD, "drive", *args], capture_output=True, text=True, env=env, timeout=timeout
+    )
+    assert done.returncode == 0, f"drive exited {done.returncode}:\n{done.stderr}"
+    return json.loads(done.stdout.strip().splitlines()[-1]), done.stderr
+
+
+@pytest.mark.system
+def test_explores_gets_a_prior_and_drives_a_path_to_its_end(
+    sim: SimProcess, fleet: Any, tmp_path: Path
+) -> None:
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    args = ["--server", fleet.url, "--vehicle-id", VEHICLE, "--zenoh", sim.endpoint, "--config", CONFIG]
+    args += ["--path", "straight", "--path-length", str(PATH_M), "--explore-s", "8", *LIGHT]
+    summary, stderr = run_drive([*args, "--out", str(out), "--cache", str(cache)], fleet.keys["vehicle"])
+
+    assert summary["success"] and summary["end"] == "goal", stderr
+    assert summary["path"]["final_distance_to_goal_m"] <= 1.0
+    # The tiny library's model is barely trained: feedback, not its accuracy, keeps the vehicle near the
+    # path, so only a loose bound here (closed-loop quality is measured by `vertiakd eval navigation`).
+    assert summary["path"]["mean_error_m"] < 0.5 * PATH_M, summary["path"]
+    assert 0 < summary["time_s"] < 30
+    prior = summary["prior"]
+    assert prior["source"] == "server" and prior["conditional"]
+    assert prior["library_version"] == fleet.active_version
+    # The server registered the vehicle and recorded its prior; the client cached the answer and bundle.
+    recorded = fleet.registry.list_priors(vehicle_id=VEHICLE)
+    assert [r.id for r in recorded] == [prior["request_id"]]
+    assert (cache / "priors" / VEHICLE / f"{prior['library_version']}.json").is_file()
+    assert Bundle.open(cache / "bundles" / prior["library_version"]).version == prior["library_version"]
+    # Both drives are logs of the usual format: the exploration (8 s) and the run itself.
+    explored, run = read_log(summary["files"]["explore"]), read_log(summary["files"]["run"])
+    assert len(explored) == 80 and explored.meta.vehicle_id == VEHICLE
+    assert len(run) >= 10 and run.meta.source == "client-navigation"
+    assert summary["rls"]["enabled"] and summary["rls"]["updates"] >= 1
+    assert summary["control"]["steps"] >= 5 and summary["control"]["command_latency_ms"] is not None
+    assert json.loads((out / "summary.json").read_text()) == summary
+
+
+@pytest.mark.system
+def test_a_stream_lost_for_a_second_stops_the_commands_which_then_resume(
+    sim: SimProcess, tiny_library: tuple[Path, Path]
+) -> None:
+    models = TrainedModels.from_bundle(Bundle.open(tiny_library[1]))
+    config = NavigationConfig(mppi=MPPIConfig(samples=64, horizon=15), lost_after_s=15.0)
+    path = ReferencePath.named("straight", 2 * PATH_M)
+    results: list[NavigationResult] = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with VehicleLink(VEHICLE, sim.endpoint) as link:
+        link.wait_for_vehicle(timeout=20)
+        navigator = Navigator(link, models, models.fleet_alpha, config=config)
+        runner = threading.Thread(target=lambda: results.append(navigator.run(path)), daemon=True)
+        runner.start()
+        try:
+            wait(lambda: navigator.steps >= 5, 60)
+            os.kill(sim.proc.pid, signal.SIGSTOP)
+            time.sleep(0.6)  # the client has seen the stream stop (stale after 0.5 s)
+            sent = link.sent
+            time.sleep(0.4)
+            assert link.sent == sent, "commands went on while the vehicle was silent"
+        finally:
+            os.kill(sim.proc.pid, signal.SIGCONT)
+            torch.set_num_threads(threads)
+        runner.join(timeout=90)
+        assert link.sent > sent, "commands never resumed"
+    assert not runner.is_alive() and results
+    summary = results[0].summary
+    assert results[0].success, summary
+    assert summary["stream"]["gaps"] == 1 and 0.9 <= summary["stream"]["gap_s"][0] < 2.0, summary["stream"]
+    # The stopped vehicle lost no state (its seq goes on), so its log stays one episode.
+    assert results[0].log is not None and results[0].log.meta.episode_end == {"0": "goal"}
+
+
+@pytest.mark.system
+def test_a_dead_server_falls_back_to_the_cached_prior(
+    sim: SimProcess, fleet: Any, tiny_library: tuple[Path, Path], tmp_path: Path
+) -> None:
+    data, bundle = tiny_library
+    cache = PriorCache(tmp_path / "cache")
+    given = next((data / "logs").glob("*.npz"))
+    first, _ = acquire_prior(fleet.url, fleet.keys["vehicle"], VEHICLE, lambda: read_log(given), cache)
+    assert first.source == "server" and first.response is not None
+
+    dead = f"http://127.0.0.1:{free_port()}"
+    # Without a cached prior, a library at hand still gives the fleet mean.
+    mean, log = acquire_prior(dead, "unused", "another-vehicle", pytest.fail, cache, bundle_dir=bundle)
+    assert mean.source == "fleet_mean" and log is None
+    assert mean.alpha.tolist() == TrainedModels.from_bundle(Bundle.open(bundle)).fleet_alpha.tolist()
+
+    args = ["--server", dead, "--vehicle-id", VEHICLE, "--zenoh", sim.endpoint, "--path", "straight"]
+    args += ["--path-length", str(PATH_M), "--cache", str(cache.root), "--out", str(tmp_path / "out"), *LIGHT]
+    summary, stderr = run_drive(args, fleet.keys["vehicle"])
+    assert summary["prior"]["source"] == "cache", stderr
+    assert summary["prior"]["request_id"] == first.response.request_id
+    assert summary["prior"]["alpha"] == [round(a, 6) for a in first.alpha.tolist()]
+    assert "unavailable" in stderr and "cached prior" in stderr
+    assert "explore" not in summary["files"], "no exploration when the server cannot take its log"
+    assert summary["success"], summary
+
+
+def wait(condition: Callable[[], bool], timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
