@@ -1,8 +1,4 @@
-"""``vertiakd demo``: the main job, end to end on embedded defaults.
-
-Today it runs what exists end to end: a small two-vehicle fleet dataset collected over one world on
-the quick preset, validated and summarised.
-"""
+"""``vertiakd demo``: the main job, end to end on embedded defaults (see vertiakd/experiments/demo.py)."""
 
 from __future__ import annotations
 
@@ -15,23 +11,31 @@ from vertiakd.cli import app
 
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("runs/demo"), "--out", help="where the demo writes its data"),
-    minutes: float = typer.Option(0.5, "--minutes", help="simulated minutes per vehicle"),
-    world: str = typer.Option("1:mid", "--world", help="SEED:DIFFICULTY of the demo world"),
+    out: Path = typer.Option(
+        Path("runs/demo"), "--out", help="where the demo writes registry, logs, results"
+    ),
+    vehicle: str = typer.Option(
+        "1.3,0.68,0.9", "--vehicle", help="the new vehicle: mass_scale,tire_friction,spring_scale"
+    ),
+    world: str = typer.Option("7:mid", "--world", help="SEED:DIFFICULTY the new vehicle drives"),
+    bundle: Path | None = typer.Option(None, "--bundle", help="fleet bundle (default: bundles/quick)"),
+    minutes: float = typer.Option(1.0, "--minutes", help="minutes of exploration for the prior"),
 ) -> None:
-    """Collect a small fleet dataset and print its summary."""
+    """Fleet server on SQLite + the quick library + a new vehicle's one-minute log -> its prior."""
+    import json
+
     from rich.console import Console
 
-    from sim.collect import collect, sample_fleet
-    from sim.terrain import WorldSpec
-    from vertiakd.logs import read_log, summarize
+    from vertiakd.config import VehicleConfig
+    from vertiakd.experiments.demo import run_demo
 
     console = Console()
-    fleet = [(f"train-{i}", c) for i, c in enumerate(sample_fleet(2, seed=0))]
-    console.rule("VertiAKD demo: collect a fleet dataset")
-    manifest = collect(fleet, [WorldSpec.parse(world)], out / "data", minutes=minutes, seed=0)
-    for entry in manifest.logs:
-        summary = summarize(read_log(out / "data" / entry.file))
-        console.print(f"[bold]{entry.file}[/bold] ({entry.wall_s:.1f} s wall)")
-        console.print_json(data=summary)
-    console.print(f"dataset written to {out / 'data'}")
+    try:
+        config = VehicleConfig.parse(vehicle)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--vehicle") from exc
+    results = run_demo(out, config, world, bundle, minutes, console)
+    (out / "priors.json").write_text(json.dumps(results, indent=1))
+    console.print(
+        f"priors written to {out / 'priors.json'}; the new vehicle's log is {out / 'novel_vehicle.npz'}"
+    )

@@ -1,0 +1,19 @@
+import numpy as np
+
+from vertiakd.bundle import Bundle
+from vertiakd.dataset import Dataset
+from vertiakd.experiments.demo import COMMITTED_BUNDLE
+from vertiakd.prior import PriorEngine
+
+
+def test_committed_quick_bundle_loads_and_serves_a_prior(tiny_library):
+    bundle = Bundle.open(COMMITTED_BUNDLE)  # verifies every file's hash
+    assert bundle.manifest.preset == "quick"
+    prov = bundle.manifest.provenance
+    assert prov["seed"] == 0 and prov["commit"] and prov["dataset_sha256"]
+    engine = PriorEngine.from_bundle(bundle)
+    log = Dataset.load(tiny_library[0]).logs[0]
+    res = engine.prior(log, log.meta.vehicle_config)
+    assert res.alpha_prior.shape == (engine.models.preset.function_encoder.n_basis,)
+    assert np.isfinite(res.alpha_prior).all()
+    assert abs(sum(d.weight for d in res.descriptors) - 1) < 1e-9
