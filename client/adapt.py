@@ -20,9 +20,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from vertiakd.autoencoder import TerrainEncoder
 from vertiakd.config import DT, PatchConfig
 from vertiakd.frames import relative_motion
-from vertiakd.function_encoder import combine, increment_targets
+from vertiakd.function_encoder import TerrainConditionedBasis, combine, increment_targets
 from vertiakd.logs import Log, LogMeta, make_log
 from vertiakd.patches import GridMap, crop_patches
 from vertiakd.pipeline import TrainedModels
@@ -125,16 +126,23 @@ class OnlineAdaptation:
     """RLS on the function-encoder coefficients from streamed transitions (Algorithm 1).
 
     Args:
-        models: the library (its basis, terrain encoders, ``rls`` preset and ridge lambda).
-        alpha_prior: (K_b,) initial coefficients.
+        basis, terrain: the library's function encoder and terrain encoders.
+        rls: the estimator, holding alpha (from the prior) and its covariance.
         enabled: False keeps alpha at the prior (only the prediction error is tracked).
     """
 
-    def __init__(self, models: TrainedModels, alpha_prior: Any, enabled: bool = True):
-        self.models, self.enabled = models, enabled
-        cfg = models.preset
-        self.rls = RLS.from_config(alpha_prior, cfg.rls, cfg.function_encoder.ridge_lambda)
+    def __init__(
+        self, basis: TerrainConditionedBasis, terrain: TerrainEncoder, rls: RLS, enabled: bool = True
+    ):
+        self.basis, self.terrain, self.rls, self.enabled = basis, terrain, rls, enabled
         self.errors: list[float] = []  # m, one-step position error of each transition before it is used
+
+    @classmethod
+    def from_models(cls, models: TrainedModels, alpha_prior: Any, enabled: bool = True) -> OnlineAdaptation:
+        """With the preset's ``rls`` settings and ridge lambda (P_0 = I / lambda)."""
+        cfg = models.preset
+        rls = RLS.from_config(alpha_prior, cfg.rls, cfg.function_encoder.ridge_lambda)
+        return cls(models.basis, models.terrain, rls, enabled)
 
     @property
     def alpha(self) -> np.ndarray:
@@ -149,10 +157,9 @@ class OnlineAdaptation:
     @torch.no_grad()
     def observe(self, transition: Transition) -> bool:
         """Score and (when enabled) learn from one transition; True when alpha changed."""
-        m = self.models
-        feats = m.terrain.embed_raw(transition.elev_patch[None], transition.rgb_patch[None])
+        feats = self.terrain.embed_raw(transition.elev_patch[None], transition.rgb_patch[None])
         x = torch.from_numpy(transition.x)[None]
-        G = m.basis(x, torch.from_numpy(transition.u)[None], feats.elev, feats.sem)  # (1, 6, K_b)
+        G = self.basis(x, torch.from_numpy(transition.u)[None], feats.elev, feats.sem)  # (1, 6, K_b)
         y = increment_targets(x.to(G), torch.from_numpy(transition.x_next)[None].to(G))
         residual = combine(G, torch.from_numpy(self.rls.alpha)) - y
         self.errors.append(float(residual[0, :3].norm()))

@@ -320,7 +320,9 @@ class Navigator:
         alpha_prior: (K_b,) starting coefficients.
         adapt: False keeps alpha at the prior (``--no-adapt``).
 
-    RLS goes on from run to run of one navigator; a new one starts again from ``alpha_prior``.
+    RLS goes on from run to run of one navigator; a new one starts again from ``alpha_prior``. On a
+    machine whose cores the vehicle shares, run with ``torch.set_num_threads(1)``: with every core
+    busy, two intra-op threads make these small tensor ops many times slower.
     """
 
     def __init__(
@@ -335,7 +337,7 @@ class Navigator:
     ):
         self.link, self.models, self.config = link, models, config or NavigationConfig()
         self.console = console or Console(stderr=True)
-        self.adaptation = OnlineAdaptation(models, alpha_prior, enabled=adapt)
+        self.adaptation = OnlineAdaptation.from_models(models, alpha_prior, enabled=adapt)
         self.dynamics = FunctionEncoderDynamics(
             models.basis,
             models.terrain,

@@ -5,6 +5,7 @@ updates reaching the traced step, and the predictive variance."""
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -64,6 +65,15 @@ def states(poses: list[list[float]]) -> torch.Tensor:
         row[[0, 1, 5]] = torch.tensor([x, y, yaw])
         row[6 + 3], row[6 + 4], row[6 + 6], row[6 + 7] = 0.05, -0.03, 0.1, 2.0
     return out
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    """One intra-op thread: on a busy 2-core machine, two make these small tensor ops many times slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
