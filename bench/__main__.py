@@ -8,7 +8,7 @@ import sys
 
 from bench.common import write
 
-BENCHMARKS = ("sim", "mppi", "server")
+BENCHMARKS = ("sim", "mppi", "server", "zenoh", "terrain")
 
 
 def main(names: list[str]) -> None:

@@ -18,6 +18,10 @@ and bounds; the cost is :class:`client.costs.NavigationCost` on a 20 m s-curve. 
   sizes (random weights), with the cheap terrain path its docstring describes: the map-wide terrain
   tokens are projected once, and each step crops K rotated token patches at the predicted poses.
 * ``proxy_traced``: the proxy through ``torch.jit.trace`` (one trace per K), MPPI unchanged.
+* ``client_dynamics``: the vehicle client's dynamics, :class:`client.dynamics.FunctionEncoderDynamics`
+  (quick sizes, random weights, traced), on a random local map of the preset's size; its per-map cost
+  (``TerrainField``: the map encoded in 4 orientations), paid once per control step, is
+  ``client_set_map_ms``.
 
 K = 256, 512 and 1024 on 2 threads; K = 256 on 1 thread and for the traced proxy.
 
@@ -42,7 +46,9 @@ import torch
 from torch import Tensor
 
 from client.costs import POSE_DIM, NavigationCost, ReferencePath
+from client.dynamics import FunctionEncoderDynamics
 from client.mppi import MPPI, Dynamics, MPPIConfig
+from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder
 from vertiakd.config import DT, NEXT_STATE_DIM, STATE_DIM, preset
 from vertiakd.frames import compose
 from vertiakd.function_encoder import TerrainConditionedBasis, TerrainTokens, initial_state, next_state
@@ -167,6 +173,30 @@ class EncoderDynamics:
         return _advance(pose, initial_state(x) + G @ self.alpha)
 
 
+def client_dynamics(seed: int = 0) -> tuple[FunctionEncoderDynamics, Callable[[], None]]:
+    """The client's dynamics at the quick preset's sizes (random weights) and its per-map step."""
+    torch.manual_seed(seed)
+    cfg = preset("quick")
+    basis = TerrainConditionedBasis.from_config(cfg.function_encoder, cfg.autoencoder.feature_shape)
+    elev, rgb = (ConvAutoencoder(kind, cfg.patch.size, cfg.autoencoder) for kind in ("elevation", "rgb"))
+    terrain = TerrainEncoder(elev, rgb, cfg.patch.elevation_scale)
+    dynamics = FunctionEncoderDynamics(basis, terrain, cfg.patch, torch.rand(basis.n_basis) / basis.n_basis)
+    n = cfg.patch.local_map_size
+    half = n * cfg.patch.resolution / 2
+    local_map = GridMap(
+        torch.cat([torch.randn(1, n, n) * 0.2, torch.rand(3, n, n) * 255]),
+        (-half, -half),
+        cfg.patch.resolution,
+    )
+    pose = torch.zeros(POSE_DIM)
+
+    def set_map() -> None:
+        dynamics.set_map(local_map, pose)
+
+    set_map()
+    return dynamics, set_map
+
+
 def _times_ms(*fns: Callable[[], object]) -> list[list[float]]:
     """Wall times (ms) of REPEATS calls of each function after WARMUP, interleaved so that a change
     in the machine's load hits every function alike."""
@@ -279,6 +309,7 @@ def run() -> dict[str, Any]:
     load_before = os.getloadavg()[0]
     path = ReferencePath.named("s-curve", 20.0)
     proxy, encoder = ProxyDynamics(), EncoderDynamics()
+    client, set_map = client_dynamics()
     out: dict[str, Any] = {"horizon": HORIZON, "repeats": REPEATS}
     previous = torch.get_num_threads()
     with torch.inference_mode():
@@ -292,6 +323,8 @@ def run() -> dict[str, Any]:
                 "proxy": _with_floor(_row(lambda k: proxy, path, samples), gflops),
                 "proxy_traced": _with_floor(_row(lambda k: _traced(proxy, k), path, (256,)), gflops),
                 "function_encoder": _row(lambda k: encoder, path, samples),
+                "client_dynamics": _row(lambda k: client, path, samples),
+                "client_set_map_ms": _stats(_times_ms(set_map)[0]),
             }
     torch.set_num_threads(previous)
     out["load_average_before_after"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
@@ -299,7 +332,7 @@ def run() -> dict[str, Any]:
     out["k256_median_ms"] = {
         f"threads={n}": {
             row: out[f"threads={n}"][row]["K=256"]["ours"]["median_ms"]
-            for row in ("proxy", "proxy_traced", "function_encoder")
+            for row in ("proxy", "proxy_traced", "function_encoder", "client_dynamics")
         }
         for n in THREADS
     }

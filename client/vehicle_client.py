@@ -64,6 +64,12 @@ class NavigationConfig(BaseModel):
     mppi: MPPIConfig = MPPIConfig()
     cost: NavigationCostConfig = NavigationCostConfig()
     yaw_bins: int = Field(default=4, ge=1, description="orientations of the terrain field (client.dynamics)")
+    field_refresh_m: float = Field(
+        default=1.0,
+        ge=0,
+        description="m the vehicle moves before the local map is encoded again around it (the field "
+        "covers the whole 12.8 m map; encoding it costs about 15 ms on one core)",
+    )
     cautious: bool = Field(
         default=False,
         description="carry the predictive variance diag(G P G^T) and add the cost's uncertainty term on "
@@ -368,7 +374,6 @@ class Navigator:
         gaps: list[float] = []
         history: deque[tuple[float, float, float, float]] = deque()  # (t, x, y, commanded speed m/s)
         lost_since: float | None = None
-        map_seq: int | None = None
         end = ""
         self.steps = 0
         self.console.print(f"navigating {path.length:.1f} m (adapt={self.adaptation.enabled})")
@@ -403,9 +408,9 @@ class Navigator:
             local_map = link.local_map
             if end or local_map is None:
                 continue
-            if local_map.seq != map_seq:
+            field = self.dynamics.field
+            if field is None or float((packed[:2] - field.centre).norm()) > cfg.field_refresh_m:
                 self.dynamics.set_map(local_map.grid_map(), packed[:6])
-                map_seq = local_map.seq
             u = controller.command(packed).numpy()
             link.command(u, newest.seq)
             history.append(
