@@ -204,7 +204,7 @@ class FunctionEncoderDynamics:
     (K_b, K_b) may be replaced at any time (RLS updates them).
 
     ``trace=True`` runs the step through ``torch.jit.trace`` (traced on the first call for each sample
-    count and map size; about 20% faster than eager on the CPU, which is mostly Python overhead).
+    count and map size; 10-20% faster than eager on the CPU: Python overhead).
     """
 
     def __init__(
