@@ -25,6 +25,7 @@ from client.link import VehicleLink
 from client.mppi import MPPIConfig
 from client.vehicle_client import NavigationConfig, NavigationResult, Navigator, PriorCache, acquire_prior
 from vertiakd.bundle import Bundle
+from vertiakd.config import MAX_SPEED_MPS
 from vertiakd.logs import read_log
 from vertiakd.pipeline import TrainedModels
 
@@ -99,7 +100,9 @@ def test_explores_gets_a_prior_and_drives_a_path_to_its_end(
     # The tiny library's model is barely trained: feedback, not its accuracy, keeps the vehicle near the
     # path, so only a loose bound here (closed-loop quality is measured by `vertiakd eval navigation`).
     assert summary["path"]["mean_error_m"] < 0.5 * PATH_M, summary["path"]
-    assert 0 < summary["time_s"] < 30
+    # Reaching the goal already means within the drive's time limit; how fast depends on the barely
+    # trained model and the machine's load, so only the physical floor is checked here.
+    assert summary["time_s"] >= PATH_M / MAX_SPEED_MPS
     prior = summary["prior"]
     assert prior["source"] == "server" and prior["conditional"]
     assert prior["library_version"] == fleet.active_version
