@@ -5,7 +5,6 @@ payloads and a clean close."""
 from __future__ import annotations
 
 import queue
-import socket
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -14,6 +13,7 @@ import numpy as np
 import pytest
 
 from client.link import VehicleLink, VehicleNotFound
+from vertiakd.experiments.processes import free_port
 from vertiakd.wire import (
     CommandMsg,
     LocalMapMsg,
@@ -31,12 +31,6 @@ from vertiakd.wire import (
 zenoh = pytest.importorskip("zenoh")
 
 VEHICLE = "link-test-1"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class FakeVehicle:

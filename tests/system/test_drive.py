@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -26,6 +25,7 @@ from client.mppi import MPPIConfig
 from client.vehicle_client import NavigationConfig, NavigationResult, Navigator, PriorCache, acquire_prior
 from vertiakd.bundle import Bundle
 from vertiakd.config import MAX_SPEED_MPS
+from vertiakd.experiments.processes import free_port, wait_listening
 from vertiakd.logs import read_log
 from vertiakd.pipeline import TrainedModels
 
@@ -37,12 +37,6 @@ CONFIG = "0.8,0.7,1.0"  # not one of the tiny library's vehicles
 VERTIAKD = str(Path(sys.executable).with_name("vertiakd"))
 LIGHT = ("--samples", "64", "--horizon", "15")  # MPPI small enough for a busy 2-core machine
 PATH_M = 6.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class SimProcess:
@@ -59,14 +53,7 @@ def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
     with log.open("wb") as err:
         proc = subprocess.Popen([*command, "--listen", f"tcp/127.0.0.1:{port}"], stdout=err, stderr=err)
     try:
-        deadline = time.monotonic() + 60
-        while True:  # connect only once it listens: a connector retries with a back-off of seconds
-            assert proc.poll() is None, f"sim exited early:\n{log.read_text()}"
-            assert time.monotonic() < deadline, f"sim never listened:\n{log.read_text()}"
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
+        wait_listening(proc, port, log, timeout=60)
         yield SimProcess(proc, f"tcp/127.0.0.1:{port}", log)
     finally:
         if proc.poll() is None:

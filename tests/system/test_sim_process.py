@@ -10,7 +10,6 @@ import json
 import math
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -25,6 +24,7 @@ import pytest
 from sim.process import LocalMapper, run_vehicle_process
 from sim.terrain import WorldSpec, generate
 from vertiakd.config import DT, MAX_SPEED_MPS, VehicleConfig, preset
+from vertiakd.experiments.processes import free_port, wait_listening
 from vertiakd.patches import GridMap
 from vertiakd.wire import (
     WATCHDOG_S,
@@ -48,12 +48,6 @@ VEHICLE_ID = "sys-test-1"
 V, YAW_RATE = 7, 6  # indices of v (m/s) and yaw rate (rad/s) in x_t
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture
 def sim_process(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], int, Path]]:
     port = free_port()
@@ -66,14 +60,7 @@ def sim_process(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], int, 
     with log.open("wb") as err, summary.open("wb") as out:
         proc = subprocess.Popen(command, stdout=out, stderr=err)
     try:
-        deadline = time.monotonic() + 40
-        while True:  # connect only once it listens: a connector retries with a back-off of seconds
-            assert proc.poll() is None, f"sim exited early:\n{log.read_text()}"
-            assert time.monotonic() < deadline, f"sim never listened:\n{log.read_text()}"
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
+        wait_listening(proc, port, log, timeout=40)
         yield proc, port, log
     finally:
         if proc.poll() is None:

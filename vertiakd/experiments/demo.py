@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -34,16 +33,11 @@ from sim.terrain import WorldSpec, generate
 from vertiakd.api import PriorResponse
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig, preset
+from vertiakd.experiments.processes import free_port
 from vertiakd.logs import Log, write_log
 
 COMMITTED_BUNDLE = Path(__file__).resolve().parents[2] / "bundles" / "quick"
 SERVER_START_TIMEOUT_S = 60.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextmanager
