@@ -22,7 +22,7 @@ import numpy as np
 from sim.terrain import World
 from sim.vehicle import FRONT, WHEELS, VehicleParams, build_model, default_config
 from vertiakd.config import CONTROL_DIM, DT, MAX_SPEED_MPS, MAX_STEER_RAD, PatchConfig, VehicleConfig
-from vertiakd.frames import quat_to_rpy, rpy_to_quat, state_vector, yaw_rate
+from vertiakd.frames import quat_to_rpy, relative_motion, rpy_to_quat, state_vector, wrap_angle, yaw_rate
 from vertiakd.patches import crop_patches
 
 START_MARGIN_M = 1.0  # m, start poses must lie this far inside the map border
@@ -89,6 +89,7 @@ class VehicleSim:
         self._grid = world.grid_map()
         self._surface = world.wheel_surface(self._params.wheel_radius)
         self._integral = 0.0  # m, speed error integral of the PI controller
+        self._prev_pose: np.ndarray | None = None  # pose at the start of the last control step
         self.reset()
 
     # --- properties ---------------------------------------------------------------------------
@@ -140,6 +141,7 @@ class VehicleSim:
         self._integral = 0.0
         self._run(round(p.settle_s / p.timestep))
         self.data.time = 0.0
+        self._prev_pose = None
 
     def step(self, u: np.ndarray) -> None:
         """Hold ``u = [steer, speed]`` (each clipped to [-1, 1]) for DT = 0.1 s."""
@@ -155,6 +157,7 @@ class VehicleSim:
         ratios = wheel_speed_ratios(steer_rad, self._params) / self._params.wheel_radius  # rad/m
         p = self._params
         batch_dt = p.timestep * p.control_substeps  # s
+        self._prev_pose = self.pose()
         for _ in range(self._batches):
             # Chassis-centre speed implied by the wheels (m/s); the ESC sees wheel speed, not ground speed.
             wheel_speed = float(np.mean(self.data.qvel[self._wheel_dofs] / ratios))  # m/s
@@ -208,11 +211,25 @@ class VehicleSim:
         return float(np.dot(self.data.qvel[:3], forward))
 
     def state(self) -> np.ndarray:
-        """(8,) float64 ``x_t = [0, 0, 0, roll, pitch, 0, yaw_rate, v]`` (rad, rad/s, m/s)."""
+        """(8,) float64 ``x_t = [0, 0, 0, roll, pitch, 0, yaw_rate, v]`` (rad, rad/s, m/s).
+
+        ``yaw_rate`` and ``v`` are the rates over the control step that ended at t: dyaw / DT and the
+        forward displacement in the gravity-aligned frame of t-1 over DT. That is exactly how a
+        model rollout forms its next state from a predicted x_{t+1}
+        (:func:`vertiakd.function_encoder.next_state`), so a model sees the same kind of input when it is
+        fitted on logged transitions as when it predicts many steps ahead. (With the instantaneous speed
+        instead, the lag between the two made one-step fits drift over 64 steps.) Right after a reset,
+        with no step behind it, the instantaneous rates are used.
+        """
         rpy = quat_to_rpy(np.asarray(self.data.qpos[3:7], dtype=np.float64))
-        # Free joint: qvel[3:6] is the angular velocity in the chassis frame.
-        rate = yaw_rate(rpy, np.asarray(self.data.qvel[3:6], dtype=np.float64))
-        return np.asarray(state_vector(rpy[0], rpy[1], rate, self.longitudinal_speed()), dtype=np.float64)
+        if self._prev_pose is None:
+            # Free joint: qvel[3:6] is the angular velocity in the chassis frame.
+            rate = yaw_rate(rpy, np.asarray(self.data.qvel[3:6], dtype=np.float64))
+            speed = self.longitudinal_speed()
+        else:
+            motion = relative_motion(self._prev_pose, self.pose())
+            rate, speed = float(wrap_angle(motion[5])) / DT, float(motion[0]) / DT
+        return np.asarray(state_vector(rpy[0], rpy[1], rate, speed), dtype=np.float64)
 
     def patches(self) -> tuple[np.ndarray, np.ndarray]:
         """Vehicle-aligned patches at the current pose: (S, S) float16 elevation in m relative to the

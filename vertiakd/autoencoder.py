@@ -64,9 +64,11 @@ def _downsamplings(patch_size: int, feature_shape: tuple[int, int, int]) -> int:
 class ConvAutoencoder(nn.Module):
     """Convolutional autoencoder for one patch kind.
 
-    Encoder: 3x3 conv -> ``n`` stride-2 4x4 convs (``n = log2(S / H)``) -> 3x3 conv to C channels, GELU
-    between layers and none on the features. The decoder mirrors it with transposed convs and ends in
-    Tanh because inputs lie in [-1, 1].
+    Encoder: ``n`` stride-2 4x4 convs (``n = log2(S / H)``, the first from the input channels) -> 3x3
+    conv to C channels, GELU between layers and none on the features. No layer runs at the full patch
+    resolution: on a CPU the served prior encodes 2 x 600 patches per request, and a full-resolution
+    stem cost most of that time. The decoder mirrors the encoder with transposed convs and ends in Tanh
+    because inputs lie in [-1, 1].
     """
 
     def __init__(self, kind: PatchKind, patch_size: int, cfg: AutoencoderConfig):
@@ -78,13 +80,16 @@ class ConvAutoencoder(nn.Module):
         self.feature_shape: tuple[int, int, int] = cfg.feature_shape
         c_in, hid, c_feat = CHANNELS[kind], cfg.hidden, cfg.feature_shape[0]
         n_down = _downsamplings(patch_size, cfg.feature_shape)
-        enc: list[nn.Module] = [nn.Conv2d(c_in, hid, 3, padding=1), nn.GELU()]
+        if n_down < 1:
+            raise ValueError(f"the feature map {cfg.feature_shape} must be smaller than the {patch_size} px patch")
+        enc: list[nn.Module] = []
         dec: list[nn.Module] = [nn.Conv2d(c_feat, hid, 3, padding=1), nn.GELU()]
-        for _ in range(n_down):
-            enc += [nn.Conv2d(hid, hid, 4, stride=2, padding=1), nn.GELU()]
-            dec += [nn.ConvTranspose2d(hid, hid, 4, stride=2, padding=1), nn.GELU()]
+        for i in range(n_down):
+            enc += [nn.Conv2d(c_in if i == 0 else hid, hid, 4, stride=2, padding=1), nn.GELU()]
+            last = i == n_down - 1
+            dec.append(nn.ConvTranspose2d(hid, c_in if last else hid, 4, stride=2, padding=1))
+            dec.append(nn.Tanh() if last else nn.GELU())
         enc.append(nn.Conv2d(hid, c_feat, 3, padding=1))
-        dec += [nn.Conv2d(hid, c_in, 3, padding=1), nn.Tanh()]
         self.encoder = nn.Sequential(*enc)
         self.decoder = nn.Sequential(*dec)
 

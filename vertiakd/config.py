@@ -237,11 +237,23 @@ def _quick() -> Preset:
     return Preset(
         name="quick",
         patch=PatchConfig(size=32, resolution=0.1, local_map_size=128),
-        # Measured on the shared 2-core machine (one torch thread, others busy): an autoencoder step at
-        # batch 64 costs ~60 ms and an encoder iteration at batch 128, L = 64 ~0.6-0.9 s, so these
-        # budgets are ~1 min per autoencoder and ~4-5 min for the encoder.
-        autoencoder=AutoencoderConfig(feature_shape=(8, 8, 8), hidden=16, steps=800),
-        encoder=EncoderConfig(pool_refresh=100, max_iters=300, eval_every=30, eval_windows=512),
+        # Measured on the 2-core machine (one torch thread): encoding the 2 x 600 patches of a one-minute
+        # log costs ~13 ms with this encoder (the served prior does it per request) and a training step
+        # at batch 64 ~12 ms. With ~100x fewer steps than the paper, Adam runs at 1e-3, not 1e-4.
+        autoencoder=AutoencoderConfig(feature_shape=(4, 8, 8), hidden=8, steps=2000, lr=1e-3),
+        # Two blocks of a narrower FFN halve an iteration (~0.3 s at batch 64 on one thread); at the
+        # paper's lr 1e-4 a few hundred iterations left the held-out separation negative (-0.11), at 2e-3
+        # it reached 0.25 in 1000 iterations with descriptors that follow the vehicles.
+        encoder=EncoderConfig(
+            blocks=2,
+            ffn=64,
+            lr=2e-3,
+            batch=64,
+            pool_refresh=100,
+            max_iters=1200,
+            eval_every=50,
+            eval_windows=512,
+        ),
         descriptors=DescriptorConfig(pca_dims=8, k_max=8, swd_projections=64, window_stride=16),
         function_encoder=FunctionEncoderConfig(hidden=64, steps=600),
         rls=RLSConfig(),

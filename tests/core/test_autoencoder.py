@@ -24,7 +24,7 @@ def _patches(n: int, size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return elev, rgb.astype(np.uint8)
 
 
-@pytest.mark.parametrize(("name", "features"), [("quick", (8, 8, 8)), ("paper", (18, 16, 16))])
+@pytest.mark.parametrize(("name", "features"), [("quick", (4, 8, 8)), ("paper", (18, 16, 16))])
 def test_feature_maps_have_the_preset_shape(name, features):
     cfg = preset(name)
     size = cfg.patch.size
@@ -44,7 +44,8 @@ def test_elevation_and_rgb_encoders_share_their_architecture():
     shapes_r = [tuple(p.shape) for p in rgb.encoder.parameters()]
     assert [type(m) for m in elev.encoder] == [type(m) for m in rgb.encoder]
     # Identical except the input channels of the first convolution.
-    assert shapes_e[0] == (16, 1, 3, 3) and shapes_r[0] == (16, 3, 3, 3)
+    hid = cfg.autoencoder.hidden
+    assert shapes_e[0] == (hid, 1, 4, 4) and shapes_r[0] == (hid, 3, 4, 4)
     assert shapes_e[1:] == shapes_r[1:]
 
 
@@ -90,9 +91,9 @@ def test_terrain_embedding_from_raw_patches():
     feats = encoder.embed_raw(elev, rgb, batch=3)
     c, h, w = p.autoencoder.feature_shape
     assert feats.elev.shape == feats.sem.shape == (7, c, h, w)
-    assert encoder.vector_dim == 2 * c * h * w == 1024
+    assert encoder.vector_dim == 2 * c * h * w == 512
     vec = feats.vector()
-    assert vec.shape == (7, 1024)
+    assert vec.shape == (7, 512)
     torch.testing.assert_close(vec[:, : c * h * w], feats.elev.flatten(1))
     torch.testing.assert_close(vec[:, c * h * w :], feats.sem.flatten(1))
     elev_tokens, sem_tokens = feats.tokens()

@@ -137,7 +137,7 @@ def test_mud_slips_more_than_rock(flat):
         slip = []
         for _ in range(15):
             sim.step(np.array([0.0, 0.8]))
-            slip.append(sim.wheel_speeds().mean() - sim.state()[7])  # m/s, rim minus ground speed
+            slip.append(sim.wheel_speeds().mean() - sim.longitudinal_speed())  # m/s, rim minus ground speed
         mu = 0.75 * flat.spec.classes[flat.spec.class_index(name)].friction
         np.testing.assert_allclose(sim.model.pair_friction[:, :2], mu)
         results[name] = (float(np.mean(slip)), sim.pose()[0])
