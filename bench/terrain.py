@@ -5,7 +5,7 @@ publishes, encoded once in ``yaw_bins`` orientations. Training re-crops a patch 
 every predicted pose and re-encodes it (:class:`vertiakd.pipeline.MapTerrain`). For W windows of T = 20
 steps (the MPPI horizon) drawn from the dataset's logs, both roll the function encoder out from the true
 start with the recorded controls (the library's fleet-mean alpha); the field is built from the local map
-the vehicle process would publish at the window's start (:class:`sim.process.LocalMapper`).
+the vehicle process would publish at the window's start (:class:`sim.node.LocalMapper`).
 
 Figures, medians over the windows: the distance (m) between the two predicted positions after 1 step
 and after T, for yaw_bins = 1, 2, 4 and 8, beside the model's own error (exact terrain against the
@@ -28,7 +28,7 @@ import torch
 
 from bench.server import BUNDLE_ENV, DEFAULT_BUNDLE
 from client.dynamics import FunctionEncoderDynamics
-from sim.process import LocalMapper
+from sim.node import LocalMapper
 from vertiakd.bundle import Bundle
 from vertiakd.dataset import Dataset
 from vertiakd.frames import compose

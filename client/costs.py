@@ -206,6 +206,10 @@ class ReferencePath:
         """A named path (see :meth:`named`, of arc length ``length`` m) or a waypoint file."""
         if str(spec) in NAMED_PATHS:
             return cls.named(str(spec), length)
+        if not Path(spec).is_file():
+            raise ValueError(
+                f"path {str(spec)!r} is neither a named path ({', '.join(NAMED_PATHS)}) nor a waypoint file"
+            )
         return cls.from_file(spec)
 
 

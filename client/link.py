@@ -1,4 +1,8 @@
-"""The vehicle client's Zenoh side: one vehicle's state and local map in, commands and resets out.
+"""The vehicle client's link to one vehicle: state and local map in, commands and resets out.
+
+:class:`Link` is what the client (:mod:`client.vehicle_client`) asks of a link; :class:`VehicleLink` is
+the Zenoh one, to a vehicle process or a real vehicle, and :class:`sim.inprocess.InProcessLink` steps a
+simulated vehicle in the caller's thread (the evaluations):
 
     with VehicleLink("rover-1", "tcp/127.0.0.1:7447") as link:
         link.wait_for_vehicle(timeout=20)
@@ -21,7 +25,7 @@ import math
 import threading
 import time
 from collections import deque
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import zenoh
@@ -48,12 +52,39 @@ STALE_S = 0.5  # s of wall time without a state after which the stream counts as
 _QUEUED = 1000  # states kept for a caller that falls behind (100 s at 10 Hz); older ones are dropped
 
 
+class Link(Protocol):
+    """One vehicle as the client sees it; every call is on the client's thread.
+
+    ``states`` returns every state since the last call, oldest first, waiting up to ``timeout`` s for
+    one (empty: the stream delivered nothing); ``stream_age`` is the wall time (s) since the newest state
+    arrived; ``command`` answers a state (its seq, or None) with u (2,) = [steer, speed] in [-1, 1];
+    ``reset`` puts the vehicle at (x m, y m, yaw rad), or its own start pose, in a new episode.
+    """
+
+    vehicle_id: str
+    stale_s: float  # s of wall time without a state after which the stream counts as stopped
+
+    def wait_for_vehicle(self, timeout: float = 20.0) -> StateMsg: ...
+
+    def states(self, timeout: float) -> list[StateMsg]: ...
+
+    @property
+    def local_map(self) -> LocalMapMsg | None: ...
+
+    @property
+    def stream_age(self) -> float: ...
+
+    def command(self, u: np.ndarray, state_seq: int | None) -> CommandMsg: ...
+
+    def reset(self, start: tuple[float, float, float] | None = None, timeout: float = 5.0) -> ResetReply: ...
+
+
 class VehicleNotFound(TimeoutError):
     """The vehicle's liveliness token or first state did not arrive in time."""
 
 
 class VehicleLink:
-    """A Zenoh session bound to one vehicle id (see the module docstring).
+    """A Zenoh session bound to one vehicle id (see the module docstring); a :class:`Link`.
 
     Args:
         vehicle_id: the vehicle's id (:func:`vertiakd.wire.check_vehicle_id`).

@@ -14,7 +14,8 @@
    vehicle's watchdog brakes), and resumes with a fresh plan when the stream returns.
 4. The run is recorded as a log of the usual format and summarised as JSON.
 
-Everything runs on the caller's thread; :class:`~client.link.VehicleLink` queues what Zenoh delivers.
+Everything runs on the caller's thread, over a :class:`~client.link.Link`: :class:`~client.link.VehicleLink`
+queues what Zenoh delivers, :class:`sim.inprocess.InProcessLink` steps a simulated vehicle in lockstep.
 Times in results are the vehicle's (``StateMsg.t``), so they do not depend on the simulator's rate.
 """
 
@@ -37,7 +38,7 @@ from rich.console import Console
 from client.adapt import OnlineAdaptation, TransitionRecorder
 from client.costs import NavigationCost, NavigationCostConfig, ReferencePath
 from client.dynamics import FunctionEncoderDynamics, planar_variance
-from client.link import VehicleLink
+from client.link import Link, VehicleLink
 from client.mppi import MPPI, MPPIConfig
 from client.sdk import ApiError, FleetClient
 from vertiakd import api
@@ -87,7 +88,7 @@ class NavigationConfig(BaseModel):
 
 
 def explore(
-    link: VehicleLink,
+    link: Link,
     patch: PatchConfig,
     duration_s: float = EXPLORE_S,
     *,
@@ -321,7 +322,7 @@ class Navigator:
     """MPPI with the function encoder along a path, RLS adapting alpha from the stream (module docstring).
 
     Args:
-        link: an open link to the vehicle.
+        link: an open link to the vehicle (Zenoh or in-process).
         models: the library.
         alpha_prior: (K_b,) starting coefficients.
         adapt: False keeps alpha at the prior (``--no-adapt``).
@@ -333,7 +334,7 @@ class Navigator:
 
     def __init__(
         self,
-        link: VehicleLink,
+        link: Link,
         models: TrainedModels,
         alpha_prior: Any,
         *,
@@ -354,8 +355,16 @@ class Navigator:
         )
         self.steps = 0  # control steps of the current run, readable from another thread
 
-    def run(self, path: ReferencePath, *, reset: bool = True, world_id: str = "unknown") -> NavigationResult:
-        """Drive ``path`` (from its start when ``reset``) until the goal or another end of the run."""
+    def run(
+        self,
+        path: ReferencePath,
+        *,
+        reset: bool = True,
+        start: tuple[float, float, float] | None = None,
+        world_id: str = "unknown",
+    ) -> NavigationResult:
+        """Drive ``path`` until the goal or another end of the run; when ``reset``, from ``start``
+        (x m, y m, yaw rad; default :func:`path_start`), else from wherever the vehicle is."""
         cfg, link = self.config, self.link
         cost = NavigationCost(path, cfg.cost, uncertainty=planar_variance if cfg.cautious else None)
         controller = MPPI(self.dynamics, cost.running, cost.terminal, cfg.mppi)
@@ -363,9 +372,9 @@ class Navigator:
         self._warm_up(controller)
         episode = None
         if reset:
-            reply = link.reset(path_start(path))
+            reply = link.reset(start or path_start(path))
             if not reply.ok:
-                raise RuntimeError(f"the vehicle refused to reset to the path start: {reply.reason}")
+                raise RuntimeError(f"the vehicle refused to reset to the run's start: {reply.reason}")
             episode = reply.episode
         first = self._first_state(episode)
         recorder.push(first, link.local_map)
@@ -523,6 +532,8 @@ class Navigator:
             "control": {
                 "steps": len(step_ms),
                 "step_ms": percentiles(step_ms),
+                # Plans that took longer than a control period: in real time their command is late.
+                "steps_over_dt": sum(ms > DT * 1e3 for ms in step_ms),
                 "command_latency_ms": percentiles(latency, 1e3),
                 "samples": self.config.mppi.samples,
                 "horizon": self.config.mppi.horizon,

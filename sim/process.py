@@ -9,10 +9,12 @@ Every step (DT = 0.1 s simulated, DT / rate of wall time) the process
 3. steps the simulator and publishes a :class:`~vertiakd.wire.StateMsg`, and every ``map_every`` steps
    (default: every step, 10 Hz) a :class:`~vertiakd.wire.LocalMapMsg`.
 
-The local map is a world-aligned window of ``PatchConfig.local_map_size`` cells at
-``PatchConfig.resolution`` m/cell (12.8 m square in both presets, so MPPI sees 6.4 m ahead), snapped to
-multiples of that resolution from the world origin so consecutive windows share cells; outside the
-world the border cells are repeated.
+The vehicle itself (stepping, resets, the messages) is a :class:`sim.node.VehicleNode`; this module
+is its Zenoh transport and real-time loop. The local map is a world-aligned window of
+``PatchConfig.local_map_size`` cells at ``PatchConfig.resolution`` m/cell (12.8 m square in both
+presets, so MPPI sees 6.4 m ahead), snapped to multiples of that resolution from the world origin so
+consecutive windows share cells (:class:`sim.node.LocalMapper`); outside the world the border cells are
+repeated.
 
 Commands arrive on a callback subscriber, which stamps them on arrival: for a command echoing a state
 seq, ``arrival - publish stamp of that state`` (both on this process's clock) is the state -> command
@@ -37,22 +39,18 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 import zenoh
 from rich.console import Console
 from rich.markup import escape
 
-from sim.env import SimulationError, VehicleSim
+from sim.env import VehicleSim
+from sim.node import VehicleNode
 from sim.terrain import World, WorldSpec, generate
-from vertiakd.config import CONTROL_DIM, DT, PatchConfig, VehicleConfig
-from vertiakd.patches import GridMap
+from vertiakd.config import DT, PatchConfig, VehicleConfig
 from vertiakd.wire import (
     WATCHDOG_S,
     CommandMsg,
-    LocalMapMsg,
-    ResetReply,
     ResetRequest,
-    StateMsg,
     alive_key,
     check_vehicle_id,
     cmd_key,
@@ -66,7 +64,6 @@ SWITCH_INTERVAL_S = 1e-4  # s, GIL switch interval while the loop runs (Python's
 STATUS_EVERY_S = 10.0  # s of wall time between status lines
 _PUBLISHED_KEPT = 64  # recent state stamps kept to match command echoes (6.4 s at 10 Hz)
 _LATENCIES_KEPT = 100_000  # latency samples kept for the report
-_BRAKE = np.zeros(CONTROL_DIM, dtype=np.float32)  # [steer, speed]: centred, stop
 
 
 @dataclass(frozen=True)
@@ -93,42 +90,6 @@ class ProcessReport:
             "p99_ms": float(np.percentile(ms, 99)),
             "max_ms": float(ms.max()),
         }
-
-
-class LocalMapper:
-    """World-aligned windows of ``size`` x ``size`` cells at ``resolution`` m/cell around the vehicle.
-
-    The world raster is resampled once onto a lattice of that resolution anchored at the grid origin;
-    every window is then a slice of it (about 1 ms for 512 x 512, against 60 ms for resampling each
-    step), snapped to that lattice. Axes follow :class:`~vertiakd.patches.GridMap` (rows +y, columns +x);
-    cells off the world repeat the border.
-    """
-
-    def __init__(self, grid: GridMap, resolution: float, size: int):
-        if size < 1 or resolution <= 0:
-            raise ValueError(f"local map needs size >= 1 and resolution > 0, got {size} and {resolution}")
-        self.resolution, self.size, self.origin = resolution, size, grid.origin
-        x0, x1, y0, y1 = grid.extent
-        nx, ny = (math.floor((hi - lo) / resolution + 1e-6) + 1 for lo, hi in ((x0, x1), (y0, y1)))
-        wy, wx = torch.meshgrid(
-            y0 + torch.arange(ny, dtype=torch.float64) * resolution,
-            x0 + torch.arange(nx, dtype=torch.float64) * resolution,
-            indexing="ij",
-        )
-        values = grid.sample(wx, wy).numpy()  # (ny, nx, 4)
-        self._elevation = np.ascontiguousarray(values[..., 0], dtype=np.float32)
-        self._rgb = np.clip(np.rint(values[..., 1:4]), 0, 255).astype(np.uint8)
-
-    def window(self, x: float, y: float) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
-        """Around (x, y) m, which falls in cell (size // 2, size // 2): elevation (size, size) float32 m
-        (absolute), rgb (size, size, 3) uint8, and the origin (m) of cell (0, 0)."""
-        gx, gy = self.origin
-        j0 = round((x - gx) / self.resolution) - self.size // 2
-        i0 = round((y - gy) / self.resolution) - self.size // 2
-        rows = np.clip(np.arange(i0, i0 + self.size), 0, self._elevation.shape[0] - 1)[:, None]
-        cols = np.clip(np.arange(j0, j0 + self.size), 0, self._elevation.shape[1] - 1)[None, :]
-        origin = (gx + j0 * self.resolution, gy + i0 * self.resolution)
-        return self._elevation[rows, cols], self._rgb[rows, cols], origin
 
 
 class _Inbox:
@@ -177,28 +138,20 @@ class _Inbox:
 
 
 class _Vehicle:
-    """One vehicle's state machine on an open session: steps, watchdog, resets, publishing."""
+    """One vehicle node on an open session: the watchdog, Zenoh resets and publishing."""
 
     def __init__(
         self,
         session: zenoh.Session,
-        sim: VehicleSim,
-        vehicle_id: str,
-        patch: PatchConfig,
+        node: VehicleNode,
         inbox: _Inbox,
         rate: float,
         map_every: int,
-        start: tuple[float, float, float],
         console: Console,
     ):
-        self.sim, self.vehicle_id, self.patch, self.inbox = sim, vehicle_id, patch, inbox
-        self.rate, self.map_every, self.start, self.console = rate, map_every, start, console
-        self.mapper = LocalMapper(sim.world.grid_map(), patch.resolution, patch.local_map_size)
-        self.seq = 0
-        self.episode = 0
-        self.braking = True
-        self.applied = _BRAKE
-        self.steps = self.watchdog_stops = self.resets = 0
+        self.node, self.inbox, self.rate, self.map_every, self.console = node, inbox, rate, map_every, console
+        self.watchdog_stops = 0
+        vehicle_id = node.vehicle_id
         self.state_pub = session.declare_publisher(state_key(vehicle_id), express=True)
         self.map_pub = session.declare_publisher(map_key(vehicle_id))
         self.subscriber = session.declare_subscriber(cmd_key(vehicle_id), inbox.on_sample)
@@ -211,54 +164,27 @@ class _Vehicle:
 
     def tick(self) -> None:
         """One period: serve resets, or apply the newest command (or brake) for one step; publish."""
-        self.seq += 1
         if self._serve_resets():
             self.publish()
             return
         u, age = self.inbox.newest()
         braking = u is None or age * self.rate > WATCHDOG_S
-        if braking != self.braking:
+        if braking != self.node.braking:
             if braking:
                 self.watchdog_stops += 1
                 self.console.print(f"[yellow]watchdog: no command for {WATCHDOG_S} s, braking[/yellow]")
             else:
                 self.console.print("commands flowing")
-        self.braking = braking
-        self.applied = _BRAKE if u is None or braking else u
-        try:
-            self.sim.step(self.applied)
-        except SimulationError as exc:
-            self.console.print(f"[red]{escape(str(exc))}; resetting to the start pose[/red]")
-            self.sim.reset(*self.start)
-            self.episode += 1
-        self.steps += 1
+        self.node.step(None if braking else u)
         self.publish()
 
     def publish(self) -> None:
         """StateMsg now, and the LocalMapMsg on every ``map_every``-th seq."""
         stamp = time.time()
-        pose = self.sim.pose()
-        msg = StateMsg(
-            vehicle_id=self.vehicle_id,
-            seq=self.seq,
-            t=self.sim.time,
-            stamp=stamp,
-            episode=self.episode,
-            rolled_over=self.sim.rolled_over,
-            braking=self.braking,
-            command_latency=self.inbox.last_latency,
-            pose=pose,
-            x=self.sim.state(),
-            u=self.applied,
-        )
-        self.inbox.published(self.seq, stamp)
-        self.state_pub.put(msg.encode())
-        if self.seq % self.map_every == 0:
-            elevation, rgb, origin = self.mapper.window(pose[0], pose[1])
-            window = LocalMapMsg(
-                self.vehicle_id, self.seq, self.sim.time, origin, self.patch.resolution, elevation, rgb
-            )
-            self.map_pub.put(window.encode())
+        self.inbox.published(self.node.seq, stamp)
+        self.state_pub.put(self.node.state(stamp, self.inbox.last_latency).encode())
+        if self.node.seq % self.map_every == 0:
+            self.map_pub.put(self.node.local_map().encode())
 
     def _serve_resets(self) -> bool:
         """Answer every pending reset query; True when the vehicle was reset."""
@@ -267,16 +193,11 @@ class _Vehicle:
             try:
                 payload = query.payload
                 request = ResetRequest.decode(payload.to_bytes()) if payload else ResetRequest()
-                self.sim.reset(*(request.start or self.start))
-            except ValueError as exc:  # a bad payload or a start pose off the map
-                reply = ResetReply(self.vehicle_id, False, str(exc), self.episode, self.sim.pose())
+            except ValueError as exc:
+                reply = self.node.refusal(str(exc))
             else:
-                self.episode += 1
-                self.resets += 1
-                served = True
-                reply = ResetReply(self.vehicle_id, True, "", self.episode, self.sim.pose())
-                where = np.round(self.sim.pose()[[0, 1, 5]], 2).tolist()
-                self.console.print(f"reset to (x, y, yaw) {where}, episode {self.episode}")
+                reply = self.node.reset(request.start)
+                served |= reply.ok
             query.reply(query.key_expr, reply.encode())
             query.drop()
         return served
@@ -338,7 +259,8 @@ def run_vehicle_process(
     began = time.monotonic()
     try:
         with zenoh.open(conf) as session:
-            car = _Vehicle(session, sim, vehicle_id, patch, inbox, rate, map_every, start, console)
+            node = VehicleNode(sim, vehicle_id, patch, start, console)
+            car = _Vehicle(session, node, inbox, rate, map_every, console)
             console.print(
                 f"vehicle [bold]{vehicle_id}[/bold] {vehicle.label()} on {built.spec.world_id} at "
                 f"{rate:g}x real time; listen {listen or 'loopback (ephemeral port)'}, "
@@ -347,8 +269,8 @@ def run_vehicle_process(
             try:
                 car.publish()
                 next_tick = last_status = time.monotonic()
-                status_steps = car.steps
-                while not stop.is_set() and car.steps < max_steps:
+                status_steps = node.steps
+                while not stop.is_set() and node.steps < max_steps:
                     next_tick += period
                     delay = next_tick - time.monotonic()
                     if delay > 0:
@@ -361,11 +283,11 @@ def run_vehicle_process(
                     now = time.monotonic()
                     if now - last_status >= STATUS_EVERY_S:
                         console.print(
-                            f"t={now - began:.0f} s: {(car.steps - status_steps) / (now - last_status):.1f} "
-                            f"steps/s, {inbox.commands} commands, braking={car.braking}, "
+                            f"t={now - began:.0f} s: {(node.steps - status_steps) / (now - last_status):.1f} "
+                            f"steps/s, {inbox.commands} commands, braking={node.braking}, "
                             f"latency {_ms(inbox.last_latency)}"
                         )
-                        last_status, status_steps = now, car.steps
+                        last_status, status_steps = now, node.steps
             finally:
                 car.close()
     finally:
@@ -374,12 +296,12 @@ def run_vehicle_process(
             signal.signal(sig, handler)
     return ProcessReport(
         vehicle_id=vehicle_id,
-        steps=car.steps,
+        steps=node.steps,
         wall_s=time.monotonic() - began,
         commands=inbox.commands,
         invalid_commands=inbox.invalid,
         watchdog_stops=car.watchdog_stops,
-        resets=car.resets,
+        resets=node.resets,
         overruns=overruns,
         command_latency=tuple(inbox.latencies),
     )

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -56,6 +57,19 @@ class PriorResult:
     @property
     def retained(self) -> list[int]:
         return [d.descriptor for d in self.descriptors if d.retained]
+
+    def record(self) -> dict[str, Any]:
+        """JSON-able: everything but the embeddings."""
+        return {
+            "conditional": self.conditional,
+            "windows": self.windows,
+            "retained": self.retained,
+            "descriptors": [asdict(d) for d in self.descriptors],
+            "alpha_prior": self.alpha_prior.tolist(),
+            "ood_score": self.ood_score,
+            "out_of_distribution": self.out_of_distribution,
+            "warnings": self.warnings,
+        }
 
 
 class PriorEngine:

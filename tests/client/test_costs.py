@@ -133,6 +133,10 @@ def test_bad_path_files_are_refused_naming_the_file(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match=message) as err:
             ReferencePath.from_file(f)
         assert f.name in str(err.value)
+    # A misspelt name or a missing file: neither is a path.
+    for spec in ("s-curv", str(tmp_path / "missing.csv")):
+        with pytest.raises(ValueError, match="neither a named path .straight, s-curve, loop. nor a waypoint"):
+            ReferencePath.load(spec)
 
 
 def test_path_cost_grows_with_the_distance_to_the_path() -> None:

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from sim.process import LocalMapper, run_vehicle_process
+from sim.node import LocalMapper
+from sim.process import run_vehicle_process
 from sim.terrain import WorldSpec, generate
 from vertiakd.config import DT, MAX_SPEED_MPS, VehicleConfig, preset
 from vertiakd.experiments.processes import free_port, wait_listening

@@ -1,5 +1,5 @@
 """``vertiakd eval``: the paper's experiments on a trained library. Each experiment is one command of
-``eval_app``; ``vertiakd eval prediction`` is Table I."""
+``eval_app``; ``vertiakd eval prediction`` is Table I, ``vertiakd eval navigation`` Table III."""
 
 from __future__ import annotations
 
@@ -77,4 +77,87 @@ def prediction(
                 f"{a['best_retained_mse']:.4f} ({100 * a['gain_over_best_retained']:+.1f}%), From Scratch "
                 f"{a['scratch_mse']:.4f}"
             )
+    console.print(f"report written to {out / 'report.md'} ({results['wall_s']['total']:.0f} s)")
+
+
+@eval_app.command("navigation")
+def navigation(
+    bundle: Path = typer.Option(..., "--bundle", help="bundle directory (vertiakd train's OUT/bundle)"),
+    vehicle: list[str] = typer.Option(
+        ..., "--vehicle", help="vehicle mass_scale,tire_friction,spring_scale; repeat for several"
+    ),
+    world: str | None = typer.Option(
+        None, "--world", help="seen world SEED:DIFFICULTY (default: the bundle's first training world)"
+    ),
+    unseen_world: str | None = typer.Option(
+        None,
+        "--unseen-world",
+        help="unseen world SEED:DIFFICULTY (default: the seed after the training worlds', at 'mid')",
+    ),
+    trials: int = typer.Option(5, "--trials", min=1, help="trials per vehicle, world and mode (paper: 5)"),
+    path: str = typer.Option(
+        "s-curve", "--path", help="reference path: straight, s-curve, loop (centred on the map), or a file"
+    ),
+    path_length: float = typer.Option(20.0, "--path-length", help="m, length of a named path"),
+    nominal_speed: float = typer.Option(
+        1.0, "--nominal-speed", help="m/s; the time limit is the path length at this speed"
+    ),
+    explore_s: float = typer.Option(60.0, "--explore-s", help="s of exploration for the prior in each world"),
+    samples: int = typer.Option(256, "--samples", help="MPPI samples K"),
+    horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
+    study: bool = typer.Option(
+        True, "--study/--no-study", help="also the one-step model error with RLS on and off"
+    ),
+    seed: int = typer.Option(0, "--seed", help="seed of exploration, start poses and MPPI"),
+    threads: int = typer.Option(
+        1, "--threads", help="torch threads (one avoids contention on a shared 2-core machine)"
+    ),
+    out: Path = typer.Option(..., "--out", help="folder for report.md, results.json, PNGs and logs"),
+) -> None:
+    """Table III: closed-loop MPPI navigation with the adapted (RLS) and the fixed prior, in a seen and an
+    unseen world, on novel vehicles run in this process."""
+    import torch
+    from rich.console import Console
+
+    from sim.terrain import WorldSpec
+    from vertiakd.config import VehicleConfig
+    from vertiakd.experiments.navigation import MODES, ROLES, NavigationSettings, run_navigation
+
+    torch.set_num_threads(threads)
+    console = Console()
+
+    option = "--vehicle"  # the option being parsed, named in its error
+    try:
+        configs = [VehicleConfig.parse(v) for v in vehicle]
+        option = "--world"
+        seen = WorldSpec.parse(world) if world is not None else None
+        option = "--unseen-world"
+        unseen = WorldSpec.parse(unseen_world) if unseen_world is not None else None
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint=option) from exc
+    try:
+        settings = NavigationSettings(
+            trials=trials,
+            path=path,
+            path_length_m=path_length,
+            nominal_speed_mps=nominal_speed,
+            explore_s=explore_s,
+            samples=samples,
+            horizon=horizon,
+            seed=seed,
+            study=study,
+        )
+        settings.reference()  # a bad path fails here, before any driving
+        results = run_navigation(bundle, configs, out, settings, seen, unseen, console)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    for v in results["vehicles"]:
+        for role in ROLES:
+            w = v["worlds"][role]
+            cells = []
+            for mode in MODES:
+                m = w["modes"][mode]["metrics"]
+                hd = "–" if m["hausdorff_m"] is None else f"{m['hausdorff_m']['mean']:.2f} m"
+                cells.append(f"{mode} {m['successes']}/{m['trials']} (HD {hd})")
+            console.print(f"{v['label']} {role} {w['world_id']}: " + ", ".join(cells))
     console.print(f"report written to {out / 'report.md'} ({results['wall_s']['total']:.0f} s)")

@@ -2,9 +2,10 @@
 simulator.
 
 For every novel vehicle configuration: collect its sinusoidal exploration in the given worlds (default:
-the bundle's training worlds plus one unseen world, :func:`default_worlds`), assign whole episodes to one
-role each (:func:`split_episodes`): adaptation data, a From Scratch training set and held-out evaluation
-windows; then score ``horizon``-step autoregressive predictions (terrain re-read at predicted poses) of
+the bundle's training worlds plus one unseen world, :func:`vertiakd.experiments.worlds.default_worlds`),
+assign whole episodes to one role each (:func:`split_episodes`): adaptation data, a From Scratch
+training set and held-out evaluation windows; then score ``horizon``-step autoregressive predictions
+(terrain re-read at predicted poses) of
 
 * **VertiAKD**: ``alpha_prior`` from :class:`vertiakd.prior.PriorEngine` on ``adapt_trajectories``
   trajectories (paper: three) and on ``adapt_minutes`` of driving, with the configuration given
@@ -25,7 +26,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -47,10 +47,12 @@ from sim.terrain import WorldSpec
 from vertiakd.bundle import Bundle
 from vertiakd.config import DT, Preset, VehicleConfig
 from vertiakd.dataset import Dataset
+from vertiakd.experiments.worlds import default_worlds, trained_on
 from vertiakd.frames import compose, relative_motion
 from vertiakd.function_encoder import (
     TerrainConditionedBasis,
     TrajectorySegments,
+    combine,
     fit_coefficients,
     increment_targets,
     prediction_errors,
@@ -61,9 +63,6 @@ from vertiakd.logs import Log
 from vertiakd.pipeline import MapTerrain, Rows, TrainedModels, chunk_starts, log_features
 from vertiakd.prior import PriorEngine, PriorResult
 
-# The unseen world added to the training worlds by default: the next seed, at this difficulty.
-UNSEEN_DIFFICULTY = "mid"
-_WORLD_ID = re.compile(r"^w(\d+)-(flat|low|mid|high)$")
 ROLES = ("adaptation", "scratch", "evaluation", "unused")
 PRIOR_SETS = ("trajectories", "minute")  # the adaptation subsets a prior is built from
 MODES = {"c": "config given", "u": "no config"}
@@ -112,28 +111,7 @@ class PredictionSettings:
             raise ValueError(f"prediction settings must be positive: {', '.join(bad)}")
 
 
-# --- Worlds and vehicles ---------------------------------------------------------------------------
-
-
-def training_worlds(bundle: Bundle) -> list[WorldSpec]:
-    """The bundle's training worlds from its provenance; refuses ids that are not ``w<seed>-<difficulty>``
-    (a custom world spec: pass the worlds explicitly)."""
-    specs = []
-    for world_id in bundle.manifest.provenance.get("worlds", []):
-        match = _WORLD_ID.match(world_id)
-        if match is None:
-            raise ValueError(f"training world {world_id!r} has a custom spec; name the worlds with --world")
-        specs.append(WorldSpec.parse(f"{match.group(1)}:{match.group(2)}"))
-    if not specs:
-        raise ValueError("the bundle's provenance names no training worlds; name the worlds with --world")
-    return specs
-
-
-def default_worlds(bundle: Bundle) -> list[WorldSpec]:
-    """The training worlds plus one unseen world (the next unused seed at ``UNSEEN_DIFFICULTY``)."""
-    train = training_worlds(bundle)
-    unseen = WorldSpec.parse(f"{max(w.seed for w in train) + 1}:{UNSEEN_DIFFICULTY}")
-    return [*train, unseen]
+# --- Vehicles --------------------------------------------------------------------------------------
 
 
 def training_vehicles(bundle: Bundle) -> dict[str, VehicleConfig]:
@@ -300,25 +278,17 @@ class OneStep:
         residual = self.G @ alpha.to(self.G) - self.y
         return (1 - residual.square().mean(0) / self.y.var(0)).tolist()
 
+    def position_errors(self, alpha: torch.Tensor) -> np.ndarray:
+        """(n,) m, |[dx, dy, dz] predicted - true| of each transition under ``alpha`` (K_b,): the error
+        :class:`client.adapt.OnlineAdaptation` tracks."""
+        return (combine(self.G, alpha) - self.y)[:, :3].norm(dim=1).numpy()
+
 
 @contextmanager
 def _timed(seconds: dict[str, float], phase: str) -> Iterator[None]:
     start = time.perf_counter()
     yield
     seconds[phase] = round(time.perf_counter() - start, 2)
-
-
-def _prior_record(res: PriorResult) -> dict[str, Any]:
-    return {
-        "conditional": res.conditional,
-        "windows": res.windows,
-        "retained": res.retained,
-        "descriptors": [asdict(d) for d in res.descriptors],
-        "alpha_prior": res.alpha_prior.tolist(),
-        "ood_score": res.ood_score,
-        "out_of_distribution": res.out_of_distribution,
-        "warnings": res.warnings,
-    }
 
 
 def _model_key(family: str, mode: str = "", subset: str = "") -> str:
@@ -470,7 +440,7 @@ def evaluate_vehicle(
             "shortfalls": split.shortfalls,
             "episodes": {role: [asdict(e) for e in refs] for role, refs in split.roles.items()},
         },
-        "priors": {key: _prior_record(res) for key, res in priors.items()},
+        "priors": {key: res.record() for key, res in priors.items()},
         "scratch_training": {"first_loss": scratch.losses[0], "final_loss": scratch.losses[-1]},
         "models": results,
         "acceptance": _acceptance(results, priors),
@@ -563,7 +533,7 @@ def run_prediction(
 ) -> dict[str, Any]:
     """Table I for every ``novel`` configuration: collect (under ``out_dir/novel``), evaluate, then write
     ``report.md``, ``results.json`` and the PNG plots to ``out_dir``. Returns the results document.
-    ``worlds`` default to :func:`default_worlds`.
+    ``worlds`` default to :func:`vertiakd.experiments.worlds.default_worlds`.
     """
     if not novel:
         raise ValueError("name at least one novel vehicle configuration")
@@ -576,7 +546,7 @@ def run_prediction(
     worlds = list(worlds) if worlds else default_worlds(bundle)
     fleet = training_vehicles(bundle)
     nearest = [nearest_training_vehicle(c, fleet) for c in novel]
-    trained_on = set(bundle.manifest.provenance.get("worlds", []))
+    training = trained_on(bundle)
 
     runs: list[VehicleRun] = []
     collect_s: list[float] = []
@@ -620,7 +590,7 @@ def run_prediction(
     results = {
         "bundle": {"dir": str(bundle_dir), "version": bundle.version, "preset": cfg.name},
         "settings": asdict(settings),
-        "worlds": [{"world_id": w.world_id, "in_training": w.world_id in trained_on} for w in worlds],
+        "worlds": [{"world_id": w.world_id, "in_training": w.world_id in training} for w in worlds],
         "metric": {
             "headline": "predicted vs true pose after each step, relative to the window's start pose, "
             "[x, y, z] m^2 and [roll, pitch, yaw] rad^2, mean over the 6 components and "
