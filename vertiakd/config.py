@@ -255,7 +255,8 @@ def _quick() -> Preset:
             eval_windows=512,
         ),
         descriptors=DescriptorConfig(pca_dims=8, k_max=8, swd_projections=64, window_stride=16),
-        function_encoder=FunctionEncoderConfig(hidden=64, steps=600),
+        # ~0.15 s per step on one thread: 1500 steps are ~4 min.
+        function_encoder=FunctionEncoderConfig(hidden=64, steps=1500, lr=3e-3),
         rls=RLSConfig(),
         collect=CollectConfig(
             worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=36.0

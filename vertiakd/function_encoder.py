@@ -571,7 +571,8 @@ def train_function_encoder(
     on their one-step basis outputs, the rest are rolled out for ``cfg.rollout_steps`` steps with the
     terrain re-cropped and re-encoded at the predicted poses by ``terrain_fn(world_ids, poses)`` (called
     without gradients). The loss is the MSE of the predicted x_{t+1} over the rollout, each component
-    divided by its standard deviation in the data. Adam with ``cfg.lr`` for ``cfg.steps`` steps.
+    divided by its standard deviation in the data. Adam from ``cfg.lr`` for ``cfg.steps`` steps, with cosine
+    decay to ``cfg.lr / 10``.
     ``basis`` continues training a given model; otherwise one is built and its normalisation fitted.
     """
     if not groups:
@@ -607,6 +608,10 @@ def train_function_encoder(
     all_next = torch.cat([seg.x_next.flatten(0, 1) for seg in groups.values()])
     loss_scale = all_next.std(0).clamp_min(1e-4).to(basis.x_mean)  # m, rad per x_{t+1} component
     optimizer = torch.optim.Adam(basis.parameters(), lr=cfg.lr)
+    # Cosine decay to lr / 10: a fixed, short budget (quick preset) ends on small steps instead of noise.
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimizer, T_max=max(1, cfg.steps), eta_min=cfg.lr / 10
+    )
     n_desc = min(cfg.descriptors_per_step, len(names))
     n_ex, n_q, steps = cfg.example_traj, cfg.traj_per_descriptor - cfg.example_traj, cfg.rollout_steps
 
@@ -639,6 +644,7 @@ def train_function_encoder(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        schedule.step()
         losses.append(float(loss.detach()))
         if progress is not None:
             progress(step + 1, cfg.steps, losses[-1])
