@@ -81,7 +81,9 @@ class ConvAutoencoder(nn.Module):
         c_in, hid, c_feat = CHANNELS[kind], cfg.hidden, cfg.feature_shape[0]
         n_down = _downsamplings(patch_size, cfg.feature_shape)
         if n_down < 1:
-            raise ValueError(f"the feature map {cfg.feature_shape} must be smaller than the {patch_size} px patch")
+            raise ValueError(
+                f"the feature map {cfg.feature_shape} must be smaller than the {patch_size} px patch"
+            )
         enc: list[nn.Module] = []
         dec: list[nn.Module] = [nn.Conv2d(c_feat, hid, 3, padding=1), nn.GELU()]
         for i in range(n_down):
