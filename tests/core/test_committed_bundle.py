@@ -1,6 +1,7 @@
 import numpy as np
 
 from vertiakd.bundle import Bundle
+from vertiakd.config import preset
 from vertiakd.dataset import Dataset
 from vertiakd.experiments.demo import COMMITTED_BUNDLE
 from vertiakd.prior import PriorEngine
@@ -11,6 +12,8 @@ def test_committed_quick_bundle_loads_and_serves_a_prior(tiny_library):
     assert bundle.manifest.preset == "quick"
     prov = bundle.manifest.provenance
     assert prov["seed"] == 0 and prov["commit"] and prov["dataset_sha256"]
+    # Trained with today's quick preset: a preset change without a retrained bundle fails here.
+    assert prov["config_digest"] == bundle.manifest.config_digest == preset("quick").digest
     engine = PriorEngine.from_bundle(bundle)
     log = Dataset.load(tiny_library[0]).logs[0]
     res = engine.prior(log, log.meta.vehicle_config)
