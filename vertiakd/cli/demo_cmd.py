@@ -11,31 +11,76 @@ from vertiakd.cli import app
 
 @app.command()
 def demo(
-    out: Path = typer.Option(
-        Path("runs/demo"), "--out", help="where the demo writes registry, logs, results"
-    ),
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="run folder: registry, logs, plot, summary"),
+    bundle: Path | None = typer.Option(None, "--bundle", help="fleet bundle (default: bundles/quick)"),
     vehicle: str = typer.Option(
         "1.3,0.68,0.9", "--vehicle", help="the new vehicle: mass_scale,tire_friction,spring_scale"
     ),
-    world: str = typer.Option("7:mid", "--world", help="SEED:DIFFICULTY the new vehicle drives"),
-    bundle: Path | None = typer.Option(None, "--bundle", help="fleet bundle (default: bundles/quick)"),
-    minutes: float = typer.Option(1.0, "--minutes", help="minutes of exploration for the prior"),
+    world: str = typer.Option("7:mid", "--world", help="SEED:DIFFICULTY the new vehicle drives in"),
+    path: str = typer.Option(
+        "s-curve", "--path", help="reference path: straight, s-curve, loop, or a .csv / .json waypoint file"
+    ),
+    path_length: float = typer.Option(12.0, "--path-length", help="m, length of a named path"),
+    time_limit: float = typer.Option(40.0, "--time-limit", help="s of vehicle time to reach the goal"),
+    explore_s: float = typer.Option(60.0, "--explore-s", help="s of exploration for the prior"),
+    samples: int = typer.Option(
+        128, "--samples", help="MPPI samples K (128 plans within the 0.1 s period on 2 busy cores)"
+    ),
+    horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
 ) -> None:
-    """Fleet server on SQLite + the quick library + a new vehicle's one-minute log -> its prior."""
-    import json
+    """Fleet server + a simulated new vehicle over Zenoh + the vehicle client: prior, then MPPI with RLS.
 
+    The defaults (a minute of exploration, then 12 m at 10 Hz) take about a minute and a half on 2 CPU
+    cores. Every process it starts is stopped when it ends, also on Ctrl-C (or SIGTERM) and on errors."""
+    import signal
+
+    import httpx
+    import torch
+    import zenoh
     from rich.console import Console
 
-    from vertiakd.config import VehicleConfig
-    from vertiakd.experiments.demo import run_demo
+    from client.link import VehicleNotFound
+    from client.sdk import ApiError
+    from vertiakd.bundle import BundleError
+    from vertiakd.experiments.demo import COMMITTED_BUNDLE, DemoSettings, run_demo
 
     console = Console()
     try:
-        config = VehicleConfig.parse(vehicle)
+        settings = DemoSettings(
+            out=out,
+            bundle=bundle or COMMITTED_BUNDLE,
+            vehicle=vehicle,
+            world=world,
+            path=path,
+            path_length_m=path_length,
+            time_limit_s=time_limit,
+            explore_s=explore_s,
+            samples=samples,
+            horizon=horizon,
+        )
     except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--vehicle") from exc
-    results = run_demo(out, config, world, bundle, minutes, console)
-    (out / "priors.json").write_text(json.dumps(results, indent=1))
-    console.print(
-        f"priors written to {out / 'priors.json'}; the new vehicle's log is {out / 'novel_vehicle.npz'}"
-    )
+        raise typer.BadParameter(str(exc)) from exc
+    torch.set_num_threads(1)  # the vehicle process and the server share the cores with the client
+
+    def interrupt(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    def logs() -> str:
+        written = [str(p) for p in (out / "server.log", out / "vehicle.log") if p.is_file()]
+        return f" (logs: {', '.join(written)})" if written else ""
+
+    # SIGTERM would end Python without running the cleanups that stop the children.
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        run_demo(settings, console)
+    except KeyboardInterrupt as exc:
+        console.print("[yellow]interrupted: every process the demo started is stopped[/yellow]")
+        raise typer.Exit(130) from exc
+    except ApiError as exc:
+        console.print(f"error: the fleet server refused: {exc}{logs()}", markup=False)
+        raise typer.Exit(1) from exc
+    except (VehicleNotFound, TimeoutError, RuntimeError, BundleError, httpx.HTTPError, zenoh.ZError) as exc:
+        console.print(f"error: {exc}{logs()}", markup=False)
+        raise typer.Exit(1) from exc
+    finally:
+        signal.signal(signal.SIGTERM, previous)
