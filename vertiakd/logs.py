@@ -1,6 +1,8 @@
 """The log format: one file format for sim recordings, training datasets and uploads.
 
-A log is a compressed ``.npz`` (never pickled) holding one vehicle's transitions in one world:
+A log is an ``.npz`` (never pickled) holding one vehicle's transitions in one world. Members are
+written stored, not deflated: terrain patches shrink by ~11% compressed while decompressing a one-minute
+upload cost 48 ms of the server's prior request against 7 ms stored. Compressed archives are read too.
 
 =============  ========  ===============  ==========================================================
 field          dtype     shape            meaning
@@ -214,11 +216,11 @@ def write_log(path: str | os.PathLike[str], log: Log) -> Path:
 
 
 def log_bytes(log: Log) -> bytes:
-    """The log file's bytes (what an upload sends)."""
+    """The log file's bytes (what an upload sends), members stored (see the module docstring)."""
     meta = np.frombuffer(log.meta.model_dump_json().encode(), dtype=np.uint8)
     buf = io.BytesIO()
     payload: dict[str, Any] = {"metadata": meta, **log.arrays()}
-    np.savez_compressed(buf, **payload)
+    np.savez(buf, **payload)
     return buf.getvalue()
 
 

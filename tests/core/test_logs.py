@@ -1,5 +1,6 @@
 import io
 import json
+import zipfile
 
 import numpy as np
 import pytest
@@ -59,6 +60,16 @@ def test_round_trip_is_exact(tmp_path):
     assert back.meta == log.meta
     assert read_log(log_bytes(log)).meta == log.meta
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_logs_are_written_stored_and_compressed_ones_still_read():
+    log = make_log(_meta(), **_arrays())
+    with zipfile.ZipFile(io.BytesIO(log_bytes(log))) as zf:
+        assert {info.compress_type for info in zf.infolist()} == {zipfile.ZIP_STORED}
+    meta = json.loads(log.meta.model_dump_json())
+    compressed = read_log(_raw_file(log.arrays(), meta))
+    for name, arr in log.arrays().items():
+        np.testing.assert_array_equal(getattr(compressed, name), arr)
 
 
 def test_windows_stay_inside_episodes():
