@@ -15,8 +15,8 @@ and bounds; the cost is :class:`client.costs.NavigationCost` on a 20 m s-curve. 
   (``GridMap.sample``, i.e. ``grid_sample``). As in the real model, the part of the first layer fed by
   the inputs held over the step (x_t, u, terrain) is computed once per step, not at every RK4 stage.
 * ``function_encoder``: :class:`vertiakd.function_encoder.TerrainConditionedBasis` at the quick preset's
-  sizes (random weights), with the cheap terrain path its docstring describes: the map-wide terrain
-  tokens are projected once, and each step crops K rotated token patches at the predicted poses.
+  sizes (random weights) on a map-wide feature map: each step crops K rotated feature patches at the
+  predicted poses.
 * ``proxy_traced``: the proxy through ``torch.jit.trace`` (one trace per K), MPPI unchanged.
 * ``client_dynamics``: the vehicle client's dynamics, :class:`client.dynamics.FunctionEncoderDynamics`
   (quick sizes, random weights, traced), on a random local map of the preset's size; its per-map cost
@@ -51,7 +51,7 @@ from client.mppi import MPPI, Dynamics, MPPIConfig
 from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder
 from vertiakd.config import DT, NEXT_STATE_DIM, STATE_DIM, preset
 from vertiakd.frames import compose
-from vertiakd.function_encoder import TerrainConditionedBasis, TerrainTokens, initial_state, next_state
+from vertiakd.function_encoder import TerrainConditionedBasis, initial_state, next_state
 from vertiakd.integrators import rk4_step
 from vertiakd.patches import GridMap, patch_offsets
 
@@ -135,7 +135,7 @@ class ProxyDynamics:
 
 
 class EncoderDynamics:
-    """The function encoder as MPPI dynamics, terrain tokens cropped per step from a projected map."""
+    """The function encoder as MPPI dynamics, feature patches cropped per step from a map-wide feature map."""
 
     def __init__(self, seed: int = 0) -> None:
         torch.manual_seed(seed)  # the module's own initialisation draws from the global generator
@@ -144,31 +144,30 @@ class EncoderDynamics:
         self.basis = TerrainConditionedBasis.from_config(cfg.function_encoder, self.feature_shape).eval()
         self.alpha = torch.rand(self.basis.n_basis) / self.basis.n_basis
         c, h, w = self.feature_shape
-        # Each token pixel spans patch side / feature side; the map-wide token grid has that spacing and
+        # Each feature pixel spans patch side / feature side; the map-wide grid has that spacing and
         # twice the local map's extent, so that rollouts stay on it.
         res = cfg.patch.size * cfg.patch.resolution / h
         tiles = 2 * math.ceil(cfg.patch.local_map_size * cfg.patch.resolution / (h * res))
-        maps = torch.randn(2, tiles * tiles, c, h, w)  # elevation and semantic features, tile by tile
-        # The projection is per pixel, so projecting tiles of the feature shape projects the whole map.
-        tokens = torch.cat(list(self.basis.project_terrain(maps[0], maps[1])), -1)  # (tiles^2, h*w, 4D)
-        hwc = tokens.reshape(tiles, tiles, h, w, -1).permute(0, 2, 1, 3, 4).reshape(tiles * h, tiles * w, -1)
+        maps = torch.randn(2, tiles, tiles, c, h, w)  # elevation and semantic features, tile by tile
+        hwc = maps.permute(1, 4, 2, 5, 0, 3).reshape(tiles * h, tiles * w, 2 * c)
         half = tiles * h * res / 2
         # Channels-last storage: grid_sample then reads each point's channels from one place (~25% faster).
-        self.tokens = GridMap(hwc.contiguous().permute(2, 0, 1), (-half, -half), res)
+        self.features = GridMap(hwc.contiguous().permute(2, 0, 1), (-half, -half), res)
         self.forward, self.left = patch_offsets(h, res)
 
-    def _crop(self, pose: Tensor) -> TerrainTokens:
-        """Token patches (K, h*w, D) x 4 at the poses, rows forward and columns left of each vehicle."""
+    def _crop(self, pose: Tensor) -> tuple[Tensor, Tensor]:
+        """Elevation and semantic feature patches (K, C, h, w) at the poses, rows forward, columns left."""
         yaw = pose[:, 5, None, None]
-        c, s = torch.cos(yaw), torch.sin(yaw)
-        wx = pose[:, 0, None, None] + c * self.forward - s * self.left
-        wy = pose[:, 1, None, None] + s * self.forward + c * self.left
-        values = self.tokens.sample(wx, wy).flatten(1, 2)  # (K, h*w, 4D)
-        return TerrainTokens(*values.chunk(4, -1))
+        cos, sin = torch.cos(yaw), torch.sin(yaw)
+        wx = pose[:, 0, None, None] + cos * self.forward - sin * self.left
+        wy = pose[:, 1, None, None] + sin * self.forward + cos * self.left
+        values = self.features.sample(wx, wy).permute(0, 3, 1, 2)  # (K, 2C, h, w)
+        c = self.feature_shape[0]
+        return values[:, :c], values[:, c:]
 
     def __call__(self, state: Tensor, u: Tensor, t: int) -> Tensor:
         pose, x = _split(state)
-        h = self.basis.features(x, u, self._crop(pose))
+        h = self.basis.features(x, u, *self._crop(pose))
         G = self.basis.increments(x, h)  # (K, 6, K_b)
         return _advance(pose, initial_state(x) + G @ self.alpha)
 

@@ -16,8 +16,7 @@ heading ``2 pi k / yaw_bins`` the map is resampled onto a lattice whose rows run
 whose columns run to its left (the patch axes of :mod:`vertiakd.patches`), centred on the vehicle, with
 elevation relative to the terrain under the vehicle, and encoded. A sample's terrain tokens are then
 the feature cells at the world points of its patch's feature grid, read bilinearly from the two bins
-nearest its yaw and blended linearly in yaw; :meth:`TerrainConditionedBasis.project_terrain` is per
-pixel, so projecting the read features equals reading projected ones.
+nearest its yaw and blended linearly in yaw, then attended to by the basis on their raw channels.
 
 The approximation, against exact re-crop + re-encode: features near a patch's border see the terrain
 beyond it (a patch's encoder sees zero padding there), elevation is relative to the terrain under the
@@ -39,7 +38,7 @@ from torch import Tensor, nn
 from vertiakd.autoencoder import TerrainEncoder
 from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, PatchConfig
 from vertiakd.frames import compose
-from vertiakd.function_encoder import TerrainConditionedBasis, TerrainTokens, initial_state, next_state
+from vertiakd.function_encoder import TerrainConditionedBasis, initial_state, next_state
 from vertiakd.patches import GridMap, normalize_elevation, normalize_rgb, patch_offsets
 from vertiakd.wire import POSE_DIM
 
@@ -162,12 +161,6 @@ class TerrainField:
             self.atlas, self.centre, poses.to(torch.float32), self.offsets, self.cell_m, self.yaw_bins
         )
 
-    def tokens(self, poses: Tensor) -> TerrainTokens:
-        """Projected terrain tokens at world poses (N, 6), each (N, h*w, feature_dim)."""
-        feats = self.features(poses)
-        c = feats.shape[1] // 2
-        return self.basis.project_terrain(feats[:, :c], feats[:, c:])
-
 
 class _Step(nn.Module):
     """One dynamics step as a function of its tensor inputs only, so that it can be traced once and then
@@ -186,8 +179,7 @@ class _Step(nn.Module):
         pose, x = state[:, :POSE_DIM], state[:, POSE_DIM:PACKED_DIM]
         feats = read_features(atlas, centre, pose, self.offsets, self.cell_m, self.yaw_bins)
         c = feats.shape[1] // 2
-        tokens = self.basis.project_terrain(feats[:, :c], feats[:, c:])
-        G = self.basis.increments(x, self.basis.features(x, u, tokens))  # (K, 6, K_b)
+        G = self.basis.increments(x, self.basis.features(x, u, feats[:, :c], feats[:, c:]))  # (K, 6, K_b)
         x_next = initial_state(x) + G @ alpha
         parts = [compose(pose, x_next), next_state(x_next, DT)]
         if state.shape[1] > PACKED_DIM:

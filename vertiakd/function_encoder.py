@@ -19,10 +19,12 @@ Terrain
 -------
 Elevation and semantic autoencoder features arrive as spatial maps (N, C, H, W) (preset
 ``autoencoder.feature_shape``). Each goes through its own cross-attention branch: one query per sample
-from the state-control features, keys and values from the H*W spatial tokens of C channels.
-:meth:`TerrainConditionedBasis.project_terrain` is a per-pixel affine map, so it commutes with bilinear
-resampling; a caller that evaluates many poses on one map (MPPI) may project a map-wide feature map
-once and resample keys and values instead of re-projecting every patch.
+from the state-control features, keys and values from the H*W spatial tokens of C channels, each an
+affine map of its token (channel normalisation folded in) plus, for keys, a learnt position embedding.
+Because both maps are affine, attention runs on the raw C channels without forming the (N, H*W, D)
+keys and values: ``q . k_j = (W_k^T q) . f_j + q . pos_j + const`` (the constant cancels in the
+softmax) and ``sum_j a_j v_j = W_v (sum_j a_j f_j) + b_v``. That is exact, and with C = 4 channels
+against D = 16 it moves several times less memory, which is what a batched MPPI step pays for.
 """
 
 from __future__ import annotations
@@ -84,15 +86,6 @@ def next_state(x_next: Tensor, dt: float = DT) -> Tensor:
 
 
 # --- The basis ------------------------------------------------------------------------------------
-
-
-class TerrainTokens(NamedTuple):
-    """Projected terrain tokens of both branches, each (N, H*W, D) with D the feature width."""
-
-    elev_keys: Tensor
-    elev_values: Tensor
-    sem_keys: Tensor
-    sem_values: Tensor
 
 
 def _stacked(n_basis: int, fan_in: int, fan_out: int) -> nn.Parameter:
@@ -244,49 +237,39 @@ class TerrainConditionedBasis(nn.Module):
 
     # -- evaluation -----------------------------------------------------------------------------
 
-    def project_terrain(self, elev: Tensor, sem: Tensor) -> TerrainTokens:
-        """Terrain feature maps (N, C, H, W) each -> keys and values (N, H*W, D) of both branches.
+    def features(self, x: Tensor, u: Tensor, elev: Tensor, sem: Tensor) -> Tensor:
+        """h = [state features, control features, fused terrain feature] (N, 3 * feature_dim).
 
-        Per-pixel affine (channel normalisation, then a linear map), hence commutes with resampling.
+        x (N, 8), u (N, 2), terrain feature maps elev and sem (N, C, H, W) (see the module docstring for
+        how the attention runs on their raw channels).
         """
-        c, h, w = self.feature_shape
-        _check_shape(elev, (None, c, h, w), "elevation features")
-        _check_shape(sem, (elev.shape[0], c, h, w), "semantic features")
-        d = self.feature_dim
-
-        def tokens(feats: Tensor, mean: Tensor, std: Tensor, proj: nn.Linear) -> tuple[Tensor, Tensor]:
-            # The channel normalisation is folded into the projection: one pass over the tokens.
-            weight = proj.weight / std  # (2D, C)
-            bias = proj.bias - weight @ mean
-            kv = F.linear(feats.to(mean).flatten(2).transpose(1, 2), weight, bias)  # (N, H*W, 2D)
-            return kv[..., :d], kv[..., d:]
-
-        ek, ev = tokens(elev, self.elev_mean, self.elev_std, self.elev_kv)
-        sk, sv = tokens(sem, self.sem_mean, self.sem_std, self.sem_kv)
-        return TerrainTokens(ek, ev, sk, sv)
-
-    def features(self, x: Tensor, u: Tensor, terrain: TerrainTokens) -> Tensor:
-        """h = [state features, control features, fused terrain feature] (N, 3 * feature_dim)."""
         _check_shape(x, (None, STATE_DIM), "x")
-        _check_shape(u, (x.shape[0], CONTROL_DIM), "u")
-        tokens = self.feature_shape[1] * self.feature_shape[2]
-        for t, name in zip(terrain, TerrainTokens._fields, strict=True):
-            _check_shape(t, (x.shape[0], tokens, self.feature_dim), name)
+        n = x.shape[0]
+        _check_shape(u, (n, CONTROL_DIM), "u")
+        c, hh, ww = self.feature_shape
+        _check_shape(elev, (n, c, hh, ww), "elevation features")
+        _check_shape(sem, (n, c, hh, ww), "semantic features")
+        d = self.feature_dim
         hx = torch.tanh(self.state_enc((x.to(self.x_mean) - self.x_mean) / self.x_std))
         hu = torch.tanh(self.control_enc(u.to(self.x_mean)))
         q_in = torch.cat([hx, hu], -1)
-        scale = 1.0 / math.sqrt(self.feature_dim)
+        scale = 1.0 / math.sqrt(d)
 
-        def attend(query: nn.Linear, keys: Tensor, values: Tensor, pos: Tensor) -> Tensor:
+        def attend(
+            query: nn.Linear, feats: Tensor, mean: Tensor, std: Tensor, proj: nn.Linear, pos: Tensor
+        ) -> Tensor:
+            weight = proj.weight / std  # (2D, C): channel normalisation folded into the projection
+            w_k, w_v = weight[:d], weight[d:]
+            b_v = proj.bias[d:] - w_v @ mean
+            f = feats.to(mean).flatten(2)  # (N, C, HW) raw tokens
             q = query(q_in) * scale  # (N, D)
-            logits = torch.baddbmm(
-                (q @ pos.T).unsqueeze(1), q.unsqueeze(1), keys.mT
-            )  # q.(k + pos), (N, 1, HW)
-            return torch.bmm(torch.softmax(logits, dim=-1), values).squeeze(1)  # (N, D)
+            logits = torch.baddbmm((q @ pos.T).unsqueeze(1), (q @ w_k).unsqueeze(1), f)  # (N, 1, HW)
+            mixed = torch.bmm(f, torch.softmax(logits, dim=-1).mT).squeeze(-1)  # (N, C) = sum_j a_j f_j
+            return F.linear(mixed, w_v, b_v)  # (N, D) = sum_j a_j v_j
 
-        elev = attend(self.elev_query, terrain.elev_keys, terrain.elev_values, self.elev_pos)
-        sem = attend(self.sem_query, terrain.sem_keys, terrain.sem_values, self.sem_pos)
-        ht = torch.tanh(self.fuse(torch.cat([elev, sem], -1)))
+        e = attend(self.elev_query, elev, self.elev_mean, self.elev_std, self.elev_kv, self.elev_pos)
+        t = attend(self.sem_query, sem, self.sem_mean, self.sem_std, self.sem_kv, self.sem_pos)
+        ht = torch.tanh(self.fuse(torch.cat([e, t], -1)))
         return torch.cat([hx, hu, ht], -1)
 
     def _folded_weights(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -329,7 +312,7 @@ class TerrainConditionedBasis(nn.Module):
 
     def forward(self, x: Tensor, u: Tensor, elev: Tensor, sem: Tensor) -> Tensor:
         """x (N, 8), u (N, 2), terrain feature maps (N, C, H, W) -> G (N, 6, K_b) (m, rad)."""
-        return self.increments(x, self.features(x, u, self.project_terrain(elev, sem)))
+        return self.increments(x, self.features(x, u, elev, sem))
 
 
 # --- Coefficients ---------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ from vertiakd.patches import GridMap, crop_patches
 from vertiakd.rls import RLS
 
 CFG = preset("quick")
+C = CFG.autoencoder.feature_shape[0]  # channels of each feature map (elevation, then semantic)
 PATCH = CFG.patch
 MAP_CELLS = 128
 CENTRE = (0.0, 0.0)  # the lattice centre falls on a map cell
@@ -129,14 +130,16 @@ def test_step_is_predict_on_the_fields_features(setup, trace: bool) -> None:
     assert dyn.field is not None
     feats = dyn.field.features(state[:, :6])
     with torch.no_grad():
-        x_next = predict(basis, alpha, state[:, 6:], u, (feats[:, :8], feats[:, 8:]))
+        x_next = predict(basis, alpha, state[:, 6:], u, (feats[:, :C], feats[:, C:]))
     torch.testing.assert_close(dyn(state, u, 0), packed_next(state[:, :6], x_next), atol=1e-5, rtol=1e-5)
 
 
 def test_approximation_on_a_whole_map_is_small(setup) -> None:
     """Away from the exact case (a whole map, off-lattice positions, yaws between bins, poses up to 3 m
     from the centre), features differ from the re-crop's by their border cells' view past the patch
-    edge (13% of their norm, median, with these weights) and the one-step displacement by under 1%."""
+    edge (35% of their norm, median, with these weights and the quick encoder, whose first layer is
+    strided: of an 8 x 8 grid, the 28 border cells see the padding) and the one-step displacement by
+    under 1% (0.4%)."""
     basis, terrain, alpha, grid = setup
     rng = np.random.default_rng(1)
     n = 64
@@ -152,7 +155,7 @@ def test_approximation_on_a_whole_map_is_small(setup) -> None:
         diff = (dyn.field.features(poses) - torch.cat(exact, 1)).flatten(1).norm(dim=1)
         return float((diff / torch.cat(exact, 1).flatten(1).norm(dim=1)).median())
 
-    assert feature_error(state[:, :6]) < 0.2
+    assert feature_error(state[:, :6]) < 0.45
     with torch.no_grad():
         want = packed_next(state[:, :6], predict(basis, alpha, state[:, 6:], u, exact))
     step = (want[:, :3] - state[:, :3]).norm(dim=1)
@@ -194,7 +197,7 @@ def test_predictive_variance_is_diag_g_p_gt(setup) -> None:
     assert dyn.field is not None
     feats = dyn.field.features(state[:, :6])
     with torch.no_grad():
-        G = basis(state[:, 6:PACKED_DIM], u, feats[:, :8], feats[:, 8:])
+        G = basis(state[:, 6:PACKED_DIM], u, feats[:, :C], feats[:, C:])
     want = np.diagonal(rls.prediction_covariance(G.numpy()), axis1=-2, axis2=-1)
     np.testing.assert_allclose(out[:, PACKED_DIM:].numpy(), want, rtol=1e-3)
     assert (out[:, PACKED_DIM:] > 0).all()

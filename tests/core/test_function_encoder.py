@@ -103,9 +103,8 @@ def test_batched_basis_equals_a_per_basis_reference():
     with torch.no_grad():
         G = basis(x, u, elev, sem)
         h = _reference_features(basis, x, u, elev, sem)
-        torch.testing.assert_close(
-            basis.features(x, u, basis.project_terrain(elev, sem)), h, atol=1e-10, rtol=0
-        )
+        # The raw-channel attention equals attention over the projected keys and values.
+        torch.testing.assert_close(basis.features(x, u, elev, sem), h, atol=1e-10, rtol=0)
         G_ref = _reference_basis(basis, x, h)
     assert G.shape == (32, 6, 4)
     torch.testing.assert_close(G, G_ref, atol=1e-6, rtol=0)
@@ -128,7 +127,7 @@ def test_shapes_are_refused_with_clear_messages():
         basis(x[:, :6], u, elev, sem)
     with pytest.raises(ValueError, match=r"u must have shape \(5, 2\)"):
         basis(x, u[:4], elev, sem)
-    with pytest.raises(ValueError, match=r"elevation features must have shape \(\*, 3, 2, 2\)"):
+    with pytest.raises(ValueError, match=r"elevation features must have shape \(5, 3, 2, 2\)"):
         basis(x, u, elev[:, :2], sem)
     with pytest.raises(ValueError, match="semantic features"):
         basis(x, u, elev, sem[:3])
