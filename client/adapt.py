@@ -139,9 +139,9 @@ class OnlineAdaptation:
 
     @classmethod
     def from_models(cls, models: TrainedModels, alpha_prior: Any, enabled: bool = True) -> OnlineAdaptation:
-        """With the preset's ``rls`` settings and ridge lambda (P_0 = I / lambda)."""
+        """With the preset's ``rls`` settings (P_0 = I / ``rls.prior_lambda``)."""
         cfg = models.preset
-        rls = RLS.from_config(alpha_prior, cfg.rls, cfg.function_encoder.ridge_lambda)
+        rls = RLS.from_config(alpha_prior, cfg.rls)
         return cls(models.basis, models.terrain, rls, enabled)
 
     @property

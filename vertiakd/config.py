@@ -192,6 +192,12 @@ class FunctionEncoderConfig(_Section):
 
 
 class RLSConfig(_Section):
+    # lambda of P_0 = lambda^-1 I in Algorithm 1 (the paper leaves it open): how much the prior is trusted.
+    # Replayed on the training fleet's own streams (73 episodes, first 20 s each), P_0 = 10^3 I (the ridge
+    # lambda of Eqn. 2) made the first 2 s' one-step error 17% worse than the fixed prior, since the first
+    # update all but replaces the prior by a fit to 10 transitions; lambda = 10 leaves +3% and still adapts,
+    # and from ~100 on RLS no longer moves.
+    prior_lambda: float = Field(default=10.0, gt=0)
     buffer: int = 10  # B, transitions per update
     forgetting: float = 0.98  # gamma in (0, 1]
     noise: float = 1e-2  # Q = noise * I

@@ -38,7 +38,7 @@ class RLS:
 
     Args:
         alpha_prior: (K_b,) initial coefficients.
-        lam: ridge lambda of Eqn. 2; P_0 = I / lam.
+        lam: lambda of P_0 = I / lam, the trust in the prior (preset ``rls.prior_lambda``).
         gamma: forgetting factor in (0, 1].
         noise: Q, the variance of one target row: a scalar (Q = noise I) or (6,) per component
             [dx, dy, dz, droll, dpitch, dyaw] (m^2, rad^2), repeated over the B transitions.
@@ -94,9 +94,11 @@ class RLS:
         self.capped = 0  # updates whose discounted covariance hit the trace bound
 
     @classmethod
-    def from_config(cls, alpha_prior: Any, cfg: RLSConfig, lam: float) -> RLS:
-        """From the preset's ``rls`` section and the function encoder's ridge lambda."""
-        return cls(alpha_prior, lam, cfg.forgetting, cfg.noise, cfg.buffer, cfg.p_max, cfg.outlier_chi2)
+    def from_config(cls, alpha_prior: Any, cfg: RLSConfig) -> RLS:
+        """From the preset's ``rls`` section (P_0 = I / ``cfg.prior_lambda``)."""
+        return cls(
+            alpha_prior, cfg.prior_lambda, cfg.forgetting, cfg.noise, cfg.buffer, cfg.p_max, cfg.outlier_chi2
+        )
 
     @property
     def alpha(self) -> np.ndarray:

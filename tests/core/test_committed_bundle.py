@@ -12,9 +12,12 @@ def test_committed_quick_bundle_loads_and_serves_a_prior(tiny_library):
     assert bundle.manifest.preset == "quick"
     prov = bundle.manifest.provenance
     assert prov["seed"] == 0 and prov["commit"] and prov["dataset_sha256"]
-    # Trained with today's quick preset: a preset change without a retrained bundle fails here.
-    assert prov["config_digest"] == bundle.manifest.config_digest == preset("quick").digest
+    # Trained with today's quick preset: a change to a training section without a retrained bundle fails
+    # here (run-time sections such as rls and eval may change without retraining).
     engine = PriorEngine.from_bundle(bundle)
+    today = preset("quick")
+    for section in ("patch", "autoencoder", "encoder", "descriptors", "function_encoder", "collect"):
+        assert getattr(engine.models.preset, section) == getattr(today, section), section
     log = Dataset.load(tiny_library[0]).logs[0]
     res = engine.prior(log, log.meta.vehicle_config)
     assert res.alpha_prior.shape == (engine.models.preset.function_encoder.n_basis,)

@@ -120,8 +120,9 @@ def test_covariance_stays_symmetric_positive_definite_and_bounded_without_excita
 
 def test_prediction_covariance_from_config_and_shape_errors():
     cfg = preset("quick")
-    rls = RLS.from_config(np.zeros(cfg.function_encoder.n_basis), cfg.rls, cfg.function_encoder.ridge_lambda)
+    rls = RLS.from_config(np.zeros(cfg.function_encoder.n_basis), cfg.rls)
     assert rls.buffer_size == cfg.rls.buffer and rls.gamma == cfg.rls.forgetting
+    np.testing.assert_allclose(rls.covariance, np.eye(cfg.function_encoder.n_basis) / cfg.rls.prior_lambda)
     G = np.ones((3, 6, cfg.function_encoder.n_basis))
     cov = rls.prediction_covariance(torch.from_numpy(G))
     np.testing.assert_allclose(cov, G @ rls.covariance @ G.transpose(0, 2, 1))

@@ -141,7 +141,7 @@ def test_study_is_the_rls_alpha_against_the_fixed_prior_on_the_same_stream(table
         # at each moment and the alpha the adapted trial ended with.
         rows = stream_rows(models, log)
         prior = np.asarray(world["prior"]["alpha_prior"])
-        rls = RLS.from_config(prior, cfg.rls, cfg.function_encoder.ridge_lambda)
+        rls = RLS.from_config(prior, cfg.rls)
         before = []
         for G, y in zip(rows.G.double().numpy(), rows.y.double().numpy(), strict=True):
             before.append(np.linalg.norm((G @ rls.alpha - y)[:3]))
