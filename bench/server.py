@@ -8,14 +8,14 @@ second with 1, 8 and 32 concurrent clients, the engine's own time (the server's
 upload, parsing and the registry) and the same prior computed in this process.
 
 The library is ``--bundle DIR`` (``python -m bench.server --bundle DIR``) or ``$VERTIAKD_BENCH_BUNDLE``,
-by default ``runs/quick/bundle``, where ``vertiakd train`` writes it.
+by default the committed quick bundle (``bundles/quick``, what ``make demo`` serves), so ``make bench``
+runs on a fresh clone.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -37,11 +37,13 @@ from sim.env import VehicleSim
 from sim.terrain import WorldSpec, generate
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig, preset
+from vertiakd.experiments.demo import COMMITTED_BUNDLE
+from vertiakd.experiments.processes import free_port
 from vertiakd.logs import Log, log_bytes
 from vertiakd.prior import PriorEngine
 
 BUNDLE_ENV = "VERTIAKD_BENCH_BUNDLE"
-DEFAULT_BUNDLE = Path("runs/quick/bundle")
+DEFAULT_BUNDLE = COMMITTED_BUNDLE
 TRANSITIONS = 600  # one minute at 10 Hz
 NOVEL_VEHICLE = "1.7,0.62,0.7"  # heavy, slippery, soft: no training vehicle has this configuration
 NOVEL_WORLD = "7:mid"
@@ -60,12 +62,6 @@ def novel_log() -> Log:
     job = CollectJob(vehicle, "bench-novel", world.spec, TRANSITIONS / 600, 0, cfg.collect.episode_seconds)
     log = record(VehicleSim(vehicle, world, cfg.patch), job, cfg.patch)
     return log.select(slice(0, TRANSITIONS))
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _wait_ready(url: str, process: subprocess.Popen[bytes], timeout_s: float = 120.0) -> None:
@@ -163,7 +159,7 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         with open_registry(registry_url, Path(tmp) / "artifacts") as registry:
             registry.publish_library(bundle_path, activate=True)
             _, key = registry.create_api_key("bench", ["vehicle"])
-        port = _free_port()
+        port = free_port()
         url = f"http://127.0.0.1:{port}"
         command = [str(Path(sys.executable).parent / "vertiakd"), "serve", "--port", str(port)]
         command += [

@@ -36,11 +36,12 @@ import numpy as np
 import torch
 import zenoh
 
-from bench.server import BUNDLE_ENV, DEFAULT_BUNDLE, _free_port
+from bench.server import BUNDLE_ENV, DEFAULT_BUNDLE
 from client.costs import ReferencePath
 from client.link import VehicleLink
 from client.vehicle_client import NavigationConfig, Navigator
 from vertiakd.bundle import Bundle
+from vertiakd.experiments.processes import free_port
 from vertiakd.pipeline import TrainedModels
 from vertiakd.rls import RLS
 from vertiakd.wire import CommandMsg, StateMsg, cmd_key, session_config, state_key
@@ -58,7 +59,7 @@ CLIENT_THREADS = (1, 2)  # 1 is the client's default: it shares the cores with t
 def _vehicle(summary: dict[str, Any]) -> Iterator[str]:
     """A ``vertiakd sim`` process listening on a free loopback port; yields its endpoint and fills
     ``summary`` with its JSON report once SIGINT has stopped it."""
-    port = _free_port()
+    port = free_port()
     command = [str(Path(sys.executable).with_name("vertiakd")), "sim", "--vehicle", CONFIG, "--world", WORLD]
     command += ["--id", VEHICLE, "--listen", f"tcp/127.0.0.1:{port}"]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
