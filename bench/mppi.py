@@ -335,5 +335,6 @@ def run() -> dict[str, Any]:
         }
         for n in THREADS
     }
-    out["meets_target"] = out["k256_median_ms"][f"threads={TARGET_THREADS}"]["proxy"] <= TARGET_MS
+    # The target is the vehicle client's own step (the learned model, terrain field included), not the proxy.
+    out["meets_target"] = out["k256_median_ms"][f"threads={TARGET_THREADS}"]["client_dynamics"] <= TARGET_MS
     return out
