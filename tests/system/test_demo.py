@@ -24,7 +24,9 @@ pytest.importorskip("mujoco")
 # A short run: 8 s of exploration (enough windows for the tiny library), light MPPI on a busy machine.
 SHORT = ["--explore-s", "8", "--path", "straight", "--path-length", "6", "--time-limit", "12"]
 SHORT += ["--samples", "64", "--horizon", "15"]
-ENV = {**os.environ, "COLUMNS": "200"}  # wide enough that no printed line wraps
+# Wide enough that no printed line wraps; unbuffered so that a progress line reaches the test when it is
+# printed (piped output is block-buffered, and the SIGINT test would then signal a demo long finished).
+ENV = {**os.environ, "COLUMNS": "200", "PYTHONUNBUFFERED": "1"}
 ENDS = {"goal", "time_limit", "rollover", "stuck"}  # a tiny model may not reach the goal
 
 
