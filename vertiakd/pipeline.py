@@ -328,7 +328,8 @@ class TrainReport:
     reused: list[str]  # stages loaded from checkpoints
 
 
-def _progress(console: Console | None) -> Progress:
+def progress_display(console: Console | None) -> Progress:
+    """The rich progress display of long jobs (training, evaluations); silent when ``console`` is None."""
     return Progress(
         TextColumn("{task.description}"),
         BarColumn(),
@@ -376,7 +377,7 @@ def train(
     reused: list[str] = []
     logs = dataset.logs
     seed = cfg.seed
-    progress_cm = _progress(console)
+    progress_cm = progress_display(console)
     with progress_cm as progress:
         prog = progress if console is not None else None
 

@@ -30,11 +30,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-import numpy as np
 from rich.console import Console
 from rich.table import Table
 
@@ -47,6 +42,7 @@ from sim.terrain import WorldSpec
 from vertiakd.api import PriorResponse
 from vertiakd.bundle import Bundle, BundleError
 from vertiakd.config import VehicleConfig
+from vertiakd.experiments.navigation import plot_executed_paths
 from vertiakd.experiments.processes import VERTIAKD, child_process, free_port, vehicle_process, wait_listening
 from vertiakd.logs import read_log
 
@@ -177,26 +173,6 @@ def _ms(percentiles: dict[str, float] | None) -> str:
     return "-" if percentiles is None else ", ".join(f"{k} {v:.0f} ms" for k, v in percentiles.items())
 
 
-def plot_run(reference: ReferencePath, xy: np.ndarray, success: bool, title: str, out: Path) -> Path:
-    """The reference path (dashed) and the executed one, ``xy`` (N, 2) world m; circle: start, star:
-    goal reached, cross: another end."""
-    fig, ax = plt.subplots(figsize=(7, 5))
-    ref = reference.waypoints.numpy()
-    ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.5, label="reference")
-    ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", lw=1.5, label="executed (MPPI + RLS)")
-    ax.plot(*xy[0], "o", color="tab:blue", ms=5)
-    ax.plot(*xy[-1], "*" if success else "x", color="tab:blue", ms=10 if success else 8)
-    ax.set_title(title, fontsize=10)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
-
-
 def _report_prior(prior: dict[str, Any], cache: PriorCache, console: Console) -> None:
     """Descriptors, SWD, weights and flags of the prior the client used (the server's full answer,
     from the client's cache, when it came from the server or that cache)."""
@@ -293,7 +269,8 @@ def run_demo(settings: DemoSettings, console: Console) -> dict[str, Any]:
         verdict = "reached the goal" if summary["success"] else summary["end"]
         title = f"{vehicle.label()} in {settings.world_spec().world_id}: {verdict}"
         xy = read_log(summary["files"]["run"]).pose[:, :2]
-        files["plot"] = str(plot_run(reference, xy, summary["success"], title, out / "path.png"))
+        executed = (xy, summary["success"], "tab:blue", "executed (MPPI + RLS)")
+        files["plot"] = str(plot_executed_paths(reference, [executed], title, out / "path.png"))
     files["summary"] = str(out / "summary.json")
     wall["total_s"] = time.perf_counter() - began
     result: dict[str, Any] = {

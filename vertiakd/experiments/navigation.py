@@ -44,7 +44,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 
 from client.costs import NAMED_PATHS, ReferencePath
 from client.mppi import MPPIConfig
@@ -66,7 +66,7 @@ from vertiakd.experiments.prediction import OneStep
 from vertiakd.experiments.worlds import trained_on, training_worlds, unseen_world
 from vertiakd.function_encoder import ridge_coefficients
 from vertiakd.logs import Log, write_log
-from vertiakd.pipeline import Rows, TrainedModels, log_features
+from vertiakd.pipeline import Rows, TrainedModels, log_features, progress_display
 from vertiakd.prior import PriorEngine
 
 MODES = {"adapted": True, "fixed": False}  # mode -> RLS on
@@ -499,14 +499,7 @@ def run_navigation(
     out.mkdir(parents=True, exist_ok=True)
 
     runs: list[tuple[str, VehicleConfig, dict[str, WorldRun]]] = []
-    progress = Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        disable=console is None,
-    )
+    progress = progress_display(console)
     with progress:
         task = progress.add_task("trials", total=len(vehicles) * len(ROLES) * len(MODES) * settings.trials)
         for i, config in enumerate(vehicles):
@@ -694,20 +687,22 @@ def render_report(results: dict[str, Any]) -> str:
 
 _COLOURS = {"adapted": "tab:blue", "fixed": "tab:orange"}
 
+ExecutedPath = tuple[np.ndarray, bool, str, str | None]  # (xy (N, 2) world m, goal reached, colour, label)
 
-def plot_paths(run: WorldRun, path: ReferencePath, vehicle_id: str, config: VehicleConfig, out: Path) -> None:
-    """The reference path and the executed paths of both modes (circle: start; star: goal reached,
-    cross: another end)."""
+
+def plot_executed_paths(
+    reference: ReferencePath, paths: Sequence[ExecutedPath], title: str, out: Path
+) -> Path:
+    """The reference path (dashed) and executed paths; circle: start, star: goal reached, cross: another
+    end. Written to ``out`` (PNG), which is returned."""
     fig, ax = plt.subplots(figsize=(7, 5))
-    ref = path.waypoints.numpy()
+    ref = reference.waypoints.numpy()
     ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.5, label="reference")
-    for mode, colour in _COLOURS.items():
-        for j, (xy, ok) in enumerate(zip(run.paths[mode], run.outcomes[mode], strict=True)):
-            ax.plot(xy[:, 0], xy[:, 1], "-", color=colour, lw=1.2, alpha=0.8, label=mode if j == 0 else None)
-            ax.plot(*xy[0], "o", color=colour, ms=4)
-            ax.plot(*xy[-1], "*" if ok else "x", color=colour, ms=9 if ok else 7)
-    record = run.record
-    ax.set_title(f"{config.label()} ({vehicle_id}) in {record['world_id']} ({record['role']})", fontsize=10)
+    for xy, ok, colour, label in paths:
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=colour, lw=1.2, alpha=0.8, label=label)
+        ax.plot(*xy[0], "o", color=colour, ms=4)
+        ax.plot(*xy[-1], "*" if ok else "x", color=colour, ms=9 if ok else 7)
+    ax.set_title(title, fontsize=10)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -715,6 +710,19 @@ def plot_paths(run: WorldRun, path: ReferencePath, vehicle_id: str, config: Vehi
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
+    return out
+
+
+def plot_paths(run: WorldRun, path: ReferencePath, vehicle_id: str, config: VehicleConfig, out: Path) -> None:
+    """The reference path and the executed paths of both modes of one vehicle and world."""
+    paths: list[ExecutedPath] = [
+        (xy, ok, colour, mode if j == 0 else None)
+        for mode, colour in _COLOURS.items()
+        for j, (xy, ok) in enumerate(zip(run.paths[mode], run.outcomes[mode], strict=True))
+    ]
+    record = run.record
+    title = f"{config.label()} ({vehicle_id}) in {record['world_id']} ({record['role']})"
+    plot_executed_paths(path, paths, title, out)
 
 
 def plot_study(runs: Sequence[tuple[str, VehicleConfig, dict[str, WorldRun]]], out: Path) -> None:

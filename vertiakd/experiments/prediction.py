@@ -40,7 +40,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 
 from sim.collect import collect
 from sim.terrain import WorldSpec
@@ -60,7 +60,7 @@ from vertiakd.function_encoder import (
     train_function_encoder,
 )
 from vertiakd.logs import Log
-from vertiakd.pipeline import MapTerrain, Rows, TrainedModels, chunk_starts, log_features
+from vertiakd.pipeline import MapTerrain, Rows, TrainedModels, chunk_starts, log_features, progress_display
 from vertiakd.prior import PriorEngine, PriorResult
 
 ROLES = ("adaptation", "scratch", "evaluation", "unused")
@@ -550,14 +550,7 @@ def run_prediction(
 
     runs: list[VehicleRun] = []
     collect_s: list[float] = []
-    progress = Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        disable=console is None,
-    )
+    progress = progress_display(console)
     with progress:
         overall = progress.add_task("novel vehicles", total=len(novel))
         for i, config in enumerate(novel):
