@@ -13,11 +13,14 @@ def test_committed_quick_bundle_loads_and_serves_a_prior(tiny_library):
     prov = bundle.manifest.provenance
     assert prov["seed"] == 0 and prov["commit"] and prov["dataset_sha256"]
     # Trained with today's quick preset: a change to a training section without a retrained bundle fails
-    # here (run-time sections such as rls and eval may change without retraining).
+    # here (run-time sections such as rls and eval, and the evaluation's novel_minutes, may change without
+    # retraining).
     engine = PriorEngine.from_bundle(bundle)
     today = preset("quick")
-    for section in ("patch", "autoencoder", "encoder", "descriptors", "function_encoder", "collect"):
+    for section in ("patch", "autoencoder", "encoder", "descriptors", "function_encoder"):
         assert getattr(engine.models.preset, section) == getattr(today, section), section
+    trained, now = engine.models.preset.collect, today.collect
+    assert trained.model_dump(exclude={"novel_minutes"}) == now.model_dump(exclude={"novel_minutes"})
     log = Dataset.load(tiny_library[0]).logs[0]
     res = engine.prior(log, log.meta.vehicle_config)
     assert res.alpha_prior.shape == (engine.models.preset.function_encoder.n_basis,)

@@ -18,6 +18,7 @@ from vertiakd.experiments.prediction import (
     PredictionSettings,
     minute_trajectories,
     nearest_training_vehicle,
+    paired_difference,
     run_prediction,
     split_episodes,
     training_vehicles,
@@ -106,6 +107,23 @@ def test_acceptance_matches_the_table(table):
             mse[f"vertiakd/{mode}/trajectories"] < a["best_retained_mse"]
         )
         assert a["scratch_beats_vertiakd"] == (mse["scratch"] < mse[f"vertiakd/{mode}/trajectories"])
+        diff = a["vertiakd_minus_best_retained"]
+        assert diff["mean"] == pytest.approx(a["vertiakd_mse"] - a["best_retained_mse"], rel=1e-6, abs=1e-9)
+        assert diff["ci95_low"] <= diff["mean"] <= diff["ci95_high"]
+
+
+def test_paired_difference_sees_a_small_shift_through_large_shared_noise():
+    rng = np.random.default_rng(1)
+    shared = rng.exponential(2.0, size=200)  # window-to-window spread far above the shift
+    a, b = shared + 0.05 + rng.normal(0, 0.01, 200), shared
+    d = paired_difference(a, b, seed=0)
+    assert d["mean"] == pytest.approx(0.05, abs=0.005)
+    assert 0 < d["ci95_low"] < 0.05 < d["ci95_high"]
+    assert paired_difference(a, b, seed=0) == d  # seeded
+    same = paired_difference(b, b, seed=0)
+    assert same["ci95_low"] == same["mean"] == same["ci95_high"] == 0
+    with pytest.raises(ValueError, match="paired samples"):
+        paired_difference(a, b[:-1], seed=0)
 
 
 def test_split_keeps_evaluation_episodes_apart(table):

@@ -393,17 +393,18 @@ def evaluate_vehicle(
     eval_task = progress.add_task(f"{vehicle_id} evaluate", total=len(candidates)) if progress else None
     results: dict[str, dict[str, Any]] = {}
     curves: dict[str, np.ndarray] = {}
+    per_window: dict[str, np.ndarray] = {}  # (W,) pose MSE of each held-out window, for paired statistics
     one_step = {id(b): OneStep.of(b, windows) for b in (models.basis, scratch.basis)}
     with _timed(seconds, "evaluation"):
         for key, (label, basis, alpha) in candidates.items():
             errors = prediction_errors(basis, alpha, windows, terrain_fn, settings.horizon)
-            per_window = errors.pose_sq.mean(axis=(1, 2))
+            per_window[key] = errors.pose_sq.mean(axis=(1, 2))
             results[key] = {
                 "label": label,
                 "alpha": alpha.double().tolist(),
                 "errors": errors.summary(),
                 "pose_mse_by_world": {
-                    world: float(per_window[np.asarray(windows.world_ids) == world].mean())
+                    world: float(per_window[key][np.asarray(windows.world_ids) == world].mean())
                     for world in sorted(set(windows.world_ids))
                 },
                 "one_step_r2": one_step[id(basis)].r2(alpha),
@@ -443,7 +444,7 @@ def evaluate_vehicle(
         "priors": {key: res.record() for key, res in priors.items()},
         "scratch_training": {"first_loss": scratch.losses[0], "final_loss": scratch.losses[-1]},
         "models": results,
-        "acceptance": _acceptance(results, priors),
+        "acceptance": _acceptance(results, priors, per_window, settings.seed),
         "wall_s": seconds,
     }
     return VehicleRun(record, curves, paths, latent)
@@ -492,9 +493,29 @@ def _paths(
     return out
 
 
-def _acceptance(results: dict[str, dict[str, Any]], priors: dict[str, PriorResult]) -> dict[str, Any]:
+def paired_difference(a: np.ndarray, b: np.ndarray, seed: int, resamples: int = 2000) -> dict[str, float]:
+    """Mean of a - b over paired samples (W,) with a 95% percentile-bootstrap interval (seeded).
+
+    Both models are scored on the same held-out windows, so their difference is far less noisy than
+    either mean: the interval says whether a gain of a few percent is more than window-to-window noise.
+    """
+    if a.shape != b.shape or a.ndim != 1 or a.size < 2:
+        raise ValueError(f"paired samples must be two (W,) arrays with W >= 2, got {a.shape} and {b.shape}")
+    diff = a - b
+    idx = np.random.default_rng(seed).integers(0, diff.size, size=(resamples, diff.size))
+    lo, hi = np.percentile(diff[idx].mean(axis=1), [2.5, 97.5])
+    return {"mean": float(diff.mean()), "ci95_low": float(lo), "ci95_high": float(hi)}
+
+
+def _acceptance(
+    results: dict[str, dict[str, Any]],
+    priors: dict[str, PriorResult],
+    per_window: dict[str, np.ndarray],
+    seed: int,
+) -> dict[str, Any]:
     """Issue 3's acceptance for the main prior (adaptation trajectories), in both modes: VertiAKD beats the
-    best retained descriptor, and From Scratch beats VertiAKD (pose MSE)."""
+    best retained descriptor, and From Scratch beats VertiAKD (pose MSE), each with the paired 95%
+    interval of the difference over the held-out windows."""
 
     def mse(key: str) -> float:
         return float(results[key]["errors"]["pose"]["mse"])
@@ -503,10 +524,12 @@ def _acceptance(results: dict[str, dict[str, Any]], priors: dict[str, PriorResul
     scratch = mse("scratch")
     every = [mse(_model_key(f"descriptor{k}")) for k in range(len(priors["trajectories/c"].descriptors))]
     for mode in MODES:
-        ours = mse(_model_key("vertiakd", mode, "trajectories"))
+        key = _model_key("vertiakd", mode, "trajectories")
+        ours = mse(key)
         retained = priors[f"trajectories/{mode}"].retained
         best_k = min(retained, key=lambda k: mse(_model_key(f"descriptor{k}")))
-        best = mse(_model_key(f"descriptor{best_k}"))
+        best_key = _model_key(f"descriptor{best_k}")
+        best = mse(best_key)
         out[mode] = {
             "vertiakd_mse": ours,
             "best_retained_descriptor": best_k,
@@ -514,8 +537,10 @@ def _acceptance(results: dict[str, dict[str, Any]], priors: dict[str, PriorResul
             "best_any_descriptor_mse": min(every),
             "gain_over_best_retained": 1.0 - ours / best,
             "vertiakd_beats_best_retained": ours < best,
+            "vertiakd_minus_best_retained": paired_difference(per_window[key], per_window[best_key], seed),
             "scratch_mse": scratch,
             "scratch_beats_vertiakd": scratch < ours,
+            "scratch_minus_vertiakd": paired_difference(per_window["scratch"], per_window[key], seed),
         }
     return out
 
@@ -635,6 +660,10 @@ def _fmt(summary: dict[str, Any], part: str) -> str:
     return f"{summary[part]['mse']:.4f} ± {summary[part]['std']:.4f}"
 
 
+def _interval(d: dict[str, float]) -> str:
+    return f"{d['mean']:+.4f} [{d['ci95_low']:+.4f}, {d['ci95_high']:+.4f}]"
+
+
 def render_report(results: dict[str, Any]) -> str:
     """``report.md``: the Table I blocks per vehicle and mode, references, acceptance and wall times."""
     s = results["settings"]
@@ -714,7 +743,9 @@ def render_report(results: dict[str, Any]) -> str:
                 f"(gain {100 * a['gain_over_best_retained']:+.1f}%, "
                 f"{'beats' if a['vertiakd_beats_best_retained'] else 'does NOT beat'} it); From Scratch "
                 f"{a['scratch_mse']:.4f} {'beats' if a['scratch_beats_vertiakd'] else 'does NOT beat'} "
-                "VertiAKD"
+                f"VertiAKD. Paired over the held-out windows (mean, 95% interval): VertiAKD - best "
+                f"{_interval(a['vertiakd_minus_best_retained'])}, From Scratch - VertiAKD "
+                f"{_interval(a['scratch_minus_vertiakd'])}"
             )
         if split["shortfalls"]:
             lines += ["", "Data shortfalls: " + "; ".join(split["shortfalls"])]
