@@ -88,6 +88,7 @@ class NavigationSettings:
     explore_s: float = EXPLORE_S  # s of vehicle time explored for the prior in each world
     samples: int = 256  # MPPI K
     horizon: int = 20  # MPPI T (steps of 0.1 s)
+    workers: int = 1  # MPPI rollout threads (client.mppi); the in-process vehicle waits while MPPI plans
     start_offset_m: float = 0.3  # m, trial starts are moved sideways off the path by up to this
     start_yaw_rad: float = 0.1  # rad, and turned by up to this
     seed: int = 0
@@ -95,7 +96,7 @@ class NavigationSettings:
     study_bin_s: float = 2.0  # s, width of its time bins
 
     def __post_init__(self) -> None:
-        least = {"trials": 1, "samples": 2, "horizon": 1, "seed": 0}
+        least = {"trials": 1, "samples": 2, "horizon": 1, "workers": 1, "seed": 0}
         bad = [f"{n} >= {m}" for n, m in least.items() if getattr(self, n) < m]
         positive = ("path_length_m", "nominal_speed_mps", "explore_s", "study_bin_s")
         bad += [
@@ -119,7 +120,7 @@ class NavigationSettings:
         return path.length / self.nominal_speed_mps
 
     def navigation(self, path: ReferencePath, mppi_seed: int) -> NavigationConfig:
-        mppi = MPPIConfig(samples=self.samples, horizon=self.horizon, seed=mppi_seed)
+        mppi = MPPIConfig(samples=self.samples, horizon=self.horizon, seed=mppi_seed, workers=self.workers)
         return NavigationConfig(mppi=mppi, time_limit_s=self.time_limit_s(path))
 
 
@@ -381,9 +382,10 @@ def one_step_study(
         "adapted": np.concatenate([t.online_errors for t, _, _ in adapted]),
         "hindsight": np.concatenate([rows.position_errors(hindsight) for _, _, rows in adapted]),
     }
-    edges = np.arange(0.0, float(t_all.max()) + bin_s, bin_s)
+    # Half-open bins [a, b) whose last edge lies beyond the latest time: every transition falls in one.
+    edges = bin_s * np.arange(int(np.floor(t_all.max() / bin_s)) + 2)
     per_bin = {name: _bin_means(t_all, e, edges) for name, e in series.items()}
-    counts = np.histogram(t_all, edges)[0]
+    counts = np.bincount(np.digitize(t_all, edges) - 1, minlength=len(edges) - 1)
     first = t_all < edges[1]
 
     def means(mask: np.ndarray) -> dict[str, float | None]:
