@@ -23,7 +23,10 @@ and bounds; the cost is :class:`client.costs.NavigationCost` on a 20 m s-curve. 
   (``TerrainField``: the map encoded in 4 orientations), paid once per control step, is
   ``client_set_map_ms``.
 
-K = 256, 512 and 1024 on 2 threads; K = 256 on 1 thread and for the traced proxy.
+K = 256, 512 and 1024 on 2 threads; K = 256 on 1 thread and for the traced proxy. The client's dynamics
+also with 1 intra-op thread and MPPI ``workers = 2`` (two rollout threads over halves of the samples),
+K = 256, 512 and 1024: the other way to put both cores to work. The target is judged on the faster of
+the two.
 
 The floor: FLOPs of the proxy's MLP matmuls per step (x K x T x 4 RK4 stages x 8 bases) at the matmul
 rate measured here with a large ``torch.mm`` on the same threads. ``floor_ms`` counts the full 32-input
@@ -64,6 +67,7 @@ SAMPLES = (256, 512, 1024)
 WARMUP = 3
 REPEATS = 20
 TARGET_MS = 50.0
+WORKERS = 2  # MPPI rollout workers (threads over chunks of the samples), one per core
 N_BASIS = 8
 HIDDEN = 64
 TERRAIN_CHANNELS = 16
@@ -232,8 +236,13 @@ def matmul_gflops(n: int = 2048) -> float:
     return 2 * n**3 / statistics.median(seconds) / 1e9
 
 
-def _controllers(dynamics: Dynamics, cost: NavigationCost, k: int) -> tuple[MPPI, pytorch_mppi.MPPI]:
-    cfg = MPPIConfig(samples=k, horizon=HORIZON, noise_smoothing=0.0)
+def _controllers(
+    dynamics: Dynamics, cost: NavigationCost, k: int, workers: int = 1
+) -> tuple[MPPI, pytorch_mppi.MPPI]:
+    # As the vehicle client runs it: the navigation cost scores each rollout in one call.
+    cfg = MPPIConfig(
+        samples=k, horizon=HORIZON, noise_smoothing=0.0, time_invariant_cost=True, workers=workers
+    )
     ours = MPPI(dynamics, cost.running, cost.terminal, cfg)
     sigma = torch.tensor(cfg.noise_sigma)
     theirs = pytorch_mppi.MPPI(
@@ -271,15 +280,19 @@ def _rollout(dynamics: Dynamics, cost: NavigationCost, x: Tensor) -> None:
 
 
 def _row(
-    make_dynamics: Callable[[int], Dynamics], path: ReferencePath, samples: tuple[int, ...] = SAMPLES
+    make_dynamics: Callable[[int], Dynamics],
+    path: ReferencePath,
+    samples: tuple[int, ...] = SAMPLES,
+    workers: int = 1,
 ) -> dict[str, Any]:
-    """Our and pytorch_mppi's step time for each K, with the rollout alone for reference."""
+    """Our (with ``workers`` rollout threads) and pytorch_mppi's step time for each K, with the serial
+    rollout alone for reference."""
     state = torch.zeros(PACKED_DIM)
     out: dict[str, Any] = {}
     for k in samples:
         dynamics, cost = make_dynamics(k), NavigationCost(path)
         cost.anchor(state)
-        ours, theirs = _controllers(dynamics, cost, k)
+        ours, theirs = _controllers(dynamics, cost, k, workers)
         mine, base, alone = _times_ms(
             partial(ours.command, state),
             partial(theirs.command, state),
@@ -325,6 +338,11 @@ def run() -> dict[str, Any]:
                 "client_dynamics": _row(lambda k: client, path, samples),
                 "client_set_map_ms": _stats(_times_ms(set_map)[0]),
             }
+            if threads == 1:
+                # The other way to use both cores: two rollout workers of one intra-op thread each.
+                out[f"threads={threads}"][f"client_dynamics_{WORKERS}_workers"] = _row(
+                    lambda k: client, path, SAMPLES, WORKERS
+                )
     torch.set_num_threads(previous)
     out["load_average_before_after"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
     out["target_ms"] = TARGET_MS
@@ -335,6 +353,16 @@ def run() -> dict[str, Any]:
         }
         for n in THREADS
     }
-    # The target is the vehicle client's own step (the learned model, terrain field included), not the proxy.
-    out["meets_target"] = out["k256_median_ms"][f"threads={TARGET_THREADS}"]["client_dynamics"] <= TARGET_MS
+    workers_row = out["threads=1"][f"client_dynamics_{WORKERS}_workers"]
+    out["k256_median_ms"][f"threads=1, {WORKERS} workers"] = {
+        "client_dynamics": workers_row["K=256"]["ours"]["median_ms"]
+    }
+    # The target is the vehicle client's own step (the learned model, terrain field included), not the
+    # proxy, in the faster of the two ways to use both cores: 2 intra-op threads or 2 rollout workers.
+    two_cores = {
+        f"threads={TARGET_THREADS}": out["k256_median_ms"][f"threads={TARGET_THREADS}"]["client_dynamics"],
+        f"threads=1, {WORKERS} workers": workers_row["K=256"]["ours"]["median_ms"],
+    }
+    out["best_two_core_setting"] = min(two_cores, key=two_cores.__getitem__)
+    out["meets_target"] = min(two_cores.values()) <= TARGET_MS
     return out

@@ -28,6 +28,7 @@ the patch's tokens. ``bench/terrain.py`` measures the difference on recorded dri
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from collections.abc import Callable
 
@@ -38,7 +39,7 @@ from torch import Tensor, nn
 from vertiakd.autoencoder import TerrainEncoder
 from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, PatchConfig
 from vertiakd.frames import compose
-from vertiakd.function_encoder import TerrainConditionedBasis, initial_state, next_state
+from vertiakd.function_encoder import FoldedWeights, TerrainConditionedBasis, initial_state, next_state
 from vertiakd.patches import GridMap, normalize_elevation, normalize_rgb, patch_offsets
 from vertiakd.wire import POSE_DIM
 
@@ -172,6 +173,9 @@ class _Step(nn.Module):
         super().__init__()
         self.basis, self.cell_m, self.yaw_bins = basis, cell_m, yaw_bins
         self.register_buffer("offsets", offsets)
+        # The basis is fixed on the vehicle (RLS adapts alpha only): fold its weights once, not per step.
+        with torch.no_grad():
+            self.folded: FoldedWeights = basis.folded_weights()
 
     def forward(
         self, state: Tensor, u: Tensor, alpha: Tensor, covariance: Tensor, atlas: Tensor, centre: Tensor
@@ -179,7 +183,8 @@ class _Step(nn.Module):
         pose, x = state[:, :POSE_DIM], state[:, POSE_DIM:PACKED_DIM]
         feats = read_features(atlas, centre, pose, self.offsets, self.cell_m, self.yaw_bins)
         c = feats.shape[1] // 2
-        G = self.basis.increments(x, self.basis.features(x, u, feats[:, :c], feats[:, c:]))  # (K, 6, K_b)
+        h = self.basis.features(x, u, feats[:, :c], feats[:, c:])
+        G = self.basis.increments(x, h, self.folded)  # (K, 6, K_b)
         x_next = initial_state(x) + G @ alpha
         parts = [compose(pose, x_next), next_state(x_next, DT)]
         if state.shape[1] > PACKED_DIM:
@@ -219,6 +224,7 @@ class FunctionEncoderDynamics:
         self.field: TerrainField | None = None
         self._step: _Step | None = None
         self._traced: dict[tuple[int, ...], Callable[..., Tensor]] = {}
+        self._tracing = threading.Lock()  # MPPI workers call concurrently; each shape is traced once
 
     @property
     def alpha(self) -> Tensor:
@@ -271,13 +277,18 @@ class FunctionEncoderDynamics:
         if not self.trace:
             return self._step(*inputs)
         key = (state.shape[0], *self.field.atlas.shape)
-        if key not in self._traced:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks frozen per key
-                # torch 2.13 deprecates trace for torch.compile, which is slower than eager here (issue 5).
-                warnings.filterwarnings("ignore", "`torch.jit.trace", DeprecationWarning)
-                self._traced[key] = torch.jit.trace(self._step, inputs, check_trace=False)
-        return self._traced[key](*inputs)
+        traced = self._traced.get(key)
+        if traced is None:
+            with self._tracing:
+                traced = self._traced.get(key)
+                if traced is None:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shapes frozen per key
+                        # torch 2.13 deprecates trace for torch.compile, slower than eager here (issue 5).
+                        warnings.filterwarnings("ignore", "`torch.jit.trace", DeprecationWarning)
+                        traced = torch.jit.trace(self._step, inputs, check_trace=False)
+                    self._traced[key] = traced
+        return traced(*inputs)
 
 
 def planar_variance(state: Tensor, u: Tensor, t: int) -> Tensor:

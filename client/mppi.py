@@ -5,7 +5,8 @@ batched tensors, in the spirit of ``pytorch_mppi``. With K samples, horizon T, s
 size m (m = 2 for the vehicle, ``u = [steer, speed]`` normalised to [-1, 1]):
 
 * ``dynamics(state (K, n), u (K, m), t) -> state (K, n)`` advances every sample by one control period,
-* ``running_cost(state (K, n), u (K, m), t) -> (K,)`` scores the state reached by applying ``u`` at step t,
+* ``running_cost(state (K, n), u (K, m), t) -> (K,)`` scores the state reached by applying ``u`` at step t
+  (with ``time_invariant_cost``, once per rollout on all K T steps: ``(K T, n), (K T, m), -1 -> (K T,)``),
 * ``terminal_cost(state (K, n)) -> (K,)`` (optional) scores the state at the end of the horizon.
 
 The state is whatever the dynamics carries (the vehicle client packs ``[world pose (6), x_t (8)]``; a
@@ -16,11 +17,20 @@ Each :meth:`MPPI.command` samples K control sequences around the warm-started no
 the nominal itself), clamps them to the bounds, rolls all samples out together (one batched call per
 step, no loop over samples), weights them by ``softmax(-(cost - min) / lambda)``, replaces the nominal
 by the weighted mean of the sampled sequences, returns its first control and shifts the plan by one step.
+
+With ``workers > 1`` the samples are split into that many contiguous chunks, each rolled out on its own
+thread (torch releases the GIL inside its ops, and a traced model runs without it). The rollouts of a
+model this size are bound by per-op work that one intra-op thread does best, so run with
+``torch.set_num_threads(1)`` and one worker per core. The callables are then called concurrently on
+their chunks (``(K_i, n)`` batches) and must be thread-safe; the result does not depend on ``workers``
+(up to the floating-point rounding of a batch's size).
 """
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import torch
@@ -58,6 +68,18 @@ class MPPIConfig(BaseModel):
         "standard deviation stays noise_sigma while consecutive controls of a sample correlate by beta",
     )
     seed: int = Field(default=0, description="seed of the controller's own random generator")
+    time_invariant_cost: bool = Field(
+        default=False,
+        description="the running cost does not depend on t: it is then called once per rollout on every "
+        "step's states and controls, (K T, n) and (K T, m), with t = -1, instead of T times, which leaves "
+        "the rollout loop to the dynamics alone (no Python between steps to contend for the GIL)",
+    )
+    workers: int = Field(
+        default=1,
+        ge=1,
+        description="threads that roll out disjoint chunks of the samples concurrently (see the module "
+        "docstring); 1 rolls out every sample in the calling thread",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> MPPIConfig:
@@ -71,6 +93,8 @@ class MPPIConfig(BaseModel):
             raise ValueError(f"noise_sigma must be positive, got {self.noise_sigma}")
         if not all(lo < hi for lo, hi in zip(self.u_min, self.u_max, strict=True)):
             raise ValueError(f"need u_min < u_max for every control, got {self.u_min} and {self.u_max}")
+        if self.workers > self.samples:
+            raise ValueError(f"workers ({self.workers}) cannot exceed samples ({self.samples})")
         return self
 
     @property
@@ -112,6 +136,10 @@ class MPPI:
         self._u_max = torch.tensor(self.config.u_max)
         self._filter = _ar1_filter(self.config.horizon, self.config.noise_smoothing)
         self._generator = torch.Generator()
+        self._pool: ThreadPoolExecutor | None = None
+        if self.config.workers > 1:
+            self._pool = ThreadPoolExecutor(self.config.workers, thread_name_prefix="mppi-rollout")
+            weakref.finalize(self, self._pool.shutdown, wait=False)
         self.last: MPPIStep | None = None
         self.reset()
 
@@ -149,25 +177,19 @@ class MPPI:
         noise[0] = 0.0  # the current plan always competes, so an update never discards it for worse
         controls = (nominal + noise).clamp(u_min, u_max)
 
-        x = state.expand(k, -1)
         states = state.new_empty(k, horizon, state.shape[0])
         costs = state.new_zeros(k)
-        for t in range(horizon):
-            x = self.dynamics(x, controls[:, t], t)
-            if x.shape != (k, state.shape[0]):
-                raise ValueError(
-                    f"dynamics must return ({k}, {state.shape[0]}) at step {t}, got {tuple(x.shape)}"
-                )
-            c = self.running_cost(x, controls[:, t], t)
-            if c.shape != (k,):
-                raise ValueError(f"running_cost must return ({k},) at step {t}, got {tuple(c.shape)}")
-            costs += c
-            states[:, t] = x
-        if self.terminal_cost is not None:
-            c = self.terminal_cost(x)
-            if c.shape != (k,):
-                raise ValueError(f"terminal_cost must return ({k},), got {tuple(c.shape)}")
-            costs += c
+        if self._pool is None:
+            self._rollout(state, controls, states, costs)
+        else:
+            bounds = torch.arange(k).tensor_split(self.config.workers)
+            chunks = [slice(int(b[0]), int(b[-1]) + 1) for b in bounds]
+            # Chunks write disjoint rows of states and costs; result() re-raises a chunk's error here.
+            futures = [
+                self._pool.submit(self._rollout, state, controls[c], states[c], costs[c]) for c in chunks
+            ]
+            for f in futures:
+                f.result()
 
         costs = torch.nan_to_num(costs, nan=torch.inf, posinf=torch.inf)
         if not bool(torch.isfinite(costs).any()):
@@ -182,6 +204,36 @@ class MPPI:
         # Shift: the last step repeats the final control rather than zero, which would plan a stop.
         self._nominal = torch.cat([plan[1:], plan[-1:]])
         return u
+
+    @torch.inference_mode()
+    def _rollout(self, state: Tensor, controls: Tensor, states: Tensor, costs: Tensor) -> None:
+        """Roll ``state`` (n,) out under ``controls`` (k, T, m), filling ``states`` (k, T, n) and adding each
+        sample's total cost to ``costs`` (k,) in place."""
+        (k, horizon, m), n = controls.shape, state.shape[0]
+        per_step = not self.config.time_invariant_cost
+        x = state.expand(k, -1)
+        for t in range(horizon):
+            x = self.dynamics(x, controls[:, t], t)
+            if x.shape != (k, n):
+                raise ValueError(f"dynamics must return ({k}, {n}) at step {t}, got {tuple(x.shape)}")
+            states[:, t] = x
+            if per_step:
+                c = self.running_cost(x, controls[:, t], t)
+                if c.shape != (k,):
+                    raise ValueError(f"running_cost must return ({k},) at step {t}, got {tuple(c.shape)}")
+                costs += c
+        if not per_step:
+            c = self.running_cost(states.reshape(k * horizon, n), controls.reshape(k * horizon, m), -1)
+            if c.shape != (k * horizon,):
+                raise ValueError(
+                    f"running_cost must return ({k * horizon},) over the whole horizon, got {tuple(c.shape)}"
+                )
+            costs += c.reshape(k, horizon).sum(1)
+        if self.terminal_cost is not None:
+            c = self.terminal_cost(x)
+            if c.shape != (k,):
+                raise ValueError(f"terminal_cost must return ({k},), got {tuple(c.shape)}")
+            costs += c
 
 
 def _ar1_filter(horizon: int, beta: float) -> Tensor:

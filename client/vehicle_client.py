@@ -367,7 +367,9 @@ class Navigator:
         (x m, y m, yaw rad; default :func:`path_start`), else from wherever the vehicle is."""
         cfg, link = self.config, self.link
         cost = NavigationCost(path, cfg.cost, uncertainty=planar_variance if cfg.cautious else None)
-        controller = MPPI(self.dynamics, cost.running, cost.terminal, cfg.mppi)
+        # The navigation cost is the same at every step of the horizon: one call scores a whole rollout.
+        mppi = cfg.mppi.model_copy(update={"time_invariant_cost": True})
+        controller = MPPI(self.dynamics, cost.running, cost.terminal, mppi)
         recorder = TransitionRecorder(self.models.preset.patch)
         self._warm_up(controller)
         episode = None

@@ -94,6 +94,9 @@ def _stacked(n_basis: int, fan_in: int, fan_out: int) -> nn.Parameter:
     return nn.Parameter(torch.empty(n_basis, fan_in, fan_out).uniform_(-bound, bound))
 
 
+FoldedWeights = tuple[Tensor, Tensor, Tensor, Tensor]  # see TerrainConditionedBasis.folded_weights
+
+
 class TerrainConditionedBasis(nn.Module):
     """K_b terrain-conditioned neural-ODE basis functions, evaluated as one batched computation.
 
@@ -272,7 +275,7 @@ class TerrainConditionedBasis(nn.Module):
         ht = torch.tanh(self.fuse(torch.cat([e, t], -1)))
         return torch.cat([hx, hu, ht], -1)
 
-    def _folded_weights(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def folded_weights(self) -> FoldedWeights:
         """Per-call constants that fold the ODE-state normalisation and output scaling into the weights.
 
         Returns w_s (K, 6, H) (zero rows for the translation, which must not enter), the trunk bias
@@ -293,11 +296,15 @@ class TerrainConditionedBasis(nn.Module):
         b_out[..., attitude] = self.b_attitude * self.rate_scale[attitude]
         return w_s, b_trunk, w_out, b_out
 
-    def increments(self, x: Tensor, h: Tensor) -> Tensor:
-        """Basis outputs G (N, 6, K_b) from x_t (N, 8) and features h (N, 3 * feature_dim)."""
+    def increments(self, x: Tensor, h: Tensor, folded: FoldedWeights | None = None) -> Tensor:
+        """Basis outputs G (N, 6, K_b) from x_t (N, 8) and features h (N, 3 * feature_dim).
+
+        ``folded``: :meth:`folded_weights` computed once beforehand, for callers that run a fixed model
+        many times (MPPI); by default they are computed from the current parameters.
+        """
         _check_shape(h, (x.shape[0], 3 * self.feature_dim), "h")
         k = self.n_basis
-        w_s, b_trunk, w_out, b_out = self._folded_weights()
+        w_s, b_trunk, w_out, b_out = self.folded_weights() if folded is None else folded
         # The h-part of the trunk is constant over the step: computed once, not at every RK4 stage.
         h_in = torch.baddbmm(b_trunk, h.unsqueeze(0).expand(k, -1, -1), self.w_in_h)  # (K, N, H)
 

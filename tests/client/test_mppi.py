@@ -232,3 +232,55 @@ def test_config_is_validated() -> None:
         MPPIConfig(temperature=0.0)
     with pytest.raises(ValidationError, match="noise_smoothing"):
         MPPIConfig(noise_smoothing=1.0)
+
+
+def test_workers_roll_out_chunks_of_the_samples_and_plan_the_same() -> None:
+    seen: list[int] = []
+
+    def recording(state: torch.Tensor, u: torch.Tensor, t: int) -> torch.Tensor:
+        if t == 0:
+            seen.append(state.shape[0])
+        return double_integrator(state, u, t)
+
+    serial = drive(MPPI(double_integrator, reach_cost, config=toy_config()), torch.zeros(2), 10)
+    chunked = drive(MPPI(recording, reach_cost, config=toy_config(workers=3)), torch.zeros(2), 10)
+    # Per-sample arithmetic does not depend on the batch, so the plans agree exactly.
+    assert torch.equal(serial[0], chunked[0]) and torch.equal(serial[2], chunked[2])
+    assert sorted(seen[:3]) == [42, 43, 43] and len(seen) == 30
+
+
+def test_an_error_in_a_worker_reaches_the_caller() -> None:
+    def wrong_dynamics(state: torch.Tensor, u: torch.Tensor, t: int) -> torch.Tensor:
+        return state[:, :1]
+
+    controller = MPPI(wrong_dynamics, reach_cost, config=toy_config(workers=2))
+    with pytest.raises(ValueError, match=r"dynamics must return \(64, 2\) at step 0, got \(64, 1\)"):
+        controller.command(torch.zeros(2))
+    with pytest.raises(ValidationError, match="workers"):
+        toy_config(samples=4, workers=5)
+
+
+def test_a_time_invariant_cost_is_scored_once_per_rollout_with_the_same_plan() -> None:
+    calls: list[tuple[int, int]] = []
+
+    def counted(state: torch.Tensor, u: torch.Tensor, t: int) -> torch.Tensor:
+        calls.append((state.shape[0], t))
+        return reach_cost(state, u, t)
+
+    stepwise = drive(MPPI(double_integrator, reach_cost, config=toy_config()), torch.zeros(2), 10)
+    for workers in (1, 2):
+        calls.clear()
+        cfg = toy_config(time_invariant_cost=True, workers=workers)
+        once = drive(MPPI(double_integrator, counted, config=cfg), torch.zeros(2), 10)
+        # Only the order of summation over the horizon differs.
+        assert torch.allclose(stepwise[0], once[0], atol=1e-5) and torch.allclose(
+            stepwise[2], once[2], atol=1e-5
+        )
+        assert sorted(calls[:workers]) == [(128 * 15 // workers, -1)] * workers and len(calls) == 10 * workers
+
+    def per_sample(state: torch.Tensor, u: torch.Tensor, t: int) -> torch.Tensor:
+        return reach_cost(state, u, t)[:128]
+
+    controller = MPPI(double_integrator, per_sample, config=toy_config(time_invariant_cost=True))
+    with pytest.raises(ValueError, match=r"running_cost must return \(1920,\) over the whole horizon"):
+        controller.command(torch.zeros(2))

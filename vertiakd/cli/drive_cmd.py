@@ -34,6 +34,12 @@ def drive(
     explore_s: float = typer.Option(60.0, "--explore-s", help="s of exploration for the prior"),
     samples: int = typer.Option(256, "--samples", help="MPPI samples K"),
     horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
+    workers: int = typer.Option(
+        1,
+        "--workers",
+        help="MPPI rollout threads over chunks of the samples; with --threads 1, one per free core "
+        "(on idle cores this beats as many torch threads: python -m bench mppi)",
+    ),
     time_limit: float = typer.Option(60.0, "--time-limit", help="s of vehicle time to reach the goal"),
     cautious: bool = typer.Option(False, "--cautious", help="penalise the model's predictive variance"),
     threads: int = typer.Option(1, "--threads", help="torch threads (the vehicle may share the cores)"),
@@ -67,7 +73,9 @@ def drive(
         reference = ReferencePath.load(path, path_length)
         vehicle = VehicleConfig.parse(config) if config is not None else None
         navigation = NavigationConfig(
-            mppi=MPPIConfig(samples=samples, horizon=horizon), time_limit_s=time_limit, cautious=cautious
+            mppi=MPPIConfig(samples=samples, horizon=horizon, workers=workers),
+            time_limit_s=time_limit,
+            cautious=cautious,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc

@@ -105,6 +105,12 @@ def navigation(
     explore_s: float = typer.Option(60.0, "--explore-s", help="s of exploration for the prior in each world"),
     samples: int = typer.Option(256, "--samples", help="MPPI samples K"),
     horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
+    workers: int = typer.Option(
+        1,
+        "--workers",
+        help="MPPI rollout threads over chunks of the samples; with --threads 1, one per free core "
+        "(on idle cores this beats as many torch threads: python -m bench mppi)",
+    ),
     study: bool = typer.Option(
         True, "--study/--no-study", help="also the one-step model error with RLS on and off"
     ),
@@ -144,6 +150,7 @@ def navigation(
             explore_s=explore_s,
             samples=samples,
             horizon=horizon,
+            workers=workers,
             seed=seed,
             study=study,
         )
