@@ -8,11 +8,13 @@ once; routes under ``/v1`` (OpenAPI at ``/docs``), probes and metrics at the roo
 from __future__ import annotations
 
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 
 import torch
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
+from starlette.formparsers import MultiPartParser
 
 from fleet_registry import open_registry
 from server.active import ActiveLibrary
@@ -36,9 +38,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await run_in_threadpool(active.refresh)
         app.state.registry = registry
         app.state.active = active
+        # Priors compute on these threads only. Torch's OpenMP keeps a team of workers per calling
+        # thread, and teams fight over the cores: in one process a 2-thread prior took 35 ms on a second
+        # thread once the first had computed priors, 18 ms when one thread only ever did.
+        app.state.prior_pool = ThreadPoolExecutor(settings.slots, thread_name_prefix="prior")
         try:
             yield
         finally:
+            app.state.prior_pool.shutdown(wait=True, cancel_futures=True)
             registry.close()
 
     app = FastAPI(
@@ -47,6 +54,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=__version__,
         lifespan=lifespan,
     )
+    # Process-wide: Starlette reads its spool size from the parser class.
+    MultiPartParser.spool_max_size = settings.upload_spool_bytes
     app.state.settings = settings
     app.state.metrics = Metrics()
     install_error_handlers(app)

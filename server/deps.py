@@ -9,6 +9,7 @@ one, 403 with a valid key that lacks the scope.
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Annotated
 
 from fastapi import Depends, Request, Security
@@ -42,11 +43,17 @@ async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
+async def get_prior_pool(request: Request) -> ThreadPoolExecutor:
+    return request.app.state.prior_pool
+
+
 # Plain attribute reads: async, so they cost no thread hop.
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 RegistryDep = Annotated[Registry, Depends(get_registry)]
 ActiveDep = Annotated[ActiveLibrary, Depends(get_active)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+# The threads priors compute on (Settings.prior_slots of them; see create_app).
+PriorPoolDep = Annotated[ThreadPoolExecutor, Depends(get_prior_pool)]
 
 
 def get_engine(active: ActiveDep) -> Loaded:

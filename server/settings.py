@@ -5,6 +5,7 @@ the registry location shares its names and defaults with ``vertiakd keys`` (``fl
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -26,15 +27,22 @@ class Settings(BaseSettings):
     port: int = Field(default=8000, ge=0, le=65535)
     workers: int = Field(default=1, ge=1)
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
-    # Torch threads per computation. Requests run in parallel threads, so one each keeps the cores
-    # busy without oversubscribing them: with 2 per request on a 2-core machine that is also busy,
-    # OpenMP's waiting threads made one prior about 5x slower.
-    torch_threads: int = Field(default=1, ge=1)
+    # How priors share the cores: at most prior_slots compute at once (further requests wait for a
+    # slot), each on torch_threads threads. Slots x threads should not exceed the cores: with two
+    # 2-thread priors at once on 2 cores, OpenMP's waiting threads made each about 5x slower. By default
+    # a lone request gets up to 4 cores (on 2 cores: POST /v1/priors p50 50 -> 42 ms, bench.server)
+    # and the cores are shared out in slots of that size.
+    torch_threads: int = Field(default_factory=lambda: min(os.cpu_count() or 1, 4), ge=1)
+    prior_slots: int | None = Field(default=None, ge=1, description="default: cores // torch_threads")
 
     # Bodies are counted while they stream in, whatever Content-Length says.
     max_upload_bytes: int = Field(default=64 * MiB, gt=0, description="largest log upload")
     max_bundle_bytes: int = Field(default=1024 * MiB, gt=0, description="largest bundle archive")
     max_json_bytes: int = Field(default=1 * MiB, gt=0, description="largest body of any other request")
+    # An upload up to this size is parsed in memory; a larger one spills to a temporary file. Starlette's
+    # default, 1 MiB, spilled every one-minute log (3 MB), and each chunk written after the spill costs
+    # a hop to a worker thread: about 50 per request.
+    upload_spool_bytes: int = Field(default=16 * MiB, gt=0)
     # None: the active library's window L, the fewest transitions that make one embedding window.
     min_transitions: int | None = Field(default=None, gt=0)
     max_transitions: int = Field(default=36_000, gt=0, description="one hour at 10 Hz")
@@ -46,6 +54,17 @@ class Settings(BaseSettings):
     # A configuration outside the training ranges (CONFIG_RANGES): "warn" serves the prior (the
     # conditional embedding extrapolates) with a warning in the response; "reject" answers 422.
     out_of_range_config: Literal["warn", "reject"] = "warn"
+
+    @model_validator(mode="after")
+    def _default_slots(self) -> Settings:
+        if self.prior_slots is None:
+            self.prior_slots = max(1, (os.cpu_count() or 1) // self.torch_threads)
+        return self
+
+    @property
+    def slots(self) -> int:
+        """prior_slots, resolved."""
+        return self.prior_slots or 1
 
     @model_validator(mode="after")
     def _transition_bounds(self) -> Settings:

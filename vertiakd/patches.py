@@ -42,10 +42,13 @@ def normalize_rgb(rgb: torch.Tensor | np.ndarray) -> torch.Tensor:
 
     ``rgb`` (..., S, S, 3) in 0..255 (uint8 or float) -> (..., 3, S, S) float32, channels first.
     """
-    t = torch.as_tensor(rgb).to(torch.float32)
+    t = torch.as_tensor(rgb)
     if t.shape[-1] != 3:
         raise ValueError(f"RGB patches must end in 3 channels, got shape {tuple(t.shape)}")
-    return (t / 127.5 - 1.0).movedim(-1, -3)
+    # Channels first in memory too: a channels-last view sends the encoder's convolutions down a slower
+    # path (600 patches: 13.4 against 15.5 ms on one thread), and one float copy is then scaled in place.
+    t = t.movedim(-1, -3).to(torch.float32, memory_format=torch.contiguous_format, copy=True)
+    return t.div_(127.5).sub_(1.0)
 
 
 @dataclass(frozen=True)

@@ -11,13 +11,22 @@ from pydantic import ValidationError
 
 from fleet_registry import NewPrior
 from server.convert import prior_out
-from server.deps import EngineDep, MetricsDep, ReaderDep, RegistryDep, SettingsDep, VehicleKeyDep
+from server.deps import (
+    EngineDep,
+    MetricsDep,
+    PriorPoolDep,
+    ReaderDep,
+    RegistryDep,
+    SettingsDep,
+    VehicleKeyDep,
+)
 from server.errors import ApiProblem
 from server.routes import ERROR_RESPONSES, Limit, Offset
 from vertiakd import api
 from vertiakd.api import API_PREFIX
 from vertiakd.config import VehicleConfig
 from vertiakd.logs import read_log
+from vertiakd.prior import PriorResult
 
 router = APIRouter(prefix=f"{API_PREFIX}/priors", tags=["priors"])
 
@@ -59,6 +68,7 @@ def request_prior(
     registry: RegistryDep,
     loaded: EngineDep,
     metrics: MetricsDep,
+    pool: PriorPoolDep,
     log: Annotated[UploadFile, File(description="the log file (vertiakd log format, .npz)")],
     config: Annotated[
         str | None,
@@ -95,9 +105,12 @@ def request_prior(
             field="log",
         )
 
-    start = time.perf_counter()
-    result = loaded.engine.prior(parsed, configuration)
-    latency_s = time.perf_counter() - start
+    def compute() -> tuple[PriorResult, float]:
+        start = time.perf_counter()
+        out = loaded.engine.prior(parsed, configuration)
+        return out, time.perf_counter() - start
+
+    result, latency_s = pool.submit(compute).result()
     metrics.prior_seconds.observe(latency_s)
 
     ranked = result.descriptors

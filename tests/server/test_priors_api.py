@@ -1,5 +1,6 @@
 """POST/GET /v1/priors over real HTTP: the prior, its record, and every kind of bad input."""
 
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -219,13 +220,45 @@ def test_32_concurrent_requests_all_succeed(fleet):
 def test_a_request_over_the_timeout_is_503_and_the_server_recovers(make_fleet, monkeypatch):
     fleet = make_fleet(request_timeout_s=0.3)
     fast = PriorEngine.prior
+    abandoned = threading.Event()
 
     def slow(self, log, config=None):
         time.sleep(1.0)
-        return fast(self, log, config)
+        try:
+            return fast(self, log, config)
+        finally:
+            abandoned.set()
 
     monkeypatch.setattr(PriorEngine, "prior", slow)
     with fleet.client() as client:
         assert_error(post_prior(client, make_test_log(100)), 503, "timeout", None)
         monkeypatch.setattr(PriorEngine, "prior", fast)
+        # The computation the timed-out request abandoned keeps its prior slot (and core) until it ends;
+        # then the server answers as before.
+        assert abandoned.wait(5.0)
         assert post_prior(client, make_test_log(100)).status_code == 201
+
+
+@pytest.mark.parametrize("slots", [1, 2])
+def test_prior_slots_bound_how_many_priors_compute_at_once(make_fleet, monkeypatch, slots):
+    fleet = make_fleet(prior_slots=slots)
+    fast = PriorEngine.prior
+    lock, running, peak = threading.Lock(), [0], [0]
+
+    def counted(self, log, config=None):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        try:
+            time.sleep(0.05)  # long enough for the other requests to arrive meanwhile
+            return fast(self, log, config)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    monkeypatch.setattr(PriorEngine, "prior", counted)
+    data = log_bytes(make_test_log(100))
+    with fleet.client() as client, ThreadPoolExecutor(6) as pool:
+        codes = [r.status_code for r in pool.map(lambda _: post_prior(client, data), range(6))]
+    assert codes == [201] * 6
+    assert peak[0] == slots
