@@ -265,11 +265,11 @@ def _quick() -> Preset:
         function_encoder=FunctionEncoderConfig(hidden=64, steps=1500, lr=3e-3),
         rls=RLSConfig(),
         collect=CollectConfig(
-            worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=72.0
+            worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=80.0
         ),
-        # The paper's 400 From Scratch trajectories (100 left From Scratch data-limited: one-step R^2
-        # for dx 0.85 against the fleet basis's 0.90) and 200 held-out windows, which with the 10
-        # adaptation trajectories need ~66 simulated minutes per novel vehicle.
+        # The paper's 400 From Scratch trajectories and 200 held-out windows, which with the 10
+        # adaptation trajectories need ~66 simulated minutes per novel vehicle; episodes that end early
+        # (rollover, stuck) cost the rest: 72 minutes gave 379 and 187.
         eval=EvalConfig(scratch_trajectories=400, heldout_windows=200),
     )
 

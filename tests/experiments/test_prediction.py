@@ -20,9 +20,11 @@ from vertiakd.experiments.prediction import (
     nearest_training_vehicle,
     paired_difference,
     run_prediction,
+    scratch_groups,
     split_episodes,
     training_vehicles,
 )
+from vertiakd.function_encoder import TrajectorySegments
 
 NOVEL = VehicleConfig.parse("0.9,0.7,1.0")
 SETTINGS = PredictionSettings.from_preset(
@@ -168,3 +170,22 @@ def test_a_training_vehicle_is_refused(tiny_library, tmp_path):
     args = ["eval", "prediction", "--bundle", str(tiny_library[1]), "--out", str(tmp_path)]
     result = CliRunner().invoke(app, [*args, "--novel", "0.6,0.65,0.8"])
     assert result.exit_code == 2 and "equals training vehicle" in result.output
+
+
+def test_from_scratch_trains_on_its_worlds_as_groups():
+    n = 10
+    worlds = ("w1",) * 5 + ("w2",) * 4 + ("w3",)
+    segments = TrajectorySegments(
+        x=torch.arange(n, dtype=torch.float32)[:, None, None].expand(n, 2, 8),
+        u=torch.zeros(n, 2, 2),
+        x_next=torch.zeros(n, 2, 6),
+        poses=torch.zeros(n, 2, 6),
+        world_ids=worlds,
+        elev=torch.zeros(n, 2, 1, 2, 2),
+        sem=torch.zeros(n, 2, 1, 2, 2),
+    )
+    groups = scratch_groups(segments, least=4)
+    assert sorted(groups) == ["w1", "w2"]  # w3's one segment joins the largest world's group
+    assert groups["w1"].world_ids == ("w1",) * 5 + ("w3",) and groups["w2"].world_ids == ("w2",) * 4
+    assert sorted(int(v) for g in groups.values() for v in g.x[:, 0, 0]) == list(range(n))
+    assert list(scratch_groups(segments, least=6)) == ["scratch"]

@@ -12,7 +12,9 @@ training set and held-out evaluation windows; then score ``horizon``-step autore
   (conditional embeddings) and without (unconditional);
 * **Descriptor k**: each descriptor's ``alpha*_k`` transferred directly, with its SWD to the new vehicle;
 * **From Scratch**: a function encoder trained on that vehicle's ``scratch_trajectories`` only (its own
-  basis, trained as one group, and its own alpha by Eqn. 2 over all of them);
+  basis and its own alpha by Eqn. 2 over all of them). Its training groups are the worlds it drove,
+  its own vehicle-terrain conditions, the way the fleet's are its descriptors; trained as one group,
+  each step saw half the trajectories a fleet step sees;
 * references: the fleet's size-weighted mean alpha, and alpha = 0 (zero motion, roll and pitch held).
 
 Metric (:class:`vertiakd.function_encoder.PredictionErrors`): the headline **pose MSE** compares the
@@ -353,7 +355,7 @@ def evaluate_vehicle(
 
     with _timed(seconds, "scratch_training"):
         scratch = train_function_encoder(
-            {"scratch": scratch_segments}, terrain_fn, fe, settings.seed, on_step
+            scratch_groups(scratch_segments, fe.traj_per_descriptor), terrain_fn, fe, settings.seed, on_step
         )
         scratch_alpha = fit_coefficients(scratch.basis, scratch_segments, fe.ridge_lambda)
 
@@ -448,6 +450,22 @@ def evaluate_vehicle(
         "wall_s": seconds,
     }
     return VehicleRun(record, curves, paths, latent)
+
+
+def scratch_groups(segments: TrajectorySegments, least: int) -> dict[str, TrajectorySegments]:
+    """From Scratch's training groups: its segments by world, a world with fewer than ``least`` segments
+    joining the largest group (all in one group if no world has enough)."""
+    ids = np.asarray(segments.world_ids)
+    worlds, counts = np.unique(ids, return_counts=True)
+    big = [str(w) for w, n in zip(worlds, counts, strict=True) if n >= least]
+    if not big:
+        return {"scratch": segments}
+    largest = str(worlds[np.argmax(counts)])
+    owner = {str(w): (str(w) if str(w) in big else largest) for w in worlds}
+    return {
+        g: segments.select(torch.from_numpy(np.flatnonzero([owner[w] == g for w in ids.tolist()])))
+        for g in big
+    }
 
 
 def minute_trajectories(settings: PredictionSettings, window: int) -> int:
