@@ -6,16 +6,17 @@ over every echoing command (the sim's JSON summary). Two clients answer it in tu
 
 * ``responder``: a Zenoh callback that answers each state at once with a fixed command: the floor set
   by Zenoh, the codecs and the two processes;
-* ``client_mppi_threads=N``: the vehicle client's own loop (:class:`client.vehicle_client.Navigator`,
-  N torch threads) driving a loop path: per state received, the transition and RLS, the terrain field
-  when the vehicle has moved 1 m, one MPPI step (K = 256, T = 20), then the command. A state that
+* ``client_mppi_threads=N[_workers=W]``: the vehicle client's own loop
+  (:class:`client.vehicle_client.Navigator`, N torch threads, W MPPI rollout workers) driving a loop
+  path: per state received, the transition and RLS, the terrain field when the vehicle has moved 1 m,
+  one MPPI step (K = 256, T = 20), then the command. A state that
   arrives while a step runs is answered by the next step, so its latency includes waiting for the
   current one.
 
 ``rls_update_us``: :meth:`vertiakd.rls.RLS.observe` on the call that runs the update (B = 10 buffered
 transitions of 6 rows, K_b = 8; the chi-square gate included), median and p99 in microseconds.
 
-The library is ``$VERTIAKD_BENCH_BUNDLE`` (default ``runs/quick/bundle``, as for ``bench.server``).
+The library is ``$VERTIAKD_BENCH_BUNDLE`` (default: the committed quick bundle, as for ``bench.server``).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ import zenoh
 from bench.server import BUNDLE_ENV, DEFAULT_BUNDLE
 from client.costs import ReferencePath
 from client.link import VehicleLink
+from client.mppi import MPPIConfig
 from client.vehicle_client import NavigationConfig, Navigator
 from vertiakd.bundle import Bundle
 from vertiakd.experiments.processes import free_port
@@ -106,15 +108,16 @@ def _rounded(figures: dict[str, float]) -> dict[str, float]:
     return {name: round(value, 2) for name, value in figures.items()}
 
 
-def client_latency(models: TrainedModels, threads: int) -> dict[str, Any]:
-    """The vehicle client's loop (MPPI at its defaults, ``threads`` torch threads) driving a loop path."""
+def client_latency(models: TrainedModels, threads: int, workers: int = 1) -> dict[str, Any]:
+    """The vehicle client's loop (MPPI at its defaults but ``workers``, ``threads`` torch threads) driving
+    a loop path."""
     summary: dict[str, Any] = {}
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         with _vehicle(summary) as endpoint, VehicleLink(VEHICLE, endpoint) as link:
             link.wait_for_vehicle(timeout=30)
-            config = NavigationConfig(time_limit_s=30.0)
+            config = NavigationConfig(mppi=MPPIConfig(workers=workers), time_limit_s=30.0)
             result = Navigator(link, models, models.fleet_alpha, config=config).run(
                 ReferencePath.named("loop", LOOP_M)
             )
@@ -159,6 +162,7 @@ def run() -> dict[str, Any]:
     out = {
         "responder": responder_latency(),
         **{f"client_mppi_threads={n}": client_latency(models, n) for n in CLIENT_THREADS},
+        "client_mppi_threads=1_workers=2": client_latency(models, 1, workers=2),
         "rls_update_us": rls_update_us(),
         "bundle": str(bundle),
     }
