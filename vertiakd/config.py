@@ -247,16 +247,18 @@ def _quick() -> Preset:
         # log costs ~13 ms with this encoder (the served prior does it per request) and a training step
         # at batch 64 ~12 ms. With ~100x fewer steps than the paper, Adam runs at 1e-3, not 1e-4.
         autoencoder=AutoencoderConfig(feature_shape=(4, 8, 8), hidden=8, steps=2000, lr=1e-3),
-        # Two blocks of a narrower FFN halve an iteration (~0.3 s at batch 64 on one thread); at the
+        # Two blocks of a narrower FFN halve an iteration (~0.23 s at batch 64 on one thread); at the
         # paper's lr 1e-4 a few hundred iterations left the held-out separation negative (-0.11), at 2e-3
-        # it reached 0.25 in 1000 iterations with descriptors that follow the vehicles.
+        # it reached 0.28 in 1200 iterations, still rising, with descriptors that follow the vehicles.
+        # Table I then found the SWD weights too flat (7 of 8 descriptors retained, top weight 0.24-0.31)
+        # although the top-weighted descriptor was the best one: 2400 iterations separate further.
         encoder=EncoderConfig(
             blocks=2,
             ffn=64,
             lr=2e-3,
             batch=64,
             pool_refresh=100,
-            max_iters=1200,
+            max_iters=2400,
             eval_every=50,
             eval_windows=512,
         ),
