@@ -124,6 +124,7 @@ def test_a_stream_lost_for_a_second_stops_the_commands_which_then_resume(
         runner.start()
         try:
             wait(lambda: navigator.steps >= 5, 60)
+            stopped_at = navigator.steps
             os.kill(sim.proc.pid, signal.SIGSTOP)
             time.sleep(0.6)  # the client has seen the stream stop (stale after 0.5 s)
             sent = link.sent
@@ -136,10 +137,15 @@ def test_a_stream_lost_for_a_second_stops_the_commands_which_then_resume(
         assert link.sent > sent, "commands never resumed"
     assert not runner.is_alive() and results
     summary = results[0].summary
-    assert results[0].success, summary
     assert summary["stream"]["gaps"] == 1 and 0.9 <= summary["stream"]["gap_s"][0] < 2.0, summary["stream"]
+    # After the gap the client went on controlling the same episode (at least 1 s of steps) until the run
+    # ended for a reason of its own, not for the stream. Whether the barely trained tiny model then
+    # reaches the goal, gets stuck or wanders is not this test's subject (the drive test above is).
+    end = results[0].end
+    assert end not in ("vehicle_lost", "vehicle_reset"), summary
+    assert summary["control"]["steps"] - stopped_at >= 10, summary["control"]
     # The stopped vehicle lost no state (its seq goes on), so its log stays one episode.
-    assert results[0].log is not None and results[0].log.meta.episode_end == {"0": "goal"}
+    assert results[0].log is not None and results[0].log.meta.episode_end == {"0": end}
 
 
 @pytest.mark.system
