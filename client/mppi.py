@@ -137,6 +137,11 @@ class MPPI:
         self._filter = _ar1_filter(self.config.horizon, self.config.noise_smoothing)
         self._generator = torch.Generator()
         self._pool: ThreadPoolExecutor | None = None
+        # Contiguous sample chunks, one per worker.
+        self._chunks = [
+            slice(int(b[0]), int(b[-1]) + 1)
+            for b in torch.arange(self.config.samples).tensor_split(self.config.workers)
+        ]
         if self.config.workers > 1:
             self._pool = ThreadPoolExecutor(self.config.workers, thread_name_prefix="mppi-rollout")
             weakref.finalize(self, self._pool.shutdown, wait=False)
@@ -182,11 +187,10 @@ class MPPI:
         if self._pool is None:
             self._rollout(state, controls, states, costs)
         else:
-            bounds = torch.arange(k).tensor_split(self.config.workers)
-            chunks = [slice(int(b[0]), int(b[-1]) + 1) for b in bounds]
             # Chunks write disjoint rows of states and costs; result() re-raises a chunk's error here.
             futures = [
-                self._pool.submit(self._rollout, state, controls[c], states[c], costs[c]) for c in chunks
+                self._pool.submit(self._rollout, state, controls[c], states[c], costs[c])
+                for c in self._chunks
             ]
             for f in futures:
                 f.result()

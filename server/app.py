@@ -41,7 +41,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # Priors compute on these threads only. Torch's OpenMP keeps a team of workers per calling
         # thread, and teams fight over the cores: in one process a 2-thread prior took 35 ms on a second
         # thread once the first had computed priors, 18 ms when one thread only ever did.
-        app.state.prior_pool = ThreadPoolExecutor(settings.slots, thread_name_prefix="prior")
+        app.state.prior_pool = ThreadPoolExecutor(settings.prior_slots, thread_name_prefix="prior")
         try:
             yield
         finally:

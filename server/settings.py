@@ -33,7 +33,11 @@ class Settings(BaseSettings):
     # a lone request gets up to 4 cores (on 2 cores: POST /v1/priors p50 50 -> 42 ms, bench.server)
     # and the cores are shared out in slots of that size.
     torch_threads: int = Field(default_factory=lambda: min(os.cpu_count() or 1, 4), ge=1)
-    prior_slots: int | None = Field(default=None, ge=1, description="default: cores // torch_threads")
+    prior_slots: int = Field(
+        default_factory=lambda data: max(1, (os.cpu_count() or 1) // data["torch_threads"]),
+        ge=1,
+        description="default: cores // torch_threads",
+    )
 
     # Bodies are counted while they stream in, whatever Content-Length says.
     max_upload_bytes: int = Field(default=64 * MiB, gt=0, description="largest log upload")
@@ -54,17 +58,6 @@ class Settings(BaseSettings):
     # A configuration outside the training ranges (CONFIG_RANGES): "warn" serves the prior (the
     # conditional embedding extrapolates) with a warning in the response; "reject" answers 422.
     out_of_range_config: Literal["warn", "reject"] = "warn"
-
-    @model_validator(mode="after")
-    def _default_slots(self) -> Settings:
-        if self.prior_slots is None:
-            self.prior_slots = max(1, (os.cpu_count() or 1) // self.torch_threads)
-        return self
-
-    @property
-    def slots(self) -> int:
-        """prior_slots, resolved."""
-        return self.prior_slots or 1
 
     @model_validator(mode="after")
     def _transition_bounds(self) -> Settings:

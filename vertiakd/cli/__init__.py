@@ -11,6 +11,14 @@ app = typer.Typer(help="VertiAKD fleet adaptation service.", no_args_is_help=Tru
 log_app = typer.Typer(help="Inspect log files.", no_args_is_help=True)
 app.add_typer(log_app, name="log")
 
+# MPPI rollout workers, an option of every command that drives with the client (drive, eval navigation).
+MPPI_WORKERS = typer.Option(
+    1,
+    "--workers",
+    help="MPPI rollout threads over chunks of the samples; with --threads 1, one per free core "
+    "(on idle cores this beats as many torch threads: python -m bench mppi)",
+)
+
 
 @log_app.command("info")
 def log_info(

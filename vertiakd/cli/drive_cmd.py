@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from vertiakd.cli import app
+from vertiakd.cli import MPPI_WORKERS, app
 from vertiakd.cli.server_cmd import _SERVER_HELP, API_KEY_ENV, DEFAULT_SERVER, SERVER_ENV, _api_key
 
 
@@ -34,12 +34,7 @@ def drive(
     explore_s: float = typer.Option(60.0, "--explore-s", help="s of exploration for the prior"),
     samples: int = typer.Option(256, "--samples", help="MPPI samples K"),
     horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
-    workers: int = typer.Option(
-        1,
-        "--workers",
-        help="MPPI rollout threads over chunks of the samples; with --threads 1, one per free core "
-        "(on idle cores this beats as many torch threads: python -m bench mppi)",
-    ),
+    workers: int = MPPI_WORKERS,
     time_limit: float = typer.Option(60.0, "--time-limit", help="s of vehicle time to reach the goal"),
     cautious: bool = typer.Option(False, "--cautious", help="penalise the model's predictive variance"),
     threads: int = typer.Option(1, "--threads", help="torch threads (the vehicle may share the cores)"),

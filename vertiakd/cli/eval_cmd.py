@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from vertiakd.cli import app
+from vertiakd.cli import MPPI_WORKERS, app
 
 eval_app = typer.Typer(help="Evaluate a trained library (the paper's experiments).", no_args_is_help=True)
 app.add_typer(eval_app, name="eval")
@@ -105,12 +105,7 @@ def navigation(
     explore_s: float = typer.Option(60.0, "--explore-s", help="s of exploration for the prior in each world"),
     samples: int = typer.Option(256, "--samples", help="MPPI samples K"),
     horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
-    workers: int = typer.Option(
-        1,
-        "--workers",
-        help="MPPI rollout threads over chunks of the samples; with --threads 1, one per free core "
-        "(on idle cores this beats as many torch threads: python -m bench mppi)",
-    ),
+    workers: int = MPPI_WORKERS,
     study: bool = typer.Option(
         True, "--study/--no-study", help="also the one-step model error with RLS on and off"
     ),

@@ -28,7 +28,6 @@ time.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections import Counter
@@ -62,6 +61,7 @@ from sim.inprocess import InProcessLink
 from sim.terrain import World, WorldSpec, generate
 from vertiakd.bundle import Bundle
 from vertiakd.config import DT, VehicleConfig
+from vertiakd.experiments import write_report
 from vertiakd.experiments.prediction import OneStep
 from vertiakd.experiments.worlds import trained_on, training_worlds, unseen_world
 from vertiakd.function_encoder import ridge_coefficients
@@ -547,13 +547,7 @@ def run_navigation(
         ],
         "wall_s": {},
     }
-    results["wall_s"] = {
-        "plots": round(time.perf_counter() - with_plots, 2),
-        "total": round(time.perf_counter() - start, 2),
-    }
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    (out / "report.md").write_text(render_report(results))
-    return results
+    return write_report(out, results, render_report, start, with_plots)
 
 
 # --- Report and plots ------------------------------------------------------------------------------

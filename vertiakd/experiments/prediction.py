@@ -26,7 +26,6 @@ components, each step in its own body frame) is reported beside it.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Iterator, Sequence
@@ -49,6 +48,7 @@ from sim.terrain import WorldSpec
 from vertiakd.bundle import Bundle
 from vertiakd.config import DT, Preset, VehicleConfig
 from vertiakd.dataset import Dataset
+from vertiakd.experiments import write_report
 from vertiakd.experiments.worlds import default_worlds, trained_on
 from vertiakd.frames import compose, relative_motion
 from vertiakd.function_encoder import (
@@ -648,13 +648,7 @@ def run_prediction(
         },
         "wall_s": {},
     }
-    results["wall_s"] = {
-        "plots": round(time.perf_counter() - with_plots, 2),
-        "total": round(time.perf_counter() - start, 2),
-    }
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    (out / "report.md").write_text(render_report(results))
-    return results
+    return write_report(out, results, render_report, start, with_plots)
 
 
 def library_diagnostics(engine: PriorEngine, bundle: Bundle) -> dict[str, Any]:
