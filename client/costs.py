@@ -246,8 +246,11 @@ class NavigationCostConfig(BaseModel):
     pitch_hard: float = Field(default=0.6, gt=0, description="rad, |pitch| beyond this counts as rollover")
     rollover_cost: float = Field(default=1e4, ge=0, description="per step spent beyond a hard limit")
     effort_weight: float = Field(default=0.01, ge=0, description="per squared normalised control, per step")
+    # With client.dynamics.planar_variance the term is var(dx) + var(dy) in m^2 per step: about 0.004 m^2
+    # at the prior's P_0 and a typical speed on the quick bundle (a novel vehicle's one-minute log), so
+    # 30 makes it cost about what 0.25 m off the path does (2 * 0.25^2) until RLS shrinks P.
     uncertainty_weight: float = Field(
-        default=1.0, ge=0, description="per unit of the uncertainty term, per step"
+        default=30.0, ge=0, description="per unit of the uncertainty term, per step"
     )
     lookahead: float = Field(
         default=12.0,

@@ -353,6 +353,9 @@ class Navigator:
             variance=self.config.cautious,
             yaw_bins=self.config.yaw_bins,
         )
+        # P_0 of Algorithm 1 from the first step: a cautious plan before RLS's first update weighs the
+        # prior's uncertainty, not none at all.
+        self.dynamics.covariance = torch.from_numpy(self.adaptation.covariance)
         self.steps = 0  # control steps of the current run, readable from another thread
 
     def run(
@@ -440,7 +443,11 @@ class Navigator:
             source="client-navigation",
             episode_end={str(e): "stream_gap" for e in range(recorder.episodes - 1)}
             | {str(recorder.episodes - 1): end},
-            extra={"path_length_m": path.length, "adapt": self.adaptation.enabled},
+            extra={
+                "path_length_m": path.length,
+                "adapt": self.adaptation.enabled,
+                "uncertainty_weight": cfg.cost.uncertainty_weight if cfg.cautious else None,
+            },
         )
         log = recorder.log(meta) if len(recorder) else None
         return NavigationResult(end == "goal", end, summary, log, poses)

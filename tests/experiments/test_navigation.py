@@ -14,7 +14,7 @@ from vertiakd.bundle import Bundle
 from vertiakd.cli import app
 from vertiakd.config import DT
 from vertiakd.experiments.navigation import (
-    MODES,
+    Mode,
     NavigationSettings,
     stream_rows,
     trial_plans,
@@ -28,7 +28,7 @@ pytest.importorskip("mujoco")
 VEHICLE = "0.9,0.7,1.0"  # not one of the tiny library's vehicles
 LIGHT = ["--samples", "32", "--horizon", "10", "--threads", "1"]
 RUN = ["--trials", "1", "--path", "straight", "--path-length", "4", "--nominal-speed", "0.5"]
-RUN += ["--explore-s", "12", *LIGHT]
+RUN += ["--explore-s", "12", "--cautious", "300", *LIGHT]
 
 
 def invoke(args: list[str]):
@@ -57,15 +57,21 @@ def _worlds(results):
     return vehicle["worlds"]
 
 
-def test_writes_the_table_for_both_worlds_and_modes(table):
+def test_writes_the_table_for_both_worlds_and_every_mode(table):
     out, results = table
     assert results["worlds"] == {
         "seen": {"world_id": "w1-low", "in_training": True},
         "unseen": {"world_id": "w2-mid", "in_training": False},
     }
     assert results["success"]["time_limit_s"] == pytest.approx(4 / 0.5)
+    assert list(results["modes"]) == ["adapted", "fixed", "cautious-300"]
+    assert results["modes"]["cautious-300"] == {
+        "adapt": True,
+        "uncertainty_weight": 300,
+        "label": "Cautious (w 300)",
+    }
     for role, world in _worlds(results).items():
-        for mode in MODES:
+        for mode in results["modes"]:
             m = world["modes"][mode]["metrics"]
             trials = [t for t in world["trials"] if t["mode"] == mode]
             assert m["trials"] == len(trials) == 1
@@ -85,6 +91,8 @@ def test_writes_the_table_for_both_worlds_and_modes(table):
     report = (out / "report.md").read_text()
     for text in ("| Success rate ↑ |", "| HD ↓ |", "**Seen environment** (w1-low)", "(w2-mid)", "8.0 s"):
         assert text in report
+    assert "| | Adapted prior | Fixed prior | Cautious (w 300) |" in report
+    assert "| Cautious (w 300) | seen |" in report and "| Cautious (w 300) | unseen |" in report
     assert "[0.9, 0.7, 1]" in report and "one-step model error" in report
 
 
@@ -96,7 +104,9 @@ def test_every_trial_is_logged_in_the_log_format(table):
         for trial in world["trials"]:
             log = read_log(out / trial["log"])
             assert log.meta.source == "client-navigation" and log.meta.world_id == world["world_id"]
-            assert log.meta.extra["adapt"] == MODES[trial["mode"]]
+            mode = results["modes"][trial["mode"]]
+            assert log.meta.extra["adapt"] == mode["adapt"]
+            assert log.meta.extra["uncertainty_weight"] == mode["uncertainty_weight"]
             # Lockstep: one unbroken episode of consecutive steps, one control step per transition (but
             # the run's last), the end of the run in the metadata.
             assert log.meta.episode_end == {"0": trial["end"]} and not log.episode.any()
@@ -109,7 +119,7 @@ def test_every_trial_is_logged_in_the_log_format(table):
 def test_adapted_and_fixed_trials_are_paired(table):
     out, results = table
     for world in _worlds(results).values():
-        adapted, fixed = (next(t for t in world["trials"] if t["mode"] == m) for m in MODES)
+        adapted, fixed = (next(t for t in world["trials"] if t["mode"] == m) for m in ("adapted", "fixed"))
         assert adapted["start"] == fixed["start"] and adapted["mppi_seed"] == fixed["mppi_seed"]
         assert adapted["start_pose"] == fixed["start_pose"]
         # The vehicle starts where it was put (it settles, then one braked step).
@@ -196,6 +206,37 @@ def test_bad_input_is_refused_naming_the_problem(tiny_library, tmp_path, args, e
     result = invoke(["--bundle", str(tiny_library[1]), *args, "--out", str(tmp_path)])
     assert result.exit_code == 2 and expected in flat(result.output), result.output
     assert not (tmp_path / "results.json").exists()
+
+
+def test_cautious_trials_pay_for_the_predicted_variance(table):
+    out, results = table
+    for world in _worlds(results).values():
+        cautious, adapted = (
+            next(t for t in world["trials"] if t["mode"] == m) for m in ("cautious-300", "adapted")
+        )
+        assert cautious["start_pose"] == adapted["start_pose"] and cautious["summary"]["rls"]["updates"] >= 1
+        # Same start, seed and alpha until RLS's first update, but a cost that charges the variance: the
+        # commands differ already (the first logged one is the settling brake of both).
+        c, a = read_log(out / cautious["log"]), read_log(out / adapted["log"])
+        same = min(len(c), len(a), results["rls"]["buffer"])
+        np.testing.assert_array_equal(c.u[0], a.u[0])
+        assert not np.array_equal(c.u[:same], a.u[:same])
+
+
+def test_modes_follow_the_cautious_weights():
+    settings = NavigationSettings(cautious=(30.0, 300.0))
+    modes = settings.modes()
+    assert list(modes) == ["adapted", "fixed", "cautious-30", "cautious-300"]
+    assert modes["cautious-30"] == Mode(adapt=True, uncertainty_weight=30.0)
+    path = settings.reference()
+    nav = settings.navigation(path, 1, modes["cautious-300"])
+    assert nav.cautious and nav.cost.uncertainty_weight == 300.0
+    plain = settings.navigation(path, 1, modes["fixed"])
+    assert not plain.cautious
+    with pytest.raises(ValueError, match="every cautious weight > 0"):
+        NavigationSettings(cautious=(0.0,))
+    with pytest.raises(ValueError, match="distinct cautious weights"):
+        NavigationSettings(cautious=(5.0, 5.0))
 
 
 def test_settings_name_the_bad_field():

@@ -109,6 +109,13 @@ def navigation(
     study: bool = typer.Option(
         True, "--study/--no-study", help="also the one-step model error with RLS on and off"
     ),
+    cautious: list[float] = typer.Option(
+        [],
+        "--cautious",
+        help="add a cautious mode (RLS on, MPPI charged W per m^2 of predicted planar variance per step); "
+        "repeatable",
+        metavar="W",
+    ),
     seed: int = typer.Option(0, "--seed", help="seed of exploration, start poses and MPPI"),
     threads: int = typer.Option(
         1, "--threads", help="torch threads (one avoids contention on a shared 2-core machine)"
@@ -122,7 +129,7 @@ def navigation(
 
     from sim.terrain import WorldSpec
     from vertiakd.config import VehicleConfig
-    from vertiakd.experiments.navigation import MODES, ROLES, NavigationSettings, run_navigation
+    from vertiakd.experiments.navigation import ROLES, NavigationSettings, run_navigation
 
     torch.set_num_threads(threads)
     console = Console()
@@ -148,6 +155,7 @@ def navigation(
             workers=workers,
             seed=seed,
             study=study,
+            cautious=tuple(cautious),
         )
         settings.reference()  # a bad path fails here, before any driving
         results = run_navigation(bundle, configs, out, settings, seen, unseen, console)
@@ -157,7 +165,7 @@ def navigation(
         for role in ROLES:
             w = v["worlds"][role]
             cells = []
-            for mode in MODES:
+            for mode in results["modes"]:
                 m = w["modes"][mode]["metrics"]
                 hd = "–" if m["hausdorff_m"] is None else f"{m['hausdorff_m']['mean']:.2f} m"
                 cells.append(f"{mode} {m['successes']}/{m['trials']} (HD {hd})")

@@ -11,7 +11,10 @@ For every vehicle configuration, in a *seen* world (default: the bundle's first 
    :class:`~client.vehicle_client.Navigator` in two modes, **adapted** (RLS refines alpha from the
    streamed transitions) and **fixed** (alpha stays at the prior). Trial i starts both modes from the
    same pose, the path start moved sideways and turned by a draw of seed ``(seed, i)``, with the same
-   MPPI seed, so the two modes are compared pair by pair.
+   MPPI seed, so the two modes are compared pair by pair. Optional **cautious** modes (one per weight
+   in ``NavigationSettings.cautious``) are adapted trials whose MPPI cost also charges the model's
+   predictive variance from the RLS covariance (:func:`client.dynamics.planar_variance`): does making
+   MPPI careful where the model is unsure help?
 
 The vehicle runs in this process (:class:`sim.inprocess.InProcessLink`) in lockstep with the client:
 MPPI plans once per 0.1 s simulated step on that step's state, as in real time, and the runs are
@@ -45,7 +48,7 @@ import torch
 from rich.console import Console
 from rich.progress import Progress
 
-from client.costs import NAMED_PATHS, ReferencePath
+from client.costs import NAMED_PATHS, NavigationCostConfig, ReferencePath
 from client.mppi import MPPIConfig
 from client.vehicle_client import (
     EXPLORE_S,
@@ -69,7 +72,22 @@ from vertiakd.logs import Log, write_log
 from vertiakd.pipeline import Rows, TrainedModels, log_features, progress_display
 from vertiakd.prior import PriorEngine
 
-MODES = {"adapted": True, "fixed": False}  # mode -> RLS on
+
+@dataclass(frozen=True)
+class Mode:
+    """How the trials of one mode drive."""
+
+    adapt: bool  # RLS refines alpha online
+    uncertainty_weight: float | None = None  # of the cost's predictive-variance term; None: no such term
+
+    @property
+    def label(self) -> str:
+        if self.uncertainty_weight is not None:
+            return f"Cautious (w {self.uncertainty_weight:g})"
+        return "Adapted prior" if self.adapt else "Fixed prior"
+
+
+MODES = {"adapted": Mode(adapt=True), "fixed": Mode(adapt=False)}  # Table III's two
 ROLES = ("seen", "unseen")
 SERIES = {"fixed": "fixed prior", "adapted": "RLS alpha at that moment", "hindsight": "hindsight ridge alpha"}
 
@@ -94,6 +112,9 @@ class NavigationSettings:
     seed: int = 0
     study: bool = True  # the one-step error study (module docstring)
     study_bin_s: float = 2.0  # s, width of its time bins
+    # Weights of the cost's uncertainty term (client.costs, per m^2 of predicted planar variance per
+    # step); each adds a cautious mode: RLS on, and MPPI charged for where the model is unsure.
+    cautious: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         least = {"trials": 1, "samples": 2, "horizon": 1, "workers": 1, "seed": 0}
@@ -103,6 +124,10 @@ class NavigationSettings:
             f"{n} > 0" for n in positive if not (math.isfinite(getattr(self, n)) and getattr(self, n) > 0)
         ]
         bad += [f"{n} >= 0" for n in ("start_offset_m", "start_yaw_rad") if not getattr(self, n) >= 0]
+        if not all(math.isfinite(w) and w > 0 for w in self.cautious):
+            bad.append("every cautious weight > 0")
+        if len(set(self.cautious)) != len(self.cautious):
+            bad.append("distinct cautious weights")
         if bad:
             raise ValueError(f"navigation settings need {', '.join(bad)}")
 
@@ -119,9 +144,18 @@ class NavigationSettings:
         """s of vehicle time to reach the goal: the path at ``nominal_speed_mps``."""
         return path.length / self.nominal_speed_mps
 
-    def navigation(self, path: ReferencePath, mppi_seed: int) -> NavigationConfig:
+    def modes(self) -> dict[str, Mode]:
+        """Adapted and fixed, then one ``cautious-<weight>`` mode per cautious weight."""
+        return MODES | {f"cautious-{w:g}": Mode(adapt=True, uncertainty_weight=w) for w in self.cautious}
+
+    def navigation(
+        self, path: ReferencePath, mppi_seed: int, mode: Mode = MODES["adapted"]
+    ) -> NavigationConfig:
         mppi = MPPIConfig(samples=self.samples, horizon=self.horizon, seed=mppi_seed, workers=self.workers)
-        return NavigationConfig(mppi=mppi, time_limit_s=self.time_limit_s(path))
+        if mode.uncertainty_weight is None:
+            return NavigationConfig(mppi=mppi, time_limit_s=self.time_limit_s(path))
+        cost = NavigationCostConfig(uncertainty_weight=mode.uncertainty_weight)
+        return NavigationConfig(mppi=mppi, cost=cost, cautious=True, time_limit_s=self.time_limit_s(path))
 
 
 @dataclass(frozen=True)
@@ -250,9 +284,10 @@ def navigate_world(
     progress: Progress | None = None,
     task: Any = None,
 ) -> WorldRun:
-    """Explore, prior, then every trial in both modes, for one vehicle in one world; logs under
+    """Explore, prior, then every trial in every mode, for one vehicle in one world; logs under
     ``out/logs/<vehicle>/<world>/``."""
     models = engine.models
+    modes = settings.modes()
     quiet = Console(quiet=True)  # the progress bar speaks for the runs
     world_id = world.spec.world_id
     logs = out / "logs" / vehicle_id / world_id
@@ -285,14 +320,14 @@ def navigate_world(
     began = time.perf_counter()
     trials: list[Trial] = []
     for plan in plans:
-        for mode, adapt in MODES.items():
+        for mode, spec in modes.items():
             status(f"{mode} trial {plan.trial + 1}/{settings.trials}")
             navigator = Navigator(
                 link,
                 models,
                 prior.alpha_prior,
-                adapt=adapt,
-                config=settings.navigation(path, plan.mppi_seed),
+                adapt=spec.adapt,
+                config=settings.navigation(path, plan.mppi_seed, spec),
                 console=quiet,
             )
             result = navigator.run(path, start=plan.start, world_id=world_id)
@@ -317,15 +352,15 @@ def navigate_world(
         },
         "prior": prior.record(),
         "modes": {
-            mode: {"metrics": mode_metrics([r for r in records if r["mode"] == mode])} for mode in MODES
+            mode: {"metrics": mode_metrics([r for r in records if r["mode"] == mode])} for mode in modes
         },
         "trials": records,
         "wall_s": seconds,
     }
     run = WorldRun(
         record,
-        paths={m: [t.result.poses[:, :2] for t in trials if t.mode == m] for m in MODES},
-        outcomes={m: [t.result.success for t in trials if t.mode == m] for m in MODES},
+        paths={m: [t.result.poses[:, :2] for t in trials if t.mode == m] for m in modes},
+        outcomes={m: [t.result.success for t in trials if t.mode == m] for m in modes},
     )
     if settings.study:
         status("one-step study")
@@ -503,7 +538,8 @@ def run_navigation(
     runs: list[tuple[str, VehicleConfig, dict[str, WorldRun]]] = []
     progress = progress_display(console)
     with progress:
-        task = progress.add_task("trials", total=len(vehicles) * len(ROLES) * len(MODES) * settings.trials)
+        total = len(vehicles) * len(ROLES) * len(settings.modes()) * settings.trials
+        task = progress.add_task("trials", total=total)
         for i, config in enumerate(vehicles):
             vid = f"nav-{i}"
             by_role = {
@@ -521,6 +557,7 @@ def run_navigation(
     results: dict[str, Any] = {
         "bundle": {"dir": str(bundle_dir), "version": bundle.version, "preset": models.preset.name},
         "settings": asdict(settings),
+        "modes": {name: asdict(mode) | {"label": mode.label} for name, mode in settings.modes().items()},
         "path": {
             "spec": settings.path,
             "length_m": path.length,
@@ -565,6 +602,8 @@ def render_report(results: dict[str, Any]) -> str:
     """``report.md``: per vehicle, Table III for both worlds, then the study and the control timing."""
     s = results["settings"]
     worlds = results["worlds"]
+    modes = results["modes"]
+    cautious = [m for m, spec in modes.items() if spec["uncertainty_weight"] is not None]
     lines = [
         "# Closed-loop navigation on novel vehicles (paper Table III)",
         "",
@@ -572,7 +611,7 @@ def render_report(results: dict[str, Any]) -> str:
         f"`{s['path']}`, {results['path']['length_m']:.1f} m"
         + (", centred on the map" if s["path"] in NAMED_PATHS else "")
         + f". {s['trials']} trials per vehicle, world and mode; MPPI {s['samples']} samples, horizon "
-        f"{s['horizon']} steps. Each trial starts both modes from the same pose (the path start moved "
+        f"{s['horizon']} steps. Each trial starts every mode from the same pose (the path start moved "
         f"sideways by up to {s['start_offset_m']:g} m and turned by up to {s['start_yaw_rad']:g} rad) "
         "with the same MPPI seed. The prior of each world comes from "
         f"{s['explore_s']:g} s of the vehicle's exploration there, configuration given.",
@@ -587,7 +626,13 @@ def render_report(results: dict[str, Any]) -> str:
             )
             for role, w in worlds.items()
         )
-        + ". **Adapted prior**: RLS refines alpha online; **fixed prior**: alpha stays at the prior.",
+        + ". **Adapted prior**: RLS refines alpha online; **fixed prior**: alpha stays at the prior."
+        + (
+            " **Cautious (w)**: adapted, and MPPI's cost adds w × (var(dx) + var(dy)) per step, the "
+            "predicted planar variance diag(G P Gᵀ) (m²) from the RLS covariance P."
+            if cautious
+            else ""
+        ),
         "",
         f"**Success**: {results['success']['definition']}. Traversal time and Hausdorff distance (HD, "
         "planar, to the reference path) are over the successful trials; roll and pitch (mean |angle| of "
@@ -598,11 +643,14 @@ def render_report(results: dict[str, Any]) -> str:
         lines += [f"## {v['label']} ({v['vehicle_id']})", ""]
         if v["out_of_training_range"]:
             lines += ["Outside the training ranges: " + "; ".join(v["out_of_training_range"]), ""]
-        lines += ["| | Adapted prior | Fixed prior |", "|---|---|---|"]
+        lines += [
+            "| | " + " | ".join(spec["label"] for spec in modes.values()) + " |",
+            "|---" * (len(modes) + 1) + "|",
+        ]
         for role in ROLES:
             w = v["worlds"][role]
-            m = {mode: w["modes"][mode]["metrics"] for mode in MODES}
-            lines.append(f"| **{role.capitalize()} environment** ({w['world_id']}) | | |")
+            m = {mode: w["modes"][mode]["metrics"] for mode in modes}
+            lines.append(f"| **{role.capitalize()} environment** ({w['world_id']}) |" + " |" * len(modes))
             rows = [
                 ("Success rate ↑", lambda x: f"{x['successes']}/{x['trials']}"),
                 ("Traversal time ↓", lambda x: _cell(x["time_s"], "s")),
@@ -611,14 +659,14 @@ def render_report(results: dict[str, Any]) -> str:
                 ("Pitch ↓", lambda x: _cell(x["pitch_deg"], "°")),
             ]
             for label, cell in rows:
-                lines.append(f"| {label} | {cell(m['adapted'])} | {cell(m['fixed'])} |")
+                lines.append(f"| {label} | " + " | ".join(cell(m[mode]) for mode in modes) + " |")
         lines.append("")
         for role in ROLES:
             w = v["worlds"][role]
             prior = w["prior"]
             ends = "; ".join(
                 f"{mode}: " + ", ".join(f"{k} {n}" for k, n in w["modes"][mode]["metrics"]["ends"].items())
-                for mode in MODES
+                for mode in modes
             )
             lines.append(
                 f"- {w['world_id']}: ends {ends}. Prior from {w['exploration']['transitions']} transitions "
@@ -661,10 +709,12 @@ def render_report(results: dict[str, Any]) -> str:
                     f"{'–' if falls is None else ('yes' if falls else 'no')} |"
                 )
         lines += ["", "Binned errors (m) in `study.png` and `results.json` (`study.bins`).", ""]
+    if cautious:
+        lines += caution_section(results, cautious)
     lines += ["## Control timing", ""]
     for v in results["vehicles"]:
         for role in ROLES:
-            for mode in MODES:
+            for mode in modes:
                 c = v["worlds"][role]["modes"][mode]["metrics"]["control"]
                 p50 = None if c["step_ms_p50"] is None else c["step_ms_p50"]["mean"]
                 where = f"{v['vehicle_id']} {v['worlds'][role]['world_id']} {mode}"
@@ -681,7 +731,57 @@ def render_report(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _mean_of(trials: Sequence[dict[str, Any]], key: str) -> str:
+    return f"{np.mean([t[key] for t in trials]):.2f}" if trials else "–"
+
+
+def caution_section(results: dict[str, Any], cautious: Sequence[str]) -> list[str]:
+    """Each cautious mode against the adapted one, per world over every vehicle: success, and pair by
+    pair (same start and MPPI seed, both successful) how often caution lowered time and HD."""
+    lines = [
+        "## Beyond the paper: does the RLS covariance make MPPI better?",
+        "",
+        "Each cautious mode against the adapted prior it extends, over every vehicle. Time and HD are "
+        "means over the successful trials, roll and pitch over all; *paired* counts, among the trials "
+        "with the same vehicle, start and MPPI seed where both succeeded, those where caution was lower.",
+        "",
+        "| Mode | World | Success (cautious vs adapted) | Time (s) | HD (m) | Paired: faster "
+        "| Paired: lower HD | Roll / pitch (°) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for mode in cautious:
+        for role in ROLES:
+            by_key = {
+                m: {
+                    (v["vehicle_id"], t["trial"]): t
+                    for v in results["vehicles"]
+                    for t in v["worlds"][role]["trials"]
+                    if t["mode"] == m
+                }
+                for m in (mode, "adapted")
+            }
+            c_all, a_all = list(by_key[mode].values()), list(by_key["adapted"].values())
+            c_ok, a_ok = [t for t in c_all if t["success"]], [t for t in a_all if t["success"]]
+            both = [
+                (c, by_key["adapted"][k])
+                for k, c in by_key[mode].items()
+                if c["success"] and by_key["adapted"][k]["success"]
+            ]
+            faster = sum(c["time_s"] < a["time_s"] for c, a in both)
+            closer = sum(c["hausdorff_m"] < a["hausdorff_m"] for c, a in both)
+            lines.append(
+                f"| {results['modes'][mode]['label']} | {role} | {len(c_ok)}/{len(c_all)} vs "
+                f"{len(a_ok)}/{len(a_all)} | {_mean_of(c_ok, 'time_s')} vs {_mean_of(a_ok, 'time_s')} | "
+                f"{_mean_of(c_ok, 'hausdorff_m')} vs {_mean_of(a_ok, 'hausdorff_m')} | "
+                f"{faster}/{len(both)} | {closer}/{len(both)} | "
+                f"{_mean_of(c_all, 'roll_deg')} / {_mean_of(c_all, 'pitch_deg')} vs "
+                f"{_mean_of(a_all, 'roll_deg')} / {_mean_of(a_all, 'pitch_deg')} |"
+            )
+    return [*lines, ""]
+
+
 _COLOURS = {"adapted": "tab:blue", "fixed": "tab:orange"}
+_CAUTIOUS_COLOURS = ("tab:green", "tab:purple", "tab:red", "tab:brown")
 
 ExecutedPath = tuple[np.ndarray, bool, str, str | None]  # (xy (N, 2) world m, goal reached, colour, label)
 
@@ -710,10 +810,12 @@ def plot_executed_paths(
 
 
 def plot_paths(run: WorldRun, path: ReferencePath, vehicle_id: str, config: VehicleConfig, out: Path) -> None:
-    """The reference path and the executed paths of both modes of one vehicle and world."""
+    """The reference path and the executed paths of every mode of one vehicle and world."""
+    others = iter(_CAUTIOUS_COLOURS * len(run.paths))
     paths: list[ExecutedPath] = [
         (xy, ok, colour, mode if j == 0 else None)
-        for mode, colour in _COLOURS.items()
+        for mode in run.paths
+        for colour in [_COLOURS.get(mode) or next(others)]
         for j, (xy, ok) in enumerate(zip(run.paths[mode], run.outcomes[mode], strict=True))
     ]
     record = run.record
