@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 import threading
-import warnings
 from collections.abc import Callable
 
 import torch
@@ -41,6 +40,7 @@ from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, PatchCon
 from vertiakd.frames import compose
 from vertiakd.function_encoder import FoldedWeights, TerrainConditionedBasis, initial_state, next_state
 from vertiakd.patches import GridMap, normalize_elevation, normalize_rgb, patch_offsets
+from vertiakd.tracing import trace
 from vertiakd.wire import POSE_DIM
 
 PACKED_DIM = POSE_DIM + STATE_DIM  # [world pose (6), x_t (8)]
@@ -282,11 +282,7 @@ class FunctionEncoderDynamics:
             with self._tracing:
                 traced = self._traced.get(key)
                 if traced is None:
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shapes frozen per key
-                        # torch 2.13 deprecates trace for torch.compile, slower than eager here (issue 5).
-                        warnings.filterwarnings("ignore", "`torch.jit.trace", DeprecationWarning)
-                        traced = torch.jit.trace(self._step, inputs, check_trace=False)
+                    traced = trace(self._step, inputs)  # shapes frozen per key
                     self._traced[key] = traced
         return traced(*inputs)
 

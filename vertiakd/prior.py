@@ -21,7 +21,9 @@ from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.function_encoder import alpha_prior
 from vertiakd.logs import Log
+from vertiakd.mobility import MobilityEncoder
 from vertiakd.pipeline import TrainedModels
+from vertiakd.tracing import trace
 from vertiakd.triplets import WindowDataset, encode_windows
 
 
@@ -72,6 +74,45 @@ class PriorResult:
         }
 
 
+class _Unconditional(torch.nn.Module):
+    def __init__(self, encoder: MobilityEncoder):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, tokens: torch.Tensor, terrain: torch.Tensor) -> torch.Tensor:
+        return self.encoder(tokens, terrain, None)
+
+
+class TracedEncoder:
+    """The mobility encoder's inference pass through ``torch.jit.trace``, one graph for z^c and one for
+    z^u, each traced on first use (thread-safe). The graphs take any batch size and give eager's
+    embeddings to the bit (tests); a one-minute log's windows cost about a third less than eager on
+    the CPU, where this pass of small ops is bound by per-op overhead. Inputs must already be valid
+    (the trace keeps no shape checks): :class:`WindowDataset` batches are."""
+
+    def __init__(self, encoder: MobilityEncoder):
+        self.encoder = encoder.eval()
+        self._graphs: dict[bool, Any] = {}
+        self._lock = threading.Lock()
+
+    def _graph(self, tokens: torch.Tensor, terrain: torch.Tensor, config: torch.Tensor | None) -> Any:
+        conditional = config is not None
+        with self._lock:
+            if conditional not in self._graphs:
+                if config is None:
+                    self._graphs[False] = trace(_Unconditional(self.encoder), (tokens, terrain))
+                else:
+                    self._graphs[True] = trace(self.encoder, (tokens, terrain, config))
+            return self._graphs[conditional]
+
+    def __call__(
+        self, tokens: torch.Tensor, terrain: torch.Tensor, config: torch.Tensor | None
+    ) -> torch.Tensor:
+        """z (B, d) from tokens (B, L, 16), terrain (B, L, De) and config (B, 3) or None (z^u)."""
+        graph = self._graph(tokens, terrain, config)
+        return graph(tokens, terrain) if config is None else graph(tokens, terrain, config)
+
+
 class PriorEngine:
     """A loaded library that answers prior requests; thread-safe (torch modules are used read-only)."""
 
@@ -81,6 +122,7 @@ class PriorEngine:
         self.window = models.preset.encoder.window
         self.stride = models.preset.descriptors.window_stride
         self._lock = threading.Lock()  # guards the descriptors' lazily filled OOD calibration cache
+        self._encoder = TracedEncoder(models.encoder)
 
     @classmethod
     def from_bundle(cls, bundle: Bundle) -> PriorEngine:
@@ -119,7 +161,8 @@ class PriorEngine:
         """Mobility embeddings (n_windows, d) of the log(s): z^c with a configuration, z^u without."""
         data = self.windows(logs, config)
         with torch.inference_mode():
-            return encode_windows(self.models.encoder, data, conditional=config is not None).numpy()
+            z = encode_windows(self.models.encoder, data, config is not None, forward=self._encoder)
+        return z.numpy()
 
     def prior(self, logs: Log | Sequence[Log], config: VehicleConfig | None = None) -> PriorResult:
         """alpha_prior for the vehicle that drove ``logs`` (one per world; paper, Secs. III-C and III-D)."""

@@ -16,7 +16,7 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -415,6 +415,9 @@ def embedding_separation(z: np.ndarray, groups: np.ndarray) -> float:
     return float(silhouette_score(z, groups))
 
 
+EncoderPass = Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], torch.Tensor]
+
+
 @torch.no_grad()
 def encode_windows(
     model: MobilityEncoder,
@@ -422,9 +425,11 @@ def encode_windows(
     conditional: bool,
     index: np.ndarray | None = None,
     batch: int = 256,
+    forward: EncoderPass | None = None,
 ) -> torch.Tensor:
     """Embeddings (M, d) on the CPU of the windows ``index`` (all when None): z^c if ``conditional`` else
-    z^u; batches run on the model's device."""
+    z^u; batches run on the model's device, through ``forward(tokens, terrain, config or None)`` when
+    given (a compiled pass of ``model``), else ``model`` itself."""
     if conditional and data.config is None:
         raise ValueError("conditional embeddings need the dataset's vehicle configurations")
     index = np.arange(len(data)) if index is None else np.asarray(index, dtype=np.int64)
@@ -435,7 +440,7 @@ def encode_windows(
     for a in range(0, len(index), batch):
         tokens, terrain, config = data.gather(index[a : a + batch])
         cond = config.to(device) if conditional and config is not None else None
-        out.append(model(tokens.to(device), terrain.to(device), cond).cpu())
+        out.append((forward or model)(tokens.to(device), terrain.to(device), cond).cpu())
     model.train(was_training)
     return torch.cat(out)
 

@@ -5,7 +5,8 @@ from tests.tiny import TINY_VEHICLES, tiny_preset
 from vertiakd.bundle import Bundle
 from vertiakd.dataset import Dataset
 from vertiakd.pipeline import TrainedModels, chunk_starts, train
-from vertiakd.prior import PriorEngine
+from vertiakd.prior import PriorEngine, TracedEncoder
+from vertiakd.triplets import encode_windows
 
 
 def test_chunks_tile_each_window():
@@ -71,3 +72,40 @@ def test_prior_weights_and_retention(tiny_library):
     np.testing.assert_allclose(res.alpha_prior, expected.numpy(), rtol=1e-12, atol=1e-12)
     assert res.conditional and not engine.prior(log, None).conditional
     assert res.windows > 0 and np.isfinite(res.ood_score)
+
+
+def test_the_engines_traced_encoder_gives_eagers_embeddings_for_any_batch(tiny_library):
+    data, bundle_dir = tiny_library
+    engine = PriorEngine.from_bundle(Bundle.open(bundle_dir))
+    log = Dataset.load(data).logs[1]
+    config = TINY_VEHICLES[1][1]
+    for given in (config, None):
+        z = engine.embed(log, given)
+        windows = engine.windows(log, given)
+        with torch.inference_mode():
+            eager = encode_windows(engine.models.encoder, windows, given is not None).numpy()
+        np.testing.assert_array_equal(z, eager)
+        # One graph per mode, traced on the first batch (here of one window), then reused for others.
+        tokens, terrain, cfg = windows.gather(np.arange(min(5, len(windows))))
+        cond = cfg if given is not None else None
+        fresh = TracedEncoder(engine.models.encoder)
+        with torch.inference_mode():
+            for rows in (slice(0, 1), slice(None)):
+                c = None if cond is None else cond[rows]
+                expected = engine.models.encoder(tokens[rows], terrain[rows], c)
+                np.testing.assert_array_equal(fresh(tokens[rows], terrain[rows], c), expected)
+        assert len(tokens) > 1 and list(fresh._graphs) == [given is not None]
+
+
+def test_the_traced_encoder_is_traced_once_per_mode_under_concurrent_first_calls(tiny_library):
+    from concurrent.futures import ThreadPoolExecutor
+
+    data, bundle_dir = tiny_library
+    engine = PriorEngine.from_bundle(Bundle.open(bundle_dir))
+    log = Dataset.load(data).logs[0]
+    config = TINY_VEHICLES[0][1]
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(lambda i: engine.embed(log, config if i % 2 else None), range(8)))
+    for i, z in enumerate(results):
+        np.testing.assert_array_equal(z, results[i % 2])
+    assert set(engine._encoder._graphs) == {True, False}

@@ -434,4 +434,5 @@ def test_sqlite_runs_in_wal_mode_with_foreign_keys(tmp_path):
     with open_registry(f"sqlite:///{tmp_path}/sub/dir/r.db", tmp_path / "a") as reg:
         with reg.engine.connect() as connection:
             assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
             assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
