@@ -69,8 +69,9 @@ def demo(
         written = [str(p) for p in (out / "server.log", out / "vehicle.log") if p.is_file()]
         return f" (logs: {', '.join(written)})" if written else ""
 
-    # SIGTERM would end Python without running the cleanups that stop the children.
-    previous = signal.signal(signal.SIGTERM, interrupt)
+    # SIGTERM would end Python without running the cleanups that stop the children, and a shell without
+    # job control starts background jobs with SIGINT ignored: Ctrl-C and SIGTERM both interrupt the demo.
+    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         run_demo(settings, console)
     except KeyboardInterrupt as exc:
@@ -83,4 +84,5 @@ def demo(
         console.print(f"error: {exc}{logs()}", markup=False)
         raise typer.Exit(1) from exc
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
