@@ -355,7 +355,7 @@ class Navigator:
         )
         # P_0 of Algorithm 1 from the first step: a cautious plan before RLS's first update weighs the
         # prior's uncertainty, not none at all.
-        self.dynamics.covariance = torch.from_numpy(self.adaptation.covariance)
+        self._sync_model()
         self.steps = 0  # control steps of the current run, readable from another thread
 
     def run(
@@ -413,8 +413,7 @@ class Navigator:
                 received.append(state)
                 transition = recorder.push(state, link.local_map)
                 if transition is not None and self.adaptation.observe(transition):
-                    self.dynamics.alpha = torch.from_numpy(self.adaptation.alpha)
-                    self.dynamics.covariance = torch.from_numpy(self.adaptation.covariance)
+                    self._sync_model()
             newest = received[-1]
             packed = self.dynamics.pack(torch.tensor(newest.pose), torch.tensor(newest.x))
             cost.anchor(packed)
@@ -451,6 +450,11 @@ class Navigator:
         )
         log = recorder.log(meta) if len(recorder) else None
         return NavigationResult(end == "goal", end, summary, log, poses)
+
+    def _sync_model(self) -> None:
+        """MPPI's dynamics take RLS's current alpha and covariance."""
+        self.dynamics.alpha = torch.from_numpy(self.adaptation.alpha)
+        self.dynamics.covariance = torch.from_numpy(self.adaptation.covariance)
 
     def _warm_up(self, controller: MPPI) -> None:
         """One command on the current state, not sent, so that the first real one is not the one that

@@ -31,6 +31,7 @@ time.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections import Counter
@@ -152,10 +153,11 @@ class NavigationSettings:
         self, path: ReferencePath, mppi_seed: int, mode: Mode = MODES["adapted"]
     ) -> NavigationConfig:
         mppi = MPPIConfig(samples=self.samples, horizon=self.horizon, seed=mppi_seed, workers=self.workers)
-        if mode.uncertainty_weight is None:
-            return NavigationConfig(mppi=mppi, time_limit_s=self.time_limit_s(path))
-        cost = NavigationCostConfig(uncertainty_weight=mode.uncertainty_weight)
-        return NavigationConfig(mppi=mppi, cost=cost, cautious=True, time_limit_s=self.time_limit_s(path))
+        weight = mode.uncertainty_weight
+        cost = NavigationCostConfig() if weight is None else NavigationCostConfig(uncertainty_weight=weight)
+        return NavigationConfig(
+            mppi=mppi, cost=cost, cautious=weight is not None, time_limit_s=self.time_limit_s(path)
+        )
 
 
 @dataclass(frozen=True)
@@ -811,11 +813,11 @@ def plot_executed_paths(
 
 def plot_paths(run: WorldRun, path: ReferencePath, vehicle_id: str, config: VehicleConfig, out: Path) -> None:
     """The reference path and the executed paths of every mode of one vehicle and world."""
-    others = iter(_CAUTIOUS_COLOURS * len(run.paths))
+    spare = itertools.cycle(_CAUTIOUS_COLOURS)
+    colours = {mode: _COLOURS.get(mode) or next(spare) for mode in run.paths}
     paths: list[ExecutedPath] = [
-        (xy, ok, colour, mode if j == 0 else None)
+        (xy, ok, colours[mode], mode if j == 0 else None)
         for mode in run.paths
-        for colour in [_COLOURS.get(mode) or next(others)]
         for j, (xy, ok) in enumerate(zip(run.paths[mode], run.outcomes[mode], strict=True))
     ]
     record = run.record
