@@ -7,6 +7,7 @@ once; routes under ``/v1`` (OpenAPI at ``/docs``), probes and metrics at the roo
 
 from __future__ import annotations
 
+import logging
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -19,12 +20,15 @@ from starlette.formparsers import MultiPartParser
 from fleet_registry import open_registry
 from server.active import ActiveLibrary
 from server.errors import install_error_handlers
+from server.heap import retain_heap
 from server.limits import BodyLimit, RequestLimits
 from server.metrics import Metrics, MetricsMiddleware
 from server.routes import descriptors, health, libraries, priors, vehicles
 from server.settings import Settings
 from vertiakd import __version__
 from vertiakd.api import API_PREFIX
+
+log = logging.getLogger("server")
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -33,6 +37,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         torch.set_num_threads(settings.torch_threads)
+        if settings.retain_heap and not retain_heap():
+            log.info("retain_heap: malloc is not glibc's, left as it is")
         registry = await run_in_threadpool(open_registry, settings.registry_url, settings.artifact_dir)
         active = ActiveLibrary(registry, settings.active_check_s)
         await run_in_threadpool(active.refresh)

@@ -38,6 +38,9 @@ class Settings(BaseSettings):
         ge=1,
         description="default: cores // torch_threads",
     )
+    # Keep freed memory in the heap for the next prior instead of returning it to the kernel after each
+    # request (glibc only; see server.heap): p50 51 -> 39 ms in bench.server.
+    retain_heap: bool = True
 
     # Bodies are counted while they stream in, whatever Content-Length says.
     max_upload_bytes: int = Field(default=64 * MiB, gt=0, description="largest log upload")
