@@ -90,6 +90,11 @@ nan_x = _arrays()["x"].copy()
 nan_x[3, 4] = np.nan
 inf_pose = _arrays()["pose"].copy()
 inf_pose[0, 0] = np.inf
+# Half floats (the elevation patches) take the bit test: NaN, both infinities and no false alarms on the
+# largest finite value or subnormals.
+bad_elev = _arrays()["elev_patch"].copy()
+bad_elev[0, 0, :4] = [np.nan, np.inf, -np.inf, np.float16(65504)]
+bad_elev[1, 0, 0] = np.float16(6e-8)
 bad_order = _arrays()["episode"].copy()
 bad_order[5] = 1
 
@@ -117,6 +122,10 @@ BAD_FILES = {
     ),
     "NaN": (_raw_file(_mutated("x", nan_x), _good_meta_dict()), "x: contains 1 NaN or Inf"),
     "Inf": (_raw_file(_mutated("pose", inf_pose), _good_meta_dict()), "pose: contains 1 NaN or Inf"),
+    "NaN and Inf elevation": (
+        _raw_file(_mutated("elev_patch", bad_elev), _good_meta_dict()),
+        "elev_patch: contains 3 NaN or Inf",
+    ),
     "wrong dtype": (
         _raw_file(_mutated("rgb_patch", np.zeros((30, S, S, 3), np.float32)), _good_meta_dict()),
         "rgb_patch: wrong dtype",
