@@ -64,9 +64,8 @@ def _downsamplings(patch_size: int, feature_shape: tuple[int, int, int]) -> int:
 class ConvAutoencoder(nn.Module):
     """Convolutional autoencoder for one patch kind.
 
-    Encoder (``cfg.downsampling``): ``"strided"``, ``n`` stride-2 4x4 convs (``n = log2(S / H)``, the
-    first from the input channels); ``"patchify"``, one conv whose kernel and stride are ``S / H``. Then a
-    3x3 conv to C channels; GELU between layers and none on the features. No layer runs at the full patch
+    Encoder: ``n`` stride-2 4x4 convs (``n = log2(S / H)``, the first from the input channels) -> 3x3
+    conv to C channels, GELU between layers and none on the features. No layer runs at the full patch
     resolution: on a CPU the served prior encodes 2 x 600 patches per request, and a full-resolution
     stem cost most of that time. The decoder mirrors the encoder with transposed convs and ends in Tanh
     because inputs lie in [-1, 1].
@@ -85,17 +84,12 @@ class ConvAutoencoder(nn.Module):
             raise ValueError(
                 f"the feature map {cfg.feature_shape} must be smaller than the {patch_size} px patch"
             )
-        # (kernel, stride, padding) of each downsampling conv; each halves the side, or one divides it.
-        if cfg.downsampling == "patchify":
-            steps = [(1 << n_down, 1 << n_down, 0)]
-        else:
-            steps = [(4, 2, 1)] * n_down
         enc: list[nn.Module] = []
         dec: list[nn.Module] = [nn.Conv2d(c_feat, hid, 3, padding=1), nn.GELU()]
-        for i, (kernel, stride, pad) in enumerate(steps):
-            enc += [nn.Conv2d(c_in if i == 0 else hid, hid, kernel, stride=stride, padding=pad), nn.GELU()]
-            last = i == len(steps) - 1
-            dec.append(nn.ConvTranspose2d(hid, c_in if last else hid, kernel, stride=stride, padding=pad))
+        for i in range(n_down):
+            enc += [nn.Conv2d(c_in if i == 0 else hid, hid, 4, stride=2, padding=1), nn.GELU()]
+            last = i == n_down - 1
+            dec.append(nn.ConvTranspose2d(hid, c_in if last else hid, 4, stride=2, padding=1))
             dec.append(nn.Tanh() if last else nn.GELU())
         enc.append(nn.Conv2d(hid, c_feat, 3, padding=1))
         self.encoder = nn.Sequential(*enc)

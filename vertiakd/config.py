@@ -133,9 +133,6 @@ class PatchConfig(_Section):
 class AutoencoderConfig(_Section):
     feature_shape: tuple[int, int, int]  # (C, H, W) of the encoder's spatial feature map
     hidden: int  # channels of the hidden conv layers
-    # How the encoder goes from S x S to H x W: "strided", log2(S/H) stride-2 4x4 convs; "patchify", one
-    # conv whose kernel and stride are S/H (non-overlapping patches, as a ViT's patch embedding).
-    downsampling: Literal["strided", "patchify"] = "strided"
     lr: float = 1e-4
     batch: int = 64
     steps: int  # gradient steps per autoencoder
@@ -246,12 +243,10 @@ def _quick() -> Preset:
     return Preset(
         name="quick",
         patch=PatchConfig(size=32, resolution=0.1, local_map_size=128),
-        # The served prior encodes the 2 x 600 patches of a one-minute log per request. Measured at 2
-        # threads on the 2-core machine: 4.4 ms with the patchify stem, 12.7 ms with two stride-2 convs.
-        # With ~100x fewer steps than the paper, Adam runs at 1e-3, not 1e-4.
-        autoencoder=AutoencoderConfig(
-            feature_shape=(4, 8, 8), hidden=8, downsampling="patchify", steps=2000, lr=1e-3
-        ),
+        # Measured on the 2-core machine (one torch thread): encoding the 2 x 600 patches of a one-minute
+        # log costs ~13 ms with this encoder (the served prior does it per request) and a training step
+        # at batch 64 ~12 ms. With ~100x fewer steps than the paper, Adam runs at 1e-3, not 1e-4.
+        autoencoder=AutoencoderConfig(feature_shape=(4, 8, 8), hidden=8, steps=2000, lr=1e-3),
         # Two blocks of a narrower FFN halve an iteration (~0.23 s at batch 64 on one thread); at the
         # paper's lr 1e-4 a few hundred iterations left the held-out separation negative (-0.11), at 2e-3
         # it reached 0.28 in 1200 iterations, still rising, with descriptors that follow the vehicles.

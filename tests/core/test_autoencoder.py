@@ -24,24 +24,16 @@ def _patches(n: int, size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return elev, rgb.astype(np.uint8)
 
 
-@pytest.mark.parametrize("downsampling", ["strided", "patchify"])
 @pytest.mark.parametrize(("name", "features"), [("quick", (4, 8, 8)), ("paper", (18, 16, 16))])
-def test_feature_maps_have_the_preset_shape(name, features, downsampling):
+def test_feature_maps_have_the_preset_shape(name, features):
     cfg = preset(name)
     size = cfg.patch.size
-    ae_cfg = cfg.autoencoder.model_copy(update={"downsampling": downsampling})
     elev, rgb = _patches(2, size)
     for kind, raw in (("elevation", elev), ("rgb", rgb)):
-        model = ConvAutoencoder(kind, size, ae_cfg)
+        model = ConvAutoencoder(kind, size, cfg.autoencoder)
         x = normalize_patches(raw, kind, cfg.patch.elevation_scale)
         assert model.encode(x).shape == (2, *features)
         assert model(x).shape == x.shape
-        convs = [m for m in model.encoder if isinstance(m, torch.nn.Conv2d)]
-        ratio = size // features[1]
-        if downsampling == "patchify":  # one conv over non-overlapping ratio x ratio patches, then 3x3
-            assert [(c.kernel_size, c.stride) for c in convs] == [((ratio, ratio),) * 2, ((3, 3), (1, 1))]
-        else:  # log2(ratio) stride-2 4x4 convs, then 3x3
-            assert [c.stride for c in convs] == [(2, 2)] * (ratio.bit_length() - 1) + [(1, 1)]
 
 
 def test_elevation_and_rgb_encoders_share_their_architecture():
