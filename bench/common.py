@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import statistics
 import time
 from pathlib import Path
 from typing import Any
@@ -14,9 +15,34 @@ import torch
 RESULTS = Path(__file__).parent / "results"
 
 
+def matmul_gflops(n: int = 2048) -> float:
+    """Measured float32 matmul rate (GFLOP/s) of an n x n torch.mm: the median of 10 after warm-up."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(2):
+        torch.mm(a, b)
+    seconds = []
+    for _ in range(10):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        seconds.append(time.perf_counter() - start)
+    return 2 * n**3 / statistics.median(seconds) / 1e9
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), "")
+    except OSError:
+        return platform.processor()
+
+
 def machine() -> dict[str, Any]:
+    """Facts that make figures from different days comparable: this VM's speed varied by 2x between
+    days (matmul 129 to 279 GFLOP/s at 2 threads), so every result carries the rate measured with it."""
     return {
+        "cpu": _cpu_model(),
         "cpu_count": os.cpu_count(),
+        "matmul_gflops": round(matmul_gflops(), 1),
         "torch_threads": torch.get_num_threads(),
         "python": platform.python_version(),
         "torch": torch.__version__,

@@ -48,6 +48,7 @@ import pytorch_mppi
 import torch
 from torch import Tensor
 
+from bench.common import matmul_gflops
 from client.costs import POSE_DIM, NavigationCost, ReferencePath
 from client.dynamics import FunctionEncoderDynamics
 from client.mppi import MPPI, Dynamics, MPPIConfig
@@ -221,19 +222,6 @@ def _stats(ms: list[float]) -> dict[str, float]:
         "median_ms": round(statistics.median(ordered), 2),
         "p90_ms": round(ordered[math.ceil(0.9 * len(ordered)) - 1], 2),
     }
-
-
-def matmul_gflops(n: int = 2048) -> float:
-    """Measured float32 matmul rate (GFLOP/s) of an n x n torch.mm: the median of 10 after warm-up."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    for _ in range(2):
-        torch.mm(a, b)
-    seconds = []
-    for _ in range(10):
-        start = time.perf_counter()
-        torch.mm(a, b)
-        seconds.append(time.perf_counter() - start)
-    return 2 * n**3 / statistics.median(seconds) / 1e9
 
 
 def _controllers(
