@@ -38,12 +38,19 @@ def _cpu_model() -> str:
 
 def machine() -> dict[str, Any]:
     """Facts that make figures from different days comparable: this VM's speed varied by 2x between
-    days (matmul 129 to 279 GFLOP/s at 2 threads), so every result carries the rate measured with it."""
+    days (matmul 129 to 279 GFLOP/s at 2 threads), so every result carries the rate measured with it,
+    on all cores whatever thread count the benchmark ran at."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(os.cpu_count() or 1)
+    try:
+        gflops = matmul_gflops()
+    finally:
+        torch.set_num_threads(threads)
     return {
         "cpu": _cpu_model(),
         "cpu_count": os.cpu_count(),
-        "matmul_gflops": round(matmul_gflops(), 1),
-        "torch_threads": torch.get_num_threads(),
+        "matmul_gflops_all_cores": round(gflops, 1),
+        "torch_threads": threads,
         "python": platform.python_version(),
         "torch": torch.__version__,
         "platform": platform.platform(),

@@ -11,6 +11,7 @@ Layout::
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,6 +94,19 @@ def read_manifest(root: str | os.PathLike[str]) -> DatasetManifest:
             f"{path}: unsupported dataset format {manifest.format!r} v{manifest.format_version}"
         )
     return manifest
+
+
+def content_sha256(root: str | os.PathLike[str]) -> str:
+    """A key for what a dataset holds: its manifest without collection wall times, and the bytes of every
+    log, world spec and map it lists. Recollecting the same data gives the same key (the manifest alone
+    differs in ``wall_s``) and changing any file's content changes it (the manifest alone does not)."""
+    base = Path(root)
+    manifest = read_manifest(base)
+    digest = hashlib.sha256(manifest.model_dump_json(exclude={"logs": {"__all__": {"wall_s"}}}).encode())
+    files = [e.file for e in manifest.logs] + [f for w in manifest.worlds for f in (w.spec_file, w.map_file)]
+    for name in files:
+        digest.update(name.encode() + b"\0" + hashlib.sha256((base / name).read_bytes()).digest())
+    return digest.hexdigest()
 
 
 @dataclass

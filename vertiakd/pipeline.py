@@ -35,7 +35,7 @@ from safetensors.torch import load_file, save_file
 from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder, normalize_patches, train_autoencoder
 from vertiakd.bundle import Bundle, BundleManifest, BundleWriter
 from vertiakd.config import Preset
-from vertiakd.dataset import Dataset
+from vertiakd.dataset import Dataset, content_sha256
 from vertiakd.descriptors import Descriptors
 from vertiakd.function_encoder import (
     TerrainConditionedBasis,
@@ -372,7 +372,7 @@ def train(
         )
     out = Path(out_dir)
     ckpt = Checkpoints(out / "stages")
-    data_key = hashlib.sha256((Path(data_dir) / "dataset.json").read_bytes()).hexdigest()
+    data_key = content_sha256(data_dir)
     seconds: dict[str, float] = {}
     reused: list[str] = []
     logs = dataset.logs

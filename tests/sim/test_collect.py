@@ -5,7 +5,7 @@ from sim.collect import CollectJob, collect, job_seed, record, sample_fleet
 from sim.env import VehicleSim
 from sim.terrain import WorldSpec, generate
 from vertiakd.config import CONFIG_RANGES, MAX_SPEED_MPS, VehicleConfig, preset
-from vertiakd.dataset import Dataset
+from vertiakd.dataset import Dataset, content_sha256, read_manifest, write_manifest
 from vertiakd.exploration import SinusoidalExploration, steer_home
 from vertiakd.logs import read_log
 
@@ -89,6 +89,22 @@ def test_fleet_collection_writes_a_loadable_dataset(tmp_path):
     )
     assert again.logs[0].seed == job_seed(1, "a", "w2-low")
     np.testing.assert_array_equal(read_log(tmp_path / "one" / again.logs[0].file).x, ds.logs[0].x)
+
+
+def test_the_content_key_follows_the_data_not_the_collection_run(tmp_path):
+    runs = [
+        collect([("a", VEHICLE)], [WorldSpec.parse("2:low")], tmp_path / r, minutes=0.05, show_progress=False)
+        for r in ("first", "second")
+    ]
+    # A collection run's wall time is in its manifest; make sure the two differ.
+    slower = runs[1].logs[0].model_copy(update={"wall_s": runs[0].logs[0].wall_s + 1.0})
+    write_manifest(tmp_path / "second", runs[1].model_copy(update={"logs": [slower]}))
+    assert content_sha256(tmp_path / "first") == content_sha256(tmp_path / "second")
+    log = tmp_path / "second" / read_manifest(tmp_path / "second").logs[0].file
+    data = bytearray(log.read_bytes())
+    data[-100] ^= 1  # same manifest, one bit of the log changed
+    log.write_bytes(bytes(data))
+    assert content_sha256(tmp_path / "first") != content_sha256(tmp_path / "second")
 
 
 def test_out_of_range_vehicle_is_refused(tmp_path):
