@@ -193,8 +193,10 @@ def test_vehicle_process_over_loopback(sim_process: tuple[subprocess.Popen[bytes
             resumed = [s for _, s in client.collect(1.5)]
             assert not resumed[-1].braking and resumed[-1].x[V] > 1.0
 
-            # Reset queryable: back to a start pose, new episode; a pose off the map is refused.
-            client.drive(None)
+            # Reset queryable: back to a start pose, new episode; a pose off the map is refused. Commands
+            # keep flowing (at rest): had they stopped, a reset answered later than WATCHDOG_S on a busy
+            # machine would count a second watchdog stop.
+            client.drive([0.0, 0.0])
             reply = reset(session, ResetRequest(start=(1.0, -1.0, 0.5)))
             assert reply.ok and reply.episode == 1
             np.testing.assert_allclose(reply.pose[[0, 1, 5]], [1.0, -1.0, 0.5], atol=0.05)
