@@ -56,6 +56,7 @@ from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder
 from vertiakd.config import DT, NEXT_STATE_DIM, STATE_DIM, preset
 from vertiakd.frames import compose
 from vertiakd.function_encoder import TerrainConditionedBasis, initial_state, next_state
+from vertiakd.heap import retain_heap
 from vertiakd.integrators import rk4_step
 from vertiakd.patches import GridMap, patch_offsets
 
@@ -306,6 +307,7 @@ def _with_floor(row: dict[str, Any], gflops: float) -> dict[str, Any]:
 
 
 def run() -> dict[str, Any]:
+    retain_heap()  # as `vertiakd drive` runs the client
     load_before = os.getloadavg()[0]
     path = ReferencePath.named("s-curve", 20.0)
     proxy, encoder = ProxyDynamics(), EncoderDynamics()

@@ -32,6 +32,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from client.sdk import FleetClient
 from fleet_registry import open_registry
+from server.settings import Settings
 from sim.collect import CollectJob, record
 from sim.env import VehicleSim
 from sim.terrain import WorldSpec, generate
@@ -39,6 +40,7 @@ from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig, preset
 from vertiakd.experiments.demo import COMMITTED_BUNDLE
 from vertiakd.experiments.processes import free_port
+from vertiakd.heap import retain_heap
 from vertiakd.logs import Log, log_bytes
 from vertiakd.prior import PriorEngine
 
@@ -145,7 +147,11 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     log = novel_log()
     data = log_bytes(log)
 
-    torch.set_num_threads(1)  # as the server computes each prior
+    # As the server computes each prior: its threads, its heap setting.
+    settings = Settings()
+    torch.set_num_threads(settings.torch_threads)
+    if settings.retain_heap:
+        retain_heap()
     engine = PriorEngine.from_bundle(bundle)
     engine.prior(log)
     in_process = []

@@ -20,13 +20,13 @@ from starlette.formparsers import MultiPartParser
 from fleet_registry import open_registry
 from server.active import ActiveLibrary
 from server.errors import install_error_handlers
-from server.heap import retain_heap
 from server.limits import BodyLimit, RequestLimits
 from server.metrics import Metrics, MetricsMiddleware
 from server.routes import descriptors, health, libraries, priors, vehicles
 from server.settings import Settings
 from vertiakd import __version__
 from vertiakd.api import API_PREFIX
+from vertiakd.heap import retain_heap
 
 log = logging.getLogger("server")
 

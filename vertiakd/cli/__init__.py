@@ -20,6 +20,17 @@ MPPI_WORKERS = typer.Option(
 )
 
 
+def use_cores(threads: int) -> None:
+    """Set up a command that computes with torch: ``threads`` intra-op threads, and freed tensors kept in
+    the heap for the next step instead of faulting fresh pages in every time (:mod:`vertiakd.heap`)."""
+    import torch
+
+    from vertiakd.heap import retain_heap
+
+    torch.set_num_threads(threads)
+    retain_heap()
+
+
 @log_app.command("info")
 def log_info(
     files: list[Path] = typer.Argument(..., help="log files (.npz)"),

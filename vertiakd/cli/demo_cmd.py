@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from vertiakd.cli import app
+from vertiakd.cli import app, use_cores
 
 
 @app.command()
@@ -35,7 +35,6 @@ def demo(
     import signal
 
     import httpx
-    import torch
     import zenoh
     from rich.console import Console
 
@@ -60,7 +59,7 @@ def demo(
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    torch.set_num_threads(1)  # the vehicle process and the server share the cores with the client
+    use_cores(1)  # the vehicle process and the server share the cores with the client
 
     def interrupt(signum: int, _frame: object) -> None:
         raise KeyboardInterrupt(signal.Signals(signum).name)

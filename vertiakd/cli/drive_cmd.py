@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from vertiakd.cli import MPPI_WORKERS, app
+from vertiakd.cli import MPPI_WORKERS, app, use_cores
 from vertiakd.cli.server_cmd import _SERVER_HELP, API_KEY_ENV, DEFAULT_SERVER, SERVER_ENV, _api_key
 
 
@@ -47,7 +47,6 @@ def drive(
     import json
 
     import httpx
-    import torch
     import zenoh
     from rich.console import Console
 
@@ -74,7 +73,7 @@ def drive(
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    torch.set_num_threads(threads)
+    use_cores(threads)
     try:
         summary = run_drive(
             server,

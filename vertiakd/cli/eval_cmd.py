@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from vertiakd.cli import MPPI_WORKERS, app
+from vertiakd.cli import MPPI_WORKERS, app, use_cores
 
 eval_app = typer.Typer(help="Evaluate a trained library (the paper's experiments).", no_args_is_help=True)
 app.add_typer(eval_app, name="eval")
@@ -43,7 +43,6 @@ def prediction(
 ) -> None:
     """Table I: 64-step prediction error of VertiAKD, each retained descriptor and From Scratch on novel
     vehicles, with and without their configuration."""
-    import torch
     from rich.console import Console
 
     from sim.terrain import WorldSpec
@@ -51,7 +50,7 @@ def prediction(
     from vertiakd.config import VehicleConfig, preset
     from vertiakd.experiments.prediction import PredictionSettings, run_prediction
 
-    torch.set_num_threads(threads)
+    use_cores(threads)
     console = Console()
     try:
         configs = [VehicleConfig.parse(v) for v in novel]
@@ -124,14 +123,13 @@ def navigation(
 ) -> None:
     """Table III: closed-loop MPPI navigation with the adapted (RLS) and the fixed prior, in a seen and an
     unseen world, on novel vehicles run in this process."""
-    import torch
     from rich.console import Console
 
     from sim.terrain import WorldSpec
     from vertiakd.config import VehicleConfig
     from vertiakd.experiments.navigation import ROLES, NavigationSettings, run_navigation
 
-    torch.set_num_threads(threads)
+    use_cores(threads)
     console = Console()
 
     option = "--vehicle"  # the option being parsed, named in its error

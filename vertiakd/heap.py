@@ -1,12 +1,14 @@
-"""Keep the memory a prior frees for the next prior (glibc's malloc).
+"""Keep the memory a computation frees for its next round (glibc's malloc).
 
-A prior allocates tens of MB of short-lived tensors (the terrain encoders' maps of 2 x 600 patches).
-In the server process glibc handed those back to the kernel after every request, so the next request
-took them again as fresh pages: about 6000 page faults (24 MB zeroed) per ``POST /v1/priors`` and an
-engine 1.6x slower than the same prior computed in a loop (38 vs 25 ms, ``bench.server``). Fixing the
-mmap threshold at its maximum and raising the trim threshold keeps freed blocks in the heap, where the
-next request reuses them: the page faults went to 0. The cost is that the process keeps its peak heap
-(what the largest request needed) instead of returning it between requests.
+A prior allocates tens of MB of short-lived tensors (the terrain encoders' maps of 2 x 600 patches), an
+MPPI plan a few MB per rollout step. glibc handed those back to the kernel after each round, so the
+next round took them again as fresh pages: about 6000 page faults (24 MB zeroed) per
+``POST /v1/priors``, with an engine 1.6x slower than the same prior computed in a loop (38 vs 25 ms,
+``bench.server``), and 5600 per MPPI plan at K = 256. Fixing the mmap threshold at its maximum and
+raising the trim threshold keeps freed blocks in the heap, where the next round reuses them: the page
+faults went to 0 in both. The cost is that a process keeps its peak heap (what its largest round
+needed) instead of returning it between rounds. The server applies it at start-up
+(``VERTIAKD_RETAIN_HEAP``), and so do the commands that drive or evaluate (``vertiakd.cli.use_cores``).
 """
 
 from __future__ import annotations
