@@ -207,6 +207,14 @@ def test_vehicle_process_over_loopback(sim_process: tuple[subprocess.Popen[bytes
             refused = reset(session, ResetRequest(start=(100.0, 0.0, 0.0)))
             assert not refused.ok and "map" in refused.reason and refused.episode == 1
 
+            # Commands stop again; once the watchdog brakes (its second stop), every command sent has
+            # arrived, so none is in flight when the process is interrupted.
+            client.drive(None)
+            client.flush()
+            deadline = time.monotonic() + 5
+            while not client.next_state().braking:
+                assert time.monotonic() < deadline, "the watchdog did not brake"
+
             # SIGINT: exits 0 within a couple of seconds and its liveliness token goes away.
             interrupted = time.time()
             proc.send_signal(signal.SIGINT)
@@ -221,7 +229,7 @@ def test_vehicle_process_over_loopback(sim_process: tuple[subprocess.Popen[bytes
 
     summary = json.loads((log.parent / "summary.json").read_text())
     assert summary["commands"] == client.sent and summary["invalid_commands"] == 0
-    assert summary["watchdog_stops"] == 1 and summary["resets"] == 1
+    assert summary["watchdog_stops"] == 2 and summary["resets"] == 1
     ms = {name: np.percentile(a, [50, 99]) * 1e3 for name, a in (("cmd", latencies), ("state", one_way))}
     print(
         f"\nstate publish -> command at the vehicle (n={len(latencies)}): p50 {ms['cmd'][0]:.2f} ms,"
