@@ -39,7 +39,7 @@ class Settings(BaseSettings):
         description="default: cores // torch_threads",
     )
     # Keep freed memory in the heap for the next prior instead of returning it to the kernel after each
-    # request (glibc only; see vertiakd.heap): p50 51 -> 39 ms in bench.server.
+    # request (glibc only; see vertiakd.heap): POST /v1/priors p50 50.7 -> 38.9 ms, two servers side by side.
     retain_heap: bool = True
 
     # Bodies are counted while they stream in, whatever Content-Length says.
