@@ -3,8 +3,8 @@
 A prior allocates tens of MB of short-lived tensors (the terrain encoders' maps of 2 x 600 patches), an
 MPPI plan a few MB per rollout step. glibc handed those back to the kernel after each round, so the
 next round took them again as fresh pages: about 6000 page faults (24 MB zeroed) per
-``POST /v1/priors``, with an engine 1.6x slower than the same prior computed in a loop (38 vs 25 ms,
-``bench.server``), and 5600 per MPPI plan at K = 256. Fixing the mmap threshold at its maximum and
+``POST /v1/priors`` and about 5400 per MPPI plan at K = 256. Two servers side by side computed a prior
+in 36.6 ms with the heap returned and 23.0 ms with it kept. Fixing the mmap threshold at its maximum and
 raising the trim threshold keeps freed blocks in the heap, where the next round reuses them: the page
 faults went to 0 in both. The cost is that a process keeps its peak heap (what its largest round
 needed) instead of returning it between rounds. The server applies it at start-up
