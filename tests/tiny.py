@@ -27,6 +27,7 @@ def tiny_preset() -> Preset:
             ),
             "descriptors": q.descriptors.model_copy(update={"k_max": 4, "ood_repeats": 16}),
             "function_encoder": q.function_encoder.model_copy(update={"steps": 4}),
+            "coefficients": q.coefficients.model_copy(update={"refine_steps": 3, "refine_trajectories": 8}),
         }
     )
 

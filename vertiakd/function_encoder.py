@@ -679,6 +679,79 @@ class PredictionErrors:
         }
 
 
+def _rollout_errors(
+    basis: TerrainConditionedBasis,
+    alpha: Tensor,
+    w: TrajectorySegments,
+    terrain_fn: WorldTerrainFn,
+    horizon: int,
+) -> tuple[Tensor, Tensor]:
+    """Errors (N, horizon, 6) of a rollout from the true start of each segment with its recorded controls:
+    x_{t+1} against the truth, and the pose after each step relative to the start pose (angles wrapped)."""
+    out = rollout(
+        basis,
+        alpha,
+        w.x[:, 0],
+        w.poses[:, 0],
+        w.u[:, :horizon],
+        _bind_worlds(terrain_fn, w.world_ids),
+        (w.elev[:, 0], w.sem[:, 0]),
+    )
+    truth = w.x_next[:, :horizon].to(out.x_next)
+    step_err = out.x_next - truth
+    step_err = torch.cat([step_err[..., :_DYAW], wrap_angle(step_err[..., _DYAW:])], -1)
+    true_pose = compose(w.poses[:, :horizon].to(out.poses), truth)  # (N, T, 6) pose at t+1
+    start = w.poses[:, :1].to(out.poses).expand_as(true_pose)
+    pose_err = relative_motion(start, out.poses[:, 1:]) - relative_motion(start, true_pose)
+    pose_err = torch.cat([pose_err[..., :5], wrap_angle(pose_err[..., 5:])], -1)
+    return step_err, pose_err
+
+
+def refine_coefficients(
+    basis: TerrainConditionedBasis,
+    alpha0: Tensor,
+    segments: TrajectorySegments,
+    terrain_fn: WorldTerrainFn,
+    steps: int,
+    lr: float,
+) -> tuple[Tensor, list[float]]:
+    """alpha*_k refined on the multi-step pose error of its own trajectories, the basis frozen.
+
+    Eqn. 2 fits alpha to one-step increments; the planner uses T-step rollouts, where small one-step
+    biases compound (the least-squares alpha of a vehicle's own data predicted 64-step poses worse than
+    other descriptors' alphas did). Starting from ``alpha0`` (K_b,), Adam with step ``lr`` takes ``steps``
+    steps on the pose MSE of rollouts over all ``segments`` (M, T), terrain re-read at the predicted
+    poses as in evaluation, so only the K_b coefficients move. Returns the alpha of the lowest loss seen
+    (K_b,) and the loss (m^2 and rad^2, mean over components and steps) before every step and at the end.
+    """
+    _check_shape(alpha0, (basis.n_basis,), "alpha0")
+    if steps < 0 or not lr > 0:
+        raise ValueError(f"refine_coefficients needs steps >= 0 and lr > 0, got {steps} and {lr}")
+    alpha = alpha0.detach().to(basis.x_mean).clone().requires_grad_(True)
+    optimizer = torch.optim.Adam([alpha], lr=lr)
+    was_training, grads = basis.training, [p.requires_grad for p in basis.parameters()]
+    basis.eval().requires_grad_(False)
+    best, losses = alpha.detach().clone(), []
+    try:
+        for step in range(steps + 1):
+            with torch.set_grad_enabled(step < steps):
+                loss = (
+                    _rollout_errors(basis, alpha, segments, terrain_fn, segments.horizon)[1].square().mean()
+                )
+            losses.append(float(loss.detach()))
+            if losses[-1] <= min(losses):
+                best = alpha.detach().clone()
+            if step < steps:
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+    finally:
+        for p, g in zip(basis.parameters(), grads, strict=True):
+            p.requires_grad_(g)
+        basis.train(was_training)
+    return best.to(alpha0.dtype), losses
+
+
 def prediction_errors(
     basis: TerrainConditionedBasis,
     alpha: Tensor,
@@ -703,22 +776,7 @@ def prediction_errors(
         for i in range(0, len(windows), batch):
             w = windows.select(slice(i, i + batch))
             a = alpha[i : i + batch] if per_window else alpha
-            out = rollout(
-                basis,
-                a,
-                w.x[:, 0],
-                w.poses[:, 0],
-                w.u[:, :horizon],
-                _bind_worlds(terrain_fn, w.world_ids),
-                (w.elev[:, 0], w.sem[:, 0]),
-            )
-            truth = w.x_next[:, :horizon].to(out.x_next)
-            step_err = out.x_next - truth
-            step_err[..., _DYAW] = wrap_angle(step_err[..., _DYAW])
-            true_pose = compose(w.poses[:, :horizon].to(out.poses), truth)  # (N, T, 6) pose at t+1
-            start = w.poses[:, :1].to(out.poses).expand_as(true_pose)
-            pose_err = relative_motion(start, out.poses[:, 1:]) - relative_motion(start, true_pose)
-            pose_err[..., 5] = wrap_angle(pose_err[..., 5])
+            step_err, pose_err = _rollout_errors(basis, a, w, terrain_fn, horizon)
             step_sq.append(step_err.square().cpu().numpy())
             pose_sq.append(pose_err.square().cpu().numpy())
     return PredictionErrors(

@@ -7,7 +7,9 @@ and the previous stage's key, so a rerun skips every stage whose inputs did not 
 2. ``encoder``: the mobility encoder on windows of L transitions with terrain-aware triplets (III-B).
 3. ``descriptors``: PCA + KMeans of the training windows' embeddings, SWD calibration (III-C).
 4. ``function_encoder``: the terrain-conditioned basis trained per descriptor group (III-D, IV-C), then
-   the coefficient library alpha*_k of every descriptor (Eqn. 2).
+   each descriptor's alpha*_k by Eqn. 2.
+5. ``coefficients``: the coefficient library: each alpha*_k refined on rollouts of its descriptor's
+   windows, the basis frozen (:func:`descriptor_coefficients`).
 
 :func:`train` writes the bundle (``<out>/bundle``) that the server and the client load through
 :class:`TrainedModels`.
@@ -20,7 +22,7 @@ import json
 import os
 import subprocess
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,14 +36,16 @@ from safetensors.torch import load_file, save_file
 
 from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder, normalize_patches, train_autoencoder
 from vertiakd.bundle import Bundle, BundleManifest, BundleWriter
-from vertiakd.config import Preset
+from vertiakd.config import CoefficientsConfig, Preset
 from vertiakd.dataset import Dataset, content_sha256
 from vertiakd.descriptors import Descriptors
 from vertiakd.function_encoder import (
     TerrainConditionedBasis,
     TerrainMaps,
     TrajectorySegments,
+    WorldTerrainFn,
     fit_coefficients,
+    refine_coefficients,
     train_function_encoder,
 )
 from vertiakd.logs import Log
@@ -158,6 +162,68 @@ def descriptor_groups(
             seg = np.sort(rng.choice(seg, MAX_SEGMENTS_PER_DESCRIPTOR, replace=False))
         groups[str(int(k))] = rows.segments(seg, length)
     return groups
+
+
+def refine_on_windows(
+    basis: TerrainConditionedBasis,
+    alpha0: torch.Tensor,
+    rows: Rows,
+    starts: np.ndarray,
+    length: int,
+    terrain_fn: WorldTerrainFn,
+    cfg: CoefficientsConfig,
+    rng: np.random.Generator,
+) -> tuple[torch.Tensor, dict[str, Any]]:
+    """alpha0 (K_b,) refined (:func:`vertiakd.function_encoder.refine_coefficients`) on rollouts over up
+    to ``cfg.refine_trajectories`` of the windows of ``length`` rows at ``starts`` (N,), drawn by ``rng``.
+
+    Returns the refined alpha (K_b,) and the windows used with the rollout pose MSE before and after
+    (m^2, rad^2).
+    """
+    if len(starts) == 0:
+        raise ValueError("refining coefficients needs at least one window")
+    if len(starts) > cfg.refine_trajectories:
+        starts = np.sort(rng.choice(starts, cfg.refine_trajectories, replace=False))
+    alpha, losses = refine_coefficients(
+        basis, alpha0, rows.segments(starts, length), terrain_fn, cfg.refine_steps, cfg.refine_lr
+    )
+    return alpha, {"windows": len(starts), "pose_mse_eqn2": losses[0], "pose_mse_refined": min(losses)}
+
+
+def descriptor_coefficients(
+    basis: TerrainConditionedBasis,
+    alphas: torch.Tensor,
+    rows: Rows,
+    starts: np.ndarray,
+    labels: np.ndarray,
+    window: int,
+    terrain_fn: WorldTerrainFn,
+    cfg: CoefficientsConfig,
+    seed: int,
+    on_done: Callable[[int], None] | None = None,
+) -> tuple[torch.Tensor, dict[str, Any]]:
+    """The coefficient library: every descriptor's Eqn. 2 alpha*_k (K, K_b) refined on its own windows of
+    ``window`` rows (starts (N,) with descriptor labels (N,)) by :func:`refine_on_windows`.
+
+    Returns the refined alphas (K, K_b) and, per descriptor, what :func:`refine_on_windows` reports.
+    """
+    if alphas.ndim != 2 or starts.shape != labels.shape:
+        raise ValueError(
+            f"need alphas (K, K_b) and starts, labels (N,); got {tuple(alphas.shape)}, "
+            f"{starts.shape} and {labels.shape}"
+        )
+    rng = np.random.default_rng(seed)
+    refined, meta = [], {}
+    for k in range(alphas.shape[0]):
+        if not (labels == k).any():
+            raise ValueError(f"descriptor {k} holds no window to refine its coefficients on")
+        alpha, meta[str(k)] = refine_on_windows(
+            basis, alphas[k], rows, starts[labels == k], window, terrain_fn, cfg, rng
+        )
+        refined.append(alpha)
+        if on_done is not None:
+            on_done(k + 1)
+    return torch.stack(refined), meta
 
 
 # --- The trained models, as a bundle -------------------------------------------------------------
@@ -541,6 +607,30 @@ def train(
                 reused.append("function_encoder")
         basis.eval()
 
+        # 5. the coefficient library
+        key = _key("coefficients", key, cfg.coefficients.model_dump_json())
+        with _timed(seconds, "coefficients"):
+            hit = ckpt.load("coefficients", key)
+            if hit is None:
+                task = progress.add_task("coefficients", total=descriptors.k) if prog else None
+                alphas, coef_meta = descriptor_coefficients(
+                    basis,
+                    alphas,
+                    rows,
+                    train_w.starts,
+                    descriptors.arrays["labels"],
+                    cfg.encoder.window,
+                    map_terrain,
+                    cfg.coefficients,
+                    seed,
+                    None if task is None else lambda done: progress.update(task, completed=done),
+                )
+                ckpt.save("coefficients", key, {"alphas": alphas}, coef_meta)
+            else:
+                tensors, coef_meta = hit
+                alphas = tensors["alphas"]
+                reused.append("coefficients")
+
     sizes = torch.from_numpy(descriptors.sizes).to(alphas)
     models = TrainedModels(
         preset=cfg,
@@ -566,6 +656,7 @@ def train(
         "autoencoders": ae_meta,
         "encoder": enc_meta,
         "function_encoder": fe_meta,
+        "coefficients": coef_meta,
         "descriptors": {"k": descriptors.k, "sizes": descriptors.sizes.tolist()},
         "windows": {"train": len(train_w), "heldout": len(val_w)},
     }

@@ -18,6 +18,7 @@ from vertiakd.function_encoder import (
     next_state,
     predict,
     prediction_errors,
+    refine_coefficients,
     ridge_coefficients,
     rollout,
     train_function_encoder,
@@ -318,3 +319,58 @@ def test_training_refuses_groups_too_small_for_the_sampling_rule():
     short = {"a": _car_segments(1.0, 1.0, 12, 8, 0)}
     with pytest.raises(ValueError, match="rollout_steps=16"):
         train_function_encoder(short, _world_terrain, cfg, seed=0)
+
+
+def _rolled_segments(
+    basis: TerrainConditionedBasis, alpha: torch.Tensor, m: int, t: int
+) -> TrajectorySegments:
+    """Segments the model itself generates with ``alpha``: its rollouts from random starts."""
+    x0, u, _, _ = _inputs(m, seed=5)
+    g = torch.Generator().manual_seed(6)
+    pose0 = torch.zeros(m, 6, dtype=torch.float64)
+    pose0[:, :2] = 4 * torch.rand(m, 2, generator=g, dtype=torch.float64) - 2
+    pose0[:, 3:5] = x0[:, 3:5]
+    u_seq = (u.unsqueeze(1) + 0.3 * torch.randn(m, t, 2, generator=g, dtype=torch.float64)).clamp(-1, 1)
+    with torch.no_grad():
+        out = rollout(basis, alpha, x0, pose0, u_seq, _terrain_at)
+    x = torch.cat([x0.unsqueeze(1), next_state(out.x_next[:, :-1].reshape(-1, 6)).reshape(m, t - 1, 8)], 1)
+    elev, sem = _terrain_at(out.poses[:, :t].reshape(-1, 6))
+    return TrajectorySegments(
+        x,
+        u_seq,
+        out.x_next,
+        out.poses[:, :t],
+        ("w",) * m,
+        elev.reshape(m, t, *SHAPE),
+        sem.reshape(m, t, *SHAPE),
+    )
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_refinement_on_rollouts_recovers_the_generating_coefficients_with_the_basis_frozen():
+    basis = _basis()
+    alpha = torch.tensor([0.7, -0.2, 1.1, 0.4], dtype=torch.float64)
+    seg = _rolled_segments(basis, alpha, m=8, t=8)
+    before = {k: v.clone() for k, v in basis.state_dict().items()}
+    start = alpha + torch.tensor([0.3, 0.25, -0.3, 0.2], dtype=torch.float64)
+    refined, losses = refine_coefficients(basis, start, seg, _world_terrain, steps=60, lr=0.05)
+    assert len(losses) == 61 and losses[0] > 0
+    assert min(losses) < 1e-3 * losses[0]
+    assert (refined - alpha).abs().max() < 0.2 * (start - alpha).abs().max()
+    assert refined.dtype == start.dtype and not refined.requires_grad
+    for k, v in basis.state_dict().items():
+        torch.testing.assert_close(v, before[k], rtol=0, atol=0)
+    assert all(p.requires_grad for p in basis.parameters())
+    # the true coefficients are a minimum: zero steps return them with a zero loss
+    same, loss0 = refine_coefficients(basis, alpha, seg, _world_terrain, steps=0, lr=0.02)
+    torch.testing.assert_close(same, alpha)
+    assert loss0 == [pytest.approx(0.0, abs=1e-12)]
+
+
+def test_refinement_refuses_a_wrong_alpha_shape_and_bad_settings():
+    basis = _basis()
+    seg = _rolled_segments(basis, torch.ones(4, dtype=torch.float64), m=2, t=3)
+    with pytest.raises(ValueError, match="alpha0"):
+        refine_coefficients(basis, torch.ones(5, dtype=torch.float64), seg, _world_terrain, steps=1, lr=0.1)
+    with pytest.raises(ValueError, match="lr > 0"):
+        refine_coefficients(basis, torch.ones(4, dtype=torch.float64), seg, _world_terrain, steps=1, lr=0.0)

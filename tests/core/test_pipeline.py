@@ -1,5 +1,8 @@
+import shutil
+
 import numpy as np
 import torch
+from safetensors.torch import load_file
 
 from tests.tiny import TINY_VEHICLES, tiny_preset
 from vertiakd.bundle import Bundle
@@ -37,7 +40,12 @@ def test_bundle_round_trip_gives_identical_predictions(tiny_library):
         "encoder",
         "descriptors",
         "function_encoder",
+        "coefficients",
     }
+    refinement = meta.metrics["coefficients"]
+    assert sorted(refinement) == [str(k) for k in range(a.descriptors.k)]
+    for rec in refinement.values():
+        assert 1 <= rec["windows"] <= 8 and rec["pose_mse_refined"] <= rec["pose_mse_eqn2"]
     table = bundle.document("descriptors")
     assert table["k"] == a.descriptors.k and sum(c["size"] for c in table["clusters"]) == int(
         a.descriptors.sizes.sum()
@@ -48,8 +56,22 @@ def test_rerun_reuses_every_stage_and_reproduces_the_bundle(tiny_library, tmp_pa
     data, bundle_dir = tiny_library
     train_dir = bundle_dir.parent
     again = train(data, train_dir, tiny_preset())
-    assert again.reused == ["autoencoders", "encoder", "descriptors", "function_encoder"]
+    assert again.reused == ["autoencoders", "encoder", "descriptors", "function_encoder", "coefficients"]
     assert again.manifest.version == Bundle.open(bundle_dir).version
+
+
+def test_coefficient_settings_rerun_only_the_library_and_no_refinement_is_eqn2(tiny_library, tmp_path):
+    data, bundle_dir = tiny_library
+    shutil.copytree(bundle_dir.parent / "stages", tmp_path / "stages")
+    cfg = tiny_preset()
+    cfg = cfg.model_copy(update={"coefficients": cfg.coefficients.model_copy(update={"refine_steps": 0})})
+    report = train(data, tmp_path, cfg)
+    assert report.reused == ["autoencoders", "encoder", "descriptors", "function_encoder"]
+    eqn2 = load_file(tmp_path / "stages" / "function_encoder.safetensors")["alphas"]
+    plain = TrainedModels.from_bundle(Bundle.open(report.bundle)).alphas
+    torch.testing.assert_close(plain.to(eqn2), eqn2, rtol=0, atol=0)
+    refined = TrainedModels.from_bundle(Bundle.open(bundle_dir)).alphas
+    assert not torch.equal(refined.to(eqn2), eqn2)
 
 
 def test_prior_weights_and_retention(tiny_library):

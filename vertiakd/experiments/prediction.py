@@ -12,9 +12,10 @@ training set and held-out evaluation windows; then score ``horizon``-step autore
   (conditional embeddings) and without (unconditional);
 * **Descriptor k**: each descriptor's ``alpha*_k`` transferred directly, with its SWD to the new vehicle;
 * **From Scratch**: a function encoder trained on that vehicle's ``scratch_trajectories`` only (its own
-  basis and its own alpha by Eqn. 2 over all of them). Its training groups are the worlds it drove,
-  its own vehicle-terrain conditions, the way the fleet's are its descriptors; trained as one group,
-  each step saw half the trajectories a fleet step sees;
+  basis, and its own alpha by Eqn. 2 over all of them, refined on their rollouts as the fleet's
+  coefficient library is: :func:`vertiakd.pipeline.refine_on_windows`). Its training groups are the
+  worlds it drove, its own vehicle-terrain conditions, the way the fleet's are its descriptors; trained
+  as one group, each step saw half the trajectories a fleet step sees;
 * references: the fleet's size-weighted mean alpha, and alpha = 0 (zero motion, roll and pitch held).
 
 Metric (:class:`vertiakd.function_encoder.PredictionErrors`): the headline **pose MSE** compares the
@@ -62,7 +63,15 @@ from vertiakd.function_encoder import (
     train_function_encoder,
 )
 from vertiakd.logs import Log
-from vertiakd.pipeline import MapTerrain, Rows, TrainedModels, chunk_starts, log_features, progress_display
+from vertiakd.pipeline import (
+    MapTerrain,
+    Rows,
+    TrainedModels,
+    chunk_starts,
+    log_features,
+    progress_display,
+    refine_on_windows,
+)
 from vertiakd.prior import PriorEngine, PriorResult
 
 ROLES = ("adaptation", "scratch", "evaluation", "unused")
@@ -357,7 +366,30 @@ def evaluate_vehicle(
         scratch = train_function_encoder(
             scratch_groups(scratch_segments, fe.traj_per_descriptor), terrain_fn, fe, settings.seed, on_step
         )
-        scratch_alpha = fit_coefficients(scratch.basis, scratch_segments, fe.ridge_lambda)
+    lam, coef_cfg, rng = fe.ridge_lambda, cfg.coefficients, np.random.default_rng(settings.seed)
+    windows = rows.segments(split.eval_starts, settings.horizon)
+    refinements: dict[str, dict[str, Any]] = {}
+
+    def library_alpha(
+        name: str, basis: TerrainConditionedBasis, fit_on: TrajectorySegments, starts: np.ndarray
+    ) -> torch.Tensor:
+        """Eqn. 2 on ``fit_on``, refined on the windows at ``starts``, as the coefficient library is made."""
+        alpha, refinements[name] = refine_on_windows(
+            basis,
+            fit_coefficients(basis, fit_on, lam),
+            rows,
+            starts,
+            settings.horizon,
+            terrain_fn,
+            coef_cfg,
+            rng,
+        )
+        return alpha
+
+    with _timed(seconds, "coefficients"):
+        scratch_alpha = library_alpha("scratch", scratch.basis, scratch_segments, split.scratch_starts)
+        own_alpha = library_alpha("own_alpha", models.basis, scratch_segments, split.scratch_starts)
+        oracle_alpha = library_alpha("oracle_alpha", models.basis, windows, split.eval_starts)
 
     candidates: dict[str, tuple[str, TerrainConditionedBasis, torch.Tensor]] = {}
     for key, res in priors.items():
@@ -372,19 +404,13 @@ def evaluate_vehicle(
         candidates[_model_key(f"descriptor{k}")] = (f"Descriptor {k}", models.basis, models.alphas[k])
     candidates["scratch"] = ("From Scratch", scratch.basis, scratch_alpha)
     # References that bound what any prior on the fleet basis can do: the fleet's mean alpha, alpha fitted
-    # (Eqn. 2) on the From Scratch data, alpha fitted on the held-out windows themselves, and alpha = 0.
-    windows = rows.segments(split.eval_starts, settings.horizon)
-    lam = fe.ridge_lambda
+    # as the library's are on the From Scratch data and on the held-out windows themselves, and alpha = 0.
     candidates["fleet_mean"] = ("Fleet mean alpha", models.basis, models.fleet_alpha)
-    candidates["own_alpha"] = (
-        "Fleet basis, alpha from the From Scratch data",
-        models.basis,
-        fit_coefficients(models.basis, scratch_segments, lam),
-    )
+    candidates["own_alpha"] = ("Fleet basis, alpha from the From Scratch data", models.basis, own_alpha)
     candidates["oracle_alpha"] = (
         "Fleet basis, alpha fitted on the held-out windows",
         models.basis,
-        fit_coefficients(models.basis, windows, lam),
+        oracle_alpha,
     )
     candidates["zero_motion"] = (
         "Zero motion (alpha = 0)",
@@ -445,6 +471,7 @@ def evaluate_vehicle(
         },
         "priors": {key: res.record() for key, res in priors.items()},
         "scratch_training": {"first_loss": scratch.losses[0], "final_loss": scratch.losses[-1]},
+        "coefficient_refinement": refinements,
         "models": results,
         "acceptance": _acceptance(results, priors, per_window, settings.seed),
         "wall_s": seconds,
