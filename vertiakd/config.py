@@ -202,6 +202,9 @@ class CoefficientsConfig(_Section):
     refine_steps: int = Field(default=40, ge=0)  # Adam steps on the rollout pose error (0: Eqn. 2 alone)
     refine_lr: float = Field(default=0.02, gt=0)  # Adam step size on the (dimensionless) coefficients
     refine_trajectories: int = Field(default=128, ge=1)  # windows of L per descriptor (seeded subsample)
+    # Adam steps between re-reads of the terrain at the predicted poses: re-encoding the patches was
+    # two thirds of a step, and ten steps of lr 0.02 move the predicted poses little.
+    refine_terrain_every: int = Field(default=10, ge=1)
 
 
 class RLSConfig(_Section):

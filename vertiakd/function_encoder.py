@@ -707,6 +707,26 @@ def _rollout_errors(
     return step_err, pose_err
 
 
+class _TerrainReplay:
+    """A terrain function that records the maps an exact rollout reads and replays them, call by call,
+    in the rollouts that follow until the next recording."""
+
+    def __init__(self, terrain_fn: WorldTerrainFn):
+        self.terrain_fn, self.maps, self.calls, self.recording = terrain_fn, list[TerrainMaps](), 0, True
+
+    def start(self, record: bool) -> None:
+        self.recording, self.calls = record, 0
+        if record:
+            self.maps = []
+
+    def __call__(self, world_ids: Sequence[str], poses: Tensor) -> TerrainMaps:
+        if self.recording:
+            self.maps.append(self.terrain_fn(world_ids, poses))
+            return self.maps[-1]
+        self.calls += 1
+        return self.maps[self.calls - 1]
+
+
 def refine_coefficients(
     basis: TerrainConditionedBasis,
     alpha0: Tensor,
@@ -714,33 +734,42 @@ def refine_coefficients(
     terrain_fn: WorldTerrainFn,
     steps: int,
     lr: float,
+    terrain_every: int = 1,
 ) -> tuple[Tensor, list[float]]:
     """alpha*_k refined on the multi-step pose error of its own trajectories, the basis frozen.
 
     Eqn. 2 fits alpha to one-step increments; the planner uses T-step rollouts, where small one-step
     biases compound (the least-squares alpha of a vehicle's own data predicted 64-step poses worse than
     other descriptors' alphas did). Starting from ``alpha0`` (K_b,), Adam with step ``lr`` takes ``steps``
-    steps on the pose MSE of rollouts over all ``segments`` (M, T), terrain re-read at the predicted
-    poses as in evaluation, so only the K_b coefficients move. Returns the alpha of the lowest loss seen
-    (K_b,) and the loss (m^2 and rad^2, mean over components and steps) before every step and at the end.
+    steps on the pose MSE of rollouts over all ``segments`` (M, T), so only the K_b coefficients move.
+    Terrain is re-read at the predicted poses, as in evaluation, every ``terrain_every`` steps and at the
+    end; the steps between reuse those maps (the re-encoding is most of a step's cost, and a few steps
+    move the poses little). Returns the alpha of the lowest exact loss (K_b,) and the exact losses (m^2
+    and rad^2, mean over components and steps), the first that of ``alpha0``.
     """
     _check_shape(alpha0, (basis.n_basis,), "alpha0")
-    if steps < 0 or not lr > 0:
-        raise ValueError(f"refine_coefficients needs steps >= 0 and lr > 0, got {steps} and {lr}")
+    if steps < 0 or not lr > 0 or terrain_every < 1:
+        raise ValueError(
+            f"refine_coefficients needs steps >= 0, lr > 0 and terrain_every >= 1, got {steps}, {lr} "
+            f"and {terrain_every}"
+        )
     alpha = alpha0.detach().to(basis.x_mean).clone().requires_grad_(True)
     optimizer = torch.optim.Adam([alpha], lr=lr)
     was_training, grads = basis.training, [p.requires_grad for p in basis.parameters()]
     basis.eval().requires_grad_(False)
-    best, losses = alpha.detach().clone(), []
+    terrain = _TerrainReplay(terrain_fn)
+    best, losses = alpha.detach().clone(), list[float]()
     try:
         for step in range(steps + 1):
+            exact = step % terrain_every == 0 or step == steps
+            terrain.start(record=exact)
             with torch.set_grad_enabled(step < steps):
-                loss = (
-                    _rollout_errors(basis, alpha, segments, terrain_fn, segments.horizon)[1].square().mean()
-                )
-            losses.append(float(loss.detach()))
-            if losses[-1] <= min(losses):
-                best = alpha.detach().clone()
+                pose_err = _rollout_errors(basis, alpha, segments, terrain, segments.horizon)[1]
+                loss = pose_err.square().mean()
+            if exact:
+                losses.append(float(loss.detach()))
+                if losses[-1] <= min(losses):
+                    best = alpha.detach().clone()
             if step < steps:
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()

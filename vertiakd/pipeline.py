@@ -185,7 +185,13 @@ def refine_on_windows(
     if len(starts) > cfg.refine_trajectories:
         starts = np.sort(rng.choice(starts, cfg.refine_trajectories, replace=False))
     alpha, losses = refine_coefficients(
-        basis, alpha0, rows.segments(starts, length), terrain_fn, cfg.refine_steps, cfg.refine_lr
+        basis,
+        alpha0,
+        rows.segments(starts, length),
+        terrain_fn,
+        cfg.refine_steps,
+        cfg.refine_lr,
+        cfg.refine_terrain_every,
     )
     return alpha, {"windows": len(starts), "pose_mse_eqn2": losses[0], "pose_mse_refined": min(losses)}
 

@@ -361,6 +361,17 @@ def test_refinement_on_rollouts_recovers_the_generating_coefficients_with_the_ba
     for k, v in basis.state_dict().items():
         torch.testing.assert_close(v, before[k], rtol=0, atol=0)
     assert all(p.requires_grad for p in basis.parameters())
+    # Re-reading the terrain every 20 steps: exact losses at steps 0, 20, 40 and 60, reads only there.
+    calls: list[int] = []
+
+    def counted(world_ids, poses):
+        calls.append(len(poses))
+        return _world_terrain(world_ids, poses)
+
+    cached, exact = refine_coefficients(basis, start, seg, counted, steps=60, lr=0.05, terrain_every=20)
+    assert len(exact) == 4 and len(calls) == 4 * (seg.horizon - 1)
+    assert exact[0] == pytest.approx(losses[0]) and min(exact) < 1e-2 * exact[0]
+    assert (cached - alpha).abs().max() < 0.5 * (start - alpha).abs().max()
     # the true coefficients are a minimum: zero steps return them with a zero loss
     same, loss0 = refine_coefficients(basis, alpha, seg, _world_terrain, steps=0, lr=0.02)
     torch.testing.assert_close(same, alpha)
@@ -374,3 +385,7 @@ def test_refinement_refuses_a_wrong_alpha_shape_and_bad_settings():
         refine_coefficients(basis, torch.ones(5, dtype=torch.float64), seg, _world_terrain, steps=1, lr=0.1)
     with pytest.raises(ValueError, match="lr > 0"):
         refine_coefficients(basis, torch.ones(4, dtype=torch.float64), seg, _world_terrain, steps=1, lr=0.0)
+    with pytest.raises(ValueError, match="terrain_every >= 1"):
+        refine_coefficients(
+            basis, torch.ones(4, dtype=torch.float64), seg, _world_terrain, steps=1, lr=0.1, terrain_every=0
+        )
