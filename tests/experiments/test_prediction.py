@@ -85,7 +85,12 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     assert all(math.isfinite(v) for v in _floats(results))
     report = (out / "report.md").read_text()
     assert "From Scratch" in report and NOVEL.label() in report
-    assert {"collect", "priors", "scratch_training", "evaluation"} <= set(vehicle["wall_s"])
+    assert {"collect", "priors", "scratch_training", "coefficients", "evaluation"} <= set(vehicle["wall_s"])
+    # From Scratch and the fleet-basis references get their alphas as the library does: Eqn. 2, refined.
+    refinement = vehicle["coefficient_refinement"]
+    assert set(refinement) == {"scratch", "own_alpha", "oracle_alpha"}
+    for rec in refinement.values():
+        assert rec["windows"] >= 1 and rec["pose_mse_refined"] <= rec["pose_mse_eqn2"]
 
 
 def test_priors_from_trajectories_and_from_more_data(table):
