@@ -479,36 +479,48 @@ class Registry:
     # --- prior requests -----------------------------------------------------------------------
 
     def record_prior(self, prior: NewPrior) -> PriorRecord:
-        """Store a served prior; its library, vehicle and API key (when given) must exist."""
-        with self._write.begin() as session:
-            if session.get(m.Library, prior.library_version) is None:
-                raise NotFound("library", prior.library_version)
-            if prior.vehicle_id is not None and session.get(m.Vehicle, prior.vehicle_id) is None:
-                raise NotFound("vehicle", prior.vehicle_id)
-            if prior.api_key_id is not None and session.get(m.ApiKey, prior.api_key_id) is None:
-                raise NotFound("api key", prior.api_key_id)
-            row = m.PriorRequest(
-                id=uuid.uuid4().hex,
-                api_key_id=prior.api_key_id,
-                requested_by=prior.requested_by,
-                vehicle_id=prior.vehicle_id,
-                library_version=prior.library_version,
-                conditional=prior.conditional,
-                configuration=None
-                if prior.configuration is None
-                else prior.configuration.as_array().tolist(),
-                descriptor_ids=list(prior.descriptor_ids),
-                swd=list(prior.swd),
-                weights=list(prior.weights),
-                retained=list(prior.retained),
-                alpha_prior=list(prior.alpha_prior),
-                latency_ms=prior.latency_ms,
-                warnings=list(prior.warnings),
-                ood=prior.ood,
-            )
-            session.add(row)
-            session.flush()
-            return _prior_record(row)
+        """Store a served prior; its library, vehicle and API key (when given) must exist.
+
+        The foreign keys check them in the insert itself; the references are looked up only when it
+        fails, to name the missing one (looking them up first doubled the cost of every request's record).
+        """
+        row = m.PriorRequest(
+            id=uuid.uuid4().hex,
+            api_key_id=prior.api_key_id,
+            requested_by=prior.requested_by,
+            vehicle_id=prior.vehicle_id,
+            library_version=prior.library_version,
+            conditional=prior.conditional,
+            configuration=None if prior.configuration is None else prior.configuration.as_array().tolist(),
+            descriptor_ids=list(prior.descriptor_ids),
+            swd=list(prior.swd),
+            weights=list(prior.weights),
+            retained=list(prior.retained),
+            alpha_prior=list(prior.alpha_prior),
+            latency_ms=prior.latency_ms,
+            warnings=list(prior.warnings),
+            ood=prior.ood,
+        )
+        try:
+            with self._write.begin() as session:
+                session.add(row)
+                session.flush()
+                return _prior_record(row)
+        except IntegrityError:
+            self._raise_missing_reference(prior)
+            raise
+
+    def _raise_missing_reference(self, prior: NewPrior) -> None:
+        """NotFound for the first reference of ``prior`` that names no stored row."""
+        references = (
+            ("library", m.Library, prior.library_version),
+            ("vehicle", m.Vehicle, prior.vehicle_id),
+            ("api key", m.ApiKey, prior.api_key_id),
+        )
+        with self._read() as session:
+            for what, model, key in references:
+                if key is not None and session.get(model, key) is None:
+                    raise NotFound(what, key)
 
     def get_prior(self, request_id: str) -> PriorRecord:
         with self._read() as session:

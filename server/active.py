@@ -49,10 +49,20 @@ class ActiveLibrary:
             self.error = None
         log.info("serving library %s", version)
 
+    @property
+    def stale(self) -> bool:
+        """Whether the last check is older than ``check_s`` (:meth:`current` then reads the registry)."""
+        return time.monotonic() - self._checked >= self._check_s
+
+    @property
+    def loaded(self) -> Loaded | None:
+        """The library loaded so far, without a check."""
+        return self._loaded
+
     def current(self) -> Loaded | None:
-        """The loaded library, after a refresh if the last check is older than ``check_s``; a request
-        that finds another one refreshing serves the library loaded so far."""
-        if time.monotonic() - self._checked >= self._check_s:
+        """The loaded library, after a refresh if it is :attr:`stale`; a request that finds another one
+        refreshing serves the library loaded so far."""
+        if self.stale:
             self.refresh(wait=self._loaded is None)
         return self._loaded
 

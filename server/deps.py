@@ -14,6 +14,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request, Security
 from fastapi.security import APIKeyHeader
+from starlette.concurrency import run_in_threadpool
 
 from fleet_registry import ApiKeyRecord, Registry
 from server.active import ActiveLibrary, Loaded
@@ -56,9 +57,13 @@ MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 PriorPoolDep = Annotated[ThreadPoolExecutor, Depends(get_prior_pool)]
 
 
-def get_engine(active: ActiveDep) -> Loaded:
-    """The active library's engine; 409 when no library is active, 503 when it failed to load."""
-    loaded = active.current()
+async def get_engine(active: ActiveDep) -> Loaded:
+    """The active library's engine; 409 when no library is active, 503 when it failed to load.
+
+    Async, with the registry read of a due check on a worker thread: most requests find the check
+    fresh, and a sync dependency would cost each of them a thread hop.
+    """
+    loaded = await run_in_threadpool(active.current) if active.stale else active.loaded
     if loaded is not None:
         return loaded
     if active.error is not None:
@@ -71,7 +76,10 @@ def get_engine(active: ActiveDep) -> Loaded:
 EngineDep = Annotated[Loaded, Depends(get_engine)]
 
 
-def authenticate(registry: RegistryDep, token: Annotated[str | None, Security(_key_header)]) -> ApiKeyRecord:
+TokenDep = Annotated[str | None, Security(_key_header)]
+
+
+def authenticate(registry: RegistryDep, token: TokenDep) -> ApiKeyRecord:
     if not token:
         raise ApiProblem(
             401,
@@ -92,13 +100,13 @@ def authenticate(registry: RegistryDep, token: Annotated[str | None, Security(_k
     return key
 
 
-ApiKeyDep = Annotated[ApiKeyRecord, Depends(authenticate)]
-
-
-def require_scope(*scopes: str) -> Callable[[ApiKeyRecord], ApiKeyRecord]:
+def require_scope(*scopes: str) -> Callable[[Registry, str | None], ApiKeyRecord]:
     """A dependency admitting keys that hold any of ``scopes``."""
 
-    def check(key: ApiKeyDep) -> ApiKeyRecord:
+    # Authenticates itself rather than depending on authenticate: each sync dependency is a hop to a
+    # worker thread, and a prior request already takes two more.
+    def check(registry: RegistryDep, token: TokenDep) -> ApiKeyRecord:
+        key = authenticate(registry, token)
         if not any(key.has_scope(s) for s in scopes):
             raise ApiProblem(
                 403,
@@ -116,9 +124,7 @@ VehicleKeyDep = Annotated[ApiKeyRecord, Depends(require_scope("vehicle"))]
 RegisterKeyDep = Annotated[ApiKeyRecord, Depends(require_scope("vehicle", "admin"))]
 
 
-def reader(
-    settings: SettingsDep, registry: RegistryDep, token: Annotated[str | None, Security(_key_header)]
-) -> ApiKeyRecord | None:
+def reader(settings: SettingsDep, registry: RegistryDep, token: TokenDep) -> ApiKeyRecord | None:
     """Any valid key, or none with ``VERTIAKD_ALLOW_UNAUTHENTICATED_READS`` (a key sent is checked)."""
     if not token and settings.allow_unauthenticated_reads:
         return None

@@ -238,8 +238,10 @@ class TerrainEncoder(nn.Module):
         """
         if elev_patch.shape[0] != rgb_patch.shape[0]:
             raise ValueError(f"{elev_patch.shape[0]} elevation patches but {rgb_patch.shape[0]} RGB patches")
+        # Toggled only when needed: eval() walks every submodule, ~0.5 ms per served prior.
         was_training = self.training
-        self.eval()
+        if was_training:
+            self.eval()
         device = next(self.parameters()).device
         elev_out, sem_out = [], []
         for a in range(0, int(elev_patch.shape[0]), batch):
@@ -248,7 +250,8 @@ class TerrainEncoder(nn.Module):
             out = self(e.to(device), r.to(device))
             elev_out.append(out.elev.cpu())
             sem_out.append(out.sem.cpu())
-        self.train(was_training)
+        if was_training:
+            self.train()
         if not elev_out:
             c, h, w = self.feature_shape
             empty = torch.zeros(0, c, h, w)

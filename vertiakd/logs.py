@@ -24,6 +24,7 @@ field          dtype     shape            meaning
 
 from __future__ import annotations
 
+import copy
 import io
 import itertools
 import json
@@ -111,6 +112,14 @@ class Log:
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
+
+    def with_vehicle_config(self, config: VehicleConfig | None) -> Log:
+        """The same log with ``meta.vehicle_config`` replaced. The arrays are shared, not re-validated:
+        the configuration constrains none of them, and checking a one-minute log again cost the served
+        prior ~0.6 ms."""
+        log = copy.copy(self)  # a shallow copy does not run __init__, so validate() stays untouched
+        object.__setattr__(log, "meta", self.meta.model_copy(update={"vehicle_config": config}))
+        return log
 
     def select(self, rows: np.ndarray | slice) -> Log:
         """A log of the given rows (indices, boolean mask or slice); episodes must stay contiguous."""
@@ -255,6 +264,9 @@ def read_log(
         fh = io.BytesIO(p.read_bytes())
     else:
         fh = source
+        if fh.seek(0, io.SEEK_END) == 0:
+            raise _fail("file", "is empty")
+        fh.seek(0)
     try:
         with zipfile.ZipFile(fh) as zf:
             total = sum(info.file_size for info in zf.infolist())

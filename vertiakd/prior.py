@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -146,7 +146,7 @@ class PriorEngine:
                     "log.metadata.patch_resolution",
                     f"{log.meta.patch_resolution:g} m/px but this library uses {cfg.patch.resolution:g} m/px",
                 )
-        logs = [replace(log, meta=log.meta.model_copy(update={"vehicle_config": config})) for log in logs]
+        logs = [log.with_vehicle_config(config) for log in logs]
         if not any(len(log.window_starts(self.window, self.stride)) for log in logs):
             longest = max((s.stop - s.start for log in logs for s in log.episode_slices()), default=0)
             raise PriorInputError(

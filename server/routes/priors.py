@@ -93,8 +93,8 @@ def request_prior(
             422, "config_out_of_range", f"outside the training ranges: {'; '.join(problems)}", field="config"
         )
 
-    data = log.file.read()
-    parsed = read_log(data, max_uncompressed_bytes=_MAX_EXPANSION * settings.max_upload_bytes)
+    # The parsed upload is read in place (in memory up to VERTIAKD_UPLOAD_SPOOL_BYTES): no 3 MB copy.
+    parsed = read_log(log.file, max_uncompressed_bytes=_MAX_EXPANSION * settings.max_upload_bytes)
     low = settings.min_transitions or loaded.engine.window
     if not low <= len(parsed) <= settings.max_transitions:
         raise ApiProblem(

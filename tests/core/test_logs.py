@@ -164,8 +164,10 @@ def test_reader_refuses_bad_files_naming_the_problem(kind, tmp_path):
         read_log(data)
     path = tmp_path / "bad.npz"
     path.write_bytes(data)
-    with pytest.raises(LogFormatError):
+    with pytest.raises(LogFormatError, match=pattern):
         read_log(path)
+    with pytest.raises(LogFormatError, match=pattern):  # a file object, as the server passes its upload
+        read_log(io.BytesIO(data))
 
 
 def test_corrupted_member_is_refused():
@@ -185,3 +187,15 @@ def test_archive_that_expands_too_far_is_refused():
 def test_missing_path_is_named(tmp_path):
     with pytest.raises(LogFormatError, match="does not exist"):
         read_log(tmp_path / "nope.npz")
+
+
+def test_with_vehicle_config_replaces_only_the_configuration():
+    log = make_log(_meta(), **_arrays())
+    config = VehicleConfig(mass_scale=1.5, tire_friction=0.7, spring_scale=0.9)
+    tagged = log.with_vehicle_config(config)
+    assert tagged.meta.vehicle_config == config
+    assert tagged.meta.model_copy(update={"vehicle_config": log.meta.vehicle_config}) == log.meta
+    assert log.meta.vehicle_config != config  # the original is left as it was
+    originals, shared = log.arrays(), tagged.arrays()
+    assert all(np.shares_memory(originals[name], shared[name]) for name in originals)
+    assert tagged.with_vehicle_config(None).meta.vehicle_config is None
