@@ -34,6 +34,7 @@ SETTINGS = PredictionSettings.from_preset(
     scratch_trajectories=12,
     heldout_windows=6,
     scratch_steps=2,
+    scratch_seeds=2,
     minutes=3.0,
     episode_seconds=20.0,
     path_windows=2,
@@ -74,7 +75,8 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     k = Bundle.open(tiny_library[1]).document("descriptors")["k"]
     expected = {f"vertiakd/{m}/{s}" for m in "cu" for s in ("trajectories", "minute")}
     expected |= {f"descriptor{i}" for i in range(k)}
-    expected |= {"scratch", "fleet_mean", "own_alpha", "oracle_alpha", "zero_motion"}
+    seed1 = f"scratch/seed{SETTINGS.seed + 1}"
+    expected |= {"scratch", seed1, "fleet_mean", "own_alpha", "oracle_alpha", "zero_motion"}
     assert set(vehicle["models"]) == expected
     for model in vehicle["models"].values():
         assert model["errors"]["windows"] == SETTINGS.heldout_windows
@@ -88,7 +90,12 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     assert {"collect", "priors", "scratch_training", "coefficients", "evaluation"} <= set(vehicle["wall_s"])
     # From Scratch and the fleet-basis references get their alphas as the library does: Eqn. 2, refined.
     refinement = vehicle["coefficient_refinement"]
-    assert set(refinement) == {"scratch", "own_alpha", "oracle_alpha"}
+    assert set(refinement) == {"scratch", seed1, "own_alpha", "oracle_alpha"}
+    # Each training seed trains its own From Scratch basis on the same data.
+    training = vehicle["scratch_training"]
+    assert {k: r["seed"] for k, r in training.items()} == {"scratch": SETTINGS.seed, seed1: SETTINGS.seed + 1}
+    assert vehicle["models"]["scratch"]["alpha"] != vehicle["models"][seed1]["alpha"]
+    assert "From Scratch, mean of 2 training seeds" in report
     for rec in refinement.values():
         assert rec["windows"] >= 1 and rec["pose_mse_refined"] <= rec["pose_mse_eqn2"]
 
@@ -113,7 +120,13 @@ def test_acceptance_matches_the_table(table):
         assert a["vertiakd_beats_best_retained"] == (
             mse[f"vertiakd/{mode}/trajectories"] < a["best_retained_mse"]
         )
-        assert a["scratch_beats_vertiakd"] == (mse["scratch"] < mse[f"vertiakd/{mode}/trajectories"])
+        # From Scratch is the mean of its training seeds, each a basis of its own.
+        seeds = {"scratch": SETTINGS.seed, f"scratch/seed{SETTINGS.seed + 1}": SETTINGS.seed + 1}
+        assert a["scratch_seed_mse"] == {k: mse[k] for k in seeds}
+        assert a["scratch_mse"] == pytest.approx(np.mean([mse[k] for k in seeds]), rel=1e-9)
+        assert a["scratch_beats_vertiakd"] == (a["scratch_mse"] < mse[f"vertiakd/{mode}/trajectories"])
+        diff = a["scratch_minus_vertiakd"]
+        assert diff["mean"] == pytest.approx(a["scratch_mse"] - a["vertiakd_mse"], rel=1e-6, abs=1e-9)
         diff = a["vertiakd_minus_best_retained"]
         assert diff["mean"] == pytest.approx(a["vertiakd_mse"] - a["best_retained_mse"], rel=1e-6, abs=1e-9)
         assert diff["ci95_low"] <= diff["mean"] <= diff["ci95_high"]

@@ -35,6 +35,12 @@ def prediction(
         None, "--minutes", help="simulated minutes per novel vehicle (default: preset collect.novel_minutes)"
     ),
     seed: int = typer.Option(0, "--seed", help="seed of collection, split and From Scratch training"),
+    scratch_seeds: int = typer.Option(
+        1,
+        "--scratch-seeds",
+        help="From Scratch bases trained per vehicle (seeds SEED, SEED+1, ...); the acceptance uses their "
+        "mean. Each adds one From Scratch training (~4-8 min per vehicle on the quick preset)",
+    ),
     workers: int = typer.Option(2, "--workers", help="parallel collection processes"),
     threads: int = typer.Option(
         1, "--threads", help="torch threads (one avoids contention on a shared 2-core machine)"
@@ -63,6 +69,7 @@ def prediction(
             adapt_minutes=adapt_minutes,
             adapt_trajectories=adapt_trajectories,
             seed=seed,
+            scratch_seeds=scratch_seeds,
             workers=workers,
             **overrides,
         )

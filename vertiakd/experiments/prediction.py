@@ -15,7 +15,8 @@ training set and held-out evaluation windows; then score ``horizon``-step autore
   basis, and its own alpha by Eqn. 2 over all of them, refined on their rollouts as the fleet's
   coefficient library is: :func:`vertiakd.pipeline.refine_on_windows`). Its training groups are the
   worlds it drove, its own vehicle-terrain conditions, the way the fleet's are its descriptors; trained
-  as one group, each step saw half the trajectories a fleet step sees;
+  as one group, each step saw half the trajectories a fleet step sees. With ``scratch_seeds`` > 1 it is
+  trained once per seed and the acceptance takes their mean;
 * references: the fleet's size-weighted mean alpha, and alpha = 0 (zero motion, roll and pitch held).
 
 Metric (:class:`vertiakd.function_encoder.PredictionErrors`): the headline **pose MSE** compares the
@@ -54,6 +55,7 @@ from vertiakd.experiments.worlds import default_worlds, trained_on
 from vertiakd.frames import compose, relative_motion
 from vertiakd.function_encoder import (
     TerrainConditionedBasis,
+    TrainResult,
     TrajectorySegments,
     combine,
     fit_coefficients,
@@ -95,6 +97,9 @@ class PredictionSettings:
     minutes: float  # simulated minutes collected per novel vehicle, spread evenly over the worlds
     episode_seconds: float  # s, longest collected episode
     seed: int = 0
+    # From Scratch bases trained per vehicle, seeds seed, seed + 1, ...: their 64-step errors spread by
+    # about a quarter between training seeds on the same data, so one run alone decides little.
+    scratch_seeds: int = 1
     workers: int = 2  # parallel collection processes
     path_windows: int = 3  # held-out windows drawn in the path plot
 
@@ -115,7 +120,14 @@ class PredictionSettings:
         return cls(**(base | overrides))
 
     def __post_init__(self) -> None:
-        counts = ("horizon", "adapt_trajectories", "scratch_trajectories", "heldout_windows", "scratch_steps")
+        counts = (
+            "horizon",
+            "adapt_trajectories",
+            "scratch_trajectories",
+            "heldout_windows",
+            "scratch_steps",
+            "scratch_seeds",
+        )
         bad = [n for n in counts if getattr(self, n) < 1]
         bad += [n for n in ("adapt_minutes", "minutes", "episode_seconds") if not getattr(self, n) > 0]
         if bad:
@@ -352,20 +364,23 @@ def evaluate_vehicle(
             for mode in MODES:
                 priors[f"{subset}/{mode}"] = engine.prior(subset_logs, config if mode == "c" else None)
 
-    # From Scratch: the vehicle's own basis, trained as the fleet's is, on its trajectories alone.
+    # From Scratch: the vehicle's own basis, trained as the fleet's is, on its trajectories alone, once per
+    # training seed (same data and split).
     fe = cfg.function_encoder.model_copy(update={"steps": settings.scratch_steps})
     seg_starts = chunk_starts(split.scratch_starts, settings.horizon, fe.rollout_steps)
     scratch_segments = rows.segments(seg_starts, fe.rollout_steps)
-    task = progress.add_task(f"{vehicle_id} From Scratch", total=fe.steps) if progress else None
-
-    def on_step(done: int, total: int, loss: float) -> None:
-        if progress is not None and task is not None:
-            progress.update(task, completed=done, description=f"{vehicle_id} From Scratch loss {loss:.4f}")
-
+    groups = scratch_groups(scratch_segments, fe.traj_per_descriptor)
+    scratch_runs: dict[str, TrainResult] = {}
     with _timed(seconds, "scratch_training"):
-        scratch = train_function_encoder(
-            scratch_groups(scratch_segments, fe.traj_per_descriptor), terrain_fn, fe, settings.seed, on_step
-        )
+        for key, seed in scratch_seeds(settings).items():
+            name = f"{vehicle_id} From Scratch (seed {seed})"
+            task = progress.add_task(name, total=fe.steps) if progress else None
+
+            def on_step(done: int, total: int, loss: float, task: Any = task, name: str = name) -> None:
+                if progress is not None and task is not None:
+                    progress.update(task, completed=done, description=f"{name} loss {loss:.4f}")
+
+            scratch_runs[key] = train_function_encoder(groups, terrain_fn, fe, seed, on_step)
     lam, coef_cfg, rng = fe.ridge_lambda, cfg.coefficients, np.random.default_rng(settings.seed)
     windows = rows.segments(split.eval_starts, settings.horizon)
     refinements: dict[str, dict[str, Any]] = {}
@@ -387,7 +402,10 @@ def evaluate_vehicle(
         return alpha
 
     with _timed(seconds, "coefficients"):
-        scratch_alpha = library_alpha("scratch", scratch.basis, scratch_segments, split.scratch_starts)
+        scratch_alphas = {
+            key: library_alpha(key, run.basis, scratch_segments, split.scratch_starts)
+            for key, run in scratch_runs.items()
+        }
         own_alpha = library_alpha("own_alpha", models.basis, scratch_segments, split.scratch_starts)
         oracle_alpha = library_alpha("oracle_alpha", models.basis, windows, split.eval_starts)
 
@@ -402,7 +420,9 @@ def evaluate_vehicle(
         )
     for k in range(models.descriptors.k):
         candidates[_model_key(f"descriptor{k}")] = (f"Descriptor {k}", models.basis, models.alphas[k])
-    candidates["scratch"] = ("From Scratch", scratch.basis, scratch_alpha)
+    for (key, seed), run in zip(scratch_seeds(settings).items(), scratch_runs.values(), strict=True):
+        label = "From Scratch" if settings.scratch_seeds == 1 else f"From Scratch (seed {seed})"
+        candidates[key] = (label, run.basis, scratch_alphas[key])
     # References that bound what any prior on the fleet basis can do: the fleet's mean alpha, alpha fitted
     # as the library's are on the From Scratch data and on the held-out windows themselves, and alpha = 0.
     candidates["fleet_mean"] = ("Fleet mean alpha", models.basis, models.fleet_alpha)
@@ -422,7 +442,8 @@ def evaluate_vehicle(
     results: dict[str, dict[str, Any]] = {}
     curves: dict[str, np.ndarray] = {}
     per_window: dict[str, np.ndarray] = {}  # (W,) pose MSE of each held-out window, for paired statistics
-    one_step = {id(b): OneStep.of(b, windows) for b in (models.basis, scratch.basis)}
+    bases = [models.basis, *(run.basis for run in scratch_runs.values())]
+    one_step = {id(b): OneStep.of(b, windows) for b in bases}
     with _timed(seconds, "evaluation"):
         for key, (label, basis, alpha) in candidates.items():
             errors = prediction_errors(basis, alpha, windows, terrain_fn, settings.horizon)
@@ -470,7 +491,10 @@ def evaluate_vehicle(
             "episodes": {role: [asdict(e) for e in refs] for role, refs in split.roles.items()},
         },
         "priors": {key: res.record() for key, res in priors.items()},
-        "scratch_training": {"first_loss": scratch.losses[0], "final_loss": scratch.losses[-1]},
+        "scratch_training": {
+            key: {"seed": seed, "first_loss": run.losses[0], "final_loss": run.losses[-1]}
+            for (key, seed), run in zip(scratch_seeds(settings).items(), scratch_runs.values(), strict=True)
+        },
         "coefficient_refinement": refinements,
         "models": results,
         "acceptance": _acceptance(results, priors, per_window, settings.seed),
@@ -493,6 +517,13 @@ def scratch_groups(segments: TrajectorySegments, least: int) -> dict[str, Trajec
         g: segments.select(torch.from_numpy(np.flatnonzero([owner[w] == g for w in ids.tolist()])))
         for g in big
     }
+
+
+def scratch_seeds(settings: PredictionSettings) -> dict[str, int]:
+    """Model key -> training seed of each From Scratch basis: ``scratch`` for the run's own seed (the one
+    plotted), ``scratch/seed{s}`` for the extra seeds."""
+    seeds = [settings.seed + i for i in range(settings.scratch_seeds)]
+    return {("scratch" if i == 0 else f"scratch/seed{s}"): s for i, s in enumerate(seeds)}
 
 
 def minute_trajectories(settings: PredictionSettings, window: int) -> int:
@@ -560,13 +591,16 @@ def _acceptance(
 ) -> dict[str, Any]:
     """Issue 3's acceptance for the main prior (adaptation trajectories), in both modes: VertiAKD beats the
     best retained descriptor, and From Scratch beats VertiAKD (pose MSE), each with the paired 95%
-    interval of the difference over the held-out windows."""
+    interval of the difference over the held-out windows. From Scratch is the mean over its training
+    seeds (per window, then overall): the expected error of one From Scratch training run."""
 
     def mse(key: str) -> float:
         return float(results[key]["errors"]["pose"]["mse"])
 
     out = {}
-    scratch = mse("scratch")
+    seeds = [k for k in results if k == "scratch" or k.startswith("scratch/")]
+    scratch_windows = np.mean([per_window[k] for k in seeds], axis=0)
+    scratch = float(scratch_windows.mean())
     every = [mse(_model_key(f"descriptor{k}")) for k in range(len(priors["trajectories/c"].descriptors))]
     for mode in MODES:
         key = _model_key("vertiakd", mode, "trajectories")
@@ -584,8 +618,9 @@ def _acceptance(
             "vertiakd_beats_best_retained": ours < best,
             "vertiakd_minus_best_retained": paired_difference(per_window[key], per_window[best_key], seed),
             "scratch_mse": scratch,
+            "scratch_seed_mse": {k: mse(k) for k in seeds},
             "scratch_beats_vertiakd": scratch < ours,
-            "scratch_minus_vertiakd": paired_difference(per_window["scratch"], per_window[key], seed),
+            "scratch_minus_vertiakd": paired_difference(scratch_windows, per_window[key], seed),
         }
     return out
 
@@ -719,8 +754,9 @@ def render_report(results: dict[str, Any]) -> str:
         "",
         f"VertiAKD's prior comes from {s['adapt_trajectories']} trajectories of the new vehicle (and, below, "
         f"from {s['adapt_minutes']:g} min); From Scratch trains a function encoder on "
-        f"{s['scratch_trajectories']} of its trajectories ({s['scratch_steps']} steps). Adaptation, From "
-        "Scratch and held-out data never share an episode.",
+        f"{s['scratch_trajectories']} of its trajectories ({s['scratch_steps']} steps"
+        + (f", {s['scratch_seeds']} training seeds" if s["scratch_seeds"] > 1 else "")
+        + "). Adaptation, From Scratch and held-out data never share an episode.",
         "",
     ]
     for v in results["vehicles"]:
@@ -753,10 +789,18 @@ def render_report(results: dict[str, Any]) -> str:
                         f"{_fmt(m['errors'], 'pose')} | {_fmt(m['errors'], 'step')} |"
                     )
         scratch = models["scratch"]
-        lines.append(
-            f"| | **From Scratch** | – | – | **{_fmt(scratch['errors'], 'pose')}** | "
-            f"{_fmt(scratch['errors'], 'step')} |"
-        )
+        seed_mse = next(iter(v["acceptance"].values()))["scratch_seed_mse"]
+        if len(seed_mse) == 1:
+            lines.append(
+                f"| | **From Scratch** | – | – | **{_fmt(scratch['errors'], 'pose')}** | "
+                f"{_fmt(scratch['errors'], 'step')} |"
+            )
+        else:
+            runs = sorted(seed_mse.values())
+            lines.append(
+                f"| | **From Scratch, mean of {len(runs)} training seeds** | – | – | "
+                f"**{np.mean(runs):.4f}** (seeds {runs[0]:.4f} to {runs[-1]:.4f}) | – |"
+            )
         worlds = sorted(models["scratch"]["pose_mse_by_world"])
         lines += [
             "",
