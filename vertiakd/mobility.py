@@ -128,27 +128,41 @@ class MobilityEncoder(nn.Module):
             getattr(self, f"{name}_mean").copy_(x.mean(dim=0))
             getattr(self, f"{name}_std").copy_(torch.where(std > _STD_FLOOR, std, torch.ones_like(std)))
 
-    def _check_inputs(self, tokens: torch.Tensor, terrain: torch.Tensor) -> None:
+    def _check_inputs(
+        self, tokens: torch.Tensor, terrain: torch.Tensor, width: int, what: str, dims: str
+    ) -> None:
         if tokens.ndim != 3 or tokens.shape[-1] != TOKEN_DIM:
             raise ValueError(
                 f"tokens must be (B, L, {TOKEN_DIM}) transitions [x_t, u_t, x_t+1], got {tuple(tokens.shape)}"
             )
         if tokens.shape[1] < 1:
             raise ValueError("windows must hold at least one transition")
-        want = (*tokens.shape[:2], self.terrain_dim)
+        want = (*tokens.shape[:2], width)
         if tuple(terrain.shape) != want:
             raise ValueError(
-                f"terrain must be (B, L, De) = {want} to match the tokens, got {tuple(terrain.shape)}"
+                f"{what} must be {dims} = {want} to match the tokens, got {tuple(terrain.shape)}"
             )
+
+    def terrain_tokens(self, terrain: torch.Tensor) -> torch.Tensor:
+        """The paired terrain tokens ``T = Proj(e_t)`` of standardised embeddings: (..., De) -> (..., d).
+
+        Each timestep on its own, so a caller whose windows overlap projects every row once and gathers the
+        tokens (:func:`vertiakd.triplets.encode_windows`) instead of projecting each row once per window.
+        """
+        if terrain.ndim < 1 or terrain.shape[-1] != self.terrain_dim:
+            raise ValueError(f"terrain must be (..., De={self.terrain_dim}), got {tuple(terrain.shape)}")
+        # Standardisation folded into the projection: (De,) scaling of the weights instead of two passes
+        # over the terrain, which dominate this layer's cost when De is large.
+        w = self.proj_t.weight / self.terrain_std
+        return F.linear(terrain, w, self.proj_t.bias - w @ self.terrain_mean)
 
     def trunk(self, tokens: torch.Tensor, terrain: torch.Tensor) -> torch.Tensor:
         """Configuration-independent part: (B, L, 16), (B, L, De) -> H before the final block (B, L+1, d)."""
-        self._check_inputs(tokens, terrain)
+        self._check_inputs(tokens, terrain, self.terrain_dim, "terrain", "(B, L, De)")
+        return self._trunk(tokens, self.terrain_tokens(terrain))
+
+    def _trunk(self, tokens: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         p = self.proj_p((tokens - self.token_mean) / self.token_std)
-        # Standardisation folded into the projection: (De,) scaling of the weights instead of two passes
-        # over the (B, L, De) terrain, which dominate this layer's cost when De is large.
-        w = self.proj_t.weight / self.terrain_std
-        t = F.linear(terrain, w, self.proj_t.bias - w @ self.terrain_mean)
         p = p + self.cross(p, t, t, need_weights=False)[0]  # P~ = P + CrossAttn(P, T, T)
         h = torch.cat([self.cls.expand(p.shape[0], -1, -1), p], dim=1)
         h = h + sinusoidal_positions(h.shape[1], self.d).to(h)
@@ -207,6 +221,15 @@ class MobilityEncoder(nn.Module):
         """
         h = self.trunk(tokens, terrain)
         return self.head(h, self.condition(config, h.shape[0], use_null))
+
+    def forward_tokens(
+        self, tokens: torch.Tensor, terrain_tokens: torch.Tensor, config: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """:meth:`forward` from terrain tokens already projected (:meth:`terrain_tokens`): tokens
+        (B, L, 16), terrain_tokens (B, L, d), config (B, 3) or None (z^u) -> z (B, d)."""
+        self._check_inputs(tokens, terrain_tokens, self.d, "terrain_tokens", "(B, L, d)")
+        h = self._trunk(tokens, terrain_tokens)
+        return self.head(h, self.condition(config, h.shape[0]))
 
     def forward_pair(
         self,

@@ -74,13 +74,16 @@ class PriorResult:
         }
 
 
-class _Unconditional(torch.nn.Module):
-    def __init__(self, encoder: MobilityEncoder):
+class _FromTokens(torch.nn.Module):
+    """:meth:`MobilityEncoder.forward_tokens` as a module to trace, conditional or not."""
+
+    def __init__(self, encoder: MobilityEncoder, conditional: bool):
         super().__init__()
         self.encoder = encoder
+        self.conditional = conditional
 
-    def forward(self, tokens: torch.Tensor, terrain: torch.Tensor) -> torch.Tensor:
-        return self.encoder(tokens, terrain, None)
+    def forward(self, tokens: torch.Tensor, terrain: torch.Tensor, *config: torch.Tensor) -> torch.Tensor:
+        return self.encoder.forward_tokens(tokens, terrain, config[0] if self.conditional else None)
 
 
 class TracedEncoder:
@@ -99,16 +102,15 @@ class TracedEncoder:
         conditional = config is not None
         with self._lock:
             if conditional not in self._graphs:
-                if config is None:
-                    self._graphs[False] = trace(_Unconditional(self.encoder), (tokens, terrain))
-                else:
-                    self._graphs[True] = trace(self.encoder, (tokens, terrain, config))
+                inputs = (tokens, terrain) if config is None else (tokens, terrain, config)
+                self._graphs[conditional] = trace(_FromTokens(self.encoder, conditional), inputs)
             return self._graphs[conditional]
 
     def __call__(
         self, tokens: torch.Tensor, terrain: torch.Tensor, config: torch.Tensor | None
     ) -> torch.Tensor:
-        """z (B, d) from tokens (B, L, 16), terrain (B, L, De) and config (B, 3) or None (z^u)."""
+        """z (B, d) from tokens (B, L, 16), terrain tokens (B, L, d) (:meth:`MobilityEncoder.terrain_tokens`)
+        and config (B, 3) or None (z^u)."""
         graph = self._graph(tokens, terrain, config)
         return graph(tokens, terrain) if config is None else graph(tokens, terrain, config)
 

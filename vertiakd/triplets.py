@@ -415,6 +415,7 @@ def embedding_separation(z: np.ndarray, groups: np.ndarray) -> float:
     return float(silhouette_score(z, groups))
 
 
+# (tokens (B, L, 16), terrain tokens (B, L, d), config (B, 3) or None) -> z (B, d)
 EncoderPass = Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], torch.Tensor]
 
 
@@ -428,20 +429,30 @@ def encode_windows(
     forward: EncoderPass | None = None,
 ) -> torch.Tensor:
     """Embeddings (M, d) on the CPU of the windows ``index`` (all when None): z^c if ``conditional`` else
-    z^u; batches run on the model's device, through ``forward(tokens, terrain, config or None)`` when
-    given (a compiled pass of ``model``), else ``model`` itself."""
+    z^u; batches run on the model's device, through ``forward(tokens, terrain_tokens, config or None)``
+    when given (a compiled :meth:`MobilityEncoder.forward_tokens`), else ``model.forward_tokens``.
+
+    Windows overlap (stride < L), so each row's terrain token is projected once and gathered per window.
+    """
     if conditional and data.config is None:
         raise ValueError("conditional embeddings need the dataset's vehicle configurations")
     index = np.arange(len(data)) if index is None else np.asarray(index, dtype=np.int64)
     device = model.null.device
     was_training = model.training
-    model.eval()
+    if was_training:  # eval() walks every submodule: skipped on the served path's eval-mode model
+        model.eval()
+    used, at = np.unique(data.rows(index), return_inverse=True)
+    at = torch.from_numpy(at.reshape(len(index), data.window))
+    terrain = model.terrain_tokens(data.terrain[torch.from_numpy(used)].to(device))
+    tokens = data.tokens[torch.from_numpy(used)].to(device)
+    config = None if data.config is None or not conditional else data.config[torch.from_numpy(index)]
     out = [torch.zeros(0, model.d)]
     for a in range(0, len(index), batch):
-        tokens, terrain, config = data.gather(index[a : a + batch])
-        cond = config.to(device) if conditional and config is not None else None
-        out.append((forward or model)(tokens.to(device), terrain.to(device), cond).cpu())
-    model.train(was_training)
+        rows = at[a : a + batch].to(device)
+        cond = None if config is None else config[a : a + batch].to(device)
+        out.append((forward or model.forward_tokens)(tokens[rows], terrain[rows], cond).cpu())
+    if was_training:
+        model.train()
     return torch.cat(out)
 
 

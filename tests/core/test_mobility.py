@@ -37,6 +37,18 @@ def test_embedding_shapes_and_the_paired_pass(model):
     assert model(*_inputs(b=2, length=64)[:2]).shape == (2, 32)
 
 
+def test_terrain_projected_per_row_gives_the_full_pass(model):
+    tokens, terrain, config = _inputs()
+    # Projected once per row of a flat (N, De) table, then gathered into the windows' shape.
+    rows = model.terrain_tokens(terrain.reshape(-1, DE)).reshape(5, 9, model.d)
+    for c in (config, None):
+        torch.testing.assert_close(model.forward_tokens(tokens, rows, c), model(tokens, terrain, c))
+    with pytest.raises(ValueError, match="terrain_tokens"):
+        model.forward_tokens(tokens, terrain, config)
+    with pytest.raises(ValueError, match="De=12"):
+        model.terrain_tokens(terrain[..., :-1])
+
+
 def test_null_embedding_equals_the_unconditional_path(model):
     tokens, terrain, config = _inputs()
     z_u = model(tokens, terrain, None)

@@ -110,12 +110,17 @@ def test_the_engines_traced_encoder_gives_eagers_embeddings_for_any_batch(tiny_l
         # One graph per mode, traced on the first batch (here of one window), then reused for others.
         tokens, terrain, cfg = windows.gather(np.arange(min(5, len(windows))))
         cond = cfg if given is not None else None
-        fresh = TracedEncoder(engine.models.encoder)
+        encoder = engine.models.encoder
+        fresh = TracedEncoder(encoder)
         with torch.inference_mode():
+            projected = encoder.terrain_tokens(terrain)
             for rows in (slice(0, 1), slice(None)):
                 c = None if cond is None else cond[rows]
-                expected = engine.models.encoder(tokens[rows], terrain[rows], c)
-                np.testing.assert_array_equal(fresh(tokens[rows], terrain[rows], c), expected)
+                expected = encoder.forward_tokens(tokens[rows], projected[rows], c)
+                np.testing.assert_array_equal(fresh(tokens[rows], projected[rows], c), expected)
+                # Projecting each row's terrain first is the full pass up to float rounding.
+                full = encoder(tokens[rows], terrain[rows], c)
+                np.testing.assert_allclose(expected, full, rtol=1e-5, atol=1e-6)
         assert len(tokens) > 1 and list(fresh._graphs) == [given is not None]
 
 
