@@ -441,8 +441,8 @@ def encode_windows(
     was_training = model.training
     if was_training:  # eval() walks every submodule: skipped on the served path's eval-mode model
         model.eval()
-    used, at = np.unique(data.rows(index), return_inverse=True)
-    at = torch.from_numpy(at.reshape(len(index), data.window))
+    used, inverse = np.unique(data.rows(index), return_inverse=True)
+    at = torch.from_numpy(inverse.reshape(len(index), data.window))
     terrain = model.terrain_tokens(data.terrain[torch.from_numpy(used)].to(device))
     tokens = data.tokens[torch.from_numpy(used)].to(device)
     config = None if data.config is None or not conditional else data.config[torch.from_numpy(index)]
