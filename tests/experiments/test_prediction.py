@@ -16,6 +16,7 @@ from vertiakd.config import VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.experiments.prediction import (
     PredictionSettings,
+    held_out_choice,
     minute_trajectories,
     nearest_training_vehicle,
     paired_difference,
@@ -80,6 +81,9 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     assert set(vehicle["models"]) == expected
     for model in vehicle["models"].values():
         assert model["errors"]["windows"] == SETTINGS.heldout_windows
+        per_window = model["pose_mse_per_window"]
+        assert len(per_window) == SETTINGS.heldout_windows
+        assert np.mean(per_window) == pytest.approx(model["errors"]["pose"]["mse"], rel=1e-9)
         assert len(model["errors"]["pose"]["step_mse"]) == SETTINGS.horizon
         assert set(model["pose_mse_by_world"]) == {"w1-low"} and len(model["one_step_r2"]) == 6
     # alpha = 0 predicts no motion at all: it cannot explain any forward displacement.
@@ -129,7 +133,33 @@ def test_acceptance_matches_the_table(table):
         assert diff["mean"] == pytest.approx(a["scratch_mse"] - a["vertiakd_mse"], rel=1e-6, abs=1e-9)
         diff = a["vertiakd_minus_best_retained"]
         assert diff["mean"] == pytest.approx(a["vertiakd_mse"] - a["best_retained_mse"], rel=1e-6, abs=1e-9)
+        choice = a["best_retained_held_out_choice"]
+        assert choice["gain_over_hindsight_best"] <= choice["gain_over_chosen_on_other_half"] + 1e-12
         assert diff["ci95_low"] <= diff["mean"] <= diff["ci95_high"]
+
+
+def test_held_out_choice_separates_selection_luck_from_a_real_best():
+    rng = np.random.default_rng(2)
+    shared = rng.exponential(2.0, size=200)
+    # Six descriptors equal in truth: the hindsight best beats an equal VertiAKD by selection alone, a choice
+    # made on other windows does not, and it agrees with the hindsight one about as often as chance (1/6).
+    equal = shared + rng.normal(0, 0.3, size=(6, 200))
+    ours = shared + rng.normal(0, 0.3, size=200)
+    luck = held_out_choice(equal, ours, seed=0)
+    assert luck["gain_over_hindsight_best"] < luck["gain_over_chosen_on_other_half"] - 0.01
+    assert abs(luck["gain_over_chosen_on_other_half"]) < 0.02
+    assert luck["choice_agreement"] < 0.5
+    # One descriptor truly better: it is chosen on either half, so both gains agree.
+    real = equal.copy()
+    real[3] -= 0.5
+    clear = held_out_choice(real, ours, seed=0)
+    assert clear["choice_agreement"] > 0.95
+    assert clear["gain_over_chosen_on_other_half"] == pytest.approx(
+        clear["gain_over_hindsight_best"], abs=0.005
+    )
+    assert held_out_choice(real, ours, seed=0) == clear  # seeded
+    with pytest.raises(ValueError, match="W >= 4"):
+        held_out_choice(real[:, :3], ours[:3], seed=0)
 
 
 def test_paired_difference_sees_a_small_shift_through_large_shared_noise():

@@ -452,6 +452,7 @@ def evaluate_vehicle(
                 "label": label,
                 "alpha": alpha.double().tolist(),
                 "errors": errors.summary(),
+                "pose_mse_per_window": per_window[key].tolist(),  # (W,), for paired analyses afterwards
                 "pose_mse_by_world": {
                     world: float(per_window[key][np.asarray(windows.world_ids) == world].mean())
                     for world in sorted(set(windows.world_ids))
@@ -583,6 +584,45 @@ def paired_difference(a: np.ndarray, b: np.ndarray, seed: int, resamples: int = 
     return {"mean": float(diff.mean()), "ci95_low": float(lo), "ci95_high": float(hi)}
 
 
+def held_out_choice(
+    candidates: np.ndarray, ours: np.ndarray, seed: int, splits: int = 500
+) -> dict[str, float]:
+    """How much of "the best descriptor" is chosen in hindsight: over random halves of the held-out windows,
+    the descriptor with the lowest mean on one half is scored on the other, against ``ours`` there.
+
+    Args:
+        candidates: (D, W) per-window pose MSE of each candidate descriptor.
+        ours: (W,) per-window pose MSE of VertiAKD on the same windows.
+
+    Returns the mean relative gain of ``ours`` over the descriptor chosen on the other half and over the
+    best one on the scored half itself (hindsight, as the acceptance compares), and how often the two
+    choices agree. When the descriptors differ by less than window-to-window noise, the hindsight best
+    wins by selection alone and the choice made on other windows agrees little more than by chance.
+    """
+    if candidates.ndim != 2 or ours.shape != (candidates.shape[1],) or candidates.shape[1] < 4:
+        raise ValueError(
+            f"need (D, W) candidates and (W,) ours with W >= 4, got {candidates.shape} and {ours.shape}"
+        )
+    rng = np.random.default_rng(seed)
+    w = candidates.shape[1]
+    chosen_gain, hindsight_gain, agree = [], [], []
+    for _ in range(splits):
+        order = rng.permutation(w)
+        a, b = order[: w // 2], order[w // 2 :]
+        chosen = int(np.argmin(candidates[:, a].mean(axis=1)))
+        on_b = candidates[:, b].mean(axis=1)
+        mine = float(ours[b].mean())
+        chosen_gain.append(1.0 - mine / float(on_b[chosen]))
+        hindsight_gain.append(1.0 - mine / float(on_b.min()))
+        agree.append(chosen == int(np.argmin(on_b)))
+    return {
+        "gain_over_chosen_on_other_half": float(np.mean(chosen_gain)),
+        "gain_over_hindsight_best": float(np.mean(hindsight_gain)),
+        "choice_agreement": float(np.mean(agree)),
+        "splits": splits,
+    }
+
+
 def _acceptance(
     results: dict[str, dict[str, Any]],
     priors: dict[str, PriorResult],
@@ -617,6 +657,9 @@ def _acceptance(
             "gain_over_best_retained": 1.0 - ours / best,
             "vertiakd_beats_best_retained": ours < best,
             "vertiakd_minus_best_retained": paired_difference(per_window[key], per_window[best_key], seed),
+            "best_retained_held_out_choice": held_out_choice(
+                np.stack([per_window[_model_key(f"descriptor{k}")] for k in retained]), per_window[key], seed
+            ),
             "scratch_mse": scratch,
             "scratch_seed_mse": {k: mse(k) for k in seeds},
             "scratch_beats_vertiakd": scratch < ours,
@@ -820,6 +863,7 @@ def render_report(results: dict[str, Any]) -> str:
             )
         lines += ["", "Acceptance (prior from the adaptation trajectories):", ""]
         for mode, a in v["acceptance"].items():
+            h = a["best_retained_held_out_choice"]
             lines.append(
                 f"- {MODES[mode]}: VertiAKD {a['vertiakd_mse']:.4f} vs best retained descriptor "
                 f"{a['best_retained_descriptor']} {a['best_retained_mse']:.4f} "
@@ -828,7 +872,11 @@ def render_report(results: dict[str, Any]) -> str:
                 f"{a['scratch_mse']:.4f} {'beats' if a['scratch_beats_vertiakd'] else 'does NOT beat'} "
                 f"VertiAKD. Paired over the held-out windows (mean, 95% interval): VertiAKD - best "
                 f"{_interval(a['vertiakd_minus_best_retained'])}, From Scratch - VertiAKD "
-                f"{_interval(a['scratch_minus_vertiakd'])}"
+                f"{_interval(a['scratch_minus_vertiakd'])}. Best retained descriptor chosen on one half of "
+                "the windows, scored on the other: VertiAKD gains "
+                f"{100 * h['gain_over_chosen_on_other_half']:+.1f}% "
+                f"over it ({100 * h['gain_over_hindsight_best']:+.1f}% over the hindsight best of that half; "
+                f"same choice in {100 * h['choice_agreement']:.0f}% of {h['splits']} splits)"
             )
         if split["shortfalls"]:
             lines += ["", "Data shortfalls: " + "; ".join(split["shortfalls"])]
