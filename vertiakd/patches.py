@@ -33,8 +33,9 @@ def normalize_elevation(relative_m: torch.Tensor | np.ndarray, scale: float) -> 
     ``relative_m`` (..., S, S) metres relative to the terrain under the vehicle; one global ``scale``
     (``PatchConfig.elevation_scale``, metres) maps to +-1 and larger offsets are clipped.
     """
-    t = torch.as_tensor(relative_m, dtype=torch.float32)
-    return (t / scale).clamp(-1.0, 1.0)
+    # One float copy, scaled and clipped in place (the caller's array is never written).
+    t = torch.as_tensor(relative_m).to(torch.float32, copy=True)
+    return t.div_(scale).clamp_(-1.0, 1.0)
 
 
 def normalize_rgb(rgb: torch.Tensor | np.ndarray) -> torch.Tensor:
@@ -46,9 +47,10 @@ def normalize_rgb(rgb: torch.Tensor | np.ndarray) -> torch.Tensor:
     if t.shape[-1] != 3:
         raise ValueError(f"RGB patches must end in 3 channels, got shape {tuple(t.shape)}")
     # Channels first in memory too: a channels-last view sends the encoder's convolutions down a slower
-    # path (600 patches: 13.4 against 15.5 ms on one thread), and one float copy is then scaled in place.
-    t = t.movedim(-1, -3).to(torch.float32, memory_format=torch.contiguous_format, copy=True)
-    return t.div_(127.5).sub_(1.0)
+    # path (600 patches: 13.4 against 15.5 ms on one thread). Transposed while still bytes, a quarter of
+    # the memory to move (600 patches: 1.56 against 2.13 ms), then one float copy scaled in place.
+    t = t.movedim(-1, -3).contiguous()
+    return t.to(torch.float32, copy=True).div_(127.5).sub_(1.0)
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,19 @@ def test_normalisation_ranges_and_layout():
     n = normalize_rgb(rgb)
     assert n.shape == (2, 3, 4, 4)
     assert float(n[:, 0].max()) == -1.0 and float(n[:, 1].min()) == 1.0
+    assert n.is_contiguous()  # channels first in memory, not a view of the channels-last input
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32])
+def test_normalisation_never_writes_the_callers_patches(dtype):
+    elev = np.full((2, 4, 4), 3.0, dtype=dtype)
+    normalize_elevation(elev, scale=2.0)
+    normalize_elevation(torch.from_numpy(elev), scale=2.0)
+    assert (elev == 3.0).all()
+    rgb = np.full((2, 4, 4, 3), 200.0, dtype=dtype)
+    normalize_rgb(rgb)
+    normalize_rgb(torch.from_numpy(rgb))
+    assert (rgb == 200.0).all()
 
 
 def test_bad_inputs_are_refused():
