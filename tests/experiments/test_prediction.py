@@ -2,6 +2,7 @@
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from vertiakd.config import VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.experiments.prediction import (
     PredictionSettings,
+    evaluate_vehicle,
     held_out_choice,
     minute_trajectories,
     nearest_training_vehicle,
@@ -26,6 +28,7 @@ from vertiakd.experiments.prediction import (
     training_vehicles,
 )
 from vertiakd.function_encoder import TrajectorySegments
+from vertiakd.prior import PriorEngine
 
 NOVEL = VehicleConfig.parse("0.9,0.7,1.0")
 SETTINGS = PredictionSettings.from_preset(
@@ -136,6 +139,25 @@ def test_acceptance_matches_the_table(table):
         choice = a["best_retained_held_out_choice"]
         assert choice["gain_over_hindsight_best"] <= choice["gain_over_chosen_on_other_half"] + 1e-12
         assert diff["ci95_low"] <= diff["mean"] <= diff["ci95_high"]
+
+
+def test_reference_alphas_do_not_depend_on_how_many_scratch_seeds_ran(table, tiny_library):
+    # The same collected data with one From Scratch seed instead of two: every fleet-basis model, its
+    # refinement draw included, comes out the same.
+    out, results = table
+    engine = PriorEngine.from_bundle(Bundle.open(tiny_library[1]))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = evaluate_vehicle(
+            engine, "novel-0", NOVEL, out / "novel" / "novel-0", replace(SETTINGS, scratch_seeds=1)
+        )
+    finally:
+        torch.set_num_threads(threads)
+    two = results["vehicles"][0]["models"]
+    assert f"scratch/seed{SETTINGS.seed + 1}" not in one.record["models"]
+    for key in ("own_alpha", "oracle_alpha", "scratch", "fleet_mean", "vertiakd/c/trajectories"):
+        assert one.record["models"][key]["alpha"] == two[key]["alpha"], key
 
 
 def test_held_out_choice_separates_selection_luck_from_a_real_best():

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+import zlib
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
@@ -381,14 +382,18 @@ def evaluate_vehicle(
                     progress.update(task, completed=done, description=f"{name} loss {loss:.4f}")
 
             scratch_runs[key] = train_function_encoder(groups, terrain_fn, fe, seed, on_step)
-    lam, coef_cfg, rng = fe.ridge_lambda, cfg.coefficients, np.random.default_rng(settings.seed)
+    lam, coef_cfg = fe.ridge_lambda, cfg.coefficients
     windows = rows.segments(split.eval_starts, settings.horizon)
     refinements: dict[str, dict[str, Any]] = {}
 
     def library_alpha(
         name: str, basis: TerrainConditionedBasis, fit_on: TrajectorySegments, starts: np.ndarray
     ) -> torch.Tensor:
-        """Eqn. 2 on ``fit_on``, refined on the windows at ``starts``, as the coefficient library is made."""
+        """Eqn. 2 on ``fit_on``, refined on the windows at ``starts``, as the coefficient library is made.
+        Each model draws its refinement windows from its own stream, seeded by the run's seed and its name:
+        that draw alone moves a 64-step error by 3-4%, so it must not depend on which models came before
+        (the number of From Scratch seeds)."""
+        rng = np.random.default_rng([settings.seed, zlib.crc32(name.encode())])
         alpha, refinements[name] = refine_on_windows(
             basis,
             fit_coefficients(basis, fit_on, lam),
