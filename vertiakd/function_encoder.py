@@ -666,6 +666,9 @@ class PredictionErrors:
             return {
                 "mse": float(per_window.mean()),
                 "std": float(per_window.std()),
+                # The worst tenth of the windows holds about a third of the mean: the median says how a
+                # model does on a typical window.
+                "median": float(np.median(per_window)),
                 "component_mse": per_comp.mean(0).tolist(),
                 "component_std": per_comp.std(0).tolist(),
                 "step_mse": sq.mean(0).tolist(),

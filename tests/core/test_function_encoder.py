@@ -294,6 +294,7 @@ def test_training_lowers_the_rollout_loss_and_coefficients_tell_descriptors_apar
     summary = own.summary()
     assert len(summary["step"]["component_mse"]) == 6 and len(summary["pose"]["step_mse"]) == 16
     assert summary["pose"]["mse"] < other.summary()["pose"]["mse"]
+    assert summary["pose"]["median"] == pytest.approx(float(np.median(own.pose_sq.mean(axis=(1, 2)))))
     # the position error of an autoregressive prediction grows along the horizon
     assert own.pose_sq[:, -1, :2].mean() > own.pose_sq[:, 0, :2].mean()
 

@@ -853,15 +853,18 @@ def render_report(results: dict[str, Any]) -> str:
         lines += [
             "",
             "Every model; one-step R² is teacher-forced on the held-out transitions (dx, dy, dyaw); pose MSE "
-            "by world:",
+            "by world; the median is over the held-out windows' pose MSE:",
             "",
-            "| Model | Pose MSE ± std | x_{t+1} MSE ± std | one-step R² | " + " | ".join(worlds) + " |",
-            "|---|---|---|---|" + "---|" * len(worlds),
+            "| Model | Pose MSE ± std | median | x_{t+1} MSE ± std | one-step R² | "
+            + " | ".join(worlds)
+            + " |",
+            "|---|---|---|---|---|" + "---|" * len(worlds),
         ]
         for m in models.values():
             r2 = m["one_step_r2"]
             lines.append(
-                f"| {m['label']} | {_fmt(m['errors'], 'pose')} | {_fmt(m['errors'], 'step')} | "
+                f"| {m['label']} | {_fmt(m['errors'], 'pose')} | {m['errors']['pose']['median']:.4f} | "
+                f"{_fmt(m['errors'], 'step')} | "
                 f"{r2[0]:.2f}, {r2[1]:.2f}, {r2[5]:.2f} | "
                 + " | ".join(f"{m['pose_mse_by_world'][w]:.3f}" for w in worlds)
                 + " |"
