@@ -47,10 +47,13 @@ def normalize_rgb(rgb: torch.Tensor | np.ndarray) -> torch.Tensor:
     if t.shape[-1] != 3:
         raise ValueError(f"RGB patches must end in 3 channels, got shape {tuple(t.shape)}")
     # Channels first in memory too: a channels-last view sends the encoder's convolutions down a slower
-    # path (600 patches: 13.4 against 15.5 ms on one thread). Transposed while still bytes, a quarter of
-    # the memory to move (600 patches: 1.56 against 2.13 ms), then one float copy scaled in place.
-    t = t.movedim(-1, -3).contiguous()
-    return t.to(torch.float32, copy=True).div_(127.5).sub_(1.0)
+    # path (600 patches: 13.4 against 15.5 ms on one thread). Stored bytes are transposed as bytes, a
+    # quarter of the memory to move (600 patches: 1.56 against 2.13 ms); then one float copy, scaled in
+    # place.
+    t = t.movedim(-1, -3)
+    if t.dtype == torch.uint8:
+        t = t.contiguous()
+    return t.to(torch.float32, memory_format=torch.contiguous_format, copy=True).div_(127.5).sub_(1.0)
 
 
 @dataclass(frozen=True)
