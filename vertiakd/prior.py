@@ -75,15 +75,14 @@ class PriorResult:
 
 
 class _FromTokens(torch.nn.Module):
-    """:meth:`MobilityEncoder.forward_tokens` as a module to trace, conditional or not."""
+    """:meth:`MobilityEncoder.forward_tokens` as a module to trace: with a config tensor z^c, without z^u."""
 
-    def __init__(self, encoder: MobilityEncoder, conditional: bool):
+    def __init__(self, encoder: MobilityEncoder):
         super().__init__()
         self.encoder = encoder
-        self.conditional = conditional
 
     def forward(self, tokens: torch.Tensor, terrain: torch.Tensor, *config: torch.Tensor) -> torch.Tensor:
-        return self.encoder.forward_tokens(tokens, terrain, config[0] if self.conditional else None)
+        return self.encoder.forward_tokens(tokens, terrain, *config)
 
 
 class TracedEncoder:
@@ -103,7 +102,7 @@ class TracedEncoder:
         with self._lock:
             if conditional not in self._graphs:
                 inputs = (tokens, terrain) if config is None else (tokens, terrain, config)
-                self._graphs[conditional] = trace(_FromTokens(self.encoder, conditional), inputs)
+                self._graphs[conditional] = trace(_FromTokens(self.encoder), inputs)
             return self._graphs[conditional]
 
     def __call__(

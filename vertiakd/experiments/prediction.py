@@ -371,9 +371,10 @@ def evaluate_vehicle(
     seg_starts = chunk_starts(split.scratch_starts, settings.horizon, fe.rollout_steps)
     scratch_segments = rows.segments(seg_starts, fe.rollout_steps)
     groups = scratch_groups(scratch_segments, fe.traj_per_descriptor)
+    seeds = scratch_seeds(settings)
     scratch_runs: dict[str, TrainResult] = {}
     with _timed(seconds, "scratch_training"):
-        for key, seed in scratch_seeds(settings).items():
+        for key, seed in seeds.items():
             name = f"{vehicle_id} From Scratch (seed {seed})"
             task = progress.add_task(name, total=fe.steps) if progress else None
 
@@ -425,8 +426,8 @@ def evaluate_vehicle(
         )
     for k in range(models.descriptors.k):
         candidates[_model_key(f"descriptor{k}")] = (f"Descriptor {k}", models.basis, models.alphas[k])
-    for (key, seed), run in zip(scratch_seeds(settings).items(), scratch_runs.values(), strict=True):
-        label = "From Scratch" if settings.scratch_seeds == 1 else f"From Scratch (seed {seed})"
+    for key, run in scratch_runs.items():
+        label = "From Scratch" if len(seeds) == 1 else f"From Scratch (seed {seeds[key]})"
         candidates[key] = (label, run.basis, scratch_alphas[key])
     # References that bound what any prior on the fleet basis can do: the fleet's mean alpha, alpha fitted
     # as the library's are on the From Scratch data and on the held-out windows themselves, and alpha = 0.
@@ -498,8 +499,8 @@ def evaluate_vehicle(
         },
         "priors": {key: res.record() for key, res in priors.items()},
         "scratch_training": {
-            key: {"seed": seed, "first_loss": run.losses[0], "final_loss": run.losses[-1]}
-            for (key, seed), run in zip(scratch_seeds(settings).items(), scratch_runs.values(), strict=True)
+            key: {"seed": seeds[key], "first_loss": run.losses[0], "final_loss": run.losses[-1]}
+            for key, run in scratch_runs.items()
         },
         "coefficient_refinement": refinements,
         "models": results,
