@@ -4,7 +4,12 @@ Each comparison drives two *arms* (a vehicle configuration on a surface layout, 
 with the same command sequence, the paper's sinusoidal exploration (:mod:`sim.explore`), and measures
 the planar distance between the two chassis positions (m) at 1, 2 and 4 s. The first comparison is the
 deterministic-chaos baseline, the same vehicle started 1 micrometre apart; the configuration and
-terrain-class effects must be far larger than it for the simulator to tell vehicles apart. Per arm it
+terrain-class effects must be far larger than it for the simulator to tell vehicles apart. The second
+perturbs the chassis mass by 0.1%, a vehicle no descriptor could tell from the nominal one: the
+trajectories stay close for the first seconds and then part (stick-slip and saturated motors make the
+response to a parameter rough), which bounds how well any smooth model can predict far ahead.
+Besides the planar distance it scores Table I's pose MSE between the two arms
+(:meth:`StudyResult.pose_mse`) next to the zero-motion error, over the first steps of each trial. Per arm it
 also pools roll, pitch, suspension compression, speed and wheel slip over all trials.
 
 A trial draws one exploration signal and start heading from ``(seed, attempt)``; all arms start at
@@ -25,8 +30,9 @@ from sim.env import VehicleSim
 from sim.terrain import World
 from vertiakd.config import DT, PatchConfig, VehicleConfig
 from vertiakd.exploration import SinusoidalExploration
+from vertiakd.frames import relative_motion, wrap_angle
 
-HORIZONS_S = (1.0, 2.0, 4.0)
+HORIZONS_S = (1.0, 2.0, 4.0, 6.4)  # s; 6.4 s is Table I's 64-step horizon
 NOMINAL = VehicleConfig(mass_scale=1.25, tire_friction=0.75, spring_scale=1.2)  # centre of the box
 EDGE_MARGIN_M = 0.5  # m, a trial is redrawn when an arm comes this close to the map edge
 MAX_ATTEMPTS_PER_TRIAL = 5
@@ -55,6 +61,9 @@ def _vary(label: str, **update: float) -> Arm:
 
 COMPARISONS: tuple[Comparison, ...] = (
     Comparison("1 um start perturbation", Arm("nominal", NOMINAL), Arm("nominal +1 um", NOMINAL, None, 1e-6)),
+    Comparison(
+        "mass +0.1%", Arm("nominal", NOMINAL), _vary("mass +0.1%", mass_scale=NOMINAL.mass_scale * 1.001)
+    ),
     Comparison("mass 0.5 vs 2.0", _vary("mass 0.5", mass_scale=0.5), _vary("mass 2.0", mass_scale=2.0)),
     Comparison(
         "friction 0.6 vs 0.9",
@@ -100,6 +109,24 @@ class StudyResult:
         """(trials, horizons) planar distance in m between the two arms at each horizon."""
         return self.curves(comparison)[:, [round(h / DT) for h in self.horizons_s]]
 
+    def _relative(self, label: str, steps: int) -> np.ndarray:
+        """(trials, steps, 6) pose after each of the first ``steps`` steps relative to the arm's start."""
+        return np.array([relative_motion(t.poses[:1], t.poses[1 : steps + 1]) for t in self.tracks[label]])
+
+    def pose_mse(self, comparison: Comparison, steps: int) -> np.ndarray:
+        """(trials,) Table I's pose MSE between the two arms: their poses after each of the first ``steps``
+        steps relative to their own start, [x, y, z] m^2 and [roll, pitch, yaw] rad^2 (wrapped), mean over
+        the 6 components and the steps."""
+        err = self._relative(comparison.b.label, steps) - self._relative(comparison.a.label, steps)
+        err[..., 3:] = wrap_angle(err[..., 3:])
+        return (err**2).mean(axis=(1, 2))
+
+    def zero_motion_pose_mse(self, label: str, steps: int) -> np.ndarray:
+        """(trials,) the same error for a prediction that the arm stays where it started."""
+        rel = self._relative(label, steps)
+        rel[..., 3:] = wrap_angle(rel[..., 3:])
+        return (rel**2).mean(axis=(1, 2))
+
     def arm_stats(self, label: str) -> dict[str, float]:
         """Roll and pitch (deg), suspension compression (mm), speed and slip (m/s): mean and std over every
         step after the start of every trial."""
@@ -143,6 +170,14 @@ class StudyResult:
             "redrawn": self.redrawn,
             "horizons_s": list(self.horizons_s),
             "divergence_m": {c.name: summary(self.distances(c)) for c in self.comparisons},
+            "pose_mse": {
+                c.name: {f"{h:g}s": float(self.pose_mse(c, round(h / DT)).mean()) for h in self.horizons_s}
+                for c in self.comparisons
+            },
+            "zero_motion_pose_mse": {
+                f"{h:g}s": float(self.zero_motion_pose_mse(self.comparisons[0].a.label, round(h / DT)).mean())
+                for h in self.horizons_s
+            },
             "arms": {
                 label: {
                     "vehicle": arm.vehicle.as_array().tolist(),

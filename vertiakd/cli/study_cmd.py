@@ -24,8 +24,9 @@ def divergence(
     seed: int = typer.Option(0, "--seed", help="seed of the command sequences"),
     preset_name: str = typer.Option("quick", "--preset", help="quick or paper"),
 ) -> None:
-    """Distance (m) between trajectories at 1, 2 and 4 s: a 1 um start offset against mass, tyre
-    friction, springs and surface class; then roll, pitch and suspension statistics per arm."""
+    """Distance (m) and Table I's pose MSE between trajectories at 1, 2, 4 and 6.4 s: a 1 um start offset
+    and a 0.1% mass change against mass, tyre friction, springs and surface class; then roll, pitch and
+    suspension statistics per arm."""
     import json
 
     from rich.console import Console
@@ -34,7 +35,7 @@ def divergence(
 
     from sim.study import divergence_study, plot
     from sim.terrain import WorldSpec, generate
-    from vertiakd.config import preset
+    from vertiakd.config import DT, preset
 
     console = Console()
     try:
@@ -65,6 +66,23 @@ def divergence(
             *(f"{_metres(d[:, k].mean())} ({_metres(d[:, k].max())})" for k in range(len(result.horizons_s))),
         )
     console.print(table)
+
+    steps = [round(h / DT) for h in result.horizons_s]
+    zero = [result.zero_motion_pose_mse(result.comparisons[0].a.label, n).mean() for n in steps]
+    pose = Table(
+        title="Pose MSE between the arms over the first steps (Table I's metric, m² and rad²), "
+        "and its share of the zero-motion error"
+    )
+    pose.add_column("comparison")
+    for h in result.horizons_s:
+        pose.add_column(f"{h:g} s", justify="right")
+    pose.add_row("zero motion (nominal)", *(f"{z:.4f}" for z in zero))
+    for comparison in result.comparisons:
+        mse = [result.pose_mse(comparison, n).mean() for n in steps]
+        pose.add_row(
+            comparison.name, *(f"{m:.4f} ({100 * m / z:.1f}%)" for m, z in zip(mse, zero, strict=True))
+        )
+    console.print(pose)
 
     stats = Table(title="Per arm, every step of every trial: mean ± std")
     for column in ("arm", "roll (deg)", "pitch (deg)", "suspension (mm)", "speed (m/s)", "slip (m/s)"):
