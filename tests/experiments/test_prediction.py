@@ -24,6 +24,7 @@ from vertiakd.experiments.prediction import (
     paired_difference,
     run_prediction,
     scratch_groups,
+    shorter_horizons,
     split_episodes,
     training_vehicles,
 )
@@ -105,6 +106,36 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     assert "From Scratch, mean of 2 training seeds" in report
     for rec in refinement.values():
         assert rec["windows"] >= 1 and rec["pose_mse_refined"] <= rec["pose_mse_eqn2"]
+
+
+def test_acceptance_is_also_judged_on_the_first_quarter_and_half_of_the_horizon(table):
+    assert shorter_horizons(64) == (16, 32)
+    assert shorter_horizons(SETTINGS.horizon) == (4, 8)
+    assert shorter_horizons(2) == (1,) and shorter_horizons(1) == ()
+    out, results = table
+    vehicle = results["vehicles"][0]
+    assert set(vehicle["acceptance_by_horizon"]) == {"4", "8"}
+    for h, modes in vehicle["acceptance_by_horizon"].items():
+        # Each model's error over its first h steps is its per-step pose curve averaged over those steps.
+        early = {
+            key: float(np.mean(np.asarray(m["errors"]["pose"]["step_mse"])[: int(h)]))
+            for key, m in vehicle["models"].items()
+        }
+        for mode, a in modes.items():
+            ours = early[f"vertiakd/{mode}/trajectories"]
+            assert a["vertiakd_mse"] == pytest.approx(ours, rel=1e-6)
+            retained = vehicle["priors"][f"trajectories/{mode}"]["retained"]
+            assert a["best_retained_mse"] == pytest.approx(
+                min(early[f"descriptor{k}"] for k in retained), rel=1e-6
+            )
+            assert a["vertiakd_beats_best_retained"] == (ours < a["best_retained_mse"])
+            scratch = np.mean([early[k] for k in a["scratch_seed_mse"]])
+            assert a["scratch_mse"] == pytest.approx(scratch, rel=1e-6)
+        # Errors grow along the rollout, so the first steps hold less than the whole horizon.
+        assert modes["c"]["vertiakd_mse"] < vehicle["acceptance"]["c"]["vertiakd_mse"]
+    assert set(results["acceptance"]["by_horizon"]) == {"4", "8"}
+    report = (out / "report.md").read_text()
+    assert "Over the first 8 steps only:" in report and "- Over the first 4 steps: VertiAKD beats" in report
 
 
 def test_priors_from_trajectories_and_from_more_data(table):

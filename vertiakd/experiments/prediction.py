@@ -448,12 +448,17 @@ def evaluate_vehicle(
     results: dict[str, dict[str, Any]] = {}
     curves: dict[str, np.ndarray] = {}
     per_window: dict[str, np.ndarray] = {}  # (W,) pose MSE of each held-out window, for paired statistics
+    shorter = shorter_horizons(settings.horizon)
+    # (W,) pose MSE over each window's first h steps: where the simulator is still predictable
+    early: dict[int, dict[str, np.ndarray]] = {h: {} for h in shorter}
     bases = [models.basis, *(run.basis for run in scratch_runs.values())]
     one_step = {id(b): OneStep.of(b, windows) for b in bases}
     with _timed(seconds, "evaluation"):
         for key, (label, basis, alpha) in candidates.items():
             errors = prediction_errors(basis, alpha, windows, terrain_fn, settings.horizon)
             per_window[key] = errors.pose_sq.mean(axis=(1, 2))
+            for h in shorter:
+                early[h][key] = errors.pose_sq[:, :h].mean(axis=(1, 2))
             results[key] = {
                 "label": label,
                 "alpha": alpha.double().tolist(),
@@ -504,7 +509,8 @@ def evaluate_vehicle(
         },
         "coefficient_refinement": refinements,
         "models": results,
-        "acceptance": _acceptance(results, priors, per_window, settings.seed),
+        "acceptance": _acceptance(priors, per_window, settings.seed),
+        "acceptance_by_horizon": {str(h): _acceptance(priors, early[h], settings.seed) for h in shorter},
         "wall_s": seconds,
     }
     return VehicleRun(record, curves, paths, latent)
@@ -629,22 +635,34 @@ def held_out_choice(
     }
 
 
+def shorter_horizons(horizon: int) -> tuple[int, ...]:
+    """The horizons below ``horizon`` at which the acceptance is also judged: a quarter and a half of it.
+
+    Under the same commands, two vehicles 0.1% apart in chassis mass, which no descriptor can tell apart,
+    part by 2.5-14% of the zero-motion pose error over 64 steps but by at most 0.1% over 20, while the
+    whole mass range parts them by 38-52% and 12-14% (``vertiakd study divergence`` on flat, mid and high
+    worlds, ``reports/divergence_quick``): far ahead, part of any model's error is beyond what the
+    vehicle's configuration decides.
+    """
+    return tuple(h for h in sorted({horizon // 4, horizon // 2}) if 0 < h < horizon)
+
+
 def _acceptance(
-    results: dict[str, dict[str, Any]],
     priors: dict[str, PriorResult],
     per_window: dict[str, np.ndarray],
     seed: int,
 ) -> dict[str, Any]:
     """Issue 3's acceptance for the main prior (adaptation trajectories), in both modes: VertiAKD beats the
-    best retained descriptor, and From Scratch beats VertiAKD (pose MSE), each with the paired 95%
-    interval of the difference over the held-out windows. From Scratch is the mean over its training
-    seeds (per window, then overall): the expected error of one From Scratch training run."""
+    best retained descriptor, and From Scratch beats VertiAKD (pose MSE: the mean of ``per_window``, (W,)
+    per model key), each with the paired 95% interval of the difference over the held-out windows. From
+    Scratch is the mean over its training seeds (per window, then overall): the expected error of one From
+    Scratch training run."""
 
     def mse(key: str) -> float:
-        return float(results[key]["errors"]["pose"]["mse"])
+        return float(per_window[key].mean())
 
-    out = {}
-    seeds = [k for k in results if k == "scratch" or k.startswith("scratch/")]
+    out: dict[str, Any] = {}
+    seeds = [k for k in per_window if k == "scratch" or k.startswith("scratch/")]
     scratch_windows = np.mean([per_window[k] for k in seeds], axis=0)
     scratch = float(scratch_windows.mean())
     every = [mse(_model_key(f"descriptor{k}")) for k in range(len(priors["trajectories/c"].descriptors))]
@@ -749,17 +767,24 @@ def run_prediction(
         },
         "vehicles": [r.record for r in runs],
         "library": library_diagnostics(engine, bundle),
-        "acceptance": {
-            "vertiakd_beats_best_retained": all(
-                a["vertiakd_beats_best_retained"] for r in runs for a in r.record["acceptance"].values()
-            ),
-            "scratch_beats_vertiakd": all(
-                a["scratch_beats_vertiakd"] for r in runs for a in r.record["acceptance"].values()
-            ),
+        "acceptance": _overall([r.record["acceptance"] for r in runs])
+        | {
+            "by_horizon": {
+                str(h): _overall([r.record["acceptance_by_horizon"][str(h)] for r in runs])
+                for h in shorter_horizons(settings.horizon)
+            }
         },
         "wall_s": {},
     }
     return write_report(out, results, render_report, start, with_plots)
+
+
+def _overall(per_vehicle: list[dict[str, Any]]) -> dict[str, bool]:
+    """Both acceptance criteria over every vehicle and mode."""
+    return {
+        crit: all(a[crit] for modes in per_vehicle for a in modes.values())
+        for crit in ("vertiakd_beats_best_retained", "scratch_beats_vertiakd")
+    }
 
 
 def library_diagnostics(engine: PriorEngine, bundle: Bundle) -> dict[str, Any]:
@@ -887,6 +912,18 @@ def render_report(results: dict[str, Any]) -> str:
                 f"over it ({100 * h['gain_over_hindsight_best']:+.1f}% over the hindsight best of that half; "
                 f"same choice in {100 * h['choice_agreement']:.0f}% of {h['splits']} splits)"
             )
+        for h, modes in v["acceptance_by_horizon"].items():
+            lines.append(f"- Over the first {h} steps only:")
+            for mode, a in modes.items():
+                lines.append(
+                    f"  - {MODES[mode]}: VertiAKD {a['vertiakd_mse']:.4f}, best retained descriptor "
+                    f"{a['best_retained_descriptor']} {a['best_retained_mse']:.4f} "
+                    f"(gain {100 * a['gain_over_best_retained']:+.1f}%, paired "
+                    f"{_interval(a['vertiakd_minus_best_retained'])}; chosen on the other half "
+                    f"{100 * a['best_retained_held_out_choice']['gain_over_chosen_on_other_half']:+.1f}%), "
+                    f"From Scratch {a['scratch_mse']:.4f} (From Scratch - VertiAKD "
+                    f"{_interval(a['scratch_minus_vertiakd'])})"
+                )
         if split["shortfalls"]:
             lines += ["", "Data shortfalls: " + "; ".join(split["shortfalls"])]
         lines.append("")
@@ -920,6 +957,12 @@ def render_report(results: dict[str, Any]) -> str:
         f"{'yes' if acc['vertiakd_beats_best_retained'] else 'no'}",
         f"- From Scratch beats VertiAKD on every vehicle and mode: "
         f"{'yes' if acc['scratch_beats_vertiakd'] else 'no'}",
+        *(
+            f"- Over the first {h} steps: VertiAKD beats the best retained descriptor on every vehicle and "
+            f"mode: {'yes' if a['vertiakd_beats_best_retained'] else 'no'}; From Scratch beats VertiAKD: "
+            f"{'yes' if a['scratch_beats_vertiakd'] else 'no'}"
+            for h, a in acc.get("by_horizon", {}).items()
+        ),
         f"- Total wall time {results['wall_s']['total']:.1f} s.",
         "",
         "Plots: `error_vs_horizon.png`, `paths.png`, `latent.png`; every number in `results.json`.",
