@@ -651,11 +651,13 @@ class PredictionErrors:
 
     ``step_sq`` (W, T, 6): the predicted x_{t+1} = [dx, dy, dz (m^2), roll', pitch', dyaw (rad^2)] of
     each step against the truth. ``pose_sq`` (W, T, 6): the predicted pose after each step relative to
-    the window's start pose, [x, y, z (m^2) in the start frame, roll, pitch, yaw (rad^2)].
+    the window's start pose, [x, y, z (m^2) in the start frame, roll, pitch, yaw (rad^2)]. ``travel``
+    (W, 2): the forward travel over the T steps (sum of dx, m), predicted and true.
     """
 
     step_sq: np.ndarray
     pose_sq: np.ndarray
+    travel: np.ndarray
 
     def summary(self) -> dict[str, Any]:
         """JSON-able MSE +- std over windows: overall, per component (6,), per horizon step (T, 6)."""
@@ -675,10 +677,14 @@ class PredictionErrors:
                 "step_std": sq.std(0).tolist(),
             }
 
+        true = float(self.travel[:, 1].sum())
         return {
             "windows": int(self.step_sq.shape[0]),
             "step": stats(self.step_sq),
             "pose": stats(self.pose_sq),
+            # Below 1, the model predicts the vehicle covers less ground than it does: a shrunk prediction
+            # scores a lower far-horizon pose MSE when the heading is uncertain, but misleads a planner.
+            "forward_travel_ratio": float(self.travel[:, 0].sum()) / true if true else float("nan"),
         }
 
 
@@ -803,7 +809,7 @@ def prediction_errors(
     per_window = alpha.ndim == 2
     if per_window and alpha.shape[0] != len(windows):
         raise ValueError(f"alpha (W, K_b) must have W={len(windows)} rows, got {tuple(alpha.shape)}")
-    step_sq, pose_sq = [], []
+    step_sq, pose_sq, travel = [], [], []
     with torch.no_grad():
         for i in range(0, len(windows), batch):
             w = windows.select(slice(i, i + batch))
@@ -811,6 +817,8 @@ def prediction_errors(
             step_err, pose_err = _rollout_errors(basis, a, w, terrain_fn, horizon)
             step_sq.append(step_err.square().cpu().numpy())
             pose_sq.append(pose_err.square().cpu().numpy())
-    return PredictionErrors(
-        np.concatenate(step_sq).astype(np.float64), np.concatenate(pose_sq).astype(np.float64)
-    )
+            true_dx = w.x_next[:, :horizon, 0].to(step_err)  # dx is never wrapped: pred = err + truth
+            travel.append(
+                torch.stack([(step_err[..., 0] + true_dx).sum(1), true_dx.sum(1)], -1).cpu().numpy()
+            )
+    return PredictionErrors(*(np.concatenate(a).astype(np.float64) for a in (step_sq, pose_sq, travel)))

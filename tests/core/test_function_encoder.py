@@ -297,6 +297,11 @@ def test_training_lowers_the_rollout_loss_and_coefficients_tell_descriptors_apar
     assert summary["pose"]["median"] == pytest.approx(float(np.median(own.pose_sq.mean(axis=(1, 2)))))
     # the position error of an autoregressive prediction grows along the horizon
     assert own.pose_sq[:, -1, :2].mean() > own.pose_sq[:, 0, :2].mean()
+    # forward travel: the truth is the windows' own dx, the ratio compares the two sums
+    assert own.travel.shape == (6, 2)
+    np.testing.assert_allclose(own.travel[:, 1], held_out.x_next[..., 0].sum(1).double().numpy(), rtol=1e-5)
+    assert summary["forward_travel_ratio"] == pytest.approx(own.travel[:, 0].sum() / own.travel[:, 1].sum())
+    assert 0.5 < summary["forward_travel_ratio"] < 1.5
 
 
 def test_fit_coefficients_recovers_the_coefficients_that_generated_the_data():

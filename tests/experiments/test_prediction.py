@@ -81,7 +81,7 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     expected = {f"vertiakd/{m}/{s}" for m in "cu" for s in ("trajectories", "minute")}
     expected |= {f"descriptor{i}" for i in range(k)}
     seed1 = f"scratch/seed{SETTINGS.seed + 1}"
-    expected |= {"scratch", seed1, "fleet_mean", "own_alpha", "oracle_alpha", "zero_motion"}
+    expected |= {"scratch", seed1, "fleet_mean", "own_alpha", "oracle_alpha", "oracle_eqn2", "zero_motion"}
     assert set(vehicle["models"]) == expected
     for model in vehicle["models"].values():
         assert model["errors"]["windows"] == SETTINGS.heldout_windows
@@ -92,6 +92,8 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
         assert set(model["pose_mse_by_world"]) == {"w1-low"} and len(model["one_step_r2"]) == 6
     # alpha = 0 predicts no motion at all: it cannot explain any forward displacement.
     assert vehicle["models"]["zero_motion"]["one_step_r2"][0] < 0
+    assert vehicle["models"]["zero_motion"]["errors"]["forward_travel_ratio"] == 0
+    assert vehicle["models"]["oracle_eqn2"]["errors"]["forward_travel_ratio"] > 0
     assert all(math.isfinite(v) for v in _floats(results))
     report = (out / "report.md").read_text()
     assert "From Scratch" in report and NOVEL.label() in report

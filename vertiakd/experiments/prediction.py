@@ -414,6 +414,7 @@ def evaluate_vehicle(
         }
         own_alpha = library_alpha("own_alpha", models.basis, scratch_segments, split.scratch_starts)
         oracle_alpha = library_alpha("oracle_alpha", models.basis, windows, split.eval_starts)
+        oracle_eqn2 = fit_coefficients(models.basis, windows, lam)
 
     candidates: dict[str, tuple[str, TerrainConditionedBasis, torch.Tensor]] = {}
     for key, res in priors.items():
@@ -437,6 +438,13 @@ def evaluate_vehicle(
         "Fleet basis, alpha fitted on the held-out windows",
         models.basis,
         oracle_alpha,
+    )
+    # The paper's alpha (Eqn. 2 alone) on the same windows: the refinement's gain on the far horizon
+    # beside its cost on the near one and on the predicted travel.
+    candidates["oracle_eqn2"] = (
+        "Fleet basis, Eqn. 2 alpha on the held-out windows (not refined)",
+        models.basis,
+        oracle_eqn2,
     )
     candidates["zero_motion"] = (
         "Zero motion (alpha = 0)",
@@ -878,20 +886,21 @@ def render_report(results: dict[str, Any]) -> str:
         worlds = sorted(models["scratch"]["pose_mse_by_world"])
         lines += [
             "",
-            "Every model; one-step R² is teacher-forced on the held-out transitions (dx, dy, dyaw); pose MSE "
-            "by world; the median is over the held-out windows' pose MSE:",
+            "Every model; one-step R² is teacher-forced on the held-out transitions (dx, dy, dyaw); travel "
+            "is the predicted forward travel over the horizon (sum of dx) over the true one; pose MSE by "
+            "world; the median is over the held-out windows' pose MSE:",
             "",
-            "| Model | Pose MSE ± std | median | x_{t+1} MSE ± std | one-step R² | "
+            "| Model | Pose MSE ± std | median | x_{t+1} MSE ± std | one-step R² | travel | "
             + " | ".join(worlds)
             + " |",
-            "|---|---|---|---|---|" + "---|" * len(worlds),
+            "|---|---|---|---|---|---|" + "---|" * len(worlds),
         ]
         for m in models.values():
             r2 = m["one_step_r2"]
             lines.append(
                 f"| {m['label']} | {_fmt(m['errors'], 'pose')} | {m['errors']['pose']['median']:.4f} | "
                 f"{_fmt(m['errors'], 'step')} | "
-                f"{r2[0]:.2f}, {r2[1]:.2f}, {r2[5]:.2f} | "
+                f"{r2[0]:.2f}, {r2[1]:.2f}, {r2[5]:.2f} | {m['errors']['forward_travel_ratio']:.2f} | "
                 + " | ".join(f"{m['pose_mse_by_world'][w]:.3f}" for w in worlds)
                 + " |"
             )
