@@ -196,7 +196,10 @@ class CoefficientsConfig(_Section):
 
     On the quick bundle's three novel vehicles, alpha refined this way on 200 of a vehicle's own
     trajectories predicted held-out 64-step poses 9.5-17.8% better than the best descriptor's Eqn. 2
-    alpha, and 13-22% better than Eqn. 2 on the same trajectories.
+    alpha, and 13-22% better than Eqn. 2 on the same trajectories. Part of that gain is shrinkage: under
+    the simulator's far-horizon divergence the refined alphas predict 56-70% of the vehicle's forward
+    travel (Eqn. 2: 102-105%) and up to 21% more error over the first 16 steps
+    (``reports/table1_quick``, column "travel").
     """
 
     refine_steps: int = Field(default=40, ge=0)  # Adam steps on the rollout pose error (0: Eqn. 2 alone)
