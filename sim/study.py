@@ -113,19 +113,23 @@ class StudyResult:
         """(trials, steps, 6) pose after each of the first ``steps`` steps relative to the arm's start."""
         return np.array([relative_motion(t.poses[:1], t.poses[1 : steps + 1]) for t in self.tracks[label]])
 
+    @staticmethod
+    def _mse(err: np.ndarray) -> np.ndarray:
+        """(trials,) mean square of pose errors (trials, steps, 6), angles wrapped."""
+        err[..., 3:] = wrap_angle(err[..., 3:])
+        return (err**2).mean(axis=(1, 2))
+
     def pose_mse(self, comparison: Comparison, steps: int) -> np.ndarray:
         """(trials,) Table I's pose MSE between the two arms: their poses after each of the first ``steps``
         steps relative to their own start, [x, y, z] m^2 and [roll, pitch, yaw] rad^2 (wrapped), mean over
         the 6 components and the steps."""
-        err = self._relative(comparison.b.label, steps) - self._relative(comparison.a.label, steps)
-        err[..., 3:] = wrap_angle(err[..., 3:])
-        return (err**2).mean(axis=(1, 2))
+        return self._mse(
+            self._relative(comparison.b.label, steps) - self._relative(comparison.a.label, steps)
+        )
 
     def zero_motion_pose_mse(self, label: str, steps: int) -> np.ndarray:
         """(trials,) the same error for a prediction that the arm stays where it started."""
-        rel = self._relative(label, steps)
-        rel[..., 3:] = wrap_angle(rel[..., 3:])
-        return (rel**2).mean(axis=(1, 2))
+        return self._mse(self._relative(label, steps))
 
     def arm_stats(self, label: str) -> dict[str, float]:
         """Roll and pitch (deg), suspension compression (mm), speed and slip (m/s): mean and std over every

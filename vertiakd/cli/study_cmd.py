@@ -35,7 +35,7 @@ def divergence(
 
     from sim.study import divergence_study, plot
     from sim.terrain import WorldSpec, generate
-    from vertiakd.config import DT, preset
+    from vertiakd.config import preset
 
     console = Console()
     try:
@@ -67,8 +67,8 @@ def divergence(
         )
     console.print(table)
 
-    steps = [round(h / DT) for h in result.horizons_s]
-    zero = [result.zero_motion_pose_mse(result.comparisons[0].a.label, n).mean() for n in steps]
+    summary = result.to_json()
+    zero = list(summary["zero_motion_pose_mse"].values())
     pose = Table(
         title="Pose MSE between the arms over the first steps (Table I's metric, m² and rad²), "
         "and its share of the zero-motion error"
@@ -77,10 +77,9 @@ def divergence(
     for h in result.horizons_s:
         pose.add_column(f"{h:g} s", justify="right")
     pose.add_row("zero motion (nominal)", *(f"{z:.4f}" for z in zero))
-    for comparison in result.comparisons:
-        mse = [result.pose_mse(comparison, n).mean() for n in steps]
+    for name, by_horizon in summary["pose_mse"].items():
         pose.add_row(
-            comparison.name, *(f"{m:.4f} ({100 * m / z:.1f}%)" for m, z in zip(mse, zero, strict=True))
+            name, *(f"{m:.4f} ({100 * m / z:.1f}%)" for m, z in zip(by_horizon.values(), zero, strict=True))
         )
     console.print(pose)
 
@@ -99,7 +98,7 @@ def divergence(
     console.print(stats)
 
     out.mkdir(parents=True, exist_ok=True)
-    (out / "divergence.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
+    (out / "divergence.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot(result, out / "divergence.png")
     redrawn = f"; {result.redrawn} trials redrawn after leaving the map" if result.redrawn else ""
     console.print(f"wrote {out / 'divergence.json'} and {out / 'divergence.png'}{redrawn}")

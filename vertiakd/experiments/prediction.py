@@ -388,16 +388,16 @@ def evaluate_vehicle(
     refinements: dict[str, dict[str, Any]] = {}
 
     def library_alpha(
-        name: str, basis: TerrainConditionedBasis, fit_on: TrajectorySegments, starts: np.ndarray
+        name: str, basis: TerrainConditionedBasis, eqn2: torch.Tensor, starts: np.ndarray
     ) -> torch.Tensor:
-        """Eqn. 2 on ``fit_on``, refined on the windows at ``starts``, as the coefficient library is made.
+        """An Eqn. 2 alpha (K_b,) refined on the windows at ``starts``, as the coefficient library is made.
         Each model draws its refinement windows from its own stream, seeded by the run's seed and its name:
         that draw alone moves a 64-step error by 3-4%, so it must not depend on which models came before
         (the number of From Scratch seeds)."""
         rng = np.random.default_rng([settings.seed, zlib.crc32(name.encode())])
         alpha, refinements[name] = refine_on_windows(
             basis,
-            fit_coefficients(basis, fit_on, lam),
+            eqn2,
             rows,
             starts,
             settings.horizon,
@@ -409,12 +409,15 @@ def evaluate_vehicle(
 
     with _timed(seconds, "coefficients"):
         scratch_alphas = {
-            key: library_alpha(key, run.basis, scratch_segments, split.scratch_starts)
+            key: library_alpha(
+                key, run.basis, fit_coefficients(run.basis, scratch_segments, lam), split.scratch_starts
+            )
             for key, run in scratch_runs.items()
         }
-        own_alpha = library_alpha("own_alpha", models.basis, scratch_segments, split.scratch_starts)
-        oracle_alpha = library_alpha("oracle_alpha", models.basis, windows, split.eval_starts)
+        own_eqn2 = fit_coefficients(models.basis, scratch_segments, lam)
+        own_alpha = library_alpha("own_alpha", models.basis, own_eqn2, split.scratch_starts)
         oracle_eqn2 = fit_coefficients(models.basis, windows, lam)
+        oracle_alpha = library_alpha("oracle_alpha", models.basis, oracle_eqn2, split.eval_starts)
 
     candidates: dict[str, tuple[str, TerrainConditionedBasis, torch.Tensor]] = {}
     for key, res in priors.items():
@@ -970,7 +973,7 @@ def render_report(results: dict[str, Any]) -> str:
             f"- Over the first {h} steps: VertiAKD beats the best retained descriptor on every vehicle and "
             f"mode: {'yes' if a['vertiakd_beats_best_retained'] else 'no'}; From Scratch beats VertiAKD: "
             f"{'yes' if a['scratch_beats_vertiakd'] else 'no'}"
-            for h, a in acc.get("by_horizon", {}).items()
+            for h, a in acc["by_horizon"].items()
         ),
         f"- Total wall time {results['wall_s']['total']:.1f} s.",
         "",
