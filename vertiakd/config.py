@@ -194,17 +194,19 @@ class FunctionEncoderConfig(_Section):
 class CoefficientsConfig(_Section):
     """How alpha*_k of the coefficient library is computed: Eqn. 2, then refined on rollouts.
 
-    On the quick bundle's three novel vehicles, alpha refined this way on 200 of a vehicle's own
-    trajectories predicted held-out 64-step poses 9.5-17.8% better than the best descriptor's Eqn. 2
-    alpha, and 13-22% better than Eqn. 2 on the same trajectories. Part of that gain is shrinkage: under
-    the simulator's far-horizon divergence the refined alphas predict 56-70% of the vehicle's forward
-    travel (Eqn. 2: 102-105%) and up to 21% more error over the first 16 steps
-    (``reports/table1_quick``, column "travel").
+    The refinement rolls out ``refine_horizon`` steps, the horizon the function encoder is trained on,
+    from every segment of that length in the sampled windows. Refined on whole 64-step windows instead,
+    the alphas learned to shrink: the simulator's own far-horizon divergence (a chassis 0.1% heavier
+    ends metres apart after 6.4 s, ``reports/divergence_quick``) rewards a prediction pulled towards
+    the start, and those alphas predicted 56-70% of a novel vehicle's forward travel (Eqn. 2: 102-105%)
+    with up to 21% more error than Eqn. 2 over the first 16 steps (``reports/table1_quick`` of session 9).
     """
 
     refine_steps: int = Field(default=40, ge=0)  # Adam steps on the rollout pose error (0: Eqn. 2 alone)
     refine_lr: float = Field(default=0.02, gt=0)  # Adam step size on the (dimensionless) coefficients
     refine_trajectories: int = Field(default=128, ge=1)  # windows of L per descriptor (seeded subsample)
+    # steps of each refinement rollout; every window of L is cut into L // refine_horizon segments
+    refine_horizon: int = Field(default=16, ge=1)
     # Adam steps between re-reads of the terrain at the predicted poses: re-encoding the patches was
     # two thirds of a step, and ten steps of lr 0.02 move the predicted poses little.
     refine_terrain_every: int = Field(default=10, ge=1)

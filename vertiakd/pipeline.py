@@ -8,8 +8,9 @@ and the previous stage's key, so a rerun skips every stage whose inputs did not 
 3. ``descriptors``: PCA + KMeans of the training windows' embeddings, SWD calibration (III-C).
 4. ``function_encoder``: the terrain-conditioned basis trained per descriptor group (III-D, IV-C), then
    each descriptor's alpha*_k by Eqn. 2.
-5. ``coefficients``: the coefficient library: each alpha*_k refined on rollouts of its descriptor's
-   windows, the basis frozen (:func:`descriptor_coefficients`).
+5. ``coefficients``: the coefficient library: each alpha*_k refined on 16-step rollouts (the function
+   encoder's training horizon) of its descriptor's windows, the basis frozen
+   (:func:`descriptor_coefficients`).
 
 :func:`train` writes the bundle (``<out>/bundle``) that the server and the client load through
 :class:`TrainedModels`.
@@ -174,26 +175,37 @@ def refine_on_windows(
     cfg: CoefficientsConfig,
     rng: np.random.Generator,
 ) -> tuple[torch.Tensor, dict[str, Any]]:
-    """alpha0 (K_b,) refined (:func:`vertiakd.function_encoder.refine_coefficients`) on rollouts over up
-    to ``cfg.refine_trajectories`` of the windows of ``length`` rows at ``starts`` (N,), drawn by ``rng``.
+    """alpha0 (K_b,) refined (:func:`vertiakd.function_encoder.refine_coefficients`) on rollouts of
+    ``cfg.refine_horizon`` steps: up to ``cfg.refine_trajectories`` of the windows of ``length`` rows at
+    ``starts`` (N,), drawn by ``rng``, each cut into non-overlapping segments of that many steps.
 
-    Returns the refined alpha (K_b,) and the windows used with the rollout pose MSE before and after
-    (m^2, rad^2).
+    Returns the refined alpha (K_b,) and the windows and segments used with the rollout pose MSE before
+    and after (m^2, rad^2).
     """
     if len(starts) == 0:
         raise ValueError("refining coefficients needs at least one window")
+    if not 1 <= cfg.refine_horizon <= length:
+        raise ValueError(
+            f"coefficients.refine_horizon must be in [1, {length}] (the window), got {cfg.refine_horizon}"
+        )
     if len(starts) > cfg.refine_trajectories:
         starts = np.sort(rng.choice(starts, cfg.refine_trajectories, replace=False))
+    segments = chunk_starts(starts, length, cfg.refine_horizon)
     alpha, losses = refine_coefficients(
         basis,
         alpha0,
-        rows.segments(starts, length),
+        rows.segments(segments, cfg.refine_horizon),
         terrain_fn,
         cfg.refine_steps,
         cfg.refine_lr,
         cfg.refine_terrain_every,
     )
-    return alpha, {"windows": len(starts), "pose_mse_eqn2": losses[0], "pose_mse_refined": min(losses)}
+    return alpha, {
+        "windows": len(starts),
+        "segments": len(segments),
+        "pose_mse_eqn2": losses[0],
+        "pose_mse_refined": min(losses),
+    }
 
 
 def descriptor_coefficients(

@@ -1,13 +1,23 @@
 import shutil
 
 import numpy as np
+import pytest
 import torch
 from safetensors.torch import load_file
 
 from tests.tiny import TINY_VEHICLES, tiny_preset
 from vertiakd.bundle import Bundle
 from vertiakd.dataset import Dataset
-from vertiakd.pipeline import TrainedModels, chunk_starts, train
+from vertiakd.function_encoder import refine_coefficients
+from vertiakd.pipeline import (
+    MapTerrain,
+    Rows,
+    TrainedModels,
+    chunk_starts,
+    log_features,
+    refine_on_windows,
+    train,
+)
 from vertiakd.prior import PriorEngine, TracedEncoder
 from vertiakd.triplets import encode_windows
 
@@ -46,10 +56,59 @@ def test_bundle_round_trip_gives_identical_predictions(tiny_library):
     assert sorted(refinement) == [str(k) for k in range(a.descriptors.k)]
     for rec in refinement.values():
         assert 1 <= rec["windows"] <= 8 and rec["pose_mse_refined"] <= rec["pose_mse_eqn2"]
+        assert rec["segments"] == rec["windows"] * (64 // a.preset.coefficients.refine_horizon)
     table = bundle.document("descriptors")
     assert table["k"] == a.descriptors.k and sum(c["size"] for c in table["clusters"]) == int(
         a.descriptors.sizes.sum()
     )
+
+
+def test_refinement_rolls_out_segments_of_its_horizon_cut_from_the_windows(tiny_library):
+    data, bundle_dir = tiny_library
+    models = TrainedModels.from_bundle(Bundle.open(bundle_dir))
+    ds = Dataset.load(data)
+    rows = Rows.build(ds.logs, log_features(models.terrain, ds.logs))
+    patch = models.preset.patch
+    terrain = MapTerrain(models.terrain, ds.maps, patch.size, patch.resolution)
+    first_rows = np.cumsum([0] + [len(log) for log in ds.logs[:-1]])
+    starts = first_rows[[len(log) >= 64 for log in ds.logs]][:3]
+    cfg = models.preset.coefficients.model_copy(update={"refine_horizon": 16, "refine_steps": 2})
+    alpha, meta = refine_on_windows(
+        models.basis, models.alphas[0], rows, starts, 64, terrain, cfg, np.random.default_rng(0)
+    )
+    assert meta["windows"] == len(starts) and meta["segments"] == 4 * len(starts)
+    expected, losses = refine_coefficients(
+        models.basis,
+        models.alphas[0],
+        rows.segments(chunk_starts(starts, 64, 16), 16),
+        terrain,
+        cfg.refine_steps,
+        cfg.refine_lr,
+        cfg.refine_terrain_every,
+    )
+    assert torch.equal(alpha, expected) and meta["pose_mse_eqn2"] == losses[0]
+    whole, _ = refine_on_windows(
+        models.basis,
+        models.alphas[0],
+        rows,
+        starts,
+        64,
+        terrain,
+        cfg.model_copy(update={"refine_horizon": 64}),
+        np.random.default_rng(0),
+    )
+    assert not torch.equal(whole, alpha)
+    with pytest.raises(ValueError, match="refine_horizon"):
+        refine_on_windows(
+            models.basis,
+            models.alphas[0],
+            rows,
+            starts,
+            64,
+            terrain,
+            cfg.model_copy(update={"refine_horizon": 65}),
+            np.random.default_rng(0),
+        )
 
 
 def test_rerun_reuses_every_stage_and_reproduces_the_bundle(tiny_library, tmp_path):

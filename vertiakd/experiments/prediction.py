@@ -442,8 +442,8 @@ def evaluate_vehicle(
         models.basis,
         oracle_alpha,
     )
-    # The paper's alpha (Eqn. 2 alone) on the same windows: the refinement's gain on the far horizon
-    # beside its cost on the near one and on the predicted travel.
+    # The paper's alpha (Eqn. 2 alone) on the same windows: what the refinement adds, on the near and
+    # the far horizon and on the predicted travel.
     candidates["oracle_eqn2"] = (
         "Fleet basis, Eqn. 2 alpha on the held-out windows (not refined)",
         models.basis,
