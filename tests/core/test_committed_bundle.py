@@ -17,7 +17,7 @@ def test_committed_quick_bundle_loads_and_serves_a_prior(tiny_library):
     # retraining).
     engine = PriorEngine.from_bundle(bundle)
     today = preset("quick")
-    for section in ("patch", "autoencoder", "encoder", "descriptors", "function_encoder"):
+    for section in ("patch", "autoencoder", "encoder", "descriptors", "function_encoder", "coefficients"):
         assert getattr(engine.models.preset, section) == getattr(today, section), section
     trained, now = engine.models.preset.collect, today.collect
     assert trained.model_dump(exclude={"novel_minutes"}) == now.model_dump(exclude={"novel_minutes"})
