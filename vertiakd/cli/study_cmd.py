@@ -1,4 +1,6 @@
-"""``vertiakd study divergence``: trajectory divergence under the same commands (:mod:`sim.study`)."""
+"""``vertiakd study divergence`` (trajectory divergence under the same commands, :mod:`sim.study`) and
+``vertiakd study identification`` (descriptor identification on the training fleet,
+:mod:`vertiakd.experiments.identification`)."""
 
 from __future__ import annotations
 
@@ -102,3 +104,76 @@ def divergence(
     plot(result, out / "divergence.png")
     redrawn = f"; {result.redrawn} trials redrawn after leaving the map" if result.redrawn else ""
     console.print(f"wrote {out / 'divergence.json'} and {out / 'divergence.png'}{redrawn}")
+
+
+@study_app.command("identification")
+def identification(
+    bundle_dir: Path = typer.Option(Path("bundles/quick"), "--bundle", help="the library to study"),
+    data: Path = typer.Option(..., "--data", help="the dataset the bundle was trained on"),
+    out: Path = typer.Option(Path("runs/identification"), "--out", help="folder for identification.json"),
+    trajectories: int = typer.Option(3, "--trajectories", min=1, help="trajectories of L per small subset"),
+    seed: int = typer.Option(0, "--seed", help="seed of the trajectory draw"),
+) -> None:
+    """Each training vehicle as if it were new: where its own descriptors rank, the SWD weight they get,
+    how many descriptors are retained and the weights' effective number (1 / sum w^2)."""
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from vertiakd.bundle import Bundle
+    from vertiakd.dataset import Dataset, content_sha256
+    from vertiakd.experiments.identification import self_identification, summarize
+    from vertiakd.prior import PriorEngine
+
+    console = Console()
+    try:
+        bundle = Bundle.open(bundle_dir)
+        dataset = Dataset.load(data)
+        rows = self_identification(PriorEngine.from_bundle(bundle), dataset.logs, trajectories, seed)
+    except (OSError, ValueError) as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from exc
+    same_data = content_sha256(data) == bundle.manifest.provenance.get("dataset_sha256")
+    if not same_data:
+        console.print(
+            "[yellow]this dataset is not the one the bundle was trained on (sha256 differs)[/yellow]"
+        )
+    table = Table(title=f"Descriptor identification on the training fleet, bundle {bundle.version[:12]}")
+    for column in ("vehicle", "data", "mode", "top 3", "their SWD", "own", "rank", "weight", "kept", "eff."):
+        table.add_column(column, justify="left" if column in ("vehicle", "data", "top 3", "own") else "right")
+    for r in rows:
+        table.add_row(
+            r["vehicle"],
+            r["subset"].replace(" trajectories", " traj"),
+            r["mode"],
+            ",".join(map(str, r["ranked"][:3])),
+            " ".join(f"{s:.2f}" for s in r["swd"][:3]),
+            ",".join(map(str, r["own"])),
+            str(r["own_rank"]),
+            f"{r['own_weight']:.2f}",
+            f"{r['retained']}/{len(r['ranked'])}",
+            f"{r['effective_descriptors']:.1f}",
+        )
+    console.print(table)
+    summary = summarize(rows)
+    for key, v in summary.items():
+        console.print(
+            f"{key}: own descriptor first for {v['own_first']} of {v['vehicles']} vehicles "
+            f"({v['without_own']} own none); own weight "
+            f"{v['own_weight_min']:.2f}-{v['own_weight_max']:.2f}, retained "
+            f"{v['retained_min']}-{v['retained_max']}, effective number "
+            f"{v['effective_min']:.1f}-{v['effective_max']:.1f}"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "bundle": bundle.version,
+        "data": str(data),
+        "training_data": same_data,
+        "trajectories": trajectories,
+        "seed": seed,
+        "summary": summary,
+        "rows": rows,
+    }
+    (out / "identification.json").write_text(json.dumps(doc, indent=2) + "\n")
+    console.print(f"wrote {out / 'identification.json'}")
