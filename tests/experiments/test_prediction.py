@@ -138,6 +138,12 @@ def test_acceptance_is_also_judged_on_the_first_quarter_and_half_of_the_horizon(
     assert set(results["acceptance"]["by_horizon"]) == {"4", "8"}
     report = (out / "report.md").read_text()
     assert "Over the first 8 steps only:" in report and "- Over the first 4 steps: VertiAKD beats" in report
+    # The every-model table gives each model's error over the first quarter of the horizon.
+    assert "| first 4 |" in report
+    for m in vehicle["models"].values():
+        first = float(np.mean(np.asarray(m["errors"]["pose"]["step_mse"])[:4]))
+        row = next(line for line in report.splitlines() if line.startswith(f"| {m['label']} | "))
+        assert f" | {first:.4f} | " in row
 
 
 def test_priors_from_trajectories_and_from_more_data(table):

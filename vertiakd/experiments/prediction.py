@@ -887,22 +887,30 @@ def render_report(results: dict[str, Any]) -> str:
                 f"**{np.mean(runs):.4f}** (seeds {runs[0]:.4f} to {runs[-1]:.4f}) | – |"
             )
         worlds = sorted(models["scratch"]["pose_mse_by_world"])
+        # The first quarter of the horizon, where the simulator still tells vehicles apart; among the
+        # fleet-basis rows, the alpha refined on the held-out windows is the most any weighting could reach.
+        early = shorter_horizons(s["horizon"])[:1]
         lines += [
             "",
             "Every model; one-step R² is teacher-forced on the held-out transitions (dx, dy, dyaw); travel "
-            "is the predicted forward travel over the horizon (sum of dx) over the true one; pose MSE by "
-            "world; the median is over the held-out windows' pose MSE:",
+            "is the predicted forward travel over the horizon (sum of dx) over the true one; "
+            + "".join(f"first {h} is the pose MSE over the first {h} steps; " for h in early)
+            + "pose MSE by world; the median is over the held-out windows' pose MSE:",
             "",
-            "| Model | Pose MSE ± std | median | x_{t+1} MSE ± std | one-step R² | travel | "
+            "| Model | Pose MSE ± std | median | "
+            + "".join(f"first {h} | " for h in early)
+            + "x_{t+1} MSE ± std | one-step R² | travel | "
             + " | ".join(worlds)
             + " |",
-            "|---|---|---|---|---|---|" + "---|" * len(worlds),
+            "|---|---|---|" + "---|" * len(early) + "---|---|---|" + "---|" * len(worlds),
         ]
         for m in models.values():
             r2 = m["one_step_r2"]
+            steps = np.asarray(m["errors"]["pose"]["step_mse"])
             lines.append(
                 f"| {m['label']} | {_fmt(m['errors'], 'pose')} | {m['errors']['pose']['median']:.4f} | "
-                f"{_fmt(m['errors'], 'step')} | "
+                + "".join(f"{steps[:h].mean():.4f} | " for h in early)
+                + f"{_fmt(m['errors'], 'step')} | "
                 f"{r2[0]:.2f}, {r2[1]:.2f}, {r2[5]:.2f} | {m['errors']['forward_travel_ratio']:.2f} | "
                 + " | ".join(f"{m['pose_mse_by_world'][w]:.3f}" for w in worlds)
                 + " |"
