@@ -73,9 +73,13 @@ def test_refinement_rolls_out_segments_of_its_horizon_cut_from_the_windows(tiny_
     first_rows = np.cumsum([0] + [len(log) for log in ds.logs[:-1]])
     starts = first_rows[[len(log) >= 64 for log in ds.logs]][:3]
     cfg = models.preset.coefficients.model_copy(update={"refine_horizon": 16, "refine_steps": 2})
-    alpha, meta = refine_on_windows(
-        models.basis, models.alphas[0], rows, starts, 64, terrain, cfg, np.random.default_rng(0)
-    )
+
+    def refine(horizon: int):
+        settings = cfg.model_copy(update={"refine_horizon": horizon})
+        rng = np.random.default_rng(0)
+        return refine_on_windows(models.basis, models.alphas[0], rows, starts, 64, terrain, settings, rng)
+
+    alpha, meta = refine(16)
     assert meta["windows"] == len(starts) and meta["segments"] == 4 * len(starts)
     expected, losses = refine_coefficients(
         models.basis,
@@ -87,28 +91,9 @@ def test_refinement_rolls_out_segments_of_its_horizon_cut_from_the_windows(tiny_
         cfg.refine_terrain_every,
     )
     assert torch.equal(alpha, expected) and meta["pose_mse_eqn2"] == losses[0]
-    whole, _ = refine_on_windows(
-        models.basis,
-        models.alphas[0],
-        rows,
-        starts,
-        64,
-        terrain,
-        cfg.model_copy(update={"refine_horizon": 64}),
-        np.random.default_rng(0),
-    )
-    assert not torch.equal(whole, alpha)
+    assert not torch.equal(refine(64)[0], alpha)
     with pytest.raises(ValueError, match="refine_horizon"):
-        refine_on_windows(
-            models.basis,
-            models.alphas[0],
-            rows,
-            starts,
-            64,
-            terrain,
-            cfg.model_copy(update={"refine_horizon": 65}),
-            np.random.default_rng(0),
-        )
+        refine(65)
 
 
 def test_rerun_reuses_every_stage_and_reproduces_the_bundle(tiny_library, tmp_path):

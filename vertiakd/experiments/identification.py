@@ -16,11 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from vertiakd.experiments.prediction import trajectory_logs
+from vertiakd.experiments.prediction import MODES, trajectory_logs
 from vertiakd.logs import Log
 from vertiakd.prior import PriorEngine
-
-MODES = ("c", "u")  # configuration given / not
 
 
 def effective_number(weights: np.ndarray) -> float:
@@ -41,7 +39,7 @@ def sample_trajectories(logs: Sequence[Log], n: int, length: int, rng: np.random
     """``n`` distinct trajectories of ``length`` transitions, each inside one episode, drawn by ``rng``."""
     offsets = np.cumsum([0, *(len(log) for log in logs)])
     starts = np.concatenate(
-        [log.window_starts(length, length) + o for log, o in zip(logs, offsets, strict=False)]
+        [log.window_starts(length, length) + o for log, o in zip(logs, offsets[:-1], strict=True)]
     )
     if len(starts) < n:
         raise ValueError(f"the logs hold {len(starts)} trajectories of {length} transitions, fewer than {n}")
