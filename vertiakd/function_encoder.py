@@ -383,10 +383,18 @@ def combine(G: Tensor, alpha: Tensor) -> Tensor:
 
 
 def predict(
-    basis: TerrainConditionedBasis, alpha: Tensor, x: Tensor, u: Tensor, terrain: TerrainMaps
+    basis: TerrainConditionedBasis,
+    alpha: Tensor,
+    x: Tensor,
+    u: Tensor,
+    terrain: TerrainMaps,
+    folded: FoldedWeights | None = None,
 ) -> Tensor:
-    """One step: x_t (N, 8), u_t (N, 2), terrain feature maps -> x_{t+1} (N, 6) = s0 + sum_i alpha_i G_i."""
-    G = basis(x, u, *terrain)
+    """One step: x_t (N, 8), u_t (N, 2), terrain feature maps -> x_{t+1} (N, 6) = s0 + sum_i alpha_i G_i.
+
+    ``folded``: the basis' :meth:`~TerrainConditionedBasis.folded_weights`, when the caller steps a model
+    whose parameters do not change in between (a rollout)."""
+    G = basis.increments(x, basis.features(x, u, *terrain), folded)
     return initial_state(x.to(G)) + combine(G, alpha)
 
 
@@ -419,9 +427,10 @@ def rollout(
         raise ValueError("u_seq must hold at least one step")
     x, pose = x0, pose0
     preds, poses = [], [pose0]
+    folded = basis.folded_weights()  # once per rollout: one autograd node instead of one per step
     for t in range(u_seq.shape[1]):
         terrain = terrain0 if t == 0 and terrain0 is not None else terrain_fn(pose.detach())
-        x_next = predict(basis, alpha, x, u_seq[:, t], terrain)
+        x_next = predict(basis, alpha, x, u_seq[:, t], terrain, folded)
         pose = compose(pose, x_next)
         x = next_state(x_next, basis.dt)
         preds.append(x_next)

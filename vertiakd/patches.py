@@ -16,6 +16,7 @@ inputs in [-1, 1].
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -132,8 +133,12 @@ class GridMap:
         return out[0, :, 0].T.reshape(*x.shape, self.data.shape[0])
 
 
+@functools.lru_cache(maxsize=16)
 def patch_offsets(size: int, resolution: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Body-frame (forward, left) offsets (S, S) of every patch pixel, in metres."""
+    """Body-frame (forward, left) offsets (S, S) of every patch pixel, in metres.
+
+    Cached (rollouts crop at every step) and so shared: callers must not modify them in place.
+    """
     ticks = (torch.arange(size, dtype=torch.float32) - (size - 1) / 2) * resolution
     forward, left = torch.meshgrid(ticks, ticks, indexing="ij")
     return forward, left
@@ -163,7 +168,11 @@ def crop_patches(
     c, s = torch.cos(yaw)[:, None, None], torch.sin(yaw)[:, None, None]
     wx = x[:, None, None] + c * forward - s * left
     wy = y[:, None, None] + s * forward + c * left
-    values = grid.sample(wx, wy)  # (N, S, S, C)
-    centre = grid.sample(x, y)[:, 0]  # (N,) terrain height under the vehicle
-    elevation = values[..., 0] - centre[:, None, None]
-    return elevation, values[..., 1:4]
+    # The pose centres ride along as one extra point per pose: one sampling call instead of two.
+    n = p.shape[0]
+    values = grid.sample(
+        torch.cat([wx.reshape(n, -1), x[:, None]], 1), torch.cat([wy.reshape(n, -1), y[:, None]], 1)
+    )  # (N, S * S + 1, C)
+    centre = values[:, -1, 0]  # (N,) terrain height under the vehicle
+    patch = values[:, :-1].reshape(n, size, size, -1)
+    return patch[..., 0] - centre[:, None, None], patch[..., 1:4]

@@ -85,19 +85,25 @@ class MapTerrain:
         """world_ids (N,), poses (N, 6) -> (elev, sem) features (N, C, H, W)."""
         if len(world_ids) != poses.shape[0]:
             raise ValueError(f"{len(world_ids)} world ids for {poses.shape[0]} poses")
-        c, h, w = self.encoder.feature_shape
-        elev = torch.empty(poses.shape[0], c, h, w)
-        sem = torch.empty(poses.shape[0], c, h, w)
         ids = np.asarray(world_ids)
-        for world in np.unique(ids):
+        worlds = np.unique(ids)
+        for world in worlds:
             if world not in self.maps:
                 raise KeyError(f"no terrain map for world {world!r}")
-            rows = torch.from_numpy(np.flatnonzero(ids == world))
-            e, rgb = crop_patches(self.maps[world], poses[rows].detach(), self.patch_size, self.resolution)
-            scale = self.encoder.elevation_scale
-            f = self.encoder(normalize_patches(e, "elevation", scale), normalize_patches(rgb, "rgb", scale))
-            elev[rows], sem[rows] = f.elev, f.sem
-        return elev, sem
+        poses = poses.detach()
+        if len(worlds) == 1:
+            e, rgb = crop_patches(self.maps[worlds[0]], poses, self.patch_size, self.resolution)
+        else:
+            s = self.patch_size
+            e, rgb = torch.empty(len(ids), s, s), torch.empty(len(ids), s, s, 3)
+            for world in worlds:
+                rows = torch.from_numpy(np.flatnonzero(ids == world))
+                e[rows], rgb[rows] = crop_patches(self.maps[world], poses[rows], s, self.resolution)
+        # One encoder call for every world's patches: on the CPU a rollout step's few dozen patches cost
+        # per call, not per patch.
+        scale = self.encoder.elevation_scale
+        f = self.encoder(normalize_patches(e, "elevation", scale), normalize_patches(rgb, "rgb", scale))
+        return f.elev, f.sem
 
 
 # --- Segments for the function encoder ------------------------------------------------------------

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from vertiakd.patches import GridMap, crop_patches, normalize_elevation, normalize_rgb
+from vertiakd.patches import GridMap, crop_patches, normalize_elevation, normalize_rgb, patch_offsets
 
 
 def _ramp_map():
@@ -36,6 +36,20 @@ def test_patches_are_vehicle_aligned_and_relative():
     forward = (np.arange(size) - 4) * res
     np.testing.assert_allclose(elev[0, :, 4].numpy(), 0.1 * forward, atol=1e-5)
     np.testing.assert_allclose(elev[1, 4, :].numpy(), -0.1 * forward, atol=1e-5)
+
+
+def test_patches_are_the_map_at_each_pixel_relative_to_the_pose_centre():
+    grid = _ramp_map()
+    poses = torch.tensor([[1.0, -0.5, 0.3], [-2.0, 1.0, -1.2], [0.5, 2.5, 2.9]])
+    elev, rgb = crop_patches(grid, poses, 5, 0.2)
+    forward, left = patch_offsets(5, 0.2)
+    for i, (x, y, yaw) in enumerate(poses.tolist()):
+        wx = x + math.cos(yaw) * forward - math.sin(yaw) * left
+        wy = y + math.sin(yaw) * forward + math.cos(yaw) * left
+        values = grid.sample(wx, wy)
+        centre = grid.sample(torch.tensor([x]), torch.tensor([y]))[0, 0]
+        torch.testing.assert_close(elev[i], values[..., 0] - centre, rtol=0, atol=1e-5)
+        torch.testing.assert_close(rgb[i], values[..., 1:4], rtol=0, atol=1e-3)
 
 
 def test_normalisation_ranges_and_layout():

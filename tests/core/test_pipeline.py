@@ -9,6 +9,7 @@ from tests.tiny import TINY_VEHICLES, tiny_preset
 from vertiakd.bundle import Bundle
 from vertiakd.dataset import Dataset
 from vertiakd.function_encoder import refine_coefficients
+from vertiakd.patches import GridMap
 from vertiakd.pipeline import (
     MapTerrain,
     Rows,
@@ -61,6 +62,31 @@ def test_bundle_round_trip_gives_identical_predictions(tiny_library):
     assert table["k"] == a.descriptors.k and sum(c["size"] for c in table["clusters"]) == int(
         a.descriptors.sizes.sum()
     )
+
+
+def test_map_terrain_encodes_every_world_in_one_call_and_keeps_rows_in_place(tiny_library):
+    data, bundle_dir = tiny_library
+    models = TrainedModels.from_bundle(Bundle.open(bundle_dir))
+    ds = Dataset.load(data)
+    patch = models.preset.patch
+    (name, grid), log = next(iter(ds.maps.items())), ds.logs[0]
+    # A second world: the same map mirrored, so the same poses see other terrain.
+    elevation = grid.data[0].numpy()[::-1].copy()
+    rgb = grid.data[1:4].permute(1, 2, 0).numpy()[::-1].round().astype(np.uint8)
+    maps = {name: grid, "mirrored": GridMap.from_arrays(elevation, rgb, grid.origin, grid.resolution)}
+    terrain = MapTerrain(models.terrain, maps, patch.size, patch.resolution)
+    poses = torch.from_numpy(log.pose[:10]).float()
+    ids = [name, "mirrored"] * 5  # interleaved rows
+    elev, sem = terrain(ids, poses)
+    for world in maps:
+        rows = [i for i, w in enumerate(ids) if w == world]
+        alone_elev, alone_sem = terrain([world] * len(rows), poses[rows])
+        torch.testing.assert_close(elev[rows], alone_elev, rtol=0, atol=1e-5)
+        torch.testing.assert_close(sem[rows], alone_sem, rtol=0, atol=1e-5)
+    other_elev, _ = terrain(["mirrored"] * 10, poses)
+    assert not torch.allclose(elev[0], other_elev[0], atol=1e-3)  # the worlds differ under the same pose
+    with pytest.raises(KeyError, match="no terrain map"):
+        terrain(["nowhere"], poses[:1])
 
 
 def test_refinement_rolls_out_segments_of_its_horizon_cut_from_the_windows(tiny_library):
