@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -118,7 +120,8 @@ class GridMap:
         x0, y0 = self.origin
         return x0, x0 + (w - 1) * self.resolution, y0, y0 + (h - 1) * self.resolution
 
-    def _normalized(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    def normalized(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """World points x, y (any equal shapes) -> ``grid_sample`` coordinates (..., 2), +-1 at the edges."""
         h, w = self.shape
         gx = (x - self.origin[0]) / (self.resolution * (w - 1)) * 2 - 1
         gy = (y - self.origin[1]) / (self.resolution * (h - 1)) * 2 - 1
@@ -126,7 +129,7 @@ class GridMap:
 
     def sample(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Bilinear values at world points ``x, y`` (any equal shapes P) -> (P..., C); border-clamped."""
-        grid = self._normalized(x.to(torch.float32), y.to(torch.float32)).reshape(1, 1, -1, 2)
+        grid = self.normalized(x.to(torch.float32), y.to(torch.float32)).reshape(1, 1, -1, 2)
         out = F.grid_sample(
             self.data[None], grid, mode="bilinear", padding_mode="border", align_corners=True
         )  # (1, C, 1, P)
@@ -142,6 +145,32 @@ def patch_offsets(size: int, resolution: float) -> tuple[torch.Tensor, torch.Ten
     ticks = (torch.arange(size, dtype=torch.float32) - (size - 1) / 2) * resolution
     forward, left = torch.meshgrid(ticks, ticks, indexing="ij")
     return forward, left
+
+
+def _check_poses(poses: torch.Tensor | np.ndarray) -> torch.Tensor:
+    p = torch.as_tensor(poses, dtype=torch.float32)
+    if p.ndim != 2 or p.shape[1] < 3:
+        raise ValueError(f"poses must be (N, 3) or (N, 6), got shape {tuple(p.shape)}")
+    return p
+
+
+def _patch_points(p: torch.Tensor, size: int, resolution: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """World x, y (N, S * S + 1) of every pixel of each pose's patch, then of the pose centre itself (so
+    that one sampling call reads both)."""
+    x, y, yaw = p[:, 0], p[:, 1], p[:, -1]
+    forward, left = patch_offsets(size, resolution)
+    c, s = torch.cos(yaw)[:, None, None], torch.sin(yaw)[:, None, None]
+    wx = x[:, None, None] + c * forward - s * left
+    wy = y[:, None, None] + s * forward + c * left
+    n = p.shape[0]
+    return torch.cat([wx.reshape(n, -1), x[:, None]], 1), torch.cat([wy.reshape(n, -1), y[:, None]], 1)
+
+
+def _relative(values: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sampled (N, S * S + 1, C) -> elevation relative to the centre (N, S, S), rgb (N, S, S, 3)."""
+    centre = values[:, -1, 0]  # (N,) terrain height under the vehicle
+    patch = values[:, :-1].reshape(values.shape[0], size, size, -1)
+    return patch[..., 0] - centre[:, None, None], patch[..., 1:4]
 
 
 def crop_patches(
@@ -160,19 +189,55 @@ def crop_patches(
         elevation (N, S, S) metres relative to the terrain under each pose centre, and
         rgb (N, S, S, 3) float32 in 0..255.
     """
-    p = torch.as_tensor(poses, dtype=torch.float32)
-    if p.ndim != 2 or p.shape[1] < 3:
-        raise ValueError(f"poses must be (N, 3) or (N, 6), got shape {tuple(p.shape)}")
-    x, y, yaw = p[:, 0], p[:, 1], p[:, -1]
-    forward, left = patch_offsets(size, resolution)
-    c, s = torch.cos(yaw)[:, None, None], torch.sin(yaw)[:, None, None]
-    wx = x[:, None, None] + c * forward - s * left
-    wy = y[:, None, None] + s * forward + c * left
-    # The pose centres ride along as one extra point per pose: one sampling call instead of two.
-    n = p.shape[0]
-    values = grid.sample(
-        torch.cat([wx.reshape(n, -1), x[:, None]], 1), torch.cat([wy.reshape(n, -1), y[:, None]], 1)
-    )  # (N, S * S + 1, C)
-    centre = values[:, -1, 0]  # (N,) terrain height under the vehicle
-    patch = values[:, :-1].reshape(n, size, size, -1)
-    return patch[..., 0] - centre[:, None, None], patch[..., 1:4]
+    return _relative(grid.sample(*_patch_points(_check_poses(poses), size, resolution)), size)
+
+
+class GridStack:
+    """Several worlds' maps, cropped in one sampling call per map geometry (shape, origin, resolution):
+    a rollout step's few dozen patches on a dataset's worlds cost per call, not per patch. Each row's
+    patches equal :func:`crop_patches` on its own map (the same bilinear reads)."""
+
+    def __init__(self, grids: Sequence[GridMap]):
+        if not grids:
+            raise ValueError("GridStack needs at least one map")
+        channels = {int(g.data.shape[0]) for g in grids}
+        if len(channels) != 1:
+            raise ValueError(f"maps disagree on their channels: {sorted(channels)}")
+        self.size, self.channels = len(grids), channels.pop()
+        groups: dict[tuple[Any, ...], list[int]] = {}
+        for i, g in enumerate(grids):
+            groups.setdefault((tuple(g.data.shape), g.origin, g.resolution), []).append(i)
+        # Per geometry: a template map (for the coordinate transform), the stacked data, the world indices.
+        self._groups = [
+            (grids[rows[0]], torch.stack([grids[i].data for i in rows]), torch.tensor(rows))
+            for rows in groups.values()
+        ]
+
+    def crop(
+        self, world: torch.Tensor, poses: torch.Tensor | np.ndarray, size: int, resolution: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Patches of row i on map ``world[i]`` (N,) (index into the maps given): as :func:`crop_patches`."""
+        p = _check_poses(poses)
+        world = torch.as_tensor(world, dtype=torch.long)
+        if world.shape != (p.shape[0],):
+            raise ValueError(f"world must be ({p.shape[0]},) map indices, got shape {tuple(world.shape)}")
+        if len(world) and (int(world.min()) < 0 or int(world.max()) >= self.size):
+            raise ValueError(f"map index out of range 0..{self.size - 1}")
+        px, py = _patch_points(p, size, resolution)
+        values = px.new_empty(*px.shape, self.channels)
+        for template, data, members in self._groups:
+            rows = torch.isin(world, members).nonzero().squeeze(1)
+            if not len(rows):
+                continue
+            layer = torch.searchsorted(members, world[rows])  # the row's map within this group's stack
+            # Rows sit in slots of their map's layer: (maps, slots, S * S + 1) points, unused slots at 0.
+            counts = torch.bincount(layer, minlength=len(members))
+            order = torch.argsort(layer, stable=True)
+            slot = torch.empty_like(layer)
+            slot[order] = torch.arange(len(rows)) - (torch.cumsum(counts, 0) - counts)[layer[order]]
+            coords = template.normalized(px[rows], py[rows])  # (rows, P, 2)
+            grid = coords.new_zeros(len(members), int(counts.max()), coords.shape[1], 2)
+            grid[layer, slot] = coords
+            out = F.grid_sample(data, grid, mode="bilinear", padding_mode="border", align_corners=True)
+            values[rows] = out.permute(0, 2, 3, 1)[layer, slot]  # (rows, P, C)
+        return _relative(values, size)

@@ -51,7 +51,7 @@ from vertiakd.function_encoder import (
 )
 from vertiakd.logs import Log
 from vertiakd.mobility import MobilityEncoder
-from vertiakd.patches import GridMap, crop_patches
+from vertiakd.patches import GridMap, GridStack
 from vertiakd.triplets import WindowDataset, encode_windows, train_mobility_encoder
 
 DESCRIPTOR_DOCUMENT = "descriptors"  # the registry reads this bundle document as the descriptor table
@@ -79,26 +79,19 @@ class MapTerrain:
         self.maps = maps
         self.patch_size = patch_size
         self.resolution = resolution
+        self._index = {name: i for i, name in enumerate(maps)}
+        self._stack = GridStack(list(maps.values()))  # refuses an empty set of maps
 
     @torch.no_grad()
     def __call__(self, world_ids: Sequence[str], poses: torch.Tensor) -> TerrainMaps:
         """world_ids (N,), poses (N, 6) -> (elev, sem) features (N, C, H, W)."""
         if len(world_ids) != poses.shape[0]:
             raise ValueError(f"{len(world_ids)} world ids for {poses.shape[0]} poses")
-        ids = np.asarray(world_ids)
-        worlds = np.unique(ids)
-        for world in worlds:
-            if world not in self.maps:
-                raise KeyError(f"no terrain map for world {world!r}")
-        poses = poses.detach()
-        if len(worlds) == 1:
-            e, rgb = crop_patches(self.maps[worlds[0]], poses, self.patch_size, self.resolution)
-        else:
-            s = self.patch_size
-            e, rgb = torch.empty(len(ids), s, s), torch.empty(len(ids), s, s, 3)
-            for world in worlds:
-                rows = torch.from_numpy(np.flatnonzero(ids == world))
-                e[rows], rgb[rows] = crop_patches(self.maps[world], poses[rows], s, self.resolution)
+        unknown = sorted(set(world_ids) - set(self._index))
+        if unknown:
+            raise KeyError(f"no terrain map for world {unknown[0]!r}")
+        world = torch.tensor([self._index[w] for w in world_ids], dtype=torch.long)
+        e, rgb = self._stack.crop(world, poses.detach(), self.patch_size, self.resolution)
         # One encoder call for every world's patches: on the CPU a rollout step's few dozen patches cost
         # per call, not per patch.
         scale = self.encoder.elevation_scale

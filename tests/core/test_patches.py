@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from vertiakd.patches import GridMap, crop_patches, normalize_elevation, normalize_rgb, patch_offsets
+from vertiakd.patches import (
+    GridMap,
+    GridStack,
+    crop_patches,
+    normalize_elevation,
+    normalize_rgb,
+    patch_offsets,
+)
 
 
 def _ramp_map():
@@ -50,6 +57,37 @@ def test_patches_are_the_map_at_each_pixel_relative_to_the_pose_centre():
         centre = grid.sample(torch.tensor([x]), torch.tensor([y]))[0, 0]
         torch.testing.assert_close(elev[i], values[..., 0] - centre, rtol=0, atol=1e-5)
         torch.testing.assert_close(rgb[i], values[..., 1:4], rtol=0, atol=1e-3)
+
+
+def test_a_stack_crops_each_row_on_its_own_map_exactly():
+    ramp = _ramp_map()
+    data = ramp.data.numpy()
+    flipped = GridMap.from_arrays(
+        data[0, :, ::-1].copy(), np.moveaxis(data[1:], 0, -1).astype(np.uint8), ramp.origin, 0.1
+    )
+    shifted = GridMap.from_arrays(
+        data[0] + 1.0, np.moveaxis(data[1:], 0, -1).astype(np.uint8), (-4.0, -6.0), 0.1
+    )
+    small = GridMap.from_arrays(
+        data[0, :60, :70], np.moveaxis(data[1:, :60, :70], 0, -1).astype(np.uint8), ramp.origin, 0.1
+    )
+    grids = [ramp, flipped, shifted, small]  # three geometries: two maps share one
+    stack = GridStack(grids)
+    gen = torch.Generator().manual_seed(0)
+    world = torch.tensor([2, 0, 1, 1, 3, 0, 2, 3, 1])
+    poses = torch.rand(len(world), 3, generator=gen) * 6 - 3
+    elev, rgb = stack.crop(world, poses, 7, 0.2)
+    for i, w in enumerate(world.tolist()):
+        one_elev, one_rgb = crop_patches(grids[w], poses[i : i + 1], 7, 0.2)
+        assert torch.equal(elev[i], one_elev[0]) and torch.equal(rgb[i], one_rgb[0])
+    # The ramp flipped along x: the same pose sees the slope reversed on map 1.
+    assert not torch.allclose(elev[2], stack.crop(torch.tensor([0]), poses[2:3], 7, 0.2)[0][0], atol=1e-3)
+    with pytest.raises(ValueError, match="map index out of range"):
+        stack.crop(torch.tensor([4]), poses[:1], 7, 0.2)
+    with pytest.raises(ValueError, match="world must be"):
+        stack.crop(torch.tensor([0, 1]), poses[:1], 7, 0.2)
+    with pytest.raises(ValueError, match="at least one map"):
+        GridStack([])
 
 
 def test_normalisation_ranges_and_layout():
