@@ -287,7 +287,8 @@ def _quick() -> Preset:
             eval_windows=512,
         ),
         descriptors=DescriptorConfig(pca_dims=8, k_max=8, swd_projections=64, window_stride=16),
-        # ~0.15 s per step on one thread: 1500 steps are ~4 min.
+        # ~0.13 s per step on the 2 cores (each rollout step re-crops and encodes all its patches in one
+        # call): 1500 steps are ~3.5 min.
         function_encoder=FunctionEncoderConfig(hidden=64, steps=1500, lr=3e-3),
         rls=RLSConfig(),
         collect=CollectConfig(
