@@ -227,8 +227,11 @@ def collect(
     ids = [v for v, _ in vehicles]
     if len(set(ids)) != len(ids):
         raise ValueError(f"vehicle ids must be unique, got {ids}")
-    for _, config in vehicles:
-        config.require_in_range()
+    for vid, config in vehicles:
+        try:
+            config.require_simulable()
+        except ValueError as exc:
+            raise ValueError(f"vehicle {vid} {config.label()}: {exc}") from None
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     world_entries = [save_world(generate(spec), root) for spec in worlds]

@@ -48,7 +48,7 @@ def wheel_speed_ratios(steer_rad: float, params: VehicleParams) -> np.ndarray:
 
 
 class VehicleSim:
-    """A vehicle of configuration ``vehicle`` (inside the training ranges) driving on ``world``."""
+    """A vehicle of configuration ``vehicle`` (inside ``SIM_RANGES``) driving on ``world``."""
 
     def __init__(
         self,
@@ -57,7 +57,7 @@ class VehicleSim:
         patch: PatchConfig,
         params: VehicleParams | None = None,
     ):
-        self._vehicle = vehicle.require_in_range()
+        self._vehicle = vehicle.require_simulable()
         self._world = world
         self._patch = patch
         self._params = params or default_config()

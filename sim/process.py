@@ -221,7 +221,7 @@ def run_vehicle_process(
     """Run one simulated vehicle on Zenoh until ``stop`` is set, SIGINT/SIGTERM, or ``duration``.
 
     Args:
-        vehicle: configuration c, inside the training ranges.
+        vehicle: configuration c, inside the simulator's ranges (``SIM_RANGES``).
         world: the world (rebuilt from its spec, or given built).
         vehicle_id: the id in every key expression (:func:`vertiakd.wire.check_vehicle_id`).
         patch: gives the local map's size (``local_map_size``, cells) and resolution (m/cell).

@@ -35,10 +35,17 @@ CONFIG_RANGES: dict[str, tuple[float, float]] = {
     "tire_friction": (0.6, 0.9),
     "spring_scale": (0.6, 1.8),
 }
+# What the simulator builds and drives (tests/sim/test_vehicle.py drives every corner with finite states):
+# novel vehicles may lie outside the training ranges, the fleet's models then extrapolate.
+SIM_RANGES: dict[str, tuple[float, float]] = {
+    "mass_scale": (0.25, 4.0),
+    "tire_friction": (0.2, 1.5),
+    "spring_scale": (0.3, 3.6),
+}
 
 
 class ConfigRangeError(ValueError):
-    """A vehicle configuration entry lies outside the training ranges."""
+    """A vehicle configuration entry lies outside the simulator's ranges."""
 
 
 class VehicleConfig(BaseModel):
@@ -89,20 +96,24 @@ class VehicleConfig(BaseModel):
         hi = np.array([CONFIG_RANGES[f][1] for f in CONFIG_FIELDS])
         return (self.as_array() - lo) / (hi - lo)
 
-    def out_of_range(self) -> list[str]:
-        """Names and values of entries outside the training ranges (empty when all are inside)."""
+    def out_of_range(self, ranges: dict[str, tuple[float, float]] = CONFIG_RANGES) -> list[str]:
+        """Names and values of entries outside ``ranges`` (default the training ranges; empty when all
+        are inside)."""
         problems = []
         for name in CONFIG_FIELDS:
-            lo, hi = CONFIG_RANGES[name]
+            lo, hi = ranges[name]
             value = getattr(self, name)
             if not lo - 1e-9 <= value <= hi + 1e-9:
                 problems.append(f"{name}={value:g} outside [{lo:g}, {hi:g}]")
         return problems
 
-    def require_in_range(self) -> VehicleConfig:
-        problems = self.out_of_range()
+    def require_simulable(self) -> VehicleConfig:
+        """This configuration, if the simulator supports it (SIM_RANGES); else ConfigRangeError."""
+        problems = self.out_of_range(SIM_RANGES)
         if problems:
-            raise ConfigRangeError("vehicle configuration out of the training ranges: " + "; ".join(problems))
+            raise ConfigRangeError(
+                "vehicle configuration outside the ranges the simulator supports: " + "; ".join(problems)
+            )
         return self
 
     def label(self) -> str:

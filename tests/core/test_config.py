@@ -7,9 +7,13 @@ from vertiakd.config import CONFIG_RANGES, ConfigRangeError, VehicleConfig, pres
 def test_parse_normalise_and_range_check():
     c = VehicleConfig.parse("0.5, 0.9, 1.2")
     np.testing.assert_allclose(c.normalized(), [0.0, 1.0, 0.5])
-    assert c.require_in_range() is c
-    with pytest.raises(ConfigRangeError, match="tire_friction=1.5 outside"):
-        VehicleConfig.parse("1,1.5,1").require_in_range()
+    assert c.require_simulable() is c and c.out_of_range() == []
+    # Outside the training ranges but simulable: named by out_of_range, accepted by the simulator.
+    novel = VehicleConfig.parse("3,0.3,0.4")
+    assert novel.require_simulable() is novel
+    assert [p.split("=")[0] for p in novel.out_of_range()] == ["mass_scale", "tire_friction", "spring_scale"]
+    with pytest.raises(ConfigRangeError, match=r"simulator supports: tire_friction=1.6 outside \[0.2, 1.5\]"):
+        VehicleConfig.parse("1,1.6,1").require_simulable()
     with pytest.raises(ValueError, match="3 comma-separated"):
         VehicleConfig.parse("1,2")
     with pytest.raises(ValueError, match="not numeric"):

@@ -197,7 +197,7 @@ def test_trial_starts_are_seeded_perturbations_of_the_path_start(tmp_path):
         (["--vehicle", VEHICLE, "--unseen-world", "2:steep"], "--unseen-world"),
         (["--vehicle", VEHICLE, "--trials", "0"], "--trials"),
         (["--vehicle", VEHICLE, "--unseen-world", "1:low"], "one of the bundle's training worlds"),
-        (["--vehicle", "9,0.7,1.0"], "mass_scale=9 outside"),
+        (["--vehicle", "9,0.7,1.0"], "simulator supports: mass_scale=9 outside"),
         (["--vehicle", VEHICLE, "--path", "zigzag"], "path 'zigzag' is neither a named path"),
         (["--vehicle", VEHICLE, "--path-length", "40"], "path: the reference path leaves world w1-low's"),
     ],

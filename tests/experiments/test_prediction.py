@@ -31,7 +31,8 @@ from vertiakd.experiments.prediction import (
 from vertiakd.function_encoder import TrajectorySegments
 from vertiakd.prior import PriorEngine
 
-NOVEL = VehicleConfig.parse("0.9,0.7,1.0")
+# Heavier than any training vehicle: Table I takes configurations outside the training ranges too.
+NOVEL = VehicleConfig.parse("2.4,0.7,1.0")
 SETTINGS = PredictionSettings.from_preset(
     tiny_preset(),
     horizon=16,
@@ -97,6 +98,8 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     assert all(math.isfinite(v) for v in _floats(results))
     report = (out / "report.md").read_text()
     assert "From Scratch" in report and NOVEL.label() in report
+    assert vehicle["out_of_training_range"] == ["mass_scale=2.4 outside [0.5, 2]"]
+    assert "Outside the training ranges: mass_scale=2.4 outside [0.5, 2]" in report
     assert {"collect", "priors", "scratch_training", "coefficients", "evaluation"} <= set(vehicle["wall_s"])
     # From Scratch and the fleet-basis references get their alphas as the library does: Eqn. 2, refined.
     refinement = vehicle["coefficient_refinement"]

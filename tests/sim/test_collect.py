@@ -1,9 +1,11 @@
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from sim.collect import CollectJob, collect, job_seed, record, sample_fleet
 from sim.env import VehicleSim
 from sim.terrain import WorldSpec, generate
+from vertiakd.cli import app
 from vertiakd.config import CONFIG_RANGES, MAX_SPEED_MPS, VehicleConfig, preset
 from vertiakd.dataset import Dataset, content_sha256, read_manifest, write_manifest
 from vertiakd.exploration import SinusoidalExploration, steer_home
@@ -107,6 +109,18 @@ def test_the_content_key_follows_the_data_not_the_collection_run(tmp_path):
     assert content_sha256(tmp_path / "first") != content_sha256(tmp_path / "second")
 
 
-def test_out_of_range_vehicle_is_refused(tmp_path):
-    with pytest.raises(ValueError, match="mass_scale=3 outside"):
-        collect([("x", VehicleConfig.parse("3,0.7,1"))], [WorldSpec.parse("1:low")], tmp_path, minutes=0.1)
+def test_a_vehicle_outside_the_training_ranges_is_collected_with_a_warning(tmp_path):
+    out = tmp_path / "novel"
+    args = ["collect", "--vehicle", "3,0.7,1", "--id", "heavy", "--world", "1:low", "--minutes", "0.05"]
+    result = CliRunner().invoke(app, [*args, "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "outside the training ranges (mass_scale=3 outside [0.5, 2])" in " ".join(result.output.split())
+    (log,) = Dataset.load(out).logs
+    assert log.meta.vehicle_id == "heavy" and len(log) > 0
+
+
+def test_a_vehicle_the_simulator_cannot_build_is_refused_before_anything_is_written(tmp_path):
+    expected = r"vehicle x \[5, 0.7, 1\]: .*simulator supports: mass_scale=5 outside"
+    with pytest.raises(ValueError, match=expected):
+        collect([("x", VehicleConfig.parse("5,0.7,1"))], [WorldSpec.parse("1:low")], tmp_path / "d")
+    assert not (tmp_path / "d").exists()

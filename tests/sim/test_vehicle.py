@@ -7,7 +7,7 @@ import pytest
 from sim.env import VehicleSim
 from sim.terrain import World, WorldSpec, generate
 from sim.vehicle import WHEELS, build_mjcf, build_model, default_config
-from vertiakd.config import CONFIG_FIELDS, CONFIG_RANGES, ConfigRangeError, VehicleConfig, preset
+from vertiakd.config import CONFIG_FIELDS, CONFIG_RANGES, SIM_RANGES, ConfigRangeError, VehicleConfig, preset
 
 PATCH = preset("quick").patch
 
@@ -32,16 +32,32 @@ def test_builds_for_every_corner_of_the_config_box(corner, rough):
     assert model.nu == 6  # two steering servos and four wheel drives
 
 
+@pytest.mark.parametrize("corner", list(itertools.product(*(SIM_RANGES[f] for f in CONFIG_FIELDS))))
+def test_drives_every_corner_of_the_simulator_ranges(corner, rough):
+    # Novel vehicles may lie outside the training ranges: the simulator must still give finite,
+    # physical states at the extremes it accepts (the heaviest, softest car sits on its travel stops).
+    sim = VehicleSim(VehicleConfig.from_array(corner), rough, PATCH)
+    start = sim.pose()
+    for k in range(30):
+        sim.step(np.array([0.6 * np.sin(k / 5), 0.8]))
+        assert np.isfinite(sim.state()).all() and np.isfinite(sim.pose()).all()
+        # MuJoCo's joint limits are soft: impacts overshoot them by up to ~6 mm inside the training
+        # ranges too; a blow-up would leave the travel by far more.
+        travel = sim.suspension()
+        assert (travel >= -0.01).all() and (travel <= default_config().suspension_travel + 0.01).all()
+    assert np.hypot(*(sim.pose()[:2] - start[:2])) > 0.5  # it drove
+
+
 @pytest.mark.parametrize(
     ("values", "field"),
     [
-        ((0.4, 0.75, 1.2), "mass_scale"),
-        ((1.0, 0.95, 1.2), "tire_friction"),
-        ((1.0, 0.75, 2.0), "spring_scale"),
+        ((0.2, 0.75, 1.2), "mass_scale"),
+        ((1.0, 1.6, 1.2), "tire_friction"),
+        ((1.0, 0.75, 4.0), "spring_scale"),
     ],
 )
-def test_refuses_configs_outside_the_training_ranges(values, field, rough):
-    with pytest.raises(ConfigRangeError, match=f"{field}=.* outside"):
+def test_refuses_configs_outside_the_simulator_ranges(values, field, rough):
+    with pytest.raises(ConfigRangeError, match=f"simulator supports: {field}=.* outside"):
         VehicleSim(VehicleConfig.from_array(values), rough, PATCH)
 
 

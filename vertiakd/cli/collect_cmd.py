@@ -66,4 +66,11 @@ def collect(
             ", ".join(f"{k}: {v}" for k, v in sorted(entry.episode_end.items())),
             f"{entry.wall_s:.1f}",
         )
-    Console().print(table)
+    console = Console()
+    console.print(table)
+    for vid, config in configs_by_id.items():
+        if config.out_of_range():
+            console.print(
+                f"[yellow]{vid} {config.label()} is outside the training ranges "
+                f"({'; '.join(config.out_of_range())}): fleet models extrapolate for it[/yellow]"
+            )

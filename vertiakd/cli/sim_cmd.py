@@ -39,7 +39,7 @@ def sim(
 
     console = Console(stderr=True)
     try:
-        config = VehicleConfig.parse(vehicle).require_in_range()
+        config = VehicleConfig.parse(vehicle).require_simulable()
         spec = WorldSpec.parse(world)
         pose = tuple(float(v) for v in start.split(","))
         if len(pose) != 3:

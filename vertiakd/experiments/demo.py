@@ -94,7 +94,7 @@ class DemoSettings:
             raise ValueError(f"bundle: no fleet bundle at {self.bundle} (no manifest.json); {TRAIN_HINT}")
 
     def config(self) -> VehicleConfig:
-        return VehicleConfig.parse(self.vehicle).require_in_range()
+        return VehicleConfig.parse(self.vehicle).require_simulable()
 
     def world_spec(self) -> WorldSpec:
         return WorldSpec.parse(self.world)

@@ -520,7 +520,7 @@ def run_navigation(
         raise ValueError("vehicle: name at least one vehicle configuration")
     for config in vehicles:
         try:
-            config.require_in_range()
+            config.require_simulable()
         except ValueError as exc:
             raise ValueError(f"vehicle {config.label()}: the simulator cannot build it: {exc}") from exc
     start = time.perf_counter()

@@ -856,6 +856,10 @@ def render_report(results: dict[str, Any]) -> str:
             + ", ".join(f"{k} {t:.1f}" for k, t in v["wall_s"].items())
             + ".",
             "",
+        ]
+        if v["out_of_training_range"]:
+            lines += ["Outside the training ranges: " + "; ".join(v["out_of_training_range"]), ""]
+        lines += [
             "| Configuration | Model | SWD | Weight | Pose MSE ± std | x_{t+1} MSE ± std |",
             "|---|---|---|---|---|---|",
         ]
