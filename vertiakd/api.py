@@ -69,7 +69,9 @@ class PriorResponse(Prior):
     transitions: int = Field(description="transitions in the uploaded log")
     windows: int = Field(description="embedding windows the prior was computed from")
     ood_score: float = Field(description="nearest-descriptor SWD over the fleet's threshold; > 1 is OOD")
-    ood_threshold: float
+    ood_threshold: float = Field(
+        description="nearest-descriptor SWD that the fleet's held-out windows stay below (its OOD quantile)"
+    )
     config_source: Literal["request", "vehicle"] | None = Field(
         description="where the configuration came from: the request's config field, the registered "
         "vehicle, or none (unconditional)"

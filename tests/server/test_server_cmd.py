@@ -2,6 +2,7 @@
 and ``serve`` as a real process."""
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -9,6 +10,7 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 from typer.testing import CliRunner
 
 from tests.fleet_server_fixtures import make_test_log
@@ -48,6 +50,14 @@ def test_publish_then_prior(make_fleet, tmp_path):
         app, ["prior", str(log), "--json"], env={**vehicle, "VERTIAKD_SERVER_URL": fleet.url}
     )
     body = PriorResponse.model_validate_json(as_json.output)
+    # The OOD line says what the score is: the nearest descriptor's SWD over the fleet's threshold.
+    nearest = min(d.swd for d in body.descriptors)
+    assert body.ood_score == pytest.approx(nearest / body.ood_threshold, rel=1e-9)
+    ood_line = r"OOD score ([\d.]+) = nearest-descriptor SWD ([\d.]+) / the fleet's threshold ([\d.]+)"
+    line = re.search(ood_line, text)
+    assert line is not None, text
+    score, swd, threshold = map(float, line.groups())
+    assert score == pytest.approx(swd / threshold, rel=0.01)
     assert body.library_version == version and not body.conditional
     assert fleet.registry.get_prior(body.request_id).requested_by == "test-vehicle"
 

@@ -159,7 +159,11 @@ def _print_prior(response: PriorResponse) -> None:
     ood = "OUT OF DISTRIBUTION" if response.out_of_distribution else "within the fleet"
     console.print(f"[bold]prior[/bold] {response.request_id}  library {response.library_version[:12]}")
     console.print(f"log: {response.transitions} transitions, {response.windows} windows; {embeddings}")
-    console.print(f"OOD score {response.ood_score:.2f} (threshold {response.ood_threshold:.3g}): {ood}")
+    nearest = min(d.swd for d in response.descriptors)
+    console.print(
+        f"OOD score {response.ood_score:.2f} = nearest-descriptor SWD {nearest:.3g} / the fleet's threshold "
+        f"{response.ood_threshold:.3g} (above 1: out of distribution): {ood}"
+    )
     for warning in response.warnings:
         console.print(f"[yellow]warning:[/yellow] {warning}")
     table = Table("rank", "descriptor", "SWD", "weight", "retained", title="descriptors")
