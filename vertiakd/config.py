@@ -212,7 +212,8 @@ class CoefficientsConfig(_Section):
     the start, and those alphas predicted 56-70% of a novel vehicle's forward travel (Eqn. 2: 102-105%)
     with up to 21% more error than Eqn. 2 over the first 16 steps. Refined on 16 steps, the same basis'
     VertiAKD priors predict 88-97% of it, with 16-26% less error over the first 16 steps and 2% less to
-    24% more over 64 (``reports/table1_quick``, bundle 545da97d8d00 against 8e28e913c84a).
+    24% more over 64 (``reports/table1_quick``, bundle 545da97d8d00, now f9b08e1285cc with
+    the same figures to the fourth digit, against 8e28e913c84a).
     """
 
     refine_steps: int = Field(default=40, ge=0)  # Adam steps on the rollout pose error (0: Eqn. 2 alone)
