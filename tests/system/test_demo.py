@@ -128,7 +128,7 @@ def test_settings_name_the_bad_field_and_say_how_to_build_a_missing_bundle(tmp_p
     DemoSettings(**good)
     bad = {
         "bundle": (tmp_path / "missing", r"bundle: no fleet bundle .*vertiakd train"),
-        "vehicle": ("3,0.7,1", r"vehicle: .*mass_scale=3"),
+        "vehicle": ("5,0.7,1", r"vehicle: .*simulator supports: mass_scale=5"),
         "world": ("7:steep", "world: "),
         "path": ("zigzag", "path: "),
         "path_length_m": (40.0, r"path: the reference path leaves world 7:mid's map"),
