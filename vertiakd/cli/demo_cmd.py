@@ -24,7 +24,10 @@ def demo(
     time_limit: float = typer.Option(40.0, "--time-limit", help="s of vehicle time to reach the goal"),
     explore_s: float = typer.Option(60.0, "--explore-s", help="s of exploration for the prior"),
     samples: int = typer.Option(
-        128, "--samples", help="MPPI samples K (128 plans within the 0.1 s period on 2 busy cores)"
+        128,
+        "--samples",
+        help="MPPI samples K (128 plans within the 0.1 s period on 2 cores that do ~280 GFLOP/s of matmul, "
+        "in ~110 ms at ~160; fewer on a slower machine)",
     ),
     horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
 ) -> None:
