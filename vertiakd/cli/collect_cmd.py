@@ -69,8 +69,8 @@ def collect(
     console = Console()
     console.print(table)
     for vid, config in configs_by_id.items():
-        if config.out_of_range():
+        if problems := config.out_of_range():
             console.print(
                 f"[yellow]{vid} {config.label()} is outside the training ranges "
-                f"({'; '.join(config.out_of_range())}): fleet models extrapolate for it[/yellow]"
+                f"({'; '.join(problems)}): fleet models extrapolate for it[/yellow]"
             )
