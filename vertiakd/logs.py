@@ -142,6 +142,14 @@ class Log:
         starts = [np.arange(s.start, s.stop - length + 1, stride) for s in self.episode_slices()]
         return np.concatenate(starts).astype(np.int64) if starts else np.zeros(0, dtype=np.int64)
 
+    def window_rows(self, length: int, stride: int) -> np.ndarray:
+        """(N,) bool: the rows inside at least one of :meth:`window_starts`' windows."""
+        covered = np.zeros(len(self) + 1, dtype=np.int64)
+        starts = self.window_starts(length, stride)
+        np.add.at(covered, starts, 1)
+        np.add.at(covered, starts + length, -1)
+        return np.cumsum(covered[:-1]) > 0
+
     @property
     def duration(self) -> float:
         """Seconds of driving in the log."""

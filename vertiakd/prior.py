@@ -155,8 +155,20 @@ class PriorEngine:
                 f"no episode holds one window of {self.window} consecutive transitions "
                 f"(longest episode: {longest})",
             )
-        vectors = [self.models.terrain.embed_raw(log.elev_patch, log.rgb_patch).vector() for log in logs]
-        return WindowDataset.from_logs(logs, vectors, self.window, self.stride)
+        return WindowDataset.from_logs(
+            logs, [self._terrain_vectors(log) for log in logs], self.window, self.stride
+        )
+
+    def _terrain_vectors(self, log: Log) -> torch.Tensor:
+        """e_t (N, De) of the rows some window holds; zeros in the rest, which no window reads. Episodes
+        shorter than L and the tails after an episode's last window are skipped: the patch encoders are
+        most of a prior's time, and a one-minute log with early episode ends holds ~20% such rows."""
+        used = log.window_rows(self.window, self.stride)
+        if used.all():
+            return self.models.terrain.embed_raw(log.elev_patch, log.rgb_patch).vector()
+        features = self.models.terrain.embed_raw(log.elev_patch[used], log.rgb_patch[used]).vector()
+        vectors = features.new_zeros(len(log), features.shape[1])
+        return vectors.index_copy_(0, torch.from_numpy(np.flatnonzero(used)), features)
 
     def embed(self, logs: Log | Sequence[Log], config: VehicleConfig | None) -> np.ndarray:
         """Mobility embeddings (n_windows, d) of the log(s): z^c with a configuration, z^u without."""

@@ -76,6 +76,8 @@ def test_windows_stay_inside_episodes():
     log = make_log(_meta(), **_arrays(n=30))
     starts = log.window_starts(10, 3)
     assert list(starts) == [0, 3, 15, 18]
+    assert list(np.flatnonzero(~log.window_rows(10, 3))) == [13, 14, 28, 29]
+    assert not log.window_rows(16, 3).any()
     assert [(s.start, s.stop) for s in log.episode_slices()] == [(0, 15), (15, 30)]
     assert summarize(log)["episodes"] == 2
 

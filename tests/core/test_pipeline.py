@@ -1,4 +1,5 @@
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ from vertiakd.pipeline import (
     train,
 )
 from vertiakd.prior import PriorEngine, TracedEncoder
-from vertiakd.triplets import encode_windows
+from vertiakd.triplets import WindowDataset, encode_windows
 
 
 def test_chunks_tile_each_window():
@@ -192,6 +193,25 @@ def test_the_engines_traced_encoder_gives_eagers_embeddings_for_any_batch(tiny_l
                 full = encoder(tokens[rows], terrain[rows], c)
                 np.testing.assert_allclose(expected, full, rtol=1e-5, atol=1e-6)
         assert len(tokens) > 1 and list(fresh._graphs) == [given is not None]
+
+
+def test_the_engine_encodes_only_the_patches_of_rows_some_window_holds(tiny_library):
+    data, bundle_dir = tiny_library
+    engine = PriorEngine.from_bundle(Bundle.open(bundle_dir))
+    log = Dataset.load(data).logs[1]
+    episode = log.episode.copy()
+    episode[:3] = episode.max() + 1  # an episode shorter than L, as a rollover leaves
+    log = replace(log, episode=episode)
+    used = log.window_rows(engine.window, engine.stride)
+    assert not used[:3].any() and used.sum() > 3
+    windows = engine.windows(log, None)
+    every_row = engine.models.terrain.embed_raw(log.elev_patch, log.rgb_patch).vector()
+    np.testing.assert_allclose(windows.terrain[used], every_row[used], rtol=1e-6, atol=1e-6)
+    assert not windows.terrain[~used].any()
+    reference = WindowDataset.from_logs([log], [every_row], engine.window, engine.stride)
+    with torch.inference_mode():
+        expected = encode_windows(engine.models.encoder, reference, False).numpy()
+    np.testing.assert_allclose(engine.embed(log, None), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_the_traced_encoder_is_traced_once_per_mode_under_concurrent_first_calls(tiny_library):
