@@ -298,7 +298,10 @@ def _quick() -> Preset:
             eval_every=50,
             eval_windows=512,
         ),
-        descriptors=DescriptorConfig(pca_dims=8, k_max=8, swd_projections=64, window_stride=16),
+        # K up to 8 stopped the silhouette while it still rose (0.35 at 8, peak 0.40 at 14 on the same
+        # embeddings, where clusters are 84% one vehicle in one world against 55% at 8): the range must
+        # hold the peak for the rule to choose K.
+        descriptors=DescriptorConfig(pca_dims=8, k_max=20, swd_projections=64, window_stride=16),
         # ~0.13 s per step on the 2 cores (each rollout step re-crops and encodes all its patches in one
         # call): 1500 steps are ~3.5 min.
         function_encoder=FunctionEncoderConfig(hidden=64, steps=1500, lr=3e-3),
@@ -319,7 +322,7 @@ def _paper() -> Preset:
         patch=PatchConfig(size=128, resolution=0.025, local_map_size=512),
         autoencoder=AutoencoderConfig(feature_shape=(18, 16, 16), hidden=32, steps=20000),
         encoder=EncoderConfig(pool_refresh=1000, max_iters=100_000, eval_every=1000),
-        descriptors=DescriptorConfig(pca_dims=16, k_max=12, swd_projections=128, window_stride=8),
+        descriptors=DescriptorConfig(pca_dims=16, k_max=32, swd_projections=128, window_stride=8),
         function_encoder=FunctionEncoderConfig(hidden=128, steps=2000),
         rls=RLSConfig(),
         collect=CollectConfig(

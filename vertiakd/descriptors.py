@@ -21,6 +21,7 @@ Everything is plain arrays (:meth:`Descriptors.to_arrays` / :meth:`Descriptors.f
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -229,7 +230,14 @@ class Descriptors:
             fits.append(km)
             if progress is not None and task is not None:
                 progress.update(task, advance=1, description=f"descriptors K={k} silhouette {scores[-1]:.3f}")
-        best = fits[int(np.argmax(scores))]  # first maximum: the smallest K among ties
+        chosen = int(np.argmax(scores))  # first maximum: the smallest K among ties
+        if len(ks) > 1 and chosen == len(ks) - 1 and ks[-1] == cfg.k_max:
+            warnings.warn(
+                f"the silhouette is highest at K={cfg.k_max}, the top of the range searched "
+                f"[{cfg.k_min}, {cfg.k_max}], and may rise beyond it: widen descriptors.k_max",
+                stacklevel=2,
+            )
+        best = fits[chosen]
         arrays = {
             "pca_mean": pca.mean_,
             "pca_components": pca.components_,

@@ -91,11 +91,19 @@ def test_kmeans_picks_the_number_of_well_separated_blobs():
     assert desc.k == 4
     assert adjusted_rand_score(label, desc.arrays["labels"]) == pytest.approx(1.0)
     sil = dict(zip(desc.arrays["silhouette_k"].tolist(), desc.arrays["silhouette"].tolist(), strict=True))
-    assert set(sil) == set(range(2, 9)) and max(sil, key=sil.get) == 4
+    assert set(sil) == set(range(2, preset("quick").descriptors.k_max + 1)) and max(sil, key=sil.get) == 4
     assert desc.sizes.tolist() == [150] * 4
     comp = desc.composition()
     assert sum(sum(c["vehicles"].values()) for c in comp) == 600
     assert all(len(c["vehicles"]) == 1 and len(c["worlds"]) == 1 for c in comp)
+
+
+def test_a_silhouette_still_rising_at_the_top_of_the_range_is_named():
+    z_c, z_u, label, _ = _blobs(k=5)
+    narrow = preset("quick").descriptors.model_copy(update={"k_max": 3})
+    with pytest.warns(UserWarning, match=r"highest at K=3, the top of the range searched \[2, 3\]"):
+        desc = Descriptors.fit(z_c, z_u, label % 2, label // 2, narrow, seed=0)
+    assert desc.k == 3
 
 
 def test_match_weights_the_nearest_descriptor_in_either_mode():
