@@ -5,7 +5,8 @@ transitions, recorded in the simulator) on the quick preset.
 Figures: latency p50/p90/p99 with one client (targets: p50 <= 30 ms, p99 <= 100 ms), requests per
 second with 1, 8 and 32 concurrent clients, the engine's own time (the server's
 ``vertiakd_prior_compute_seconds``, whose difference from the end-to-end mean is the share of HTTP,
-upload, parsing and the registry) and the same prior computed in this process.
+upload, parsing and the registry), that share split by the server's ``vertiakd_prior_phase_seconds``,
+and the same prior computed in this process.
 
 The library is ``--bundle DIR`` (``python -m bench.server --bundle DIR``) or ``$VERTIAKD_BENCH_BUNDLE``,
 by default the committed quick bundle (``bundles/quick``, what ``make demo`` serves), so ``make bench``
@@ -125,15 +126,22 @@ def _throughput(url: str, key: str, data: bytes, clients: int) -> dict[str, floa
     }
 
 
-def _engine_seconds(url: str) -> tuple[float, float]:
-    """(sum, count) of the server's prior compute histogram."""
-    values = {
-        s.name: s.value
-        for family in text_string_to_metric_families(httpx.get(f"{url}/metrics").text)
-        for s in family.samples
-        if s.name.startswith("vertiakd_prior_compute_seconds_")
-    }
-    return values["vertiakd_prior_compute_seconds_sum"], values["vertiakd_prior_compute_seconds_count"]
+def _server_seconds(url: str) -> dict[str, np.ndarray]:
+    """Per phase of a prior request (``engine`` and the phases of ``vertiakd_prior_phase_seconds``),
+    [sum, count] of the server's histograms."""
+    totals: dict[str, np.ndarray] = {}
+    for family in text_string_to_metric_families(httpx.get(f"{url}/metrics").text):
+        for s in family.samples:
+            if s.name.startswith("vertiakd_prior_compute_seconds_"):
+                phase = "engine"
+            elif s.name.startswith("vertiakd_prior_phase_seconds_"):
+                phase = s.labels["phase"]
+            else:
+                continue
+            for i, suffix in enumerate(("_sum", "_count")):
+                if s.name.endswith(suffix):
+                    totals.setdefault(phase, np.zeros(2))[i] = s.value
+    return totals
 
 
 def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
@@ -182,19 +190,23 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
             with FleetClient(url, key, timeout=120) as fleet:
                 for _ in range(WARMUP):
                     fleet.request_prior(data)
-                engine_before = _engine_seconds(url)
+                server_before = _server_seconds(url)
                 sequential = []
                 for _ in range(SEQUENTIAL):
                     start = time.perf_counter()
                     fleet.request_prior(data)
                     sequential.append((time.perf_counter() - start) * 1e3)
-                engine_after = _engine_seconds(url)
+                server_after = _server_seconds(url)
             throughput = {str(n): _throughput(url, key, data, n) for n in CONCURRENCY}
         finally:
             server.terminate()
             server.wait(timeout=30)
 
-    engine_ms = (engine_after[0] - engine_before[0]) / (engine_after[1] - engine_before[1]) * 1e3
+    phase_ms = {}
+    for phase, after in server_after.items():
+        total, count = after - server_before[phase]
+        phase_ms[phase] = round(total / count * 1e3, 2)
+    engine_ms = phase_ms["engine"]
     latency = _percentiles(sequential)
     return {
         "bundle_version": bundle.version,
@@ -210,6 +222,11 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         "in_process_engine_ms": _percentiles(in_process),
         # Upload, parsing, auth, registry and HTTP: end to end minus the engine, over the same requests.
         "overhead_ms_mean": round(latency["mean"] - engine_ms, 1),
+        # Where the server spent a request, as its metrics time it (upload: arrival to the handler, the
+        # body and the multipart parse); the rest of the end-to-end mean is the client, the connection
+        # and the response.
+        "server_phase_ms_mean": phase_ms,
+        "outside_the_server_phases_ms_mean": round(latency["mean"] - sum(phase_ms.values()), 1),
         "throughput": throughput,
         "targets_ms": {"p50": TARGET_P50_MS, "p99": TARGET_P99_MS},
         "meets_targets": latency["p50"] <= TARGET_P50_MS and latency["p99"] <= TARGET_P99_MS,

@@ -42,6 +42,18 @@ class Metrics:
             buckets=_LATENCY_BUCKETS,
             registry=self.registry,
         )
+        self.prior_phase_seconds = Histogram(
+            "vertiakd_prior_phase_seconds",
+            "POST /v1/priors outside the engine: upload (arrival to the handler: body, multipart, auth), "
+            "read (the form, the vehicle and the log, parsed and checked), queue (waiting for a prior "
+            "slot), record (the registry)",
+            ["phase"],
+            buckets=_LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+
+
+ARRIVAL = "vertiakd_arrival"  # key in the ASGI scope's state: perf_counter() when the request arrived
 
 
 class MetricsMiddleware:
@@ -57,6 +69,7 @@ class MetricsMiddleware:
             await self.app(scope, receive, send)
             return
         start = time.perf_counter()
+        scope.setdefault("state", {})[ARRIVAL] = start
         status = 500  # what the client sees if the app fails before answering
         received = 0
 

@@ -6,7 +6,7 @@ import json
 import time
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, Form, UploadFile, status
+from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
 from pydantic import ValidationError
 
 from fleet_registry import NewPrior
@@ -21,6 +21,7 @@ from server.deps import (
     VehicleKeyDep,
 )
 from server.errors import ApiProblem
+from server.metrics import ARRIVAL
 from server.routes import ERROR_RESPONSES, Limit, Offset
 from vertiakd import api
 from vertiakd.api import API_PREFIX
@@ -63,6 +64,8 @@ def parse_config(text: str) -> VehicleConfig:
 # A plain ``def``: FastAPI runs it in its threadpool, so parsing, the engine's CPU work and the
 # registry write never block the event loop, and concurrent requests use every core.
 def request_prior(
+    request: Request,
+    response: Response,
     key: VehicleKeyDep,  # first: a request without the right key learns nothing else
     settings: SettingsDep,
     registry: RegistryDep,
@@ -76,6 +79,9 @@ def request_prior(
     ] = None,
     vehicle_id: Annotated[str | None, Form(description="a registered vehicle the prior is for")] = None,
 ) -> api.PriorResponse:
+    # Seconds per phase, for the Server-Timing header and the metrics.
+    handled = time.perf_counter()
+    phases = {"upload": handled - getattr(request.state, ARRIVAL, handled)}
     configuration = parse_config(config) if config is not None else None
     source: Literal["request", "vehicle"] | None = "request" if configuration is not None else None
     if vehicle_id is not None:
@@ -105,12 +111,17 @@ def request_prior(
             field="log",
         )
 
-    def compute() -> tuple[PriorResult, float]:
+    read = time.perf_counter()
+    phases["read"] = read - handled
+
+    def compute() -> tuple[PriorResult, float, float]:
         start = time.perf_counter()
         out = loaded.engine.prior(parsed, configuration)
-        return out, time.perf_counter() - start
+        return out, start, time.perf_counter() - start
 
-    result, latency_s = pool.submit(compute).result()
+    result, started, latency_s = pool.submit(compute).result()
+    phases["queue"], phases["engine"] = started - read, latency_s
+    computed = time.perf_counter()
     metrics.prior_seconds.observe(latency_s)
 
     ranked = result.descriptors
@@ -132,6 +143,10 @@ def request_prior(
             requested_by=key.name,
         )
     )
+    phases["record"] = time.perf_counter() - computed
+    for phase in ("upload", "read", "queue", "record"):
+        metrics.prior_phase_seconds.labels(phase).observe(phases[phase])
+    response.headers["Server-Timing"] = ", ".join(f"{k};dur={v * 1e3:.2f}" for k, v in phases.items())
     return api.PriorResponse(
         **dict(prior_out(record)),
         transitions=len(parsed),

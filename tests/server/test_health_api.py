@@ -49,6 +49,8 @@ def test_metrics_count_requests_by_route_template_latency_and_upload_bytes(fleet
         == 1
     )
     assert samples[("vertiakd_prior_compute_seconds_count", ())] == 3
+    for phase in ("upload", "read", "queue", "record"):
+        assert samples[("vertiakd_prior_phase_seconds_count", (("phase", phase),))] == 3
     assert samples[("vertiakd_http_request_body_bytes_count", (("route", "/v1/priors"),))] == 3
     assert samples[("vertiakd_http_request_body_bytes_sum", (("route", "/v1/priors"),))] > 3 * 10_000
 

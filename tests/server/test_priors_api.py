@@ -51,6 +51,19 @@ def test_prior_equals_the_engine_in_process_and_is_recorded(fleet):
     assert record.api_key_id == fleet.key_ids["vehicle"] and record.alpha_prior == tuple(body["alpha_prior"])
 
 
+def test_a_prior_says_where_its_time_went_in_server_timing(fleet):
+    with fleet.client() as client:
+        response = post_prior(client, make_test_log(600, seed=3))
+    assert response.status_code == 201, response.text
+    phases = dict(part.split(";dur=") for part in response.headers["Server-Timing"].split(", "))
+    assert list(phases) == ["upload", "read", "queue", "engine", "record"]
+    assert all(float(ms) >= 0 for ms in phases.values())
+    # The engine's figure is the one the registry keeps for the request, in ms to the header's digits.
+    stored = fleet.registry.get_prior(response.json()["request_id"]).latency_ms
+    assert float(phases["engine"]) == pytest.approx(stored, abs=0.006)
+    assert float(phases["upload"]) > 0  # measured from the request's arrival, before the multipart parse
+
+
 def test_config_forms_and_the_vehicles_own_configuration(fleet):
     log = make_test_log(200)
     fleet.registry.create_vehicle("rover-7", "Rover 7", VehicleConfig.parse("0.9,0.8,1.5"))
