@@ -148,22 +148,22 @@ class PriorEngine:
                     f"{log.meta.patch_resolution:g} m/px but this library uses {cfg.patch.resolution:g} m/px",
                 )
         logs = [log.with_vehicle_config(config) for log in logs]
-        if not any(len(log.window_starts(self.window, self.stride)) for log in logs):
+        used = [log.window_rows(self.window, self.stride) for log in logs]
+        if not any(rows.any() for rows in used):
             longest = max((s.stop - s.start for log in logs for s in log.episode_slices()), default=0)
             raise PriorInputError(
                 "log",
                 f"no episode holds one window of {self.window} consecutive transitions "
                 f"(longest episode: {longest})",
             )
-        return WindowDataset.from_logs(
-            logs, [self._terrain_vectors(log) for log in logs], self.window, self.stride
-        )
+        vectors = [self._terrain_vectors(log, rows) for log, rows in zip(logs, used, strict=True)]
+        return WindowDataset.from_logs(logs, vectors, self.window, self.stride)
 
-    def _terrain_vectors(self, log: Log) -> torch.Tensor:
-        """e_t (N, De) of the rows some window holds; zeros in the rest, which no window reads. Episodes
-        shorter than L and the tails after an episode's last window are skipped: the patch encoders are
-        most of a prior's time, and a one-minute log with early episode ends holds ~20% such rows."""
-        used = log.window_rows(self.window, self.stride)
+    def _terrain_vectors(self, log: Log, used: np.ndarray) -> torch.Tensor:
+        """e_t (N, De) of the rows ``used`` marks (:meth:`Log.window_rows`); zeros in the rest, which no
+        window reads. Episodes shorter than L and the tails after an episode's last window are skipped:
+        the patch encoders are most of a prior's time, and a one-minute log with early episode ends holds
+        ~20% such rows."""
         if used.all():
             return self.models.terrain.embed_raw(log.elev_patch, log.rgb_patch).vector()
         features = self.models.terrain.embed_raw(log.elev_patch[used], log.rgb_patch[used]).vector()
