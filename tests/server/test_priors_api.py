@@ -231,12 +231,13 @@ def test_32_concurrent_requests_all_succeed(fleet):
 
 
 def test_a_request_over_the_timeout_is_503_and_the_server_recovers(make_fleet, monkeypatch):
-    fleet = make_fleet(request_timeout_s=0.3)
+    # 1 s of margin on both sides: under the full suite a 100-row upload once took over 0.3 s to arrive.
+    fleet = make_fleet(request_timeout_s=1.0)
     fast = PriorEngine.prior
     abandoned = threading.Event()
 
     def slow(self, log, config=None):
-        time.sleep(1.0)
+        time.sleep(2.0)
         try:
             return fast(self, log, config)
         finally:
