@@ -363,10 +363,14 @@ class Descriptors:
         the ``ood_quantile`` quantile of the same quantity for held-out training-fleet subsets of the same
         size (:meth:`ood_reference`); above 1, the set lies further from every descriptor than
         that fraction of the fleet's own held-out data does."""
-        swd = self.swd_to_descriptors(self.project(z), conditional)
+        return self.score_ood(self.match(z, conditional), len(z))
+
+    def score_ood(self, match: DescriptorMatch, n: int) -> OODScore:
+        """:meth:`ood` of a set of ``n`` windows already matched: its SWDs are reused, not recomputed."""
+        swd = match.swd
         nearest = int(np.argmin(swd))
         threshold = float(
-            np.quantile(self.ood_reference(len(z), conditional), float(self.meta["ood_quantile"]))
+            np.quantile(self.ood_reference(n, match.conditional), float(self.meta["ood_quantile"]))
         )
         score = float(swd[nearest]) / max(threshold, _SWD_FLOOR)
         return OODScore(nearest, float(swd[nearest]), threshold, score, score > 1.0)

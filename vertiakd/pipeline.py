@@ -318,7 +318,9 @@ class TrainedModels:
             fleet_alpha=coefficients["fleet_alpha"],
             version=bundle.version,
         )
-        for module in (elev_ae, rgb_ae, encoder, basis):
+        # The terrain wrapper too: embed_raw would otherwise switch its encoders to eval and back to
+        # train on every call, and concurrent served priors would flip each other's modules.
+        for module in (models.terrain, elev_ae, rgb_ae, encoder, basis):
             module.eval()
         return models
 

@@ -190,7 +190,7 @@ class PriorEngine:
         descriptors = self.models.descriptors
         match = descriptors.match(z, conditional)
         with self._lock:
-            ood = descriptors.ood(z, conditional)
+            ood = descriptors.score_ood(match, len(z))
         retained = [int(k) for k in match.retained]
         alpha = alpha_prior(
             torch.from_numpy(match.weights[match.retained]), self.models.alphas[match.retained].double()

@@ -156,6 +156,8 @@ def test_ood_score_separates_fleet_like_sets_from_far_ones():
     assert not inside.out_of_distribution and inside.score < 1.0
     assert far.out_of_distribution and far.score > 3.0
     assert inside.threshold == far.threshold  # calibrated once per set size and mode
+    query = centres[1] + rng.normal(0, 0.5, (30, D))
+    assert desc.score_ood(desc.match(query, True), len(query)) == desc.ood(query, conditional=True)
     assert desc.ood_reference(30, True).shape == (preset("quick").descriptors.ood_repeats,)
     no_heldout, *_ = _fit(heldout=False)
     with pytest.raises(ValueError, match="held-out"):

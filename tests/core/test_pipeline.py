@@ -39,6 +39,9 @@ def test_bundle_round_trip_gives_identical_predictions(tiny_library):
     fa = a.terrain.embed_raw(log.elev_patch[:50], log.rgb_patch[:50])
     fb = b.terrain.embed_raw(log.elev_patch[:50], log.rgb_patch[:50])
     assert torch.equal(fa.elev, fb.elev)
+    # Loaded for inference: no module is left in training mode, before or after an embedding.
+    for module in (a.terrain, a.encoder, a.basis):
+        assert not any(m.training for m in module.modules())
     x, u = torch.from_numpy(log.x[:50]), torch.from_numpy(log.u[:50])
     with torch.no_grad():
         assert torch.equal(a.basis(x, u, fa.elev, fa.sem), b.basis(x, u, fb.elev, fb.sem))
