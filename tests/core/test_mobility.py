@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from vertiakd.config import TOKEN_DIM, preset
-from vertiakd.mobility import Block, MobilityEncoder, sinusoidal_positions
+from vertiakd.mobility import Block, MobilityEncoder, cross_attention, sinusoidal_positions
 
 DE = 12
 
@@ -110,6 +110,24 @@ def test_adaln_block_without_modulation_is_the_plain_post_ln_block():
     out = block(h)
     ln = block.ln2
     torch.testing.assert_close(((out - ln.bias) / ln.weight).mean(-1), torch.zeros(3, 7), atol=1e-5, rtol=0)
+
+
+def test_cross_attention_equals_the_module_in_value_and_gradient():
+    torch.manual_seed(0)
+    attn = torch.nn.MultiheadAttention(32, 4, batch_first=True).double()
+    query = torch.randn(3, 7, 32, dtype=torch.float64, requires_grad=True)
+    memory = torch.randn(3, 11, 32, dtype=torch.float64, requires_grad=True)
+    ours = cross_attention(attn, query, memory)
+    theirs = attn(query, memory, memory, need_weights=False)[0]
+    torch.testing.assert_close(ours, theirs, atol=1e-12, rtol=0)
+    grads = torch.autograd.grad(ours.square().sum(), [query, memory, attn.in_proj_weight])
+    want = torch.autograd.grad(theirs.square().sum(), [query, memory, attn.in_proj_weight])
+    for a, b in zip(grads, want, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="Lk"):
+        cross_attention(attn, query, memory[:2])
+    with pytest.raises(ValueError, match="packed"):
+        cross_attention(torch.nn.MultiheadAttention(32, 4, dropout=0.1, batch_first=True), query, memory)
 
 
 def test_sinusoidal_positions():
