@@ -11,6 +11,12 @@ and the same prior computed in this process.
 The library is ``--bundle DIR`` (``python -m bench.server --bundle DIR``) or ``$VERTIAKD_BENCH_BUNDLE``,
 by default the committed quick bundle (``bundles/quick``, what ``make demo`` serves), so ``make bench``
 runs on a fresh clone.
+
+With ``$VERTIAKD_BENCH_BASELINE`` set to a checkout of another commit (``git worktree add /tmp/base
+COMMIT``), a second server runs that tree's code on the same library, and the one-client requests
+alternate between the two servers: the figures add the baseline's latency and phases and the median
+of the paired per-request ratios, a comparison that holds on a machine whose speed drifts by 1.5x
+within an hour. The throughput runs go to one server at a time.
 """
 
 from __future__ import annotations
@@ -23,6 +29,8 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +40,6 @@ import torch
 from prometheus_client.parser import text_string_to_metric_families
 
 from client.sdk import FleetClient
-from fleet_registry import open_registry
 from server.settings import Settings
 from sim.collect import CollectJob, record
 from sim.env import VehicleSim
@@ -46,6 +53,7 @@ from vertiakd.logs import Log, log_bytes
 from vertiakd.prior import PriorEngine
 
 BUNDLE_ENV = "VERTIAKD_BENCH_BUNDLE"
+BASELINE_ENV = "VERTIAKD_BENCH_BASELINE"
 DEFAULT_BUNDLE = COMMITTED_BUNDLE
 TRANSITIONS = 600  # one minute at 10 Hz
 NOVEL_VEHICLE = "1.7,0.62,0.7"  # heavy, slippery, soft: no training vehicle has this configuration
@@ -67,18 +75,61 @@ def novel_log() -> Log:
     return log.select(slice(0, TRANSITIONS))
 
 
-def _wait_ready(url: str, process: subprocess.Popen[bytes], timeout_s: float = 120.0) -> None:
+def _wait_for(url: str, probe: str, process: subprocess.Popen[bytes], timeout_s: float = 120.0) -> None:
+    """Until ``probe`` (``/healthz``: the process answers; ``/readyz``: a library is loaded) answers 200."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process.poll() is not None:
             raise RuntimeError(f"the server exited with status {process.returncode}")
         try:
-            if httpx.get(f"{url}/readyz").status_code == 200:
+            if httpx.get(f"{url}{probe}").status_code == 200:
                 return
         except httpx.TransportError:
             pass
         time.sleep(0.25)
-    raise RuntimeError(f"the server was not ready within {timeout_s:g} s")
+    raise RuntimeError(f"the server did not answer {probe} with 200 within {timeout_s:g} s")
+
+
+@contextmanager
+def _served(bundle_path: Path, tree: Path | None, tmp: Path) -> Iterator[tuple[str, str]]:
+    """A fleet server deployed as a user would (`vertiakd keys create`, `vertiakd serve`, a publish over
+    the API) from ``tree``'s code (None: this checkout), on a free loopback port over its own SQLite
+    registry under ``tmp``, with ``bundle_path`` active: yields (url, key)."""
+    if tree is None:
+        command, env = [str(Path(sys.executable).parent / "vertiakd")], dict(os.environ)
+    else:  # -P: the current folder must not shadow the other tree's packages
+        command = [sys.executable, "-P", "-c", "from vertiakd.cli import main; main()"]
+        env = {**os.environ, "PYTHONPATH": str(tree.resolve())}
+    registry = ["--registry-url", f"sqlite:///{tmp}/registry.db", "--artifacts", f"{tmp}/artifacts"]
+    created = subprocess.run(
+        [*command, "keys", "create", "--name", "bench", "--scope", "admin", "--scope", "vehicle", *registry],
+        env=env,
+        cwd=tmp,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    key = created.stdout.strip().splitlines()[-1]  # printed once, on its last line
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen(
+        [*command, "serve", "--port", str(port), *registry, "--log-level", "warning"], env=env, cwd=tmp
+    )
+    try:
+        _wait_for(url, "/healthz", server)
+        with FleetClient(url, key, timeout=120) as fleet:
+            fleet.publish(bundle_path, activate=True)
+        _wait_for(url, "/readyz", server)
+        yield url, key
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def _commit(tree: Path) -> str:
+    return subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True, check=True
+    ).stdout.strip()
 
 
 def _percentiles(ms: list[float]) -> dict[str, float]:
@@ -168,48 +219,49 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         engine.prior(log)
         in_process.append((time.perf_counter() - start) * 1e3)
 
-    with tempfile.TemporaryDirectory(prefix="vertiakd-bench-") as tmp:
-        registry_url = f"sqlite:///{tmp}/registry.db"
-        with open_registry(registry_url, Path(tmp) / "artifacts") as registry:
-            registry.publish_library(bundle_path, activate=True)
-            _, key = registry.create_api_key("bench", ["vehicle"])
-        port = free_port()
-        url = f"http://127.0.0.1:{port}"
-        command = [str(Path(sys.executable).parent / "vertiakd"), "serve", "--port", str(port)]
-        command += [
-            "--registry-url",
-            registry_url,
-            "--artifacts",
-            f"{tmp}/artifacts",
-            "--log-level",
-            "warning",
-        ]
-        server = subprocess.Popen(command, cwd=tmp)
-        try:
-            _wait_ready(url, server)
-            with FleetClient(url, key, timeout=120) as fleet:
-                for _ in range(WARMUP):
-                    fleet.request_prior(data)
-                server_before = _server_seconds(url)
-                sequential = []
-                for _ in range(SEQUENTIAL):
-                    start = time.perf_counter()
-                    fleet.request_prior(data)
-                    sequential.append((time.perf_counter() - start) * 1e3)
-                server_after = _server_seconds(url)
-            throughput = {str(n): _throughput(url, key, data, n) for n in CONCURRENCY}
-        finally:
-            server.terminate()
-            server.wait(timeout=30)
+    baseline = os.environ.get(BASELINE_ENV)
+    trees: dict[str, Path | None] = {"this tree": None} | ({"baseline": Path(baseline)} if baseline else {})
+    with ExitStack() as stack:
+        urls = {}
+        for name, tree in trees.items():
+            tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="vertiakd-bench-")))
+            urls[name] = stack.enter_context(_served(bundle_path, tree, tmp))
+        clients = {
+            name: stack.enter_context(FleetClient(url, key, timeout=120)) for name, (url, key) in urls.items()
+        }
+        for fleet in clients.values():
+            for _ in range(WARMUP):
+                fleet.request_prior(data)
+        server_before = {name: _server_seconds(url) for name, (url, _) in urls.items()}
+        times: dict[str, list[float]] = {name: [] for name in clients}
+        order = list(clients.items())
+        for _ in range(SEQUENTIAL):
+            # Alternating, and which tree goes first too: both see the same moments of the machine.
+            order.reverse()
+            for name, fleet in order:
+                start = time.perf_counter()
+                fleet.request_prior(data)
+                times[name].append((time.perf_counter() - start) * 1e3)
+        server_after = {name: _server_seconds(url) for name, (url, _) in urls.items()}
+        throughput = {
+            name: {str(n): _throughput(url, key, data, n) for n in CONCURRENCY}
+            for name, (url, key) in urls.items()
+        }
 
-    phase_ms = {}
-    for phase, after in server_after.items():
-        total, count = after - server_before[phase]
-        phase_ms[phase] = round(total / count * 1e3, 2)
+    def phases(name: str) -> dict[str, float]:
+        out = {}
+        for phase, after in server_after[name].items():
+            total, count = after - server_before[name][phase]
+            out[phase] = round(total / count * 1e3, 2)
+        return out
+
+    phase_ms = phases("this tree")
     engine_ms = phase_ms["engine"]
+    sequential = times["this tree"]
     latency = _percentiles(sequential)
-    return {
+    figures: dict[str, Any] = {
         "bundle_version": bundle.version,
+        "commit": _commit(Path(__file__).resolve().parents[1]),
         "preset": bundle.manifest.preset,
         "log": {
             "transitions": len(log),
@@ -227,11 +279,26 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         # and the response.
         "server_phase_ms_mean": phase_ms,
         "outside_the_server_phases_ms_mean": round(latency["mean"] - sum(phase_ms.values()), 1),
-        "throughput": throughput,
+        "throughput": throughput["this tree"],
         "targets_ms": {"p50": TARGET_P50_MS, "p99": TARGET_P99_MS},
         "meets_targets": latency["p50"] <= TARGET_P50_MS and latency["p99"] <= TARGET_P99_MS,
         "load_average_1m": {"before": round(load_before, 2), "after": round(os.getloadavg()[0], 2)},
     }
+    if baseline:
+        base = times["baseline"]
+        ratios = np.array(sequential) / np.array(base)
+        figures["baseline"] = {
+            "commit": _commit(Path(baseline)),
+            "latency_ms": _percentiles(base),
+            "server_phase_ms_mean": phases("baseline"),
+            "throughput": throughput["baseline"],
+        }
+        # Pair i: the two trees' i-th requests, sent back to back.
+        figures["paired_ratio_this_to_baseline"] = {
+            "median": round(float(np.median(ratios)), 3),
+            "this_tree_faster_in": f"{int((ratios < 1).sum())} of {len(ratios)} pairs",
+        }
+    return figures
 
 
 if __name__ == "__main__":
