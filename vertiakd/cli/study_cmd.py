@@ -1,6 +1,7 @@
-"""``vertiakd study divergence`` (trajectory divergence under the same commands, :mod:`sim.study`) and
+"""``vertiakd study divergence`` (trajectory divergence under the same commands, :mod:`sim.study`),
 ``vertiakd study identification`` (descriptor identification on the training fleet,
-:mod:`vertiakd.experiments.identification`)."""
+:mod:`vertiakd.experiments.identification`) and ``vertiakd study transfer`` (leave one training vehicle
+out of the library, :mod:`vertiakd.experiments.transfer`)."""
 
 from __future__ import annotations
 
@@ -177,3 +178,82 @@ def identification(
     }
     (out / "identification.json").write_text(json.dumps(doc, indent=2) + "\n")
     console.print(f"wrote {out / 'identification.json'}")
+
+
+@study_app.command("transfer")
+def transfer(
+    bundle_dir: Path = typer.Option(Path("bundles/quick"), "--bundle", help="the library to study"),
+    data: Path = typer.Option(..., "--data", help="the dataset the bundle was trained on"),
+    out: Path = typer.Option(Path("runs/transfer"), "--out", help="folder for transfer.json"),
+    trajectories: int = typer.Option(3, "--trajectories", min=1, help="adaptation trajectories of L"),
+    windows: int = typer.Option(100, "--windows", min=1, help="held-out windows per vehicle (at most)"),
+    seed: int = typer.Option(0, "--seed", help="seed of the trajectory and window draw"),
+) -> None:
+    """Each training vehicle as if the library had none of its descriptors: VertiAKD's pose MSE against
+    the best retained descriptor, the top-weighted one and the vehicle's own descriptors."""
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from vertiakd.bundle import Bundle
+    from vertiakd.dataset import Dataset, content_sha256
+    from vertiakd.experiments.transfer import SHORT_HORIZON, gain, leave_one_out, summarize
+    from vertiakd.prior import PriorEngine
+
+    console = Console()
+    try:
+        bundle = Bundle.open(bundle_dir)
+        dataset = Dataset.load(data)
+        engine = PriorEngine.from_bundle(bundle)
+        with console.status("rolling out every descriptor on each vehicle's held-out windows"):
+            rows = leave_one_out(engine, dataset, trajectories, windows, seed)
+    except (OSError, ValueError) as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from exc
+    same_data = content_sha256(data) == bundle.manifest.provenance.get("dataset_sha256")
+    if not same_data:
+        console.print(
+            "[yellow]this dataset is not the one the bundle was trained on (sha256 differs)[/yellow]"
+        )
+    horizon = engine.models.preset.eval.horizon
+    table = Table(title=f"Leave one vehicle out, bundle {bundle.version[:12]}: pose MSE over {horizon} steps")
+    for column in ("vehicle", "mode", "removed", "kept", "VertiAKD", "best kept", "gain %", "top", "own"):
+        table.add_column(column, justify="left" if column in ("vehicle", "removed") else "right")
+    for r in rows:
+        best = r["best_retained"]
+        table.add_row(
+            r["vehicle"],
+            r["mode"],
+            ",".join(map(str, r["own"])),
+            f"{len(r['retained'])}/{len(r['kept'])}",
+            f"{r['vertiakd']['horizon']:.4f}",
+            f"{best['horizon']:.4f} (D{best['descriptor']})",
+            f"{gain(r['vertiakd']['horizon'], best['horizon']):+.1f}",
+            f"{r['top_weighted']['horizon']:.4f} (D{r['top_weighted']['descriptor']})",
+            f"{r['own_best']['horizon']:.4f}",
+        )
+    console.print(table)
+    summary = summarize(rows)
+    for mode, v in summary.items():
+        console.print(
+            f"{mode}: VertiAKD beats the best retained descriptor on {v['beats_best_retained']} of "
+            f"{v['vehicles']} vehicles ({v['beats_best_retained_short']} over the first {SHORT_HORIZON} "
+            f"steps), the top-weighted one on {v['beats_top_weighted']}; the vehicle's own descriptors beat "
+            f"every other on {v['own_beats_others']} ({v['own_beats_others_short']} over {SHORT_HORIZON})"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "bundle": bundle.version,
+        "data": str(data),
+        "training_data": same_data,
+        "trajectories": trajectories,
+        "windows": windows,
+        "seed": seed,
+        "horizon": horizon,
+        "short_horizon": SHORT_HORIZON,
+        "summary": summary,
+        "rows": rows,
+    }
+    (out / "transfer.json").write_text(json.dumps(doc, indent=2) + "\n")
+    console.print(f"wrote {out / 'transfer.json'}")

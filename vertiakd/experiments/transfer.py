@@ -1,0 +1,202 @@
+"""Would VertiAKD beat its best descriptor for a vehicle the library has no descriptor of? A
+leave-one-vehicle-out study on the training fleet, which leaves Table I's novel vehicles untouched.
+
+Each training vehicle in turn plays the new one: its own descriptors (those where it holds most of the
+windows, :func:`vertiakd.experiments.identification.descriptor_owners`) are removed from the library,
+and the paper's Secs. III-C and III-D run on the rest: SWD of the embeddings of a few of its
+trajectories to every remaining descriptor, ``w_k ~ SWD^-2`` normalised over them, the 0.9 rule and
+``alpha_prior``. Every remaining descriptor's alpha*_k, VertiAKD's prior and the vehicle's own
+descriptors' alphas (what the library would transfer had it kept them) then roll out the evaluation
+horizon on windows of the vehicle's logs that the adaptation trajectories do not touch.
+
+The fleet basis was trained on these vehicles' data, so every model here is helped alike; the question is
+only whether the weighted combination beats the best single retained descriptor, as Table I asks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from vertiakd.config import VehicleConfig
+from vertiakd.dataset import Dataset
+from vertiakd.descriptors import retain_top, swd_weights
+from vertiakd.experiments.identification import descriptor_owners
+from vertiakd.experiments.prediction import MODES, trajectory_logs
+from vertiakd.function_encoder import (
+    TerrainConditionedBasis,
+    TrajectorySegments,
+    alpha_prior,
+    prediction_errors,
+)
+from vertiakd.logs import Log
+from vertiakd.pipeline import MapTerrain, Rows, log_features
+from vertiakd.prior import PriorEngine
+
+SHORT_HORIZON = 16  # steps: the function encoder's training rollout, where the simulator is still predictable
+
+
+@dataclass(frozen=True)
+class LeaveOutPrior:
+    """A prior computed from a library without some descriptors."""
+
+    kept: np.ndarray  # (K',) descriptor ids left in the library
+    swd: np.ndarray  # (K',) SWD to each kept descriptor
+    weights: np.ndarray  # (K',) SWD^-2 weights normalised over the kept descriptors
+    retained: np.ndarray  # (R,) descriptor ids retained by the 0.9 rule, best first
+    alpha: torch.Tensor  # (K_b,) float64 alpha_prior over the retained descriptors
+
+
+def prior_without(
+    engine: PriorEngine, logs: Sequence[Log], config: VehicleConfig | None, removed: Collection[int]
+) -> LeaveOutPrior:
+    """The served prior's steps (conditional embeddings with ``config``, unconditional without) on the
+    library less the descriptors ``removed``."""
+    descriptors = engine.models.descriptors
+    gone = set(removed)
+    kept = np.array([k for k in range(descriptors.k) if k not in gone], dtype=np.int64)
+    if not len(kept):
+        raise ValueError(f"removing descriptors {sorted(removed)} leaves none of the {descriptors.k}")
+    match = descriptors.match(engine.embed(logs, config), config is not None)
+    weights = swd_weights(match.swd[kept])
+    local = retain_top(weights, descriptors.retain_weight)
+    alpha = alpha_prior(torch.from_numpy(weights[local]), engine.models.alphas[kept[local]].double())
+    return LeaveOutPrior(kept, match.swd[kept], weights, kept[local], alpha)
+
+
+def _vehicle_starts(logs: Sequence[Log], vehicle: str, length: int) -> np.ndarray:
+    """Global row starts (in the concatenation of ``logs``) of the non-overlapping windows of ``length``
+    inside the episodes of ``vehicle``'s logs."""
+    offsets = np.cumsum([0, *(len(log) for log in logs)])
+    starts = [
+        log.window_starts(length, length) + offsets[i]
+        for i, log in enumerate(logs)
+        if str(log.meta.vehicle_id) == vehicle
+    ]
+    return np.concatenate(starts) if starts else np.zeros(0, dtype=np.int64)
+
+
+def _pose_mse(
+    basis: TerrainConditionedBasis,
+    alpha: torch.Tensor,
+    windows: TrajectorySegments,
+    terrain_fn: MapTerrain,
+    horizon: int,
+) -> tuple[float, float]:
+    """Pose MSE (Table I's) of ``alpha`` (K_b,) over the horizon and over its first SHORT_HORIZON steps."""
+    sq = prediction_errors(basis, alpha, windows, terrain_fn, horizon).pose_sq
+    return float(sq.mean()), float(sq[:, :SHORT_HORIZON].mean())
+
+
+def leave_one_out(
+    engine: PriorEngine,
+    dataset: Dataset,
+    trajectories: int = 3,
+    windows: int = 100,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """One row per training vehicle of ``dataset`` and mode (config given / not): pose MSE over the
+    horizon and its first 16 steps of VertiAKD without the vehicle's own descriptors, of every remaining
+    descriptor and of the own ones, on up to ``windows`` held-out windows, with the prior's weights."""
+    models = engine.models
+    cfg = models.preset
+    length, horizon = cfg.encoder.window, cfg.eval.horizon
+    if horizon > length:
+        raise ValueError(f"the evaluation horizon {horizon} is longer than a window of L={length}")
+    logs = dataset.logs
+    owners = descriptor_owners(models.descriptors.composition())
+    fleet = sorted(set(owners.values()) & {str(log.meta.vehicle_id) for log in logs})
+    if not fleet:
+        raise ValueError("none of the dataset's vehicles owns a descriptor of this library")
+    rows = Rows.build(logs, log_features(models.terrain, logs))
+    terrain_fn = MapTerrain(models.terrain, dataset.maps, cfg.patch.size, cfg.patch.resolution)
+    rng = np.random.default_rng(seed)
+    out = []
+    for vehicle in fleet:
+        own = sorted(k for k, v in owners.items() if v == vehicle)
+        if len(own) == models.descriptors.k:
+            continue  # it owns the whole library: nothing is left to transfer from
+        starts = rng.permutation(_vehicle_starts(logs, vehicle, length))
+        if len(starts) < trajectories + 1:
+            raise ValueError(f"{vehicle} has {len(starts)} windows of {length}; need {trajectories + 1}")
+        adaptation = trajectory_logs(logs, np.sort(starts[:trajectories]), length)
+        held_out = rows.segments(np.sort(starts[trajectories : trajectories + windows]), horizon)
+        config = next(log.meta.vehicle_config for log in logs if str(log.meta.vehicle_id) == vehicle)
+
+        descriptor_mse = {
+            k: _pose_mse(models.basis, models.alphas[k], held_out, terrain_fn, horizon)
+            for k in range(models.descriptors.k)
+        }
+        for mode in MODES:
+            prior = prior_without(engine, adaptation, config if mode == "c" else None, own)
+            vertiakd = _pose_mse(models.basis, prior.alpha, held_out, terrain_fn, horizon)
+            retained = [int(k) for k in prior.retained]
+            best = min(retained, key=lambda k: descriptor_mse[k][0])
+            best_short = min(retained, key=lambda k: descriptor_mse[k][1])
+            top = retained[0]
+            out.append(
+                {
+                    "vehicle": vehicle,
+                    "mode": mode,
+                    "own": own,
+                    "heldout_windows": len(held_out),
+                    "kept": prior.kept.tolist(),
+                    "swd": prior.swd.tolist(),
+                    "weights": prior.weights.tolist(),
+                    "retained": retained,
+                    "alpha_prior": prior.alpha.tolist(),
+                    "vertiakd": {"horizon": vertiakd[0], "short": vertiakd[1]},
+                    "top_weighted": {"descriptor": top, "horizon": descriptor_mse[top][0]},
+                    "best_retained": {"descriptor": best, "horizon": descriptor_mse[best][0]},
+                    "best_retained_short": {"descriptor": best_short, "short": descriptor_mse[best_short][1]},
+                    "own_best": {
+                        "horizon": min(descriptor_mse[k][0] for k in own),
+                        "short": min(descriptor_mse[k][1] for k in own),
+                    },
+                    # The best descriptor the vehicle does not own, retained or not: the own descriptors'
+                    # rival had the library kept them.
+                    "best_other": {
+                        "horizon": min(descriptor_mse[int(k)][0] for k in prior.kept),
+                        "short": min(descriptor_mse[int(k)][1] for k in prior.kept),
+                    },
+                    "descriptors": {
+                        str(k): {"horizon": h, "short": s} for k, (h, s) in descriptor_mse.items()
+                    },
+                }
+            )
+    return out
+
+
+def gain(model: float, reference: float) -> float:
+    """Percent by which ``model``'s error is below ``reference``'s (positive: the model is better)."""
+    return 100.0 * (reference - model) / reference
+
+
+def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per mode: on how many vehicles VertiAKD beats the best retained descriptor (over the horizon and
+    its first 16 steps) and the top-weighted one, with the range of its gains in percent, and on how many
+    the vehicle's own descriptors beat every other one (whether the library's alphas carry the vehicle)."""
+    out: dict[str, dict[str, Any]] = {}
+    for mode in MODES:
+        group = [r for r in rows if r["mode"] == mode]
+        if not group:
+            continue
+        vs_best = [gain(r["vertiakd"]["horizon"], r["best_retained"]["horizon"]) for r in group]
+        vs_best_short = [gain(r["vertiakd"]["short"], r["best_retained_short"]["short"]) for r in group]
+        vs_top = [gain(r["vertiakd"]["horizon"], r["top_weighted"]["horizon"]) for r in group]
+        out[mode] = {
+            "vehicles": len(group),
+            "beats_best_retained": sum(g > 0 for g in vs_best),
+            "beats_best_retained_short": sum(g > 0 for g in vs_best_short),
+            "beats_top_weighted": sum(g > 0 for g in vs_top),
+            "gain_vs_best_pct": [min(vs_best), max(vs_best)],
+            "gain_vs_best_short_pct": [min(vs_best_short), max(vs_best_short)],
+            "gain_vs_top_pct": [min(vs_top), max(vs_top)],
+            "own_beats_others": sum(r["own_best"]["horizon"] < r["best_other"]["horizon"] for r in group),
+            "own_beats_others_short": sum(r["own_best"]["short"] < r["best_other"]["short"] for r in group),
+        }
+    return out
