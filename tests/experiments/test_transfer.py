@@ -74,5 +74,6 @@ def test_each_vehicle_is_scored_without_its_own_descriptors(tiny_library, tmp_pa
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "transfer.json").read_text())
     assert doc["training_data"] and doc["rows"] == json.loads(json.dumps(rows))
+    assert (out / "transfer.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     bad = CliRunner().invoke(app, ["study", "transfer", "--data", str(tmp_path / "missing")])
     assert bad.exit_code == 2

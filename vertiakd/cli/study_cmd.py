@@ -184,7 +184,7 @@ def identification(
 def transfer(
     bundle_dir: Path = typer.Option(Path("bundles/quick"), "--bundle", help="the library to study"),
     data: Path = typer.Option(..., "--data", help="the dataset the bundle was trained on"),
-    out: Path = typer.Option(Path("runs/transfer"), "--out", help="folder for transfer.json"),
+    out: Path = typer.Option(Path("runs/transfer"), "--out", help="folder for transfer.json and .png"),
     trajectories: int = typer.Option(3, "--trajectories", min=1, help="adaptation trajectories of L"),
     windows: int = typer.Option(100, "--windows", min=1, help="held-out windows per vehicle (at most)"),
     seed: int = typer.Option(0, "--seed", help="seed of the trajectory and window draw"),
@@ -198,7 +198,7 @@ def transfer(
 
     from vertiakd.bundle import Bundle
     from vertiakd.dataset import Dataset, content_sha256
-    from vertiakd.experiments.transfer import SHORT_HORIZON, gain, leave_one_out, summarize
+    from vertiakd.experiments.transfer import SHORT_HORIZON, gain, leave_one_out, plot, summarize
     from vertiakd.prior import PriorEngine
 
     console = Console()
@@ -256,4 +256,5 @@ def transfer(
         "rows": rows,
     }
     (out / "transfer.json").write_text(json.dumps(doc, indent=2) + "\n")
-    console.print(f"wrote {out / 'transfer.json'}")
+    plot(rows, out / "transfer.png")
+    console.print(f"wrote {out / 'transfer.json'} and {out / 'transfer.png'}")

@@ -17,8 +17,13 @@ from __future__ import annotations
 
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
@@ -200,3 +205,40 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             "own_beats_others_short": sum(r["own_best"]["short"] < r["best_other"]["short"] for r in group),
         }
     return out
+
+
+def plot(rows: Sequence[dict[str, Any]], path: Path) -> None:
+    """Bars of pose MSE per vehicle, one panel per horizon and mode: VertiAKD without the vehicle's own
+    descriptors, the top-weighted and the best retained descriptor, and the best own descriptor."""
+    modes = [m for m in MODES if any(r["mode"] == m for r in rows)]
+    fig, axes = plt.subplots(2, len(modes), figsize=(6.5 * len(modes), 7), squeeze=False)
+    bars = (
+        ("VertiAKD, own removed", "C0", lambda r, h: r["vertiakd"][h]),
+        (
+            "top-weighted descriptor",
+            "C1",
+            lambda r, h: r["descriptors"][str(r["top_weighted"]["descriptor"])][h],
+        ),
+        (
+            "best retained descriptor",
+            "C2",
+            lambda r, h: r["best_retained" if h == "horizon" else "best_retained_short"][h],
+        ),
+        ("best own descriptor", "0.5", lambda r, h: r["own_best"][h]),
+    )
+    for col, mode in enumerate(modes):
+        group = [r for r in rows if r["mode"] == mode]
+        x = np.arange(len(group))
+        for row, (horizon, title) in enumerate(
+            (("horizon", "whole horizon"), ("short", f"first {SHORT_HORIZON} steps"))
+        ):
+            ax = axes[row][col]
+            for i, (label, color, value) in enumerate(bars):
+                ax.bar(x + (i - 1.5) * 0.2, [value(r, horizon) for r in group], 0.2, label=label, color=color)
+            ax.set_xticks(x, [r["vehicle"] for r in group])
+            ax.set_ylabel("pose MSE (m², rad²)")
+            ax.set_title(f"{MODES[mode]}, {title}")
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
