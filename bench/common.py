@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,17 @@ def machine() -> dict[str, Any]:
         "torch": torch.__version__,
         "platform": platform.platform(),
     }
+
+
+# A checkout of another commit (`git worktree add /tmp/base COMMIT`) that a benchmark measures side by side.
+BASELINE_ENV = "VERTIAKD_BENCH_BASELINE"
+
+
+def commit(tree: Path) -> str:
+    """The commit checked out at ``tree``."""
+    return subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True, check=True
+    ).stdout.strip()
 
 
 def write(name: str, figures: dict[str, Any]) -> Path:

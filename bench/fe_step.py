@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-BASELINE_ENV = "VERTIAKD_BENCH_BASELINE"
 STEPS = 40
 WARMUP = 5
 REPEATS = 3
@@ -89,13 +88,9 @@ def _measure(tree: Path, bundle: Path, data: Path) -> float:
     return float(np.median(json.loads(out.stdout.strip().splitlines()[-1])[WARMUP:]))
 
 
-def _commit(tree: Path) -> str:
-    return subprocess.run(
-        ["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True, check=True
-    ).stdout.strip()
-
-
 def run() -> dict[str, Any]:
+    # Imported here, not at the top: the worker runs this file under the other tree's packages.
+    from bench.common import BASELINE_ENV, commit
     from bench.server import BUNDLE_ENV, DEFAULT_BUNDLE
     from bench.terrain import DATA_ENV, DEFAULT_DATA
 
@@ -111,7 +106,7 @@ def run() -> dict[str, Any]:
             medians[name].append(round(_measure(tree, bundle, data), 2))
     figures: dict[str, Any] = {
         "bundle_version": json.loads((bundle / "manifest.json").read_text())["version"],
-        "commit": _commit(ROOT),
+        "commit": commit(ROOT),
         "steps": STEPS,
         "warmup": WARMUP,
         "threads": THREADS,
@@ -119,7 +114,7 @@ def run() -> dict[str, Any]:
     }
     if baseline:
         ratios = np.array(medians["this tree"]) / np.array(medians["baseline"])
-        figures["baseline_commit"] = _commit(trees["baseline"])
+        figures["baseline_commit"] = commit(trees["baseline"])
         figures["ratio_this_to_baseline"] = {
             "runs": [round(float(r), 3) for r in ratios],
             "median": round(float(np.median(ratios)), 3),

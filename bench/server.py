@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from prometheus_client.parser import text_string_to_metric_families
 
+from bench.common import BASELINE_ENV, commit
 from client.sdk import FleetClient
 from server.settings import Settings
 from sim.collect import CollectJob, record
@@ -53,7 +54,6 @@ from vertiakd.logs import Log, log_bytes
 from vertiakd.prior import PriorEngine
 
 BUNDLE_ENV = "VERTIAKD_BENCH_BUNDLE"
-BASELINE_ENV = "VERTIAKD_BENCH_BASELINE"
 DEFAULT_BUNDLE = COMMITTED_BUNDLE
 TRANSITIONS = 600  # one minute at 10 Hz
 NOVEL_VEHICLE = "1.7,0.62,0.7"  # heavy, slippery, soft: no training vehicle has this configuration
@@ -124,12 +124,6 @@ def _served(bundle_path: Path, tree: Path | None, tmp: Path) -> Iterator[tuple[s
     finally:
         server.terminate()
         server.wait(timeout=30)
-
-
-def _commit(tree: Path) -> str:
-    return subprocess.run(
-        ["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True, check=True
-    ).stdout.strip()
 
 
 def _percentiles(ms: list[float]) -> dict[str, float]:
@@ -261,7 +255,7 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     latency = _percentiles(sequential)
     figures: dict[str, Any] = {
         "bundle_version": bundle.version,
-        "commit": _commit(Path(__file__).resolve().parents[1]),
+        "commit": commit(Path(__file__).resolve().parents[1]),
         "preset": bundle.manifest.preset,
         "log": {
             "transitions": len(log),
@@ -288,7 +282,7 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         base = times["baseline"]
         ratios = np.array(sequential) / np.array(base)
         figures["baseline"] = {
-            "commit": _commit(Path(baseline)),
+            "commit": commit(Path(baseline)),
             "latency_ms": _percentiles(base),
             "server_phase_ms_mean": phases("baseline"),
             "throughput": throughput["baseline"],

@@ -5,14 +5,44 @@ out of the library, :mod:`vertiakd.experiments.transfer`)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from vertiakd.cli import app
 
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from vertiakd.bundle import Bundle
+
 study_app = typer.Typer(help="Simulator studies.", no_args_is_help=True)
 app.add_typer(study_app, name="study")
+
+
+@contextmanager
+def _exit_2_on_bad_input(console: Console) -> Iterator[None]:
+    """An unreadable bundle or dataset, or data a study cannot use: the message in red, exit status 2."""
+    try:
+        yield
+    except (OSError, ValueError) as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from exc
+
+
+def _is_training_data(console: Console, bundle: Bundle, data: Path) -> bool:
+    """Whether ``data`` is the dataset ``bundle`` was trained on (by sha256); a warning when it is not."""
+    from vertiakd.dataset import content_sha256
+
+    same = content_sha256(data) == bundle.manifest.provenance.get("dataset_sha256")
+    if not same:
+        console.print(
+            "[yellow]this dataset is not the one the bundle was trained on (sha256 differs)[/yellow]"
+        )
+    return same
 
 
 def _metres(value: float) -> str:
@@ -123,23 +153,16 @@ def identification(
     from rich.table import Table
 
     from vertiakd.bundle import Bundle
-    from vertiakd.dataset import Dataset, content_sha256
+    from vertiakd.dataset import Dataset
     from vertiakd.experiments.identification import self_identification, summarize
     from vertiakd.prior import PriorEngine
 
     console = Console()
-    try:
+    with _exit_2_on_bad_input(console):
         bundle = Bundle.open(bundle_dir)
         dataset = Dataset.load(data)
         rows = self_identification(PriorEngine.from_bundle(bundle), dataset.logs, trajectories, seed)
-    except (OSError, ValueError) as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from exc
-    same_data = content_sha256(data) == bundle.manifest.provenance.get("dataset_sha256")
-    if not same_data:
-        console.print(
-            "[yellow]this dataset is not the one the bundle was trained on (sha256 differs)[/yellow]"
-        )
+    same_data = _is_training_data(console, bundle, data)
     table = Table(title=f"Descriptor identification on the training fleet, bundle {bundle.version[:12]}")
     for column in ("vehicle", "data", "mode", "top 3", "their SWD", "own", "rank", "weight", "kept", "eff."):
         table.add_column(column, justify="left" if column in ("vehicle", "data", "top 3", "own") else "right")
@@ -197,25 +220,18 @@ def transfer(
     from rich.table import Table
 
     from vertiakd.bundle import Bundle
-    from vertiakd.dataset import Dataset, content_sha256
+    from vertiakd.dataset import Dataset
     from vertiakd.experiments.transfer import SHORT_HORIZON, gain, leave_one_out, plot, summarize
     from vertiakd.prior import PriorEngine
 
     console = Console()
-    try:
+    with _exit_2_on_bad_input(console):
         bundle = Bundle.open(bundle_dir)
         dataset = Dataset.load(data)
         engine = PriorEngine.from_bundle(bundle)
         with console.status("rolling out every descriptor on each vehicle's held-out windows"):
             rows = leave_one_out(engine, dataset, trajectories, windows, seed)
-    except (OSError, ValueError) as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from exc
-    same_data = content_sha256(data) == bundle.manifest.provenance.get("dataset_sha256")
-    if not same_data:
-        console.print(
-            "[yellow]this dataset is not the one the bundle was trained on (sha256 differs)[/yellow]"
-        )
+    same_data = _is_training_data(console, bundle, data)
     horizon = engine.models.preset.eval.horizon
     table = Table(title=f"Leave one vehicle out, bundle {bundle.version[:12]}: pose MSE over {horizon} steps")
     for column in ("vehicle", "mode", "removed", "kept", "VertiAKD", "best kept", "gain %", "top", "own"):
