@@ -2,7 +2,8 @@
 own process, loopback) and httpx clients in this process, with a novel vehicle's one-minute log (600
 transitions, recorded in the simulator) on the quick preset.
 
-Figures: latency p50/p90/p99 with one client (targets: p50 <= 30 ms, p99 <= 100 ms), requests per
+Figures: latency p50/p90/p99 with one client over 5 rounds of 100 requests, and each round's p50
+(targets: p50 <= 30 ms, p99 <= 100 ms), requests per
 second with 1, 8 and 32 concurrent clients, the engine's own time (the server's
 ``vertiakd_prior_compute_seconds``, whose difference from the end-to-end mean is the share of HTTP,
 upload, parsing and the registry), that share split by the server's ``vertiakd_prior_phase_seconds``,
@@ -59,7 +60,10 @@ TRANSITIONS = 600  # one minute at 10 Hz
 NOVEL_VEHICLE = "1.7,0.62,0.7"  # heavy, slippery, soft: no training vehicle has this configuration
 NOVEL_WORLD = "7:mid"
 WARMUP = 5
-SEQUENTIAL = 100  # requests for the one-client latency figures
+SEQUENTIAL = 100  # requests per round for the one-client latency figures
+# This machine's speed moves by 1.3x between runs a minute apart (p50 25.7-34.3 ms in six runs of one
+# round): rounds spread over half a minute, with idle gaps between them, and their p50s are reported.
+ROUNDS, ROUND_GAP_S = 5, 3.0
 CONCURRENCY = (1, 8, 32)
 PER_CLIENT = 4  # requests each client sends in the throughput runs
 TARGET_P50_MS, TARGET_P99_MS = 30.0, 100.0
@@ -228,14 +232,20 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
                 fleet.request_prior(data)
         server_before = {name: _server_seconds(url) for name, (url, _) in urls.items()}
         times: dict[str, list[float]] = {name: [] for name in clients}
+        round_p50: dict[str, list[float]] = {name: [] for name in clients}
         order = list(clients.items())
-        for _ in range(SEQUENTIAL):
-            # Alternating, and which tree goes first too: both see the same moments of the machine.
-            order.reverse()
-            for name, fleet in order:
-                start = time.perf_counter()
-                fleet.request_prior(data)
-                times[name].append((time.perf_counter() - start) * 1e3)
+        for round_ in range(ROUNDS):
+            if round_:
+                time.sleep(ROUND_GAP_S)
+            for _ in range(SEQUENTIAL):
+                # Alternating, and which tree goes first too: both see the same moments of the machine.
+                order.reverse()
+                for name, fleet in order:
+                    start = time.perf_counter()
+                    fleet.request_prior(data)
+                    times[name].append((time.perf_counter() - start) * 1e3)
+            for name in clients:
+                round_p50[name].append(round(statistics.median(times[name][-SEQUENTIAL:]), 1))
         server_after = {name: _server_seconds(url) for name, (url, _) in urls.items()}
         throughput = {
             name: {str(n): _throughput(url, key, data, n) for n in CONCURRENCY}
@@ -264,6 +274,7 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
             "world": NOVEL_WORLD,
         },
         "latency_ms": latency,
+        "rounds": {"requests_each": SEQUENTIAL, "gap_s": ROUND_GAP_S, "p50_ms": round_p50["this tree"]},
         "server_engine_ms_mean": round(engine_ms, 1),
         "in_process_engine_ms": _percentiles(in_process),
         # Upload, parsing, auth, registry and HTTP: end to end minus the engine, over the same requests.
@@ -284,6 +295,7 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         figures["baseline"] = {
             "commit": commit(Path(baseline)),
             "latency_ms": _percentiles(base),
+            "round_p50_ms": round_p50["baseline"],
             "server_phase_ms_mean": phases("baseline"),
             "throughput": throughput["baseline"],
         }
