@@ -1,7 +1,8 @@
 """``vertiakd study divergence`` (trajectory divergence under the same commands, :mod:`sim.study`),
 ``vertiakd study identification`` (descriptor identification on the training fleet,
-:mod:`vertiakd.experiments.identification`) and ``vertiakd study transfer`` (leave one training vehicle
-out of the library, :mod:`vertiakd.experiments.transfer`)."""
+:mod:`vertiakd.experiments.identification`), ``vertiakd study transfer`` (leave one training vehicle
+out of the library, :mod:`vertiakd.experiments.transfer`) and ``vertiakd study history`` (what the
+paper's state leaves out of a one-step increment, :mod:`vertiakd.experiments.history`)."""
 
 from __future__ import annotations
 
@@ -274,3 +275,40 @@ def transfer(
     (out / "transfer.json").write_text(json.dumps(doc, indent=2) + "\n")
     plot(rows, out / "transfer.png")
     console.print(f"wrote {out / 'transfer.json'} and {out / 'transfer.png'}")
+
+
+@study_app.command("history")
+def history(
+    data: Path = typer.Option(..., "--data", help="a dataset (vertiakd collect's OUT)"),
+    out: Path = typer.Option(Path("runs/history"), "--out", help="folder for history.json and history.png"),
+    lags: int = typer.Option(2, "--lags", min=1, help="previous steps added to the features, at most"),
+    seed: int = typer.Option(0, "--seed", help="seed of the split of each log's episodes"),
+) -> None:
+    """Held-out one-step R^2 of each increment (dx, dy, dz, droll, dpitch, dyaw) from the paper's state
+    and control, then with the previous steps' speed, yaw rate and control: what x_t leaves out."""
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from vertiakd.dataset import Dataset
+    from vertiakd.experiments.history import COMPONENTS, history_study, plot, summarize
+
+    console = Console()
+    with _exit_2_on_bad_input(console):
+        rows = history_study(Dataset.load(data).logs, lags, seed)
+    summary = summarize(rows)
+    table = Table(title=f"Held-out one-step R^2, median [min, max] over {len(rows)} logs")
+    table.add_column("previous steps", justify="right")
+    for c in COMPONENTS:
+        table.add_column(c, justify="right")
+    for steps, by_component in summary.items():
+        table.add_row(
+            steps, *(f"{v['median']:.3f} [{v['min']:.3f}, {v['max']:.3f}]" for v in by_component.values())
+        )
+    console.print(table)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"data": str(data), "lags": lags, "seed": seed, "summary": summary, "rows": rows}
+    (out / "history.json").write_text(json.dumps(doc, indent=2) + "\n")
+    plot(rows, out / "history.png")
+    console.print(f"wrote {out / 'history.json'} and {out / 'history.png'}")

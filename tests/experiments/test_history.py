@@ -1,0 +1,122 @@
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from vertiakd.cli import app
+from vertiakd.config import DT
+from vertiakd.dataset import Dataset
+from vertiakd.experiments.history import (
+    COMPONENTS,
+    episode_halves,
+    features,
+    fit_and_predict,
+    probe_log,
+    r_squared,
+    summarize,
+    usable_rows,
+)
+from vertiakd.logs import Log
+
+SPEED = 7
+
+
+@pytest.fixture(scope="module")
+def log(tiny_library) -> Log:
+    data, _ = tiny_library
+    return Dataset.load(data).logs[0]
+
+
+def lagged_response(log: Log, gain: float) -> Log:
+    """The log with dx replaced by a response to the change of speed as well as the speed:
+    dx_t = dt * (v_t + gain * (v_t - v_{t-1})), v_{t-1} = v_t at an episode's first step."""
+    v = log.x[:, SPEED].astype(np.float64)
+    previous = np.r_[v[:1], v[:-1]]
+    first = np.r_[True, log.episode[1:] != log.episode[:-1]]
+    previous[first] = v[first]
+    x_next = log.x_next.copy()
+    x_next[:, 0] = DT * (v + gain * (v - previous))
+    return dataclasses.replace(log, x_next=x_next)
+
+
+def test_usable_rows_have_their_history_in_their_episode(log):
+    for lags in (0, 1, 2):
+        rows = usable_rows(log, lags)
+        assert len(rows) == len(log) - lags * len(list(log.episode_slices()))
+        assert (log.episode[rows - lags] == log.episode[rows]).all()
+
+
+def test_features_grow_by_speed_yaw_rate_and_control_per_previous_step(log):
+    rows = usable_rows(log, 2)
+    base, two = features(log, rows, 0), features(log, rows, 2)
+    assert two.shape == (len(rows), base.shape[1] + 2 * 4)
+    np.testing.assert_array_equal(two[:, : base.shape[1]], base)
+    np.testing.assert_array_equal(two[:, base.shape[1]], log.x[rows - 1, SPEED])
+
+
+def test_the_fitting_and_scoring_halves_share_no_episode(log):
+    rows = usable_rows(log, 1)
+    fit, score = episode_halves(log, rows, seed=3)
+    assert (fit ^ score).all() and fit.any() and score.any()
+    assert not set(log.episode[rows][fit]) & set(log.episode[rows][score])
+
+
+def test_r_squared_is_one_for_the_truth_and_zero_for_the_mean():
+    y = np.random.default_rng(0).normal(size=(50, 2))
+    np.testing.assert_allclose(r_squared(y, y), [1.0, 1.0])
+    np.testing.assert_allclose(r_squared(y, np.broadcast_to(y.mean(0), y.shape)), [0.0, 0.0], atol=1e-12)
+    with pytest.raises(ValueError, match="same"):
+        r_squared(y, y[:, :1])
+
+
+def test_ridge_recovers_a_linear_map_and_stays_finite_on_collinear_regressors():
+    rng = np.random.default_rng(1)
+    F = rng.normal(size=(400, 3))
+    F = np.c_[F, F[:, 0] + 1e-9 * rng.normal(size=400)]  # two nearly identical regressors
+    y = np.c_[F[:, :3] @ [0.5, -2.0, 1.0] + 3.0, F[:, 1]]
+    predicted = fit_and_predict(F[:200], y[:200], F[200:])
+    assert np.isfinite(predicted).all()
+    assert (r_squared(y[200:], predicted) > 0.9999).all()
+
+
+def test_history_explains_a_response_to_the_change_of_speed(log):
+    """dx depends on v_{t-1} as well as v_t: one previous step explains it, the paper's state cannot."""
+    row = probe_log(lagged_response(log, gain=2.0), lags=1)
+    assert row["r2"]["1"]["dx"] > 0.999  # ridge shrinkage alone keeps it below 1
+    assert row["r2"]["0"]["dx"] < row["r2"]["1"]["dx"] - 0.01
+    assert set(row["r2"]["0"]) == set(COMPONENTS)
+
+
+def test_summaries_are_medians_over_the_logs(log):
+    rows = [probe_log(lagged_response(log, gain), lags=1) for gain in (0.0, 1.0, 2.0)]
+    summary = summarize(rows)
+    values = [r["r2"]["0"]["dx"] for r in rows]
+    assert summary["0"]["dx"] == {
+        "median": round(float(np.median(values)), 4),
+        "min": round(min(values), 4),
+        "max": round(max(values), 4),
+    }
+
+
+def test_a_log_of_one_episode_is_refused_by_name(log):
+    one = log.select(next(log.episode_slices()))
+    with pytest.raises(ValueError, match="at least 2"):
+        probe_log(one, lags=1)
+    with pytest.raises(ValueError, match="lags"):
+        probe_log(log, lags=-1)
+
+
+def test_the_cli_writes_the_json_and_the_plot(tiny_library, tmp_path):
+    data, _ = tiny_library
+    out = tmp_path / "history"
+    result = CliRunner().invoke(
+        app, ["study", "history", "--data", str(data), "--out", str(out), "--lags", "1"]
+    )
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "history.json").read_text())
+    assert len(doc["rows"]) == len(Dataset.load(data).logs) and set(doc["summary"]) == {"0", "1"}
+    assert (out / "history.png").stat().st_size > 0
+    bad = CliRunner().invoke(app, ["study", "history", "--data", str(tmp_path / "missing")])
+    assert bad.exit_code == 2
