@@ -718,11 +718,22 @@ def _rollout_errors(
     truth = w.x_next[:, :horizon].to(out.x_next)
     step_err = out.x_next - truth
     step_err = torch.cat([step_err[..., :_DYAW], wrap_angle(step_err[..., _DYAW:])], -1)
-    true_pose = compose(w.poses[:, :horizon].to(out.poses), truth)  # (N, T, 6) pose at t+1
-    start = w.poses[:, :1].to(out.poses).expand_as(true_pose)
-    pose_err = relative_motion(start, out.poses[:, 1:]) - relative_motion(start, true_pose)
-    pose_err = torch.cat([pose_err[..., :5], wrap_angle(pose_err[..., 5:])], -1)
-    return step_err, pose_err
+    return step_err, pose_errors(w.poses[:, :horizon].to(out.poses), truth, out.poses[:, 1:])
+
+
+def pose_errors(poses: Tensor, x_next: Tensor, predicted: Tensor) -> Tensor:
+    """Table I's pose errors (N, T, 6): the predicted pose after each step against the true one, both
+    relative to the start pose, [x, y, z (m) in the start frame, roll, pitch, yaw (rad, wrapped)].
+
+    poses (N, T, 6) the true world pose at each step (poses[:, 0] is the start), x_next (N, T, 6) the true
+    x_{t+1} of each step, predicted (N, T, 6) the predicted world pose after each step."""
+    _check_shape(poses, (None, None, 6), "poses")
+    _check_shape(x_next, tuple(poses.shape), "x_next")
+    _check_shape(predicted, tuple(poses.shape), "predicted")
+    true_pose = compose(poses, x_next)  # (N, T, 6) pose at t+1
+    start = poses[:, :1].expand_as(true_pose)
+    err = relative_motion(start, predicted) - relative_motion(start, true_pose)
+    return torch.cat([err[..., :5], wrap_angle(err[..., 5:])], -1)
 
 
 class _TerrainReplay:

@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from vertiakd.cli import app
@@ -10,14 +11,19 @@ from vertiakd.config import DT
 from vertiakd.dataset import Dataset
 from vertiakd.experiments.history import (
     COMPONENTS,
+    ZERO_MOTION,
     episode_halves,
     features,
-    fit_and_predict,
+    fit_ridge,
+    linear_rollout,
     probe_log,
     r_squared,
+    rollout_starts,
     summarize,
     usable_rows,
 )
+from vertiakd.frames import compose
+from vertiakd.function_encoder import pose_errors
 from vertiakd.logs import Log
 
 SPEED = 7
@@ -76,7 +82,7 @@ def test_ridge_recovers_a_linear_map_and_stays_finite_on_collinear_regressors():
     F = rng.normal(size=(400, 3))
     F = np.c_[F, F[:, 0] + 1e-9 * rng.normal(size=400)]  # two nearly identical regressors
     y = np.c_[F[:, :3] @ [0.5, -2.0, 1.0] + 3.0, F[:, 1]]
-    predicted = fit_and_predict(F[:200], y[:200], F[200:])
+    predicted = fit_ridge(F[:200], y[:200]).predict(F[200:])
     assert np.isfinite(predicted).all()
     assert (r_squared(y[200:], predicted) > 0.9999).all()
 
@@ -89,15 +95,57 @@ def test_history_explains_a_response_to_the_change_of_speed(log):
     assert set(row["r2"]["0"]) == set(COMPONENTS)
 
 
-def test_summaries_are_medians_over_the_logs(log):
-    rows = [probe_log(lagged_response(log, gain), lags=1) for gain in (0.0, 1.0, 2.0)]
+def test_summaries_are_medians_over_the_logs_and_pool_the_windows(log):
+    # gain 2 makes the speed recursion unstable: those rollouts overflow and leave the pooled figures
+    rows = [probe_log(lagged_response(log, gain), lags=1, horizon=32, short=8) for gain in (0.0, 0.3, 2.0)]
     summary = summarize(rows)
     values = [r["r2"]["0"]["dx"] for r in rows]
-    assert summary["0"]["dx"] == {
+    assert summary["r2"]["0"]["dx"] == {
         "median": round(float(np.median(values)), 4),
         "min": round(min(values), 4),
         "max": round(max(values), 4),
     }
+    rollout = summary["rollout"]
+    pooled = np.concatenate([np.array(r["window_pose_mse"]["1"]["horizon"], dtype=float) for r in rows])
+    assert rollout["windows"] == np.isfinite(pooled).sum() > 0
+    assert rollout["diverged"]["1"] == np.isnan(pooled).sum() > 0
+    assert rollout["horizon"]["1"] == pytest.approx(np.nanmean(pooled), abs=1e-4)
+    assert set(rollout["horizon"]) == {"0", "1", ZERO_MOTION} and set(rollout["horizon_paired_vs_0"]) == {"1"}
+
+
+def test_pose_errors_vanish_for_the_true_path(log):
+    window = np.arange(10)[None] + np.arange(0, 40, 10)[:, None]
+    poses = torch.from_numpy(log.pose[window])
+    x_next = torch.from_numpy(log.x_next[window].astype(np.float64))
+    torch.testing.assert_close(pose_errors(poses, x_next, compose(poses, x_next)), torch.zeros_like(poses))
+    with pytest.raises(ValueError, match="predicted"):
+        pose_errors(poses, x_next, poses[:, :-1])
+
+
+def test_a_linear_rollout_steps_like_a_function_encoder(log):
+    """Step 1 is the teacher-forced prediction; step 2 starts from the predicted roll, pitch, dyaw / dt and
+    dx / dt, with the true x_t as the previous step."""
+    rows = usable_rows(log, 1)
+    model = fit_ridge(features(log, rows, 1), np.c_[log.x_next[rows, :3], log.x_next[rows, 3:] - 0.0])
+    starts = rollout_starts(log, rows, 2, 1)
+    errors = linear_rollout(model, log, starts, 2, 1)
+    step1 = model.predict(features(log, starts, 1))
+    step1[:, 3] += log.x[starts, 3]
+    step1[:, 4] += log.x[starts, 4]
+    pose1 = compose(torch.from_numpy(log.pose[starts]), torch.from_numpy(step1))
+    x, u = log.x.astype(np.float64), log.u.astype(np.float64)
+    v, w = step1[:, 0] / DT, step1[:, 5] / DT
+    F2 = np.c_[step1[:, 3], step1[:, 4], w, v, u[starts + 1], v * w, v[:, None] * u[starts + 1]]
+    F2 = np.c_[F2, x[starts, 7], x[starts, 6], u[starts]]
+    step2 = model.predict(F2)
+    step2[:, 3] += step1[:, 3]
+    step2[:, 4] += step1[:, 4]
+    predicted = torch.stack([pose1, compose(pose1, torch.from_numpy(step2))], 1)
+    window = starts[:, None] + np.arange(2)
+    want = pose_errors(
+        torch.from_numpy(log.pose[window]), torch.from_numpy(log.x_next[window].astype(np.float64)), predicted
+    )
+    np.testing.assert_allclose(errors, want.numpy(), atol=1e-12)
 
 
 def test_a_log_of_one_episode_is_refused_by_name(log):
@@ -112,11 +160,11 @@ def test_the_cli_writes_the_json_and_the_plot(tiny_library, tmp_path):
     data, _ = tiny_library
     out = tmp_path / "history"
     result = CliRunner().invoke(
-        app, ["study", "history", "--data", str(data), "--out", str(out), "--lags", "1"]
+        app, ["study", "history", "--data", str(data), "--out", str(out), "--lags", "1", "--horizon", "32"]
     )
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "history.json").read_text())
-    assert len(doc["rows"]) == len(Dataset.load(data).logs) and set(doc["summary"]) == {"0", "1"}
+    assert len(doc["rows"]) == len(Dataset.load(data).logs) and set(doc["summary"]["r2"]) == {"0", "1"}
     assert (out / "history.png").stat().st_size > 0
     bad = CliRunner().invoke(app, ["study", "history", "--data", str(tmp_path / "missing")])
     assert bad.exit_code == 2

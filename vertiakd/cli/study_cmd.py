@@ -282,10 +282,13 @@ def history(
     data: Path = typer.Option(..., "--data", help="a dataset (vertiakd collect's OUT)"),
     out: Path = typer.Option(Path("runs/history"), "--out", help="folder for history.json and history.png"),
     lags: int = typer.Option(2, "--lags", min=1, help="previous steps added to the features, at most"),
+    horizon: int = typer.Option(64, "--horizon", min=1, help="steps of each rollout (Table I: 64)"),
+    short: int = typer.Option(16, "--short", min=1, help="the first steps scored on their own"),
     seed: int = typer.Option(0, "--seed", help="seed of the split of each log's episodes"),
 ) -> None:
     """Held-out one-step R^2 of each increment (dx, dy, dz, droll, dpitch, dyaw) from the paper's state
-    and control, then with the previous steps' speed, yaw rate and control: what x_t leaves out."""
+    and control, then with the previous steps' speed, yaw rate and control, and the pose MSE of those
+    linear models rolled out: what x_t leaves out."""
     import json
 
     from rich.console import Console
@@ -296,19 +299,45 @@ def history(
 
     console = Console()
     with _exit_2_on_bad_input(console):
-        rows = history_study(Dataset.load(data).logs, lags, seed)
-    summary = summarize(rows)
+        rows = history_study(Dataset.load(data).logs, lags, seed, horizon, short)
+    summary = summarize(rows, seed)
     table = Table(title=f"Held-out one-step R^2, median [min, max] over {len(rows)} logs")
     table.add_column("previous steps", justify="right")
     for c in COMPONENTS:
         table.add_column(c, justify="right")
-    for steps, by_component in summary.items():
+    for steps, by_component in summary["r2"].items():
         table.add_row(
             steps, *(f"{v['median']:.3f} [{v['min']:.3f}, {v['max']:.3f}]" for v in by_component.values())
         )
     console.print(table)
+    rollout = summary["rollout"]
+    if "horizon" in rollout:
+        table = Table(title=f"Linear rollouts: pose MSE over {rollout['windows']} held-out windows, pooled")
+        for column in (
+            "model",
+            f"{horizon} steps",
+            "paired vs 0 [95%]",
+            f"first {short}",
+            "paired vs 0 [95%]",
+        ):
+            table.add_column(column, justify="left" if column == "model" else "right")
+
+        def paired(part: str, model: str) -> str:
+            d = rollout[f"{part}_paired_vs_0"].get(model)
+            return f"{d['mean']:+.4f} [{d['ci95_low']:+.4f}, {d['ci95_high']:+.4f}]" if d else ""
+
+        for model in rollout["horizon"]:
+            label = model if not model.isdigit() else f"{model} previous steps"
+            table.add_row(
+                label,
+                f"{rollout['horizon'][model]:.4f}",
+                paired("horizon", model),
+                f"{rollout['short'][model]:.4f}",
+                paired("short", model),
+            )
+        console.print(table)
     out.mkdir(parents=True, exist_ok=True)
-    doc = {"data": str(data), "lags": lags, "seed": seed, "summary": summary, "rows": rows}
-    (out / "history.json").write_text(json.dumps(doc, indent=2) + "\n")
-    plot(rows, out / "history.png")
+    doc = {"data": str(data), "lags": lags, "horizon": horizon, "short": short, "seed": seed}
+    (out / "history.json").write_text(json.dumps({**doc, "summary": summary, "rows": rows}, indent=2) + "\n")
+    plot(rows, summary, out / "history.png")
     console.print(f"wrote {out / 'history.json'} and {out / 'history.png'}")

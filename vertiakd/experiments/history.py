@@ -19,6 +19,7 @@ rise with history is a lower bound on what the state leaves out.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,12 +30,16 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from vertiakd.function_encoder import ridge_coefficients
+from vertiakd.config import DT
+from vertiakd.experiments.prediction import paired_difference
+from vertiakd.frames import compose
+from vertiakd.function_encoder import pose_errors, ridge_coefficients
 from vertiakd.logs import Log
 
 COMPONENTS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw")  # increment_targets' columns (m, rad)
 _ROLL, _PITCH, _YAW_RATE, _SPEED = 3, 4, 6, 7  # columns of x_t
 RIDGE = 1e-3  # lambda per fitting transition, on z-scored regressors
+ZERO_MOTION = "zero motion"  # the rollout rows' reference: the pose held at the start of the window
 
 
 def _targets(log: Log) -> np.ndarray:
@@ -45,17 +50,44 @@ def _targets(log: Log) -> np.ndarray:
     return y
 
 
-def features(log: Log, rows: np.ndarray, lags: int) -> np.ndarray:
-    """(len(rows), 9 + 4 * lags) regressors of the transitions ``rows``: roll, pitch, yaw rate and speed
-    of x_t, u_t, the products of the speed with the yaw rate and with each control, then for each lag
-    k = 1 .. ``lags`` the speed, yaw rate and control of step t - k. Every row needs ``lags`` earlier
-    rows in its episode (:func:`usable_rows`)."""
-    x, u = log.x.astype(np.float64), log.u.astype(np.float64)
-    v, w = x[rows, _SPEED], x[rows, _YAW_RATE]
-    columns = [x[rows, _ROLL], x[rows, _PITCH], w, v, *u[rows].T, v * w, *(v[:, None] * u[rows]).T]
-    for k in range(1, lags + 1):
-        columns += [x[rows - k, _SPEED], x[rows - k, _YAW_RATE], *u[rows - k].T]
+History = list[tuple[np.ndarray, np.ndarray, np.ndarray]]  # per lag k: speed, yaw rate (W,), u (W, 2)
+
+
+def _columns(
+    roll: np.ndarray,
+    pitch: np.ndarray,
+    yaw_rate: np.ndarray,
+    speed: np.ndarray,
+    u: np.ndarray,
+    history: History,
+) -> np.ndarray:
+    """(W, 9 + 4 * len(history)) regressors: roll, pitch, yaw rate, speed, u (W, 2), the products of the
+    speed with the yaw rate and with each control, then the speed, yaw rate and control of each
+    earlier step."""
+    columns = [roll, pitch, yaw_rate, speed, *u.T, speed * yaw_rate, *(speed[:, None] * u).T]
+    for v, w, c in history:
+        columns += [v, w, *c.T]
     return np.stack(columns, axis=1)
+
+
+def _history(log: Log, rows: np.ndarray, lags: int) -> History:
+    x, u = log.x.astype(np.float64), log.u.astype(np.float64)
+    return [(x[rows - k, _SPEED], x[rows - k, _YAW_RATE], u[rows - k]) for k in range(1, lags + 1)]
+
+
+def features(log: Log, rows: np.ndarray, lags: int) -> np.ndarray:
+    """(len(rows), 9 + 4 * lags) regressors of the transitions ``rows`` (:func:`_columns` of x_t, u_t and
+    steps t - 1 .. t - ``lags``). Every row needs ``lags`` earlier rows in its episode
+    (:func:`usable_rows`)."""
+    x, u = log.x.astype(np.float64), log.u.astype(np.float64)
+    return _columns(
+        x[rows, _ROLL],
+        x[rows, _PITCH],
+        x[rows, _YAW_RATE],
+        x[rows, _SPEED],
+        u[rows],
+        _history(log, rows, lags),
+    )
 
 
 def usable_rows(log: Log, lags: int) -> np.ndarray:
@@ -88,95 +120,217 @@ def r_squared(y: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     return 1.0 - np.square(y - predicted).mean(axis=0) / y.var(axis=0)
 
 
-def fit_and_predict(
-    F_fit: np.ndarray, y_fit: np.ndarray, F_score: np.ndarray, lam: float = RIDGE
-) -> np.ndarray:
-    """Ridge regression of y_fit (n, C) on F_fit (n, P), applied to F_score (m, P) -> (m, C).
+@dataclass(frozen=True)
+class LinearModel:
+    """A ridge regression of the 6 increments on one feature set (:func:`fit_ridge`)."""
 
-    The regressors are z-scored and the targets centred on the fitting rows, then every component is
-    solved by Eqn. 2's solver (:func:`vertiakd.function_encoder.ridge_coefficients`) with ``lam`` per
-    fitting row: the controls of consecutive steps are nearly collinear, and plain least squares
-    extrapolated them wildly on the other episodes."""
-    mean, std = F_fit.mean(axis=0), F_fit.std(axis=0)
+    mean: np.ndarray  # (P,) regressor means on the fitting rows
+    std: np.ndarray  # (P,) their standard deviations (1 for a constant regressor)
+    y_mean: np.ndarray  # (C,) target means
+    coef: np.ndarray  # (C, P) coefficients on the z-scored regressors
+
+    def predict(self, F: np.ndarray) -> np.ndarray:
+        """F (m, P) -> (m, C)."""
+        return ((F - self.mean) / self.std) @ self.coef.T + self.y_mean
+
+
+def fit_ridge(F: np.ndarray, y: np.ndarray, lam: float = RIDGE) -> LinearModel:
+    """Ridge regression of y (n, C) on F (n, P).
+
+    The regressors are z-scored and the targets centred, then every component is solved by Eqn. 2's
+    solver (:func:`vertiakd.function_encoder.ridge_coefficients`) with ``lam`` per row: the controls of
+    consecutive steps are nearly collinear, and plain least squares extrapolated them wildly on the
+    other episodes."""
+    mean, std = F.mean(axis=0), F.std(axis=0)
     std[std == 0] = 1.0  # a constant regressor stays at 0
-    y_mean = y_fit.mean(axis=0)
-    G = torch.from_numpy((F_fit - mean) / std)
-    y = torch.from_numpy(y_fit - y_mean).T  # (C, n)
-    coef = ridge_coefficients(G.expand(y.shape[0], *G.shape), y, lam * len(F_fit))  # (C, P)
-    return ((F_score - mean) / std) @ coef.numpy().T + y_mean
+    y_mean = y.mean(axis=0)
+    G = torch.from_numpy((F - mean) / std)
+    targets = torch.from_numpy(y - y_mean).T  # (C, n)
+    coef = ridge_coefficients(G.expand(targets.shape[0], *G.shape), targets, lam * len(F))
+    return LinearModel(mean, std, y_mean, coef.numpy())
 
 
-def probe_log(log: Log, lags: int = 2, seed: int = 0) -> dict[str, Any]:
-    """Held-out R^2 of every increment component for history 0 .. ``lags``: the log's row of the study."""
+def rollout_starts(log: Log, rows: np.ndarray, horizon: int, lags: int) -> np.ndarray:
+    """Starts of non-overlapping windows of ``horizon`` transitions among ``rows``, each with ``lags``
+    earlier steps in its episode."""
+    usable = set(usable_rows(log, lags).tolist()) & set(rows.tolist())
+    return np.array([r for r in log.window_starts(horizon, horizon) if r in usable], dtype=np.int64)
+
+
+def linear_rollout(model: LinearModel, log: Log, starts: np.ndarray, horizon: int, lags: int) -> np.ndarray:
+    """Table I's pose errors (W, horizon, 6) of ``model`` rolled out from the true state (and ``lags``
+    earlier steps) at each start with the recorded controls: each predicted increment gives the next
+    state as a function encoder's rollout does (:func:`vertiakd.function_encoder.next_state`: roll and
+    pitch absolute, yaw rate dyaw / dt, speed dx / dt), and the pose is composed step by step."""
+    x, u = log.x.astype(np.float64), log.u.astype(np.float64)
+    roll, pitch, w, v = (x[starts, c] for c in (_ROLL, _PITCH, _YAW_RATE, _SPEED))
+    history = _history(log, starts, lags)
+    pose = torch.from_numpy(log.pose[starts])
+    predicted = []
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverging rollout may overflow: _window_mse
+        for t in range(horizon):
+            ut = u[starts + t]
+            step = model.predict(_columns(roll, pitch, w, v, ut, history))
+            step[:, 3] += roll
+            step[:, 4] += pitch
+            pose = compose(pose, torch.from_numpy(step))
+            predicted.append(pose)
+            history = [(v, w, ut), *history[:-1]] if lags else []
+            roll, pitch, w, v = step[:, 3], step[:, 4], step[:, 5] / DT, step[:, 0] / DT
+    window = starts[:, None] + np.arange(horizon)
+    truth = torch.from_numpy(log.x_next[window].astype(np.float64))
+    return pose_errors(torch.from_numpy(log.pose[window]), truth, torch.stack(predicted, 1)).numpy()
+
+
+def _window_mse(errors: np.ndarray, short: int) -> dict[str, list[float | None]]:
+    """Per window, Table I's pose MSE of errors (W, T, 6) over all T steps and over the first ``short``;
+    None for a window whose rollout diverged (a linear model of an unstable recursion overflows)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        sq = np.square(errors)
+        horizon, first = sq.mean(axis=(1, 2)), sq[:, :short].mean(axis=(1, 2))
+
+    def listed(mse: np.ndarray) -> list[float | None]:  # None: the rollout diverged (JSON has no inf)
+        return [float(v) if np.isfinite(v) else None for v in mse.round(6)]
+
+    return {"horizon": listed(horizon), "short": listed(first)}
+
+
+def probe_log(log: Log, lags: int = 2, seed: int = 0, horizon: int = 64, short: int = 16) -> dict[str, Any]:
+    """The log's row of the study, for history 0 .. ``lags``: the held-out R^2 of every increment
+    component, and Table I's pose MSE over ``horizon`` steps and their first ``short`` of the linear
+    models rolled out on the scoring episodes' windows (with the zero-motion error beside them)."""
     if lags < 0:
         raise ValueError(f"lags must be >= 0, got {lags}")
+    if not 1 <= short <= horizon:
+        raise ValueError(f"need 1 <= short <= horizon, got short={short}, horizon={horizon}")
+    name = f"log {log.meta.vehicle_id or '?'} in world {log.meta.world_id}"
     rows = usable_rows(log, lags)
     if not len(rows):
-        raise ValueError(
-            f"log {log.meta.vehicle_id or '?'} in world {log.meta.world_id}: no transition has {lags} "
-            "earlier steps in its episode"
-        )
+        raise ValueError(f"{name}: no transition has {lags} earlier steps in its episode")
     n_features = features(log, rows[:1], lags).shape[1]
     fit, score = episode_halves(log, rows, seed)
     if min(fit.sum(), score.sum()) <= n_features:
         raise ValueError(
-            f"log {log.meta.vehicle_id or '?'} in world {log.meta.world_id}: {int(fit.sum())} fitting and "
-            f"{int(score.sum())} scoring transitions; each half needs more than the {n_features} regressors"
+            f"{name}: {int(fit.sum())} fitting and {int(score.sum())} scoring transitions; each half needs "
+            f"more than the {n_features} regressors"
         )
+    starts = rollout_starts(log, rows[score], horizon, lags)
     y = _targets(log)[rows]
-    r2 = {}
+    r2: dict[str, Any] = {}
+    pose: dict[str, Any] = {}
     for history in range(lags + 1):
         F = features(log, rows, history)
-        predicted = fit_and_predict(F[fit], y[fit], F[score])
+        model = fit_ridge(F[fit], y[fit])
         r2[str(history)] = dict(
-            zip(COMPONENTS, r_squared(y[score], predicted).round(4).tolist(), strict=True)
+            zip(COMPONENTS, r_squared(y[score], model.predict(F[score])).round(4).tolist(), strict=True)
         )
+        if len(starts):
+            pose[str(history)] = _window_mse(linear_rollout(model, log, starts, horizon, history), short)
+    if len(starts):
+        window = starts[:, None] + np.arange(horizon)
+        true_poses = torch.from_numpy(log.pose[window])
+        truth = torch.from_numpy(log.x_next[window].astype(np.float64))
+        still = pose_errors(true_poses, truth, true_poses[:, :1].expand_as(true_poses)).numpy()
+        pose[ZERO_MOTION] = _window_mse(still, short)
     return {
         "vehicle": log.meta.vehicle_id or "?",
         "world": log.meta.world_id,
         "transitions": {"fit": int(fit.sum()), "score": int(score.sum())},
+        "windows": len(starts),
         "r2": r2,
+        "window_pose_mse": pose,
     }
 
 
-def history_study(logs: Sequence[Log], lags: int = 2, seed: int = 0) -> list[dict[str, Any]]:
+def history_study(
+    logs: Sequence[Log], lags: int = 2, seed: int = 0, horizon: int = 64, short: int = 16
+) -> list[dict[str, Any]]:
     """:func:`probe_log` of every log."""
     if not logs:
         raise ValueError("no logs to probe")
-    return [probe_log(log, lags, seed) for log in logs]
+    return [probe_log(log, lags, seed, horizon, short) for log in logs]
 
 
-def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
-    """Per history length and component: median, min and max of the held-out R^2 over the logs."""
-    out: dict[str, dict[str, dict[str, float]]] = {}
+def summarize(rows: Sequence[dict[str, Any]], seed: int = 0) -> dict[str, Any]:
+    """``r2``: per history length and component, median, min and max of the held-out R^2 over the logs.
+    ``rollout``: the windows of every log pooled (those where every model's rollout stayed finite); per
+    history length (and zero motion) the mean pose MSE over the horizon and its first steps, and for each
+    history length above 0 the paired difference from the paper's state (mean and 95% bootstrap
+    interval, :func:`paired_difference`)."""
+    r2: dict[str, dict[str, dict[str, float]]] = {}
     for history in rows[0]["r2"]:
-        out[history] = {}
+        r2[history] = {}
         for c in COMPONENTS:
             values = np.array([r["r2"][history][c] for r in rows])
-            out[history][c] = {
+            r2[history][c] = {
                 "median": round(float(np.median(values)), 4),
                 "min": round(float(values.min()), 4),
                 "max": round(float(values.max()), 4),
             }
-    return out
+    scored = [r for r in rows if r["windows"]]
+    models = list(scored[0]["window_pose_mse"]) if scored else []
+    pooled = {
+        (model, part): np.concatenate(
+            [np.array(r["window_pose_mse"][model][part], dtype=np.float64) for r in scored]
+        )
+        for model in models
+        for part in ("horizon", "short")
+    }
+    finite = np.logical_and.reduce([np.isfinite(v) for v in pooled.values()]) if pooled else np.zeros(0, bool)
+    rollout: dict[str, Any] = {
+        "windows": int(finite.sum()),
+        # windows left out of the pooled figures because this model's rollout diverged there
+        "diverged": {m: int((~np.isfinite(pooled[m, "horizon"])).sum()) for m in models},
+    }
+    if rollout["windows"] >= 2:
+        for part in ("horizon", "short"):
+            kept = {m: pooled[m, part][finite] for m in models}
+            rollout[part] = {m: round(float(v.mean()), 4) for m, v in kept.items()}
+            rollout[f"{part}_paired_vs_0"] = {
+                m: {k: round(d, 4) for k, d in paired_difference(v, kept["0"], seed).items()}
+                for m, v in kept.items()
+                if m not in ("0", ZERO_MOTION)
+            }
+    return {"r2": r2, "rollout": rollout}
 
 
 def plot(
-    rows: Sequence[dict[str, Any]], path: Path, components: Sequence[str] = ("dx", "dy", "dyaw")
+    rows: Sequence[dict[str, Any]],
+    summary: dict[str, Any],
+    path: Path,
+    components: Sequence[str] = ("dx", "dy", "dyaw"),
 ) -> None:
-    """One panel per component: each log's held-out R^2 against the number of previous steps added."""
+    """One panel per component, each log's held-out R^2 against the number of previous steps added; a
+    last panel with the pooled rollout pose MSE relative to the paper's state (:func:`summarize`)."""
     histories = [int(h) for h in rows[0]["r2"]]
-    fig, axes = plt.subplots(1, len(components), figsize=(4.2 * len(components), 3.6), squeeze=False)
-    for ax, c in zip(axes[0], components, strict=True):
+    fig, axes = plt.subplots(1, len(components) + 1, figsize=(4.2 * (len(components) + 1), 3.6))
+    for ax, c in zip(axes, components, strict=False):
         for r in rows:
             ax.plot(histories, [r["r2"][str(h)][c] for h in histories], color="0.6", lw=0.8, marker=".")
         median = [np.median([r["r2"][str(h)][c] for r in rows]) for h in histories]
         ax.plot(histories, median, color="C0", lw=2.2, marker="o", label="median over logs")
+        ax.set_title(f"{c}: held-out one-step R$^2$")
+    axes[0].legend(loc="lower right")
+    ax = axes[-1]
+    rollout = summary["rollout"]
+    for i, part in enumerate(p for p in ("short", "horizon") if p in rollout):
+        base = rollout[part]["0"]
+        ax.plot(
+            histories,
+            [100 * (rollout[part][str(h)] / base - 1) for h in histories],
+            color=f"C{i + 1}",
+            lw=2.2,
+            marker="o",
+            label=f"{'first steps' if part == 'short' else 'whole horizon'} (paper's state: {base:.3f})",
+        )
+    ax.axhline(0, color="0.4", lw=0.8)
+    ax.set_ylabel("% change of the pooled mean")
+    ax.set_title(f"linear rollouts, pose MSE ({rollout['windows']} windows)")
+    ax.legend(loc="lower left", fontsize=8)
+    for ax in axes:
         ax.set_xticks(histories)
         ax.set_xlabel("previous steps in the features")
-        ax.set_title(f"{c}: held-out one-step R$^2$")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
