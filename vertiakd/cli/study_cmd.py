@@ -6,10 +6,10 @@ paper's state leaves out of a one-step increment, :mod:`vertiakd.experiments.his
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import typer
 
@@ -46,6 +46,26 @@ def _is_training_data(console: Console, bundle: Bundle, data: Path) -> bool:
     return same
 
 
+def _write_study(
+    console: Console,
+    out: Path,
+    name: str,
+    doc: Any,
+    draw: Callable[[Path], None] | None = None,
+    note: str = "",
+) -> None:
+    """``OUT/NAME.json`` (and ``OUT/NAME.png`` drawn by ``draw``), then a line saying what was written."""
+    import json
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / f"{name}.json"]
+    written[0].write_text(json.dumps(doc, indent=2) + "\n")
+    if draw is not None:
+        written.append(out / f"{name}.png")
+        draw(written[1])
+    console.print(f"wrote {' and '.join(map(str, written))}{note}")
+
+
 def _metres(value: float) -> str:
     return f"{value:.2e}" if value < 1e-3 else f"{value:.3f}"
 
@@ -61,8 +81,6 @@ def divergence(
     """Distance (m) and Table I's pose MSE between trajectories at 1, 2, 4 and 6.4 s: a 1 um start offset
     and a 0.1% mass change against mass, tyre friction, springs and surface class; then roll, pitch and
     suspension statistics per arm."""
-    import json
-
     from rich.console import Console
     from rich.progress import Progress
     from rich.table import Table
@@ -131,11 +149,8 @@ def divergence(
         )
     console.print(stats)
 
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "divergence.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot(result, out / "divergence.png")
     redrawn = f"; {result.redrawn} trials redrawn after leaving the map" if result.redrawn else ""
-    console.print(f"wrote {out / 'divergence.json'} and {out / 'divergence.png'}{redrawn}")
+    _write_study(console, out, "divergence", summary, lambda path: plot(result, path), redrawn)
 
 
 @study_app.command("identification")
@@ -148,8 +163,6 @@ def identification(
 ) -> None:
     """Each training vehicle as if it were new: where its own descriptors rank, the SWD weight they get,
     how many descriptors are retained and the weights' effective number (1 / sum w^2)."""
-    import json
-
     from rich.console import Console
     from rich.table import Table
 
@@ -190,7 +203,6 @@ def identification(
             f"{v['retained_min']}-{v['retained_max']}, effective number "
             f"{v['effective_min']:.1f}-{v['effective_max']:.1f}"
         )
-    out.mkdir(parents=True, exist_ok=True)
     doc = {
         "bundle": bundle.version,
         "data": str(data),
@@ -200,8 +212,7 @@ def identification(
         "summary": summary,
         "rows": rows,
     }
-    (out / "identification.json").write_text(json.dumps(doc, indent=2) + "\n")
-    console.print(f"wrote {out / 'identification.json'}")
+    _write_study(console, out, "identification", doc)
 
 
 @study_app.command("transfer")
@@ -215,8 +226,6 @@ def transfer(
 ) -> None:
     """Each training vehicle as if the library had none of its descriptors: VertiAKD's pose MSE against
     the best retained descriptor, the top-weighted one and the vehicle's own descriptors."""
-    import json
-
     from rich.console import Console
     from rich.table import Table
 
@@ -259,7 +268,6 @@ def transfer(
             f"steps), the top-weighted one on {v['beats_top_weighted']}; the vehicle's own descriptors beat "
             f"every other on {v['own_beats_others']} ({v['own_beats_others_short']} over {SHORT_HORIZON})"
         )
-    out.mkdir(parents=True, exist_ok=True)
     doc = {
         "bundle": bundle.version,
         "data": str(data),
@@ -272,9 +280,7 @@ def transfer(
         "summary": summary,
         "rows": rows,
     }
-    (out / "transfer.json").write_text(json.dumps(doc, indent=2) + "\n")
-    plot(rows, out / "transfer.png")
-    console.print(f"wrote {out / 'transfer.json'} and {out / 'transfer.png'}")
+    _write_study(console, out, "transfer", doc, lambda path: plot(rows, path))
 
 
 @study_app.command("history")
@@ -289,8 +295,6 @@ def history(
     """Held-out one-step R^2 of each increment (dx, dy, dz, droll, dpitch, dyaw) from the paper's state
     and control, then with the previous steps' speed, yaw rate and control, and the pose MSE of those
     linear models rolled out: what x_t leaves out."""
-    import json
-
     from rich.console import Console
     from rich.table import Table
 
@@ -336,8 +340,11 @@ def history(
                 paired("short", model),
             )
         console.print(table)
-    out.mkdir(parents=True, exist_ok=True)
     doc = {"data": str(data), "lags": lags, "horizon": horizon, "short": short, "seed": seed}
-    (out / "history.json").write_text(json.dumps({**doc, "summary": summary, "rows": rows}, indent=2) + "\n")
-    plot(rows, summary, out / "history.png")
-    console.print(f"wrote {out / 'history.json'} and {out / 'history.png'}")
+    _write_study(
+        console,
+        out,
+        "history",
+        {**doc, "summary": summary, "rows": rows},
+        lambda path: plot(rows, summary, path),
+    )

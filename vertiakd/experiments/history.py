@@ -33,21 +33,13 @@ import torch
 from vertiakd.config import DT
 from vertiakd.experiments.prediction import paired_difference
 from vertiakd.frames import compose
-from vertiakd.function_encoder import pose_errors, ridge_coefficients
+from vertiakd.function_encoder import increment_targets, pose_errors, ridge_coefficients
 from vertiakd.logs import Log
 
 COMPONENTS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw")  # increment_targets' columns (m, rad)
 _ROLL, _PITCH, _YAW_RATE, _SPEED = 3, 4, 6, 7  # columns of x_t
 RIDGE = 1e-3  # lambda per fitting transition, on z-scored regressors
 ZERO_MOTION = "zero motion"  # the rollout rows' reference: the pose held at the start of the window
-
-
-def _targets(log: Log) -> np.ndarray:
-    """(N, 6) float64 increments x_{t+1} - s0 (the numpy twin of ``increment_targets``)."""
-    y = log.x_next.astype(np.float64)
-    y[:, 3] -= log.x[:, _ROLL]
-    y[:, 4] -= log.x[:, _PITCH]
-    return y
 
 
 History = list[tuple[np.ndarray, np.ndarray, np.ndarray]]  # per lag k: speed, yaw rate (W,), u (W, 2)
@@ -70,8 +62,12 @@ def _columns(
     return np.stack(columns, axis=1)
 
 
-def _history(log: Log, rows: np.ndarray, lags: int) -> History:
-    x, u = log.x.astype(np.float64), log.u.astype(np.float64)
+def _float64(log: Log) -> tuple[np.ndarray, np.ndarray]:
+    return log.x.astype(np.float64), log.u.astype(np.float64)
+
+
+def _history(x: np.ndarray, u: np.ndarray, rows: np.ndarray, lags: int) -> History:
+    """Speed, yaw rate and control of steps t - 1 .. t - ``lags`` of the rows t (x (N, 8), u (N, 2))."""
     return [(x[rows - k, _SPEED], x[rows - k, _YAW_RATE], u[rows - k]) for k in range(1, lags + 1)]
 
 
@@ -79,14 +75,14 @@ def features(log: Log, rows: np.ndarray, lags: int) -> np.ndarray:
     """(len(rows), 9 + 4 * lags) regressors of the transitions ``rows`` (:func:`_columns` of x_t, u_t and
     steps t - 1 .. t - ``lags``). Every row needs ``lags`` earlier rows in its episode
     (:func:`usable_rows`)."""
-    x, u = log.x.astype(np.float64), log.u.astype(np.float64)
+    x, u = _float64(log)
     return _columns(
         x[rows, _ROLL],
         x[rows, _PITCH],
         x[rows, _YAW_RATE],
         x[rows, _SPEED],
         u[rows],
-        _history(log, rows, lags),
+        _history(x, u, rows, lags),
     )
 
 
@@ -153,8 +149,8 @@ def fit_ridge(F: np.ndarray, y: np.ndarray, lam: float = RIDGE) -> LinearModel:
 def rollout_starts(log: Log, rows: np.ndarray, horizon: int, lags: int) -> np.ndarray:
     """Starts of non-overlapping windows of ``horizon`` transitions among ``rows``, each with ``lags``
     earlier steps in its episode."""
-    usable = set(usable_rows(log, lags).tolist()) & set(rows.tolist())
-    return np.array([r for r in log.window_starts(horizon, horizon) if r in usable], dtype=np.int64)
+    usable = np.intersect1d(usable_rows(log, lags), rows)
+    return np.intersect1d(log.window_starts(horizon, horizon), usable).astype(np.int64)
 
 
 def linear_rollout(model: LinearModel, log: Log, starts: np.ndarray, horizon: int, lags: int) -> np.ndarray:
@@ -162,9 +158,9 @@ def linear_rollout(model: LinearModel, log: Log, starts: np.ndarray, horizon: in
     earlier steps) at each start with the recorded controls: each predicted increment gives the next
     state as a function encoder's rollout does (:func:`vertiakd.function_encoder.next_state`: roll and
     pitch absolute, yaw rate dyaw / dt, speed dx / dt), and the pose is composed step by step."""
-    x, u = log.x.astype(np.float64), log.u.astype(np.float64)
+    x, u = _float64(log)
     roll, pitch, w, v = (x[starts, c] for c in (_ROLL, _PITCH, _YAW_RATE, _SPEED))
-    history = _history(log, starts, lags)
+    history = _history(x, u, starts, lags)
     pose = torch.from_numpy(log.pose[starts])
     predicted = []
     with np.errstate(over="ignore", invalid="ignore"):  # a diverging rollout may overflow: _window_mse
@@ -177,9 +173,13 @@ def linear_rollout(model: LinearModel, log: Log, starts: np.ndarray, horizon: in
             predicted.append(pose)
             history = [(v, w, ut), *history[:-1]] if lags else []
             roll, pitch, w, v = step[:, 3], step[:, 4], step[:, 5] / DT, step[:, 0] / DT
+    return pose_errors(*_true_path(log, starts, horizon), torch.stack(predicted, 1)).numpy()
+
+
+def _true_path(log: Log, starts: np.ndarray, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The recorded world poses (W, horizon, 6) and x_{t+1} (W, horizon, 6) of the windows at ``starts``."""
     window = starts[:, None] + np.arange(horizon)
-    truth = torch.from_numpy(log.x_next[window].astype(np.float64))
-    return pose_errors(torch.from_numpy(log.pose[window]), truth, torch.stack(predicted, 1)).numpy()
+    return torch.from_numpy(log.pose[window]), torch.from_numpy(log.x_next[window].astype(np.float64))
 
 
 def _window_mse(errors: np.ndarray, short: int) -> dict[str, list[float | None]]:
@@ -215,7 +215,8 @@ def probe_log(log: Log, lags: int = 2, seed: int = 0, horizon: int = 64, short: 
             f"more than the {n_features} regressors"
         )
     starts = rollout_starts(log, rows[score], horizon, lags)
-    y = _targets(log)[rows]
+    x64, x_next64 = (torch.from_numpy(a.astype(np.float64)) for a in (log.x, log.x_next))
+    y = increment_targets(x64, x_next64).numpy()[rows]
     r2: dict[str, Any] = {}
     pose: dict[str, Any] = {}
     for history in range(lags + 1):
@@ -227,9 +228,7 @@ def probe_log(log: Log, lags: int = 2, seed: int = 0, horizon: int = 64, short: 
         if len(starts):
             pose[str(history)] = _window_mse(linear_rollout(model, log, starts, horizon, history), short)
     if len(starts):
-        window = starts[:, None] + np.arange(horizon)
-        true_poses = torch.from_numpy(log.pose[window])
-        truth = torch.from_numpy(log.x_next[window].astype(np.float64))
+        true_poses, truth = _true_path(log, starts, horizon)
         still = pose_errors(true_poses, truth, true_poses[:, :1].expand_as(true_poses)).numpy()
         pose[ZERO_MOTION] = _window_mse(still, short)
     return {
