@@ -59,7 +59,7 @@ def _worker(bundle: str, data: str, steps: int) -> list[float]:
     # The encoder's training split, whose windows the descriptor labels belong to (as in train()).
     train_w, _ = training_windows(dataset.logs, feats, cfg).split(cfg.encoder.val_fraction, cfg.seed)
     groups = descriptor_groups(
-        Rows.build(dataset.logs, feats),
+        Rows.build(dataset.logs, feats, models.basis.history),
         train_w.starts,
         models.descriptors.arrays["labels"],
         cfg.encoder.window,

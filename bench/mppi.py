@@ -53,9 +53,9 @@ from client.costs import POSE_DIM, NavigationCost, ReferencePath
 from client.dynamics import FunctionEncoderDynamics
 from client.mppi import MPPI, Dynamics, MPPIConfig
 from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder
-from vertiakd.config import DT, NEXT_STATE_DIM, STATE_DIM, preset
+from vertiakd.config import DT, NEXT_STATE_DIM, preset
 from vertiakd.frames import compose
-from vertiakd.function_encoder import TerrainConditionedBasis, initial_state, next_state
+from vertiakd.function_encoder import TerrainConditionedBasis, advance, initial_state, input_dim
 from vertiakd.heap import retain_heap
 from vertiakd.integrators import rk4_step
 from vertiakd.patches import GridMap, patch_offsets
@@ -75,9 +75,10 @@ HIDDEN = 64
 TERRAIN_CHANNELS = 16
 MAP_CELLS = 128  # per side of the local feature map
 MAP_RESOLUTION = 0.2  # m per cell: a 25.6 m map around the vehicle covers a 2 s horizon at 5 m/s
-PACKED_DIM = POSE_DIM + STATE_DIM  # the client's sample state [world pose (6), x_t (8)]
-HELD_INPUTS = STATE_DIM + 2 + TERRAIN_CHANNELS  # x_t, u, terrain: held over a step (zero-order hold)
-MLP_INPUTS = NEXT_STATE_DIM + HELD_INPUTS  # 32
+X_DIM = input_dim(preset("quick").function_encoder.history)  # the basis' state input x_in (8 + 2H)
+PACKED_DIM = POSE_DIM + X_DIM  # the client's sample state [world pose (6), x_in]
+HELD_INPUTS = X_DIM + 2 + TERRAIN_CHANNELS  # x_in, u, terrain: held over a step (zero-order hold)
+MLP_INPUTS = NEXT_STATE_DIM + HELD_INPUTS
 
 
 def _linear(n_basis: int, fan_in: int, fan_out: int, gen: torch.Generator) -> Tensor:
@@ -87,17 +88,19 @@ def _linear(n_basis: int, fan_in: int, fan_out: int, gen: torch.Generator) -> Te
 
 
 def _split(state: Tensor) -> tuple[Tensor, Tensor]:
-    """Packed states (K, 14) -> world poses (K, 6) and body states x_t (K, 8)."""
+    """Packed states (K, 6 + X_DIM) -> world poses (K, 6) and state inputs x_in (K, X_DIM)."""
     return state[:, :POSE_DIM], state[:, POSE_DIM:]
 
 
-def _advance(pose: Tensor, x_next: Tensor) -> Tensor:
-    """Packed next state (K, 14) from the world pose (K, 6) and the predicted x_{t+1} (K, 6)."""
-    return torch.cat([compose(pose, x_next), next_state(x_next, DT)], 1)
+def _advance(pose: Tensor, x: Tensor, x_next: Tensor) -> Tensor:
+    """Packed next state from the world pose (K, 6), state input x_in (K, X_DIM) and predicted x_{t+1}
+    (K, 6)."""
+    return torch.cat([compose(pose, x_next), advance(x, x_next, DT)], 1)
 
 
 class ProxyDynamics:
-    """``(state (K, 14), u (K, 2), t) -> state (K, 14)``: 8 batched tanh MLPs 32-64-64-6 with RK4."""
+    """``(state (K, n), u (K, 2), t) -> state (K, n)``: 8 batched tanh MLPs (6 + 26 + X_DIM)-64-64-6
+    with RK4."""
 
     def __init__(self, seed: int = 0) -> None:
         gen = torch.Generator().manual_seed(seed)
@@ -117,7 +120,7 @@ class ProxyDynamics:
     def __call__(self, state: Tensor, u: Tensor, t: int) -> Tensor:
         pose, x = _split(state)
         e = self.terrain.sample(pose[:, 0], pose[:, 1])  # (K, 16) at the predicted positions
-        held = torch.cat([x, u, e], 1).expand(N_BASIS, -1, -1)  # (8, K, 26)
+        held = torch.cat([x, u, e], 1).expand(N_BASIS, -1, -1)  # (8, K, HELD_INPUTS)
         h_in = torch.baddbmm(self.b_in, held, self.w_held)  # (8, K, 64), once per step
 
         def rates(s: Tensor) -> Tensor:  # ODE state (8, K, 6) -> ds/dt (8, K, 6)
@@ -128,7 +131,7 @@ class ProxyDynamics:
         s0 = initial_state(x)  # (K, 6)
         increments = rk4_step(rates, s0.expand(N_BASIS, -1, -1), DT) - s0  # (8, K, 6)
         x_next = s0 + torch.einsum("b,bkj->kj", self.alpha, increments)
-        return _advance(pose, x_next)
+        return _advance(pose, x, x_next)
 
     @staticmethod
     def flops_per_sample_step() -> tuple[int, int]:
@@ -175,7 +178,7 @@ class EncoderDynamics:
         pose, x = _split(state)
         h = self.basis.features(x, u, *self._crop(pose))
         G = self.basis.increments(x, h)  # (K, 6, K_b)
-        return _advance(pose, initial_state(x) + G @ self.alpha)
+        return _advance(pose, x, initial_state(x) + G @ self.alpha)
 
 
 def client_dynamics(seed: int = 0) -> tuple[FunctionEncoderDynamics, Callable[[], None]]:

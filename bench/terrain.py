@@ -32,7 +32,7 @@ from sim.node import LocalMapper
 from vertiakd.bundle import Bundle
 from vertiakd.dataset import Dataset
 from vertiakd.frames import compose
-from vertiakd.function_encoder import rollout
+from vertiakd.function_encoder import rollout, with_history
 from vertiakd.patches import GridMap
 from vertiakd.pipeline import MapTerrain, TrainedModels
 
@@ -70,7 +70,13 @@ def run(seed: int = 0) -> dict[str, Any]:
             [torch.from_numpy(getattr(dataset.logs[i], name)[s : s + HORIZON]).float() for i, s in picked]
         )
 
-    x, u, x_next, poses = rows("x"), rows("u"), rows("x_next"), rows("pose")
+    def state_inputs(i: int) -> torch.Tensor:  # (T, 8 + 2H) of log i
+        log = dataset.logs[i]
+        x = torch.from_numpy(log.x).float()
+        return with_history(x, torch.from_numpy(log.episode), models.basis.history)
+
+    x = torch.stack([state_inputs(i)[s : s + HORIZON] for i, s in picked])
+    u, x_next, poses = rows("u"), rows("x_next"), rows("pose")
     worlds = [dataset.logs[i].meta.world_id for i, _ in picked]
     truth = compose(poses, x_next)[..., :2]  # (W, T, 2) true positions after each step
     threads = torch.get_num_threads()

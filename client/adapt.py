@@ -6,6 +6,9 @@ with ``u_t`` the control the vehicle applied during the step (``StateMsg.u`` of 
 terrain patches cropped at ``pose_t`` from the newest local map, so that a run is recorded in the log
 format the server and the trainer read. A missing state (a stopped stream) starts a new log episode.
 
+:func:`state_input` is the basis' state input of the newest state received, with the rates of the
+states before it (:func:`vertiakd.function_encoder.with_history`), what MPPI starts its rollouts from.
+
 :class:`OnlineAdaptation` is Algorithm 1 on the vehicle: every transition's basis outputs G (6, K_b) on
 its own recorded patch (the exact terrain of training) and targets y go to :class:`vertiakd.rls.RLS`,
 which updates alpha every B accepted transitions. With ``enabled=False`` the prior stays fixed and
@@ -14,6 +17,8 @@ only the one-step prediction error is tracked, so the two can be compared on the
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,12 +28,26 @@ import torch
 from vertiakd.autoencoder import TerrainEncoder
 from vertiakd.config import DT, PatchConfig
 from vertiakd.frames import relative_motion
-from vertiakd.function_encoder import TerrainConditionedBasis, combine, increment_targets
+from vertiakd.function_encoder import TerrainConditionedBasis, combine, increment_targets, with_history
 from vertiakd.logs import Log, LogMeta, make_log
 from vertiakd.patches import GridMap, crop_patches
 from vertiakd.pipeline import TrainedModels
 from vertiakd.rls import RLS
 from vertiakd.wire import LocalMapMsg, StateMsg
+
+
+def state_input(states: Sequence[StateMsg], history: int) -> np.ndarray:
+    """The basis' state input (8 + 2H,) float32 of ``states[-1]``, its history from the states received
+    before it; a gap in seq or a new episode ends the history (as a new log episode does)."""
+    if not states:
+        raise ValueError("state_input needs at least one state")
+    tail = [states[-1]]
+    for state in reversed(states[:-1]):
+        if len(tail) > history or state.seq != tail[-1].seq - 1 or state.episode != tail[-1].episode:
+            break
+        tail.append(state)
+    x = torch.from_numpy(np.stack([s.x for s in reversed(tail)]).astype(np.float32))
+    return with_history(x, torch.zeros(len(tail), dtype=torch.long), history)[-1].numpy()
 
 
 @dataclass(frozen=True)
@@ -136,6 +155,8 @@ class OnlineAdaptation:
     ):
         self.basis, self.terrain, self.rls, self.enabled = basis, terrain, rls, enabled
         self.errors: list[float] = []  # m, one-step position error of each transition before it is used
+        # x_t of the latest transitions of the current log episode, whose rates are the next one's history
+        self._recent: deque[Transition] = deque(maxlen=basis.history + 1)
 
     @classmethod
     def from_models(cls, models: TrainedModels, alpha_prior: Any, enabled: bool = True) -> OnlineAdaptation:
@@ -158,7 +179,11 @@ class OnlineAdaptation:
     def observe(self, transition: Transition) -> bool:
         """Score and (when enabled) learn from one transition; True when alpha changed."""
         feats = self.terrain.embed_raw(transition.elev_patch[None], transition.rgb_patch[None])
-        x = torch.from_numpy(transition.x)[None]
+        if self._recent and self._recent[-1].episode != transition.episode:
+            self._recent.clear()
+        self._recent.append(transition)
+        x = torch.from_numpy(np.stack([r.x for r in self._recent]))
+        x = with_history(x, torch.zeros(len(x), dtype=torch.long), self.basis.history)[-1:]
         G = self.basis(x, torch.from_numpy(transition.u)[None], feats.elev, feats.sem)  # (1, 6, K_b)
         y = increment_targets(x.to(G), torch.from_numpy(transition.x_next)[None].to(G))
         residual = combine(G, torch.from_numpy(self.rls.alpha)) - y

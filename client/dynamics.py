@@ -1,10 +1,11 @@
 """The function encoder as MPPI dynamics, with cheap terrain conditioning from the vehicle's local map.
 
 State packing (what :class:`client.mppi.MPPI` carries for every sample):
-``[world pose (6), x_t (8)]`` = ``[x, y, z, roll, pitch, yaw, 0, 0, 0, roll, pitch, 0, yaw_rate, v]``
-(m, rad, rad/s, m/s), plus, for :class:`FunctionEncoderDynamics` built with ``variance=True``, the
-predictive variance ``diag(G P G^T)`` (6) of the step that led to the state, for
-``[dx, dy, dz, droll, dpitch, dyaw]`` (m^2, rad^2).
+``[world pose (6), x_in (8 + 2H)]`` = ``[x, y, z, roll, pitch, yaw, 0, 0, 0, roll, pitch, 0, yaw_rate, v,
+yaw_rate_{t-1}, v_{t-1}, ...]`` (m, rad, rad/s, m/s): the basis' state input with the rates of its
+``history`` earlier states (:func:`vertiakd.function_encoder.with_history`), plus, for
+:class:`FunctionEncoderDynamics` built with ``variance=True``, the predictive variance ``diag(G P G^T)``
+(6) of the step that led to the state, for ``[dx, dy, dz, droll, dpitch, dyaw]`` (m^2, rad^2), last.
 
 Terrain conditioning
 --------------------
@@ -38,14 +39,12 @@ from torch import Tensor, nn
 from vertiakd.autoencoder import TerrainEncoder
 from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, PatchConfig
 from vertiakd.frames import compose
-from vertiakd.function_encoder import FoldedWeights, TerrainConditionedBasis, initial_state, next_state
+from vertiakd.function_encoder import FoldedWeights, TerrainConditionedBasis, advance, initial_state
 from vertiakd.patches import GridMap, normalize_elevation, normalize_rgb, patch_offsets
 from vertiakd.tracing import trace
 from vertiakd.wire import POSE_DIM
 
-PACKED_DIM = POSE_DIM + STATE_DIM  # [world pose (6), x_t (8)]
-VARIANCE_DIM = NEXT_STATE_DIM  # diag(G P G^T) of the step's increment
-_DX, _DY = PACKED_DIM, PACKED_DIM + 1  # columns of the planar variance in a packed state with variance
+VARIANCE_DIM = NEXT_STATE_DIM  # diag(G P G^T) of the step's increment, the last columns when carried
 
 
 def _check(t: Tensor, shape: tuple[int | None, ...], name: str) -> None:
@@ -172,6 +171,7 @@ class _Step(nn.Module):
     def __init__(self, basis: TerrainConditionedBasis, offsets: Tensor, cell_m: float, yaw_bins: int):
         super().__init__()
         self.basis, self.cell_m, self.yaw_bins = basis, cell_m, yaw_bins
+        self.packed_dim = POSE_DIM + basis.state_dim
         self.register_buffer("offsets", offsets)
         # The basis is fixed on the vehicle (RLS adapts alpha only): fold its weights once, not per step.
         with torch.no_grad():
@@ -180,14 +180,14 @@ class _Step(nn.Module):
     def forward(
         self, state: Tensor, u: Tensor, alpha: Tensor, covariance: Tensor, atlas: Tensor, centre: Tensor
     ) -> Tensor:
-        pose, x = state[:, :POSE_DIM], state[:, POSE_DIM:PACKED_DIM]
+        pose, x = state[:, :POSE_DIM], state[:, POSE_DIM : self.packed_dim]
         feats = read_features(atlas, centre, pose, self.offsets, self.cell_m, self.yaw_bins)
         c = feats.shape[1] // 2
         h = self.basis.features(x, u, feats[:, :c], feats[:, c:])
         G = self.basis.increments(x, h, self.folded)  # (K, 6, K_b)
         x_next = initial_state(x) + G @ alpha
-        parts = [compose(pose, x_next), next_state(x_next, DT)]
-        if state.shape[1] > PACKED_DIM:
+        parts = [compose(pose, x_next), advance(x, x_next, DT)]
+        if state.shape[1] > self.packed_dim:
             parts.append(((G @ covariance) * G).sum(-1))  # diag(G P G^T), (K, 6)
         return torch.cat(parts, 1)
 
@@ -195,7 +195,8 @@ class _Step(nn.Module):
 class FunctionEncoderDynamics:
     """``(state (K, n), u (K, 2), t) -> state (K, n)``: one function-encoder step for every sample.
 
-    ``n = 14`` (pose, x_t), or ``20`` with ``variance=True``, where each state ends in ``diag(G P G^T)``
+    ``n = 6 + 8 + 2H`` (pose, x_in: :attr:`packed_dim`), plus 6 with ``variance=True``, where each state
+    ends in ``diag(G P G^T)``
     (6) of the step that led to it, P being ``covariance``. Call :meth:`set_map` with the vehicle's
     local map and pose before rolling out (once per control step); ``alpha`` (K_b,) and ``covariance``
     (K_b, K_b) may be replaced at any time (RLS updates them).
@@ -217,7 +218,8 @@ class FunctionEncoderDynamics:
     ) -> None:
         self.basis, self.terrain, self.patch = basis.eval(), terrain.eval(), patch
         self.variance, self.yaw_bins, self.trace = variance, yaw_bins, trace
-        self.state_dim = PACKED_DIM + (VARIANCE_DIM if variance else 0)
+        self.packed_dim = POSE_DIM + basis.state_dim  # [world pose (6), x_in (8 + 2H)]
+        self.state_dim = self.packed_dim + (VARIANCE_DIM if variance else 0)
         k = basis.n_basis
         self.alpha = alpha
         self.covariance = torch.zeros(k, k)
@@ -261,11 +263,12 @@ class FunctionEncoderDynamics:
             self._step = _Step(self.basis, self.field.offsets, self.field.cell_m, self.yaw_bins)
 
     def pack(self, pose: Tensor, x: Tensor) -> Tensor:
-        """The packed state (n,) of a vehicle at world pose (6,) with x_t (8,) (zero variance)."""
+        """The packed state (n,) of a vehicle at world pose (6,) with the basis' state input x (8 + 2H,)
+        (:func:`vertiakd.function_encoder.with_history`; zero variance)."""
         pose, x = torch.as_tensor(pose, dtype=torch.float32), torch.as_tensor(x, dtype=torch.float32)
         _check(pose, (POSE_DIM,), "pose")
-        _check(x, (STATE_DIM,), "x")
-        return torch.cat([pose, x, pose.new_zeros(self.state_dim - PACKED_DIM)])
+        _check(x, (self.basis.state_dim,), "x")
+        return torch.cat([pose, x, pose.new_zeros(self.state_dim - self.packed_dim)])
 
     @torch.no_grad()
     def __call__(self, state: Tensor, u: Tensor, t: int = 0) -> Tensor:
@@ -290,7 +293,12 @@ class FunctionEncoderDynamics:
 def planar_variance(state: Tensor, u: Tensor, t: int) -> Tensor:
     """Predicted variance of the step's planar displacement, var(dx) + var(dy) (m^2) -> (K,).
 
-    A :data:`client.costs.UncertaintyFn` for states of :class:`FunctionEncoderDynamics` with variance.
+    A :data:`client.costs.UncertaintyFn` for states of :class:`FunctionEncoderDynamics` with variance,
+    which end in the step's variance (6): ``[..., var(dx), var(dy), ...]``.
     """
-    _check(state, (None, PACKED_DIM + VARIANCE_DIM), "state")
-    return state[:, _DX] + state[:, _DY]
+    if state.ndim != 2 or state.shape[1] < POSE_DIM + STATE_DIM + VARIANCE_DIM:
+        raise ValueError(
+            f"state must be (K, n) with n >= {POSE_DIM + STATE_DIM + VARIANCE_DIM} (pose, x_in, variance), "
+            f"got {tuple(state.shape)}"
+        )
+    return state[:, -VARIANCE_DIM] + state[:, 1 - VARIANCE_DIM]

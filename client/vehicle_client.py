@@ -35,7 +35,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from rich.console import Console
 
-from client.adapt import OnlineAdaptation, TransitionRecorder
+from client.adapt import OnlineAdaptation, TransitionRecorder, state_input
 from client.costs import NavigationCost, NavigationCostConfig, ReferencePath
 from client.dynamics import FunctionEncoderDynamics, planar_variance
 from client.link import Link, VehicleLink
@@ -415,7 +415,8 @@ class Navigator:
                 if transition is not None and self.adaptation.observe(transition):
                     self._sync_model()
             newest = received[-1]
-            packed = self.dynamics.pack(torch.tensor(newest.pose), torch.tensor(newest.x))
+            x_in = state_input(received, self.models.basis.history)
+            packed = self.dynamics.pack(torch.tensor(newest.pose), torch.from_numpy(x_in))
             cost.anchor(packed)
             end = end or self._end(newest, first, cost, history)
             local_map = link.local_map
@@ -462,7 +463,8 @@ class Navigator:
         state, local_map = self._first_state(None), self.link.local_map
         if local_map is None:
             return
-        packed = self.dynamics.pack(torch.tensor(state.pose), torch.tensor(state.x))
+        x_in = state_input([state], self.models.basis.history)
+        packed = self.dynamics.pack(torch.tensor(state.pose), torch.from_numpy(x_in))
         self.dynamics.set_map(local_map.grid_map(), packed[:6])
         controller.command(packed)
         controller.reset()

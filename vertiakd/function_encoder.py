@@ -15,6 +15,14 @@ and the least-squares targets are ``y = x_{t+1} - s0`` (:func:`increment_targets
 (m, rad) everywhere: in Eqn. 2, in RLS and in evaluation. Inside the vector field the ODE state enters
 as its translation-invariant part ``[roll, pitch, dyaw]``; position does not.
 
+State input and history
+-----------------------
+The basis reads the paper's x_t (8) extended by the ``[yaw rate, speed]`` of the ``history`` states
+before it, most recent first: ``x_in = [x_t, w_{t-1}, v_{t-1}, ..., w_{t-H}, v_{t-H}]`` (8 + 2H,
+:func:`with_history`). The paper's state holds no acceleration, and this simulator's drivetrain and
+tyres answer a command with a lag that only the previous steps show (``vertiakd study history``);
+``history = 0`` is the paper's state. A rollout carries the history forward (:func:`advance`).
+
 Terrain
 -------
 Elevation and semantic autoencoder features arrive as spatial maps (N, C, H, W) (preset
@@ -56,7 +64,8 @@ _YAW_RATE, _SPEED = 6, 7  # columns of x_t
 def _check_shape(t: Tensor, shape: tuple[int | None, ...], name: str) -> None:
     """Raise a ValueError naming ``name`` unless ``t`` has ``shape`` (None matches any size)."""
     if t.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape, strict=True)):
-        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        dims = ", ".join("*" if s is None else str(s) for s in shape)
+        want = f"({dims},)" if len(shape) == 1 else f"({dims})"
         raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
 
 
@@ -74,6 +83,38 @@ def initial_state(x: Tensor) -> Tensor:
 def increment_targets(x: Tensor, x_next: Tensor) -> Tensor:
     """Least-squares targets y = x_{t+1} - s0 (..., 6): [dx, dy, dz, droll, dpitch, dyaw] (m, rad)."""
     return x_next - initial_state(x)
+
+
+def input_dim(history: int) -> int:
+    """Width of the basis' state input: x_t (8) and [yaw rate, speed] of ``history`` earlier states."""
+    if history < 0:
+        raise ValueError(f"history must be >= 0 previous steps, got {history}")
+    return STATE_DIM + 2 * history
+
+
+def with_history(x: Tensor, episode: Tensor, history: int) -> Tensor:
+    """The basis' state inputs (T, 8 + 2H) of consecutive states x (T, 8) in episodes (T,) (integer ids).
+
+    Row t is x_t followed by [yaw rate, speed] of x_{t-1}, ..., x_{t-H} of its own episode; before an
+    episode's first state nothing is known of its acceleration, so that state's rates are repeated.
+    """
+    _check_shape(x, (None, STATE_DIM), "x")
+    _check_shape(episode, (x.shape[0],), "episode")
+    input_dim(history)
+    t = torch.arange(x.shape[0])
+    first = torch.ones_like(episode, dtype=torch.bool)
+    first[1:] = episode[1:] != episode[:-1]
+    start = torch.cummax(torch.where(first, t, torch.zeros_like(t)), 0).values  # first row of each episode
+    past = [x[torch.maximum(t - j, start)][:, _YAW_RATE:] for j in range(1, history + 1)]
+    return torch.cat([x, *past], -1)
+
+
+def advance(x_in: Tensor, x_next: Tensor, dt: float = DT) -> Tensor:
+    """The next state input (..., 8 + 2H) of a rollout: x_in (..., 8 + 2H) stepped by a predicted
+    x_{t+1} (..., 6), its history shifted by one step (the oldest state's rates dropped)."""
+    width = x_in.shape[-1] - STATE_DIM
+    past = torch.cat([x_in[..., _YAW_RATE:STATE_DIM], x_in[..., STATE_DIM:]], -1)[..., :width]
+    return torch.cat([next_state(x_next, dt), past.to(x_next)], -1)
 
 
 def next_state(x_next: Tensor, dt: float = DT) -> Tensor:
@@ -100,7 +141,7 @@ FoldedWeights = tuple[Tensor, Tensor, Tensor, Tensor]  # see TerrainConditionedB
 class TerrainConditionedBasis(nn.Module):
     """K_b terrain-conditioned neural-ODE basis functions, evaluated as one batched computation.
 
-    ``forward(x (N, 8), u (N, 2), elev (N, C, H, W), sem (N, C, H, W)) -> G (N, 6, K_b)`` (m, rad).
+    ``forward(x (N, 8 + 2H), u (N, 2), elev (N, C, H, W), sem (N, C, H, W)) -> G (N, 6, K_b)`` (m, rad).
 
     Shared encoders map the state and the control each to ``feature_dim`` features (16); two separate
     cross-attention branches (elevation, semantics) are fused into a ``feature_dim`` terrain feature.
@@ -129,6 +170,7 @@ class TerrainConditionedBasis(nn.Module):
         feature_dim: int = 16,
         dt: float = DT,
         integrator: str = "rk4",
+        history: int = 0,
     ) -> None:
         super().__init__()
         if len(feature_shape) != 3 or min(feature_shape) < 1:
@@ -138,13 +180,14 @@ class TerrainConditionedBasis(nn.Module):
                 f"need n_basis >= 1, hidden >= 2, feature_dim >= 1; got {n_basis}, {hidden}, {feature_dim}"
             )
         get_step(integrator)  # refuse unknown integrators at construction
+        self.history, self.state_dim = int(history), input_dim(history)  # x_in (N, 8 + 2H)
         self.feature_shape = tuple(int(v) for v in feature_shape)
         self.n_basis, self.hidden, self.feature_dim = n_basis, hidden, feature_dim
         self.dt, self.integrator = float(dt), integrator
         channels, tokens = self.feature_shape[0], self.feature_shape[1] * self.feature_shape[2]
         d = feature_dim
 
-        self.state_enc = nn.Linear(STATE_DIM, d)
+        self.state_enc = nn.Linear(self.state_dim, d)
         self.control_enc = nn.Linear(CONTROL_DIM, d)
         # One projection to [keys | values] per branch; positions are added to the keys after projection
         # so that the projection stays per-pixel (see the module docstring).
@@ -170,8 +213,8 @@ class TerrainConditionedBasis(nn.Module):
         self.b_attitude = nn.Parameter(torch.zeros(n_basis, 1, 2))
 
         # Fitted normalisation (fit_normalization); the defaults leave inputs and outputs unscaled.
-        self.register_buffer("x_mean", torch.zeros(STATE_DIM))
-        self.register_buffer("x_std", torch.ones(STATE_DIM))
+        self.register_buffer("x_mean", torch.zeros(self.state_dim))
+        self.register_buffer("x_std", torch.ones(self.state_dim))
         self.register_buffer("ode_mean", torch.zeros(3))  # rad, [roll, pitch, dyaw]
         self.register_buffer("ode_std", torch.ones(3))
         self.register_buffer("rate_scale", torch.ones(NEXT_STATE_DIM))  # m/s, rad/s per output component
@@ -186,7 +229,9 @@ class TerrainConditionedBasis(nn.Module):
     def from_config(
         cls, cfg: FunctionEncoderConfig, feature_shape: tuple[int, int, int]
     ) -> TerrainConditionedBasis:
-        return cls(feature_shape, cfg.n_basis, cfg.hidden, cfg.feature_dim, cfg.dt, cfg.integrator)
+        return cls(
+            feature_shape, cfg.n_basis, cfg.hidden, cfg.feature_dim, cfg.dt, cfg.integrator, cfg.history
+        )
 
     @property
     def spec(self) -> dict[str, Any]:
@@ -198,6 +243,7 @@ class TerrainConditionedBasis(nn.Module):
             "feature_dim": self.feature_dim,
             "dt": self.dt,
             "integrator": self.integrator,
+            "history": self.history,
         }
 
     @torch.no_grad()
@@ -206,12 +252,12 @@ class TerrainConditionedBasis(nn.Module):
     ) -> None:
         """Fit the normalisation buffers from training transitions.
 
-        x (M, 8), x_next (M, 6); optional terrain features elev, sem (M, C, H, W) for per-channel
+        x (M, 8 + 2H), x_next (M, 6); optional terrain features elev, sem (M, C, H, W) for per-channel
         statistics. Outputs are scaled by the RMS rate of each increment component (m/s, rad/s) so that
         every component starts at a comparable scale; a component that never moves in the data (RMS 0)
         gets a negligible output scale. Constant inputs (the zero columns of x_t) keep unit scale.
         """
-        _check_shape(x, (None, STATE_DIM), "x")
+        _check_shape(x, (None, self.state_dim), "x")
         _check_shape(x_next, (x.shape[0], NEXT_STATE_DIM), "x_next")
         if x.shape[0] < 2:
             raise ValueError(f"fit_normalization needs at least 2 transitions, got {x.shape[0]}")
@@ -243,10 +289,10 @@ class TerrainConditionedBasis(nn.Module):
     def features(self, x: Tensor, u: Tensor, elev: Tensor, sem: Tensor) -> Tensor:
         """h = [state features, control features, fused terrain feature] (N, 3 * feature_dim).
 
-        x (N, 8), u (N, 2), terrain feature maps elev and sem (N, C, H, W) (see the module docstring for
-        how the attention runs on their raw channels).
+        x (N, 8 + 2H), u (N, 2), terrain feature maps elev and sem (N, C, H, W) (see the module docstring
+        for how the attention runs on their raw channels).
         """
-        _check_shape(x, (None, STATE_DIM), "x")
+        _check_shape(x, (None, self.state_dim), "x")
         n = x.shape[0]
         _check_shape(u, (n, CONTROL_DIM), "u")
         c, hh, ww = self.feature_shape
@@ -297,7 +343,7 @@ class TerrainConditionedBasis(nn.Module):
         return w_s, b_trunk, w_out, b_out
 
     def increments(self, x: Tensor, h: Tensor, folded: FoldedWeights | None = None) -> Tensor:
-        """Basis outputs G (N, 6, K_b) from x_t (N, 8) and features h (N, 3 * feature_dim).
+        """Basis outputs G (N, 6, K_b) from x_in (N, 8 + 2H) and features h (N, 3 * feature_dim).
 
         ``folded``: :meth:`folded_weights` computed once beforehand, for callers that run a fixed model
         many times (MPPI); by default they are computed from the current parameters.
@@ -318,7 +364,7 @@ class TerrainConditionedBasis(nn.Module):
         return (s1 - s0).permute(1, 2, 0)
 
     def forward(self, x: Tensor, u: Tensor, elev: Tensor, sem: Tensor) -> Tensor:
-        """x (N, 8), u (N, 2), terrain feature maps (N, C, H, W) -> G (N, 6, K_b) (m, rad)."""
+        """x (N, 8 + 2H), u (N, 2), terrain feature maps (N, C, H, W) -> G (N, 6, K_b) (m, rad)."""
         return self.increments(x, self.features(x, u, elev, sem))
 
 
@@ -390,7 +436,7 @@ def predict(
     terrain: TerrainMaps,
     folded: FoldedWeights | None = None,
 ) -> Tensor:
-    """One step: x_t (N, 8), u_t (N, 2), terrain feature maps -> x_{t+1} (N, 6) = s0 + sum_i alpha_i G_i.
+    """One step: x_in (N, 8 + 2H), u_t (N, 2), terrain maps -> x_{t+1} (N, 6) = s0 + sum_i alpha_i G_i.
 
     ``folded``: the basis' :meth:`~TerrainConditionedBasis.folded_weights`, when the caller steps a model
     whose parameters do not change in between (a rollout)."""
@@ -414,12 +460,13 @@ def rollout(
 ) -> Rollout:
     """Autoregressive T-step prediction with the terrain re-read at every predicted pose.
 
-    x0 (N, 8) and pose0 (N, 6) at the start, u_seq (N, T, 2); ``terrain_fn(poses (N, 6))`` returns the
-    feature maps of patches cropped at those poses (``terrain0`` may supply the first step's). Each step
-    predicts x_{t+1}, composes the world pose with :func:`vertiakd.frames.compose`, and forms the next
-    state with :func:`next_state`. Poses reach ``terrain_fn`` detached: the map lookup is an observation.
+    x0 (N, 8 + 2H) (the basis' state input, :func:`with_history`) and pose0 (N, 6) at the start, u_seq
+    (N, T, 2); ``terrain_fn(poses (N, 6))`` returns the feature maps of patches cropped at those poses
+    (``terrain0`` may supply the first step's). Each step predicts x_{t+1}, composes the world pose with
+    :func:`vertiakd.frames.compose`, and forms the next state input with :func:`advance`. Poses reach
+    ``terrain_fn`` detached: the map lookup is an observation.
     """
-    _check_shape(x0, (None, STATE_DIM), "x0")
+    _check_shape(x0, (None, basis.state_dim), "x0")
     n = x0.shape[0]
     _check_shape(pose0, (n, 6), "pose0")
     _check_shape(u_seq, (n, None, CONTROL_DIM), "u_seq")
@@ -432,7 +479,7 @@ def rollout(
         terrain = terrain0 if t == 0 and terrain0 is not None else terrain_fn(pose.detach())
         x_next = predict(basis, alpha, x, u_seq[:, t], terrain, folded)
         pose = compose(pose, x_next)
-        x = next_state(x_next, basis.dt)
+        x = advance(x, x_next, basis.dt)
         preds.append(x_next)
         poses.append(pose)
     return Rollout(torch.stack(preds, 1), torch.stack(poses, 1))
@@ -448,7 +495,7 @@ class TrajectorySegments:
     Terrain features are those of the patches recorded at the true poses.
     """
 
-    x: Tensor  # (M, T, 8) x_t
+    x: Tensor  # (M, T, 8 + 2H) the basis' state input at t (:func:`with_history`)
     u: Tensor  # (M, T, 2) u_t, normalised
     x_next: Tensor  # (M, T, 6) x_{t+1} (m, rad)
     poses: Tensor  # (M, T, 6) world pose at t (m, rad)
@@ -457,8 +504,10 @@ class TrajectorySegments:
     sem: Tensor  # (M, T, C, H, W) semantic features at the true poses
 
     def __post_init__(self) -> None:
-        _check_shape(self.x, (None, None, STATE_DIM), "segments.x")
-        m, t = self.x.shape[:2]
+        _check_shape(self.x, (None, None, None), "segments.x")
+        m, t, width = self.x.shape
+        if width < STATE_DIM or (width - STATE_DIM) % 2:
+            raise ValueError(f"segments.x must be (M, T, 8 + 2H) state inputs, got {tuple(self.x.shape)}")
         _check_shape(self.u, (m, t, CONTROL_DIM), "segments.u")
         _check_shape(self.x_next, (m, t, NEXT_STATE_DIM), "segments.x_next")
         _check_shape(self.poses, (m, t, 6), "segments.poses")
@@ -504,7 +553,7 @@ def _one_step_outputs(
     basis: TerrainConditionedBasis, seg: TrajectorySegments, batch: int
 ) -> tuple[Tensor, Tensor]:
     """Basis outputs (M*T, 6, K_b) on the true transitions of ``seg`` and their targets y (M*T, 6)."""
-    x, u = seg.x.reshape(-1, STATE_DIM), seg.u.reshape(-1, CONTROL_DIM)
+    x, u = seg.x.flatten(0, 1), seg.u.reshape(-1, CONTROL_DIM)
     elev, sem = seg.elev.flatten(0, 1), seg.sem.flatten(0, 1)
     G = torch.cat(
         [
@@ -544,7 +593,8 @@ def _bind_worlds(terrain_fn: WorldTerrainFn, world_ids: tuple[str, ...]) -> Terr
 def _normalization_sample(
     groups: Mapping[str, TrajectorySegments], limit: int, gen: torch.Generator
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Up to ``limit`` random transitions of all groups: x (n, 8), x_next (n, 6), elev, sem (n, C, H, W)."""
+    """Up to ``limit`` random transitions of all groups: x (n, 8 + 2H), x_next (n, 6), elev and sem
+    (n, C, H, W)."""
     per_group = max(1, limit // len(groups))
     parts: list[list[Tensor]] = [[], [], [], []]
     for seg in groups.values():
@@ -577,6 +627,11 @@ def train_function_encoder(
     if not groups:
         raise ValueError("train_function_encoder needs at least one descriptor group")
     for name, seg in groups.items():
+        if seg.x.shape[-1] != input_dim(cfg.history):
+            raise ValueError(
+                f"descriptor {name!r} segments hold state inputs of width {seg.x.shape[-1]}, the basis "
+                f"with history={cfg.history} reads {input_dim(cfg.history)}"
+            )
         if len(seg) < cfg.traj_per_descriptor:
             raise ValueError(
                 f"descriptor {name!r} has {len(seg)} segments, fewer than traj_per_descriptor="

@@ -23,7 +23,7 @@ import json
 import os
 import subprocess
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +48,7 @@ from vertiakd.function_encoder import (
     fit_coefficients,
     refine_coefficients,
     train_function_encoder,
+    with_history,
 )
 from vertiakd.logs import Log
 from vertiakd.mobility import MobilityEncoder
@@ -106,7 +107,7 @@ class MapTerrain:
 class Rows:
     """All logs' transitions concatenated in WindowDataset row order."""
 
-    x: torch.Tensor  # (N, 8)
+    x: torch.Tensor  # (N, 8 + 2H) the basis' state inputs (function_encoder.with_history)
     u: torch.Tensor  # (N, 2)
     x_next: torch.Tensor  # (N, 6)
     pose: torch.Tensor  # (N, 6)
@@ -115,13 +116,22 @@ class Rows:
     world: tuple[str, ...]  # (N,) world id of each row
 
     @classmethod
-    def build(cls, logs: Sequence[Log], feats: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> Rows:
+    def build(
+        cls, logs: Sequence[Log], feats: Sequence[tuple[torch.Tensor, torch.Tensor]], history: int
+    ) -> Rows:
+        """Rows of ``logs`` with their terrain features, each x_t with the rates of ``history`` earlier
+        states of its own log episode."""
+
         def cat(name: str) -> torch.Tensor:
             return torch.from_numpy(np.concatenate([getattr(log, name) for log in logs])).float()
 
         world = tuple(w for log in logs for w in [log.meta.world_id] * len(log))
+        x = [
+            with_history(torch.from_numpy(log.x).float(), torch.from_numpy(log.episode), history)
+            for log in logs
+        ]
         return cls(
-            x=cat("x"),
+            x=torch.cat(x),
             u=cat("u"),
             x_next=cat("x_next"),
             pose=torch.from_numpy(np.concatenate([log.pose for log in logs])).float(),
@@ -295,7 +305,10 @@ class TrainedModels:
     @classmethod
     def from_bundle(cls, bundle: Bundle) -> TrainedModels:
         doc = bundle.document("model")
-        cfg = Preset.model_validate(doc["preset"])
+        # Bundles written before the history setting existed hold a basis of the paper's state.
+        fe_doc = {"history": 0, **doc["preset"]["function_encoder"]}
+        preset_doc = {**doc["preset"], "function_encoder": fe_doc}
+        cfg = Preset.model_validate(preset_doc)
         elev_ae = ConvAutoencoder("elevation", cfg.patch.size, cfg.autoencoder)
         rgb_ae = ConvAutoencoder("rgb", cfg.patch.size, cfg.autoencoder)
         elev_ae.load_state_dict(bundle.tensors("autoencoder_elevation"))
@@ -440,6 +453,50 @@ def training_windows(
     return WindowDataset.from_logs(logs, vectors, cfg.encoder.window, cfg.descriptors.window_stride)
 
 
+REUSABLE_STAGES = ("autoencoders", "encoder", "descriptors")  # what a bundle holds the whole result of
+STAGE_SECTIONS = ("patch", "autoencoder", "encoder", "descriptors")  # preset sections those depend on
+
+
+def seed_stages(
+    ckpt: Checkpoints, keys: Mapping[str, str], bundle: Bundle, cfg: Preset, data_key: str
+) -> None:
+    """Write the checkpoints of :data:`REUSABLE_STAGES` from an earlier bundle under the current ``keys``.
+
+    Allowed only when the bundle was trained on the same dataset with the same seed and the same settings
+    of those stages, so that the stages' inputs are the ones the keys stand for: a later stage (the
+    function encoder, the coefficients) can then be retrained alone, against the very descriptors the
+    bundle was made with, on any machine (a retrain from scratch on another CPU rounds differently from
+    the autoencoders on). Raises a ValueError naming the first thing that differs."""
+    models = TrainedModels.from_bundle(bundle)
+    prov, old = bundle.manifest.provenance, models.preset
+    checks = [
+        ("dataset", prov.get("dataset_sha256"), data_key),
+        ("seed", prov.get("seed"), cfg.seed),
+        *((section, getattr(old, section), getattr(cfg, section)) for section in STAGE_SECTIONS),
+    ]
+    for name, theirs, ours in checks:
+        if theirs != ours:
+            detail = f" ({theirs} != {ours})" if name in ("dataset", "seed") else " settings"
+            raise ValueError(
+                f"bundle {bundle.version[:12]} cannot seed the stages: its {name}{detail} differ"
+            )
+    metrics = bundle.manifest.metrics
+    elev_ae, rgb_ae = models.autoencoders
+    ae = _prefixed("elev", elev_ae.state_dict()) | _prefixed("rgb", rgb_ae.state_dict())
+    arrays, desc_meta = models.descriptors.to_arrays()
+    seeded = {
+        "autoencoders": (ae, dict(metrics.get("autoencoders", {}))),
+        "encoder": (models.encoder.state_dict(), dict(metrics.get("encoder", {}))),
+        "descriptors": (
+            {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
+            {"meta": desc_meta},
+        ),
+    }
+    for stage in REUSABLE_STAGES:
+        tensors, meta = seeded[stage]
+        ckpt.save(stage, keys[stage], tensors, {**meta, "seeded_from": bundle.version})
+
+
 def train(
     data_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
@@ -447,8 +504,12 @@ def train(
     *,
     console: Console | None = None,
     extra_provenance: dict[str, Any] | None = None,
+    reuse: Bundle | None = None,
 ) -> TrainReport:
-    """Run every stage on the dataset at ``data_dir`` and write ``<out_dir>/bundle``."""
+    """Run every stage on the dataset at ``data_dir`` and write ``<out_dir>/bundle``.
+
+    ``reuse``: an earlier bundle whose autoencoders, mobility encoder and descriptors stand in for those
+    stages (:func:`seed_stages`); the function encoder and the coefficients are trained."""
     dataset = Dataset.load(data_dir)
     if dataset.manifest.patch_size != cfg.patch.size:
         raise ValueError(
@@ -463,17 +524,29 @@ def train(
     logs = dataset.logs
     seed = cfg.seed
     progress_cm = progress_display(console)
-    with progress_cm as progress:
-        prog = progress if console is not None else None
-
-        # 1. terrain autoencoders
-        key = _key(
+    stage_keys = {
+        "autoencoders": _key(
             "autoencoders",
             cfg.patch.model_dump_json(),
             cfg.autoencoder.model_dump_json(),
             str(seed),
             data_key,
         )
+    }
+    stage_keys["encoder"] = _key(
+        "encoder",
+        stage_keys["autoencoders"],
+        cfg.encoder.model_dump_json(),
+        cfg.descriptors.model_dump_json(),
+    )
+    stage_keys["descriptors"] = _key("descriptors", stage_keys["encoder"])
+    if reuse is not None:
+        seed_stages(ckpt, stage_keys, reuse, cfg, data_key)
+    with progress_cm as progress:
+        prog = progress if console is not None else None
+
+        # 1. terrain autoencoders
+        key = stage_keys["autoencoders"]
         elev_ae = ConvAutoencoder("elevation", cfg.patch.size, cfg.autoencoder)
         rgb_ae = ConvAutoencoder("rgb", cfg.patch.size, cfg.autoencoder)
         with _timed(seconds, "autoencoders"):
@@ -507,7 +580,7 @@ def train(
         windows = training_windows(logs, feats, cfg)
 
         # 2. mobility encoder
-        key = _key("encoder", key, cfg.encoder.model_dump_json(), cfg.descriptors.model_dump_json())
+        key = stage_keys["encoder"]
         encoder = MobilityEncoder(cfg.encoder, windows.terrain_dim)
         train_w, val_w = windows.split(cfg.encoder.val_fraction, seed)
         with _timed(seconds, "encoder"):
@@ -530,7 +603,7 @@ def train(
         encoder.eval()
 
         # 3. descriptors
-        key = _key("descriptors", key)
+        key = stage_keys["descriptors"]
         with _timed(seconds, "descriptors"):
             hit = ckpt.load("descriptors", key)
             if hit is None:
@@ -569,7 +642,7 @@ def train(
 
         # 4. function encoder and the coefficient library
         key = _key("function_encoder", key, cfg.function_encoder.model_dump_json())
-        rows = Rows.build(logs, feats)
+        rows = Rows.build(logs, feats, cfg.function_encoder.history)
         groups = descriptor_groups(
             rows,
             train_w.starts,
@@ -668,6 +741,7 @@ def train(
         "dataset_sha256": data_key,
         "vehicles": {v.vehicle_id: v.config.label() for v in dataset.manifest.vehicles},
         "worlds": [w.world_id for w in dataset.manifest.worlds],
+        **({"stages_from": {stage: reuse.version for stage in REUSABLE_STAGES}} if reuse else {}),
         **(extra_provenance or {}),
     }
     metrics = {

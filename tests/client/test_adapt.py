@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from client.adapt import OnlineAdaptation, Transition, TransitionRecorder
+from client.adapt import OnlineAdaptation, Transition, TransitionRecorder, state_input
 from tests.client.test_dynamics import (
     PATCH,
     models,
@@ -14,7 +14,7 @@ from tests.client.test_dynamics import (
     terrain_map,
 )
 from vertiakd.frames import relative_motion
-from vertiakd.function_encoder import increment_targets
+from vertiakd.function_encoder import increment_targets, with_history
 from vertiakd.logs import LogMeta, log_bytes, read_log
 from vertiakd.patches import crop_patches
 from vertiakd.rls import RLS
@@ -24,10 +24,10 @@ VEHICLE = "adapt-1"
 
 
 def state(seq: int, *, episode: int = 0, rolled_over: bool = False, u: float = 0.5) -> StateMsg:
-    """The vehicle driving +x at 2 m/s, turning slowly, at step ``seq``."""
+    """The vehicle driving +x at about 2 m/s, speeding up and turning slowly, at step ``seq``."""
     t = 0.1 * seq
     pose = np.array([2.0 * t, 0.1 * t * t, 0.0, 0.02, -0.01, 0.05 * t])
-    x = np.array([0, 0, 0, 0.02, -0.01, 0, 0.05, 2.0], np.float32)
+    x = np.array([0, 0, 0, 0.02, -0.01, 0, 0.05 + 0.01 * seq, 2.0 + 0.05 * seq], np.float32)
     return StateMsg(
         VEHICLE, seq, t, 0.0, episode, rolled_over, False, None, pose, x, np.array([0.1, u], np.float32)
     )
@@ -100,12 +100,32 @@ def test_rls_learns_from_the_stream_only_when_enabled() -> None:
     assert learning.covariance.trace() < fixed.covariance.trace()
     # Scored before learning from it: the error falls once alpha fits the (repetitive) stream.
     assert np.mean(learning.errors[-10:]) < np.mean(fixed.errors[-10:])
-    # The same rows RLS saw: basis outputs on the recorded patch, targets of the state contract.
-    tr = transitions[0]
-    with torch.no_grad():
-        feats = terrain.embed_raw(tr.elev_patch[None], tr.rgb_patch[None])
-        G = basis(torch.from_numpy(tr.x)[None], torch.from_numpy(tr.u)[None], feats.elev, feats.sem)
-    y = increment_targets(torch.from_numpy(tr.x)[None], torch.from_numpy(tr.x_next)[None])
-    assert abs(fixed.errors[0] - float((G[0] @ torch.from_numpy(prior).float() - y[0])[:3].norm())) < 1e-5
+    # The same rows RLS saw: basis outputs on the recorded patch and the state input with the rates of
+    # the transitions before it (the first repeats its own), targets of the state contract.
+    for i in (0, 5):
+        tr = transitions[i]
+        x = with_history(
+            torch.from_numpy(np.stack([r.x for r in transitions[: i + 1]])),
+            torch.zeros(i + 1, dtype=torch.long),
+            basis.history,
+        )[-1:]
+        with torch.no_grad():
+            feats = terrain.embed_raw(tr.elev_patch[None], tr.rgb_patch[None])
+            G = basis(x, torch.from_numpy(tr.u)[None], feats.elev, feats.sem)
+        y = increment_targets(x, torch.from_numpy(tr.x_next)[None])
+        error = float((G[0] @ torch.from_numpy(prior).float() - y[0])[:3].norm())
+        assert abs(fixed.errors[i] - error) < 1e-5
     summary = learning.summary()
     assert summary["updates"] == 3 and summary["enabled"] and len(summary["alpha"]) == basis.n_basis
+
+
+def test_state_input_takes_its_history_from_the_states_just_before() -> None:
+    states = [state(1), state(2), state(3)]
+    x_in = state_input(states, 2)
+    np.testing.assert_array_equal(x_in, np.concatenate([states[2].x, states[1].x[6:], states[0].x[6:]]))
+    np.testing.assert_array_equal(state_input(states, 0), states[2].x)
+    # A gap in seq or a reset ends the history: the newest state's own rates stand in for the missing.
+    for broken in ([state(1), state(3)], [state(1), state(2, episode=1)]):
+        np.testing.assert_array_equal(
+            state_input(broken, 1), np.concatenate([broken[-1].x, broken[-1].x[6:]])
+        )

@@ -11,15 +11,16 @@ import numpy as np
 import pytest
 import torch
 
-from client.dynamics import PACKED_DIM, VARIANCE_DIM, FunctionEncoderDynamics, TerrainField, planar_variance
+from client.dynamics import VARIANCE_DIM, FunctionEncoderDynamics, TerrainField, planar_variance
 from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder
 from vertiakd.config import preset
 from vertiakd.frames import compose
-from vertiakd.function_encoder import TerrainConditionedBasis, next_state, predict
+from vertiakd.function_encoder import TerrainConditionedBasis, advance, input_dim, predict
 from vertiakd.patches import GridMap, crop_patches
 from vertiakd.rls import RLS
 
 CFG = preset("quick")
+PACKED_DIM = 6 + input_dim(CFG.function_encoder.history)  # [world pose, x_in]
 C = CFG.autoencoder.feature_shape[0]  # channels of each feature map (elevation, then semantic)
 PATCH = CFG.patch
 MAP_CELLS = 128
@@ -47,8 +48,8 @@ def terrain_map(seed: int = 0) -> GridMap:
     return GridMap.from_arrays(elevation.astype(np.float32), rgb, origin, PATCH.resolution)
 
 
-def packed_next(pose: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
-    return torch.cat([compose(pose, x_next), next_state(x_next)], 1)
+def packed_next(state: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+    return torch.cat([compose(state[:, :6], x_next), advance(state[:, 6:PACKED_DIM], x_next)], 1)
 
 
 def exact_features(
@@ -60,11 +61,13 @@ def exact_features(
 
 
 def states(poses: list[list[float]]) -> torch.Tensor:
-    """Packed states (K, 14) at world poses [x, y, yaw], rolling at 2 m/s with a little roll and pitch."""
+    """Packed states (K, PACKED_DIM) at world poses [x, y, yaw], rolling at 2 m/s with a little roll and
+    pitch, having sped up from 1.6 m/s and turned faster over the steps before."""
     out = torch.zeros(len(poses), PACKED_DIM)
     for row, (x, y, yaw) in zip(out, poses, strict=True):
         row[[0, 1, 5]] = torch.tensor([x, y, yaw])
         row[6 + 3], row[6 + 4], row[6 + 6], row[6 + 7] = 0.05, -0.03, 0.1, 2.0
+        row[6 + 8 :: 2], row[6 + 9 :: 2] = 0.05, 1.6
     return out
 
 
@@ -96,15 +99,19 @@ def test_shapes_and_refusals(setup, trace: bool) -> None:
     out = dyn(state, u, 0)
     assert out.shape == (5, PACKED_DIM) and out.dtype == torch.float32 and torch.isfinite(out).all()
     assert torch.equal(out[:, [6, 7, 8, 11]], torch.zeros(5, 4)), "x_t keeps zero x, y, z and yaw columns"
-    with pytest.raises(ValueError, match=r"state must have shape \(\*, 14\)"):
-        dyn(torch.zeros(5, 13), u, 0)
+    # The history shifts by one step: the rates of the state just left come first.
+    torch.testing.assert_close(out[:, 6 + 8 :], state[:, 6 + 6 : PACKED_DIM - 2])
+    with pytest.raises(ValueError, match=rf"state must have shape \(\*, {PACKED_DIM}\)"):
+        dyn(torch.zeros(5, PACKED_DIM - 1), u, 0)
     with pytest.raises(ValueError, match=r"u must have shape \(5, 2\)"):
         dyn(state, torch.zeros(4, 2), 0)
     with pytest.raises(ValueError, match=r"alpha must have shape \(8,\)"):
         dyn.alpha = torch.zeros(7)
     with pytest.raises(ValueError, match="pose must have shape"):
         dyn.set_map(grid, torch.zeros(3))
-    assert dyn.pack(torch.zeros(6), torch.zeros(8)).shape == (PACKED_DIM,)
+    assert dyn.pack(torch.zeros(6), torch.zeros(PACKED_DIM - 6)).shape == (PACKED_DIM,)
+    with pytest.raises(ValueError, match=rf"x must have shape \({PACKED_DIM - 6},\)"):
+        dyn.pack(torch.zeros(6), torch.zeros(PACKED_DIM - 7))
 
 
 @pytest.mark.parametrize("bin_", range(4))
@@ -130,8 +137,8 @@ def test_step_is_predict_on_the_fields_features(setup, trace: bool) -> None:
     assert dyn.field is not None
     feats = dyn.field.features(state[:, :6])
     with torch.no_grad():
-        x_next = predict(basis, alpha, state[:, 6:], u, (feats[:, :C], feats[:, C:]))
-    torch.testing.assert_close(dyn(state, u, 0), packed_next(state[:, :6], x_next), atol=1e-5, rtol=1e-5)
+        x_next = predict(basis, alpha, state[:, 6:PACKED_DIM], u, (feats[:, :C], feats[:, C:]))
+    torch.testing.assert_close(dyn(state, u, 0), packed_next(state, x_next), atol=1e-5, rtol=1e-5)
 
 
 def test_approximation_on_a_whole_map_is_small(setup) -> None:
@@ -157,7 +164,7 @@ def test_approximation_on_a_whole_map_is_small(setup) -> None:
 
     assert feature_error(state[:, :6]) < 0.45
     with torch.no_grad():
-        want = packed_next(state[:, :6], predict(basis, alpha, state[:, 6:], u, exact))
+        want = packed_next(state, predict(basis, alpha, state[:, 6:PACKED_DIM], u, exact))
     step = (want[:, :3] - state[:, :3]).norm(dim=1)
     error = (dyn(state, u, 0)[:, :3] - want[:, :3]).norm(dim=1)
     assert float((error / step).median()) < 0.01

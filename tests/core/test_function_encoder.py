@@ -1,3 +1,4 @@
+import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -10,6 +11,7 @@ from vertiakd.frames import compose
 from vertiakd.function_encoder import (
     TerrainConditionedBasis,
     TrajectorySegments,
+    advance,
     alpha_prior,
     combine,
     fit_coefficients,
@@ -22,6 +24,7 @@ from vertiakd.function_encoder import (
     ridge_coefficients,
     rollout,
     train_function_encoder,
+    with_history,
 )
 from vertiakd.integrators import rk4_step
 
@@ -50,11 +53,19 @@ def _inputs(n: int, dtype: torch.dtype = torch.float64, seed: int = 0):
     return x, u, elev, sem
 
 
-def _basis(seed: int = 0) -> TerrainConditionedBasis:
+def _with_rates(x: torch.Tensor, history: int, seed: int) -> torch.Tensor:
+    """x (n, 8) with random earlier [yaw rate, speed] appended: state inputs (n, 8 + 2 * history)."""
+    g = torch.Generator().manual_seed(seed)
+    past = x[:, 6:8].repeat(1, history) + 0.3 * torch.randn(len(x), 2 * history, generator=g, dtype=x.dtype)
+    return torch.cat([x, past], 1)
+
+
+def _basis(seed: int = 0, history: int = 0) -> TerrainConditionedBasis:
     """A float64 basis with non-trivial normalisation so the reference checks every buffer."""
     torch.manual_seed(seed)
-    basis = TerrainConditionedBasis(SHAPE, n_basis=4, hidden=10, feature_dim=6).double()
+    basis = TerrainConditionedBasis(SHAPE, n_basis=4, hidden=10, feature_dim=6, history=history).double()
     x, _, elev, sem = _inputs(64, seed=seed + 1)
+    x = _with_rates(x, history, seed + 2)
     x_next = initial_state(x) + torch.tensor([0.3, 0.02, 0.01, 0.01, -0.02, 0.05], dtype=torch.float64)
     x_next = x_next + 0.05 * torch.randn_like(x_next)
     basis.fit_normalization(x, x_next, 2 * elev + 1, sem - 0.5)
@@ -222,6 +233,52 @@ def test_rollout_recrops_terrain_at_the_predicted_poses():
     torch.testing.assert_close(x1[:, 7], out.x_next[:, 0, 0] / DT)
 
 
+def test_with_history_carries_the_previous_rates_within_each_episode():
+    x = torch.zeros(6, 8, dtype=torch.float64)
+    x[:, 6] = torch.arange(6) * 0.1  # yaw rate
+    x[:, 7] = torch.arange(6) + 1.0  # speed
+    episode = torch.tensor([0, 0, 0, 1, 1, 1])
+    torch.testing.assert_close(with_history(x, episode, 0), x)
+    out = with_history(x, episode, 2)
+    assert out.shape == (6, 12)
+    torch.testing.assert_close(out[:, :8], x)
+    # [speed of x_{t-1}, speed of x_{t-2}]; before an episode's first state its own rates are repeated
+    speeds = torch.tensor([[1, 1], [1, 1], [2, 1], [4, 4], [4, 4], [5, 4]], dtype=torch.float64)
+    torch.testing.assert_close(out[:, [9, 11]], speeds)
+    torch.testing.assert_close(out[:, [8, 10]], (speeds - 1) * 0.1)
+    with pytest.raises(ValueError, match="history must be >= 0"):
+        with_history(x, episode, -1)
+    with pytest.raises(ValueError, match=r"episode must have shape \(6,\)"):
+        with_history(x, episode[:5], 1)
+
+
+def test_rollout_with_history_steps_from_the_states_it_left():
+    """A basis reading two earlier states: its history enters the prediction, and each rollout step
+    shifts it by one, the rates of the state just left first (checked against hand stepping)."""
+    basis = _basis(history=2)
+    assert basis.state_dim == 12 and basis.spec["history"] == 2
+    x, u, elev, sem = _inputs(4)
+    x = _with_rates(x, 2, seed=3)
+    with torch.no_grad():
+        moved = basis(torch.cat([x[:, :8], x[:, 8:] + 0.5], 1), u, elev, sem)
+        assert not torch.allclose(moved, basis(x, u, elev, sem)), "the history must reach the basis"
+    with pytest.raises(ValueError, match=r"x must have shape \(\*, 12\)"):
+        basis(x[:, :10], u, elev, sem)
+    pose0 = torch.tensor([[1.0, 2.0, 0.0, 0.0, 0.0, 0.3]], dtype=torch.float64).repeat(4, 1)
+    u_seq = u.unsqueeze(1).repeat(1, 3, 1)
+    alpha = torch.tensor([1.0, 0.5, -0.5, 1.0], dtype=torch.float64)
+    with torch.no_grad():
+        out = rollout(basis, alpha, x, pose0, u_seq, _terrain_at)
+        state = x
+        for t in range(3):
+            step = predict(basis, alpha, state, u_seq[:, t], _terrain_at(out.poses[:, t]))
+            torch.testing.assert_close(out.x_next[:, t], step)
+            following = advance(state, step)
+            torch.testing.assert_close(following[:, :8], next_state(step))
+            torch.testing.assert_close(following[:, 8:], torch.cat([state[:, 6:8], state[:, 8:10]], 1))
+            state = following
+
+
 # --- Synthetic kinematic car: two parameter settings stand in for two descriptors --------------------
 
 
@@ -262,8 +319,10 @@ def _car_segments(speed_gain: float, steer_gain: float, m: int, t: int, seed: in
     f = lambda a: torch.tensor(np.array(a), dtype=torch.float32).reshape(m, t, -1)  # noqa: E731
     poses = f(ps)
     elev, sem = _terrain_at(poses.reshape(-1, 6))
+    history = preset("quick").function_encoder.history  # each segment is one episode
+    x = with_history(f(xs).reshape(-1, 8), torch.arange(m).repeat_interleave(t), history).reshape(m, t, -1)
     return TrajectorySegments(
-        f(xs), f(us), f(xn), poses, ("w",) * m, elev.reshape(m, t, *SHAPE), sem.reshape(m, t, *SHAPE)
+        x, f(us), f(xn), poses, ("w",) * m, elev.reshape(m, t, *SHAPE), sem.reshape(m, t, *SHAPE)
     )
 
 
@@ -325,6 +384,10 @@ def test_training_refuses_groups_too_small_for_the_sampling_rule():
     short = {"a": _car_segments(1.0, 1.0, 12, 8, 0)}
     with pytest.raises(ValueError, match="rollout_steps=16"):
         train_function_encoder(short, _world_terrain, cfg, seed=0)
+    seg = _car_segments(1.0, 1.0, 12, 16, 0)
+    paper_state = {"a": dataclasses.replace(seg, x=seg.x[..., :8])}
+    with pytest.raises(ValueError, match=r"width 8, the basis with history=1 reads 10"):
+        train_function_encoder(paper_state, _world_terrain, cfg.model_copy(update={"history": 1}), seed=0)
 
 
 def _rolled_segments(

@@ -9,7 +9,7 @@ from safetensors.torch import load_file
 from tests.tiny import TINY_VEHICLES, tiny_preset
 from vertiakd.bundle import Bundle
 from vertiakd.dataset import Dataset
-from vertiakd.function_encoder import refine_coefficients
+from vertiakd.function_encoder import refine_coefficients, with_history
 from vertiakd.patches import GridMap
 from vertiakd.pipeline import (
     MapTerrain,
@@ -42,7 +42,8 @@ def test_bundle_round_trip_gives_identical_predictions(tiny_library):
     # Loaded for inference: no module is left in training mode, before or after an embedding.
     for module in (a.terrain, a.encoder, a.basis):
         assert not any(m.training for m in module.modules())
-    x, u = torch.from_numpy(log.x[:50]), torch.from_numpy(log.u[:50])
+    x = with_history(torch.from_numpy(log.x), torch.from_numpy(log.episode), a.basis.history)[:50]
+    u = torch.from_numpy(log.u[:50])
     with torch.no_grad():
         assert torch.equal(a.basis(x, u, fa.elev, fa.sem), b.basis(x, u, fb.elev, fb.sem))
     assert a.alphas.shape == (a.descriptors.k, a.preset.function_encoder.n_basis)
@@ -97,7 +98,7 @@ def test_refinement_rolls_out_segments_of_its_horizon_cut_from_the_windows(tiny_
     data, bundle_dir = tiny_library
     models = TrainedModels.from_bundle(Bundle.open(bundle_dir))
     ds = Dataset.load(data)
-    rows = Rows.build(ds.logs, log_features(models.terrain, ds.logs))
+    rows = Rows.build(ds.logs, log_features(models.terrain, ds.logs), models.basis.history)
     patch = models.preset.patch
     terrain = MapTerrain(models.terrain, ds.maps, patch.size, patch.resolution)
     first_rows = np.cumsum([0] + [len(log) for log in ds.logs[:-1]])
@@ -146,6 +147,34 @@ def test_coefficient_settings_rerun_only_the_library_and_no_refinement_is_eqn2(t
     torch.testing.assert_close(plain.to(eqn2), eqn2, rtol=0, atol=0)
     refined = TrainedModels.from_bundle(Bundle.open(bundle_dir)).alphas
     assert not torch.equal(refined.to(eqn2), eqn2)
+
+
+def test_a_bundle_seeds_the_stages_it_holds_and_only_the_function_encoder_trains(tiny_library, tmp_path):
+    """``train(reuse=bundle)`` in an empty folder keeps the bundle's autoencoders, encoder and descriptors
+    bit for bit and trains the function encoder anew (here: the paper's state, history 0)."""
+    data, bundle_dir = tiny_library
+    earlier = Bundle.open(bundle_dir)
+    cfg = tiny_preset()
+    paper_state = cfg.model_copy(
+        update={"function_encoder": cfg.function_encoder.model_copy(update={"history": 0})}
+    )
+    report = train(data, tmp_path / "h0", paper_state, reuse=earlier)
+    assert report.reused == ["autoencoders", "encoder", "descriptors"]
+    assert report.manifest.provenance["stages_from"]["encoder"] == earlier.version
+    new = Bundle.open(report.bundle)
+    for name in ("autoencoder_elevation", "autoencoder_rgb", "mobility_encoder", "descriptor_arrays"):
+        old_t, new_t = earlier.tensors(name), new.tensors(name)
+        assert old_t.keys() == new_t.keys() and all(torch.equal(old_t[k], new_t[k]) for k in old_t), name
+    models = TrainedModels.from_bundle(new)
+    assert models.basis.history == 0 and models.preset.function_encoder.history == 0
+    assert TrainedModels.from_bundle(earlier).basis.history == cfg.function_encoder.history
+    # Another seed (or dataset, or encoder setting) would make other stages: refused, nothing written.
+    with pytest.raises(ValueError, match=r"its seed \(0 != 1\) differ"):
+        train(data, tmp_path / "seed1", cfg.model_copy(update={"seed": 1}), reuse=earlier)
+    assert not (tmp_path / "seed1" / "bundle").exists()
+    other = cfg.model_copy(update={"encoder": cfg.encoder.model_copy(update={"max_iters": 21})})
+    with pytest.raises(ValueError, match="its encoder settings differ"):
+        train(data, tmp_path / "enc", other, reuse=earlier)
 
 
 def test_prior_weights_and_retention(tiny_library):

@@ -18,6 +18,12 @@ def train(
     preset_name: str = typer.Option("quick", "--preset", help="quick (2 CPU cores) or paper (GPU)"),
     seed: int = typer.Option(0, "--seed", help="seed of collection and every training stage"),
     workers: int = typer.Option(2, "--workers", help="parallel collection processes"),
+    reuse: Path | None = typer.Option(
+        None,
+        "--reuse",
+        help="a bundle trained on the same data, seed and settings whose autoencoders, mobility encoder "
+        "and descriptors are kept: only the function encoder and the coefficients are trained",
+    ),
 ) -> None:
     """Train autoencoders, mobility encoder, descriptors, function encoder and coefficient library."""
     import time
@@ -25,6 +31,7 @@ def train(
     from rich.console import Console
     from rich.table import Table
 
+    from vertiakd.bundle import Bundle, BundleError
     from vertiakd.config import preset
     from vertiakd.dataset import MANIFEST
     from vertiakd.pipeline import train as run_train
@@ -44,8 +51,11 @@ def train(
         seconds["collect"] = round(time.perf_counter() - start, 2)
     console.rule(f"train ({cfg.name} preset, seed {seed})")
     try:
-        report = run_train(data, out, cfg, console=console, extra_provenance={"command": "vertiakd train"})
-    except ValueError as exc:
+        earlier = None if reuse is None else Bundle.open(reuse)
+        report = run_train(
+            data, out, cfg, console=console, extra_provenance={"command": "vertiakd train"}, reuse=earlier
+        )
+    except (ValueError, BundleError) as exc:
         raise typer.BadParameter(str(exc)) from exc
     seconds |= report.stage_seconds
     table = Table(title="stage wall times (s)")

@@ -378,7 +378,7 @@ def navigate_world(
 def stream_rows(models: TrainedModels, log: Log) -> OneStep:
     """Basis outputs G (n, 6, K_b) and targets y (n, 6) of every transition of a run's log, on its
     recorded patches (as the vehicle saw them, stored at float16)."""
-    rows = Rows.build([log], log_features(models.terrain, [log]))
+    rows = Rows.build([log], log_features(models.terrain, [log]), models.basis.history)
     return OneStep.of(models.basis, rows.segments(np.arange(len(log)), 1))
 
 

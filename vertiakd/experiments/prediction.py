@@ -343,7 +343,7 @@ def evaluate_vehicle(
                 f"{cfg.patch.resolution} m/px"
             )
         logs = dataset.logs
-        rows = Rows.build(logs, log_features(models.terrain, logs))
+        rows = Rows.build(logs, log_features(models.terrain, logs), models.basis.history)
         terrain_fn = MapTerrain(models.terrain, dataset.maps, cfg.patch.size, cfg.patch.resolution)
     window = cfg.encoder.window
     sizes = {"trajectories": settings.adapt_trajectories, "minute": minute_trajectories(settings, window)}

@@ -117,7 +117,7 @@ def leave_one_out(
     fleet = sorted(set(owners.values()) & {str(log.meta.vehicle_id) for log in logs})
     if not fleet:
         raise ValueError("none of the dataset's vehicles owns a descriptor of this library")
-    rows = Rows.build(logs, log_features(models.terrain, logs))
+    rows = Rows.build(logs, log_features(models.terrain, logs), models.basis.history)
     terrain_fn = MapTerrain(models.terrain, dataset.maps, cfg.patch.size, cfg.patch.resolution)
     rng = np.random.default_rng(seed)
     out = []
