@@ -6,8 +6,9 @@ with ``u_t`` the control the vehicle applied during the step (``StateMsg.u`` of 
 terrain patches cropped at ``pose_t`` from the newest local map, so that a run is recorded in the log
 format the server and the trainer read. A missing state (a stopped stream) starts a new log episode.
 
-:func:`state_input` is the basis' state input of the newest state received, with the rates of the
-states before it (:func:`vertiakd.function_encoder.with_history`), what MPPI starts its rollouts from.
+:func:`state_input` is the basis' state input of the newest state received, with the change of its
+rates over the states before it (:func:`vertiakd.function_encoder.with_history`), what MPPI starts
+its rollouts from.
 
 :class:`OnlineAdaptation` is Algorithm 1 on the vehicle: every transition's basis outputs G (6, K_b) on
 its own recorded patch (the exact terrain of training) and targets y go to :class:`vertiakd.rls.RLS`,

@@ -2,8 +2,8 @@
 
 State packing (what :class:`client.mppi.MPPI` carries for every sample):
 ``[world pose (6), x_in (8 + 2H)]`` = ``[x, y, z, roll, pitch, yaw, 0, 0, 0, roll, pitch, 0, yaw_rate, v,
-yaw_rate_{t-1}, v_{t-1}, ...]`` (m, rad, rad/s, m/s): the basis' state input with the rates of its
-``history`` earlier states (:func:`vertiakd.function_encoder.with_history`), plus, for
+yaw_rate - yaw_rate_{t-1}, v - v_{t-1}, ...]`` (m, rad, rad/s, m/s): the basis' state input with the
+change of its rates over ``history`` earlier steps (:func:`vertiakd.function_encoder.with_history`), plus, for
 :class:`FunctionEncoderDynamics` built with ``variance=True``, the predictive variance ``diag(G P G^T)``
 (6) of the step that led to the state, for ``[dx, dy, dz, droll, dpitch, dyaw]`` (m^2, rad^2), last.
 

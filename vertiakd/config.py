@@ -194,7 +194,8 @@ class FunctionEncoderConfig(_Section):
     ridge_lambda: float = 1e-3
     feature_dim: int = 16  # state, control and fused terrain features
     hidden: int  # width of each basis MLP
-    # Previous steps whose [yaw rate, speed] extend the basis' state input (0: the paper's x_t alone).
+    # Previous steps over which the change of [yaw rate, speed] extends the basis' state input
+    # (function_encoder.with_history; 0: the paper's x_t alone).
     # The paper's state holds no acceleration and this simulator's drivetrain answers with a lag:
     # one previous step cut the unexplained variance of dx by 2.5x (``reports/history_quick``).
     history: int = Field(default=1, ge=0)

@@ -17,11 +17,14 @@ as its translation-invariant part ``[roll, pitch, dyaw]``; position does not.
 
 State input and history
 -----------------------
-The basis reads the paper's x_t (8) extended by the ``[yaw rate, speed]`` of the ``history`` states
-before it, most recent first: ``x_in = [x_t, w_{t-1}, v_{t-1}, ..., w_{t-H}, v_{t-H}]`` (8 + 2H,
-:func:`with_history`). The paper's state holds no acceleration, and this simulator's drivetrain and
-tyres answer a command with a lag that only the previous steps show (``vertiakd study history``);
-``history = 0`` is the paper's state. A rollout carries the history forward (:func:`advance`).
+The basis reads the paper's x_t (8) extended by how its ``[yaw rate, speed]`` r changed over each of
+the ``history`` steps before it, most recent first: ``x_in = [x_t, r_t - r_{t-1}, ..., r_{t-H+1} -
+r_{t-H}]`` (8 + 2H, :func:`with_history`). The paper's state holds no acceleration, and this
+simulator's drivetrain and tyres answer a command with a lag that only the previous steps show
+(``vertiakd study history``); ``history = 0`` is the paper's state. Changes, not the earlier rates
+themselves: z-scored, an earlier speed is all but a copy of v_t (their difference a few percent of
+either), while the change is an input of its own scale. A rollout carries the history forward
+(:func:`advance`).
 
 Terrain
 -------
@@ -86,7 +89,8 @@ def increment_targets(x: Tensor, x_next: Tensor) -> Tensor:
 
 
 def input_dim(history: int) -> int:
-    """Width of the basis' state input: x_t (8) and [yaw rate, speed] of ``history`` earlier states."""
+    """Width of the basis' state input: x_t (8) and the change of [yaw rate, speed] over ``history``
+    earlier steps."""
     if history < 0:
         raise ValueError(f"history must be >= 0 previous steps, got {history}")
     return STATE_DIM + 2 * history
@@ -95,8 +99,9 @@ def input_dim(history: int) -> int:
 def with_history(x: Tensor, episode: Tensor, history: int) -> Tensor:
     """The basis' state inputs (T, 8 + 2H) of consecutive states x (T, 8) in episodes (T,) (integer ids).
 
-    Row t is x_t followed by [yaw rate, speed] of x_{t-1}, ..., x_{t-H} of its own episode; before an
-    episode's first state nothing is known of its acceleration, so that state's rates are repeated.
+    Row t is x_t followed by r_{t-j+1} - r_{t-j} for j = 1..H, r = [yaw rate, speed] (rad/s, m/s) of
+    the states of its own episode; before an episode's first state nothing is known of its
+    acceleration, so the rates are taken as constant there (a zero change).
     """
     _check_shape(x, (None, STATE_DIM), "x")
     _check_shape(episode, (x.shape[0],), "episode")
@@ -105,16 +110,18 @@ def with_history(x: Tensor, episode: Tensor, history: int) -> Tensor:
     first = torch.ones_like(episode, dtype=torch.bool)
     first[1:] = episode[1:] != episode[:-1]
     start = torch.cummax(torch.where(first, t, torch.zeros_like(t)), 0).values  # first row of each episode
-    past = [x[torch.maximum(t - j, start)][:, _YAW_RATE:] for j in range(1, history + 1)]
-    return torch.cat([x, *past], -1)
+    rates = [x[torch.maximum(t - j, start)][:, _YAW_RATE:] for j in range(history + 1)]  # r_{t-j}
+    return torch.cat([x, *(rates[j] - rates[j + 1] for j in range(history))], -1)
 
 
 def advance(x_in: Tensor, x_next: Tensor, dt: float = DT) -> Tensor:
     """The next state input (..., 8 + 2H) of a rollout: x_in (..., 8 + 2H) stepped by a predicted
-    x_{t+1} (..., 6), its history shifted by one step (the oldest state's rates dropped)."""
+    x_{t+1} (..., 6); the change of the rates over the step just predicted comes first, the oldest
+    change is dropped."""
     width = x_in.shape[-1] - STATE_DIM
-    past = torch.cat([x_in[..., _YAW_RATE:STATE_DIM], x_in[..., STATE_DIM:]], -1)[..., :width]
-    return torch.cat([next_state(x_next, dt), past.to(x_next)], -1)
+    x = next_state(x_next, dt)
+    change = x[..., _YAW_RATE:] - x_in[..., _YAW_RATE:STATE_DIM].to(x)
+    return torch.cat([x, change, x_in[..., STATE_DIM:].to(x)], -1)[..., : STATE_DIM + width]
 
 
 def next_state(x_next: Tensor, dt: float = DT) -> Tensor:

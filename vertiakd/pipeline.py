@@ -119,8 +119,8 @@ class Rows:
     def build(
         cls, logs: Sequence[Log], feats: Sequence[tuple[torch.Tensor, torch.Tensor]], history: int
     ) -> Rows:
-        """Rows of ``logs`` with their terrain features, each x_t with the rates of ``history`` earlier
-        states of its own log episode."""
+        """Rows of ``logs`` with their terrain features, each x_t with the change of its rates over
+        ``history`` earlier steps of its own log episode (function_encoder.with_history)."""
 
         def cat(name: str) -> torch.Tensor:
             return torch.from_numpy(np.concatenate([getattr(log, name) for log in logs])).float()

@@ -122,10 +122,10 @@ def test_rls_learns_from_the_stream_only_when_enabled() -> None:
 def test_state_input_takes_its_history_from_the_states_just_before() -> None:
     states = [state(1), state(2), state(3)]
     x_in = state_input(states, 2)
-    np.testing.assert_array_equal(x_in, np.concatenate([states[2].x, states[1].x[6:], states[0].x[6:]]))
+    changes = [states[2].x[6:] - states[1].x[6:], states[1].x[6:] - states[0].x[6:]]
+    np.testing.assert_allclose(x_in, np.concatenate([states[2].x, *changes]), atol=1e-7)
+    assert np.abs(changes[0]).min() > 0
     np.testing.assert_array_equal(state_input(states, 0), states[2].x)
-    # A gap in seq or a reset ends the history: the newest state's own rates stand in for the missing.
+    # A gap in seq or a reset ends the history: the rates are taken as constant before it.
     for broken in ([state(1), state(3)], [state(1), state(2, episode=1)]):
-        np.testing.assert_array_equal(
-            state_input(broken, 1), np.concatenate([broken[-1].x, broken[-1].x[6:]])
-        )
+        np.testing.assert_array_equal(state_input(broken, 1), np.concatenate([broken[-1].x, np.zeros(2)]))

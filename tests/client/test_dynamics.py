@@ -62,12 +62,12 @@ def exact_features(
 
 def states(poses: list[list[float]]) -> torch.Tensor:
     """Packed states (K, PACKED_DIM) at world poses [x, y, yaw], rolling at 2 m/s with a little roll and
-    pitch, having sped up from 1.6 m/s and turned faster over the steps before."""
+    pitch, having sped up by 0.4 m/s and turned 0.05 rad/s faster in each step before."""
     out = torch.zeros(len(poses), PACKED_DIM)
     for row, (x, y, yaw) in zip(out, poses, strict=True):
         row[[0, 1, 5]] = torch.tensor([x, y, yaw])
         row[6 + 3], row[6 + 4], row[6 + 6], row[6 + 7] = 0.05, -0.03, 0.1, 2.0
-        row[6 + 8 :: 2], row[6 + 9 :: 2] = 0.05, 1.6
+        row[6 + 8 :: 2], row[6 + 9 :: 2] = 0.05, 0.4
     return out
 
 
@@ -99,8 +99,9 @@ def test_shapes_and_refusals(setup, trace: bool) -> None:
     out = dyn(state, u, 0)
     assert out.shape == (5, PACKED_DIM) and out.dtype == torch.float32 and torch.isfinite(out).all()
     assert torch.equal(out[:, [6, 7, 8, 11]], torch.zeros(5, 4)), "x_t keeps zero x, y, z and yaw columns"
-    # The history shifts by one step: the rates of the state just left come first.
-    torch.testing.assert_close(out[:, 6 + 8 :], state[:, 6 + 6 : PACKED_DIM - 2])
+    # The history shifts by one step: the change of the rates over the step just predicted comes first.
+    torch.testing.assert_close(out[:, 6 + 8 : 6 + 10], out[:, 6 + 6 : 6 + 8] - state[:, 6 + 6 : 6 + 8])
+    torch.testing.assert_close(out[:, 6 + 10 :], state[:, 6 + 8 : PACKED_DIM - 2])
     with pytest.raises(ValueError, match=rf"state must have shape \(\*, {PACKED_DIM}\)"):
         dyn(torch.zeros(5, PACKED_DIM - 1), u, 0)
     with pytest.raises(ValueError, match=r"u must have shape \(5, 2\)"):

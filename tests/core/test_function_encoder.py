@@ -242,10 +242,10 @@ def test_with_history_carries_the_previous_rates_within_each_episode():
     out = with_history(x, episode, 2)
     assert out.shape == (6, 12)
     torch.testing.assert_close(out[:, :8], x)
-    # [speed of x_{t-1}, speed of x_{t-2}]; before an episode's first state its own rates are repeated
-    speeds = torch.tensor([[1, 1], [1, 1], [2, 1], [4, 4], [4, 4], [5, 4]], dtype=torch.float64)
-    torch.testing.assert_close(out[:, [9, 11]], speeds)
-    torch.testing.assert_close(out[:, [8, 10]], (speeds - 1) * 0.1)
+    # [v_t - v_{t-1}, v_{t-1} - v_{t-2}]: speed rises by 1 m/s a step; no change before an episode starts
+    changes = torch.tensor([[0, 0], [1, 0], [1, 1], [0, 0], [1, 0], [1, 1]], dtype=torch.float64)
+    torch.testing.assert_close(out[:, [9, 11]], changes)
+    torch.testing.assert_close(out[:, [8, 10]], changes * 0.1)
     with pytest.raises(ValueError, match="history must be >= 0"):
         with_history(x, episode, -1)
     with pytest.raises(ValueError, match=r"episode must have shape \(6,\)"):
@@ -253,8 +253,9 @@ def test_with_history_carries_the_previous_rates_within_each_episode():
 
 
 def test_rollout_with_history_steps_from_the_states_it_left():
-    """A basis reading two earlier states: its history enters the prediction, and each rollout step
-    shifts it by one, the rates of the state just left first (checked against hand stepping)."""
+    """A basis reading two earlier steps: its history enters the prediction, and each rollout step
+    shifts it by one, the change of the rates over the step just predicted first (checked against
+    hand stepping)."""
     basis = _basis(history=2)
     assert basis.state_dim == 12 and basis.spec["history"] == 2
     x, u, elev, sem = _inputs(4)
@@ -275,7 +276,8 @@ def test_rollout_with_history_steps_from_the_states_it_left():
             torch.testing.assert_close(out.x_next[:, t], step)
             following = advance(state, step)
             torch.testing.assert_close(following[:, :8], next_state(step))
-            torch.testing.assert_close(following[:, 8:], torch.cat([state[:, 6:8], state[:, 8:10]], 1))
+            change = next_state(step)[:, 6:8] - state[:, 6:8]
+            torch.testing.assert_close(following[:, 8:], torch.cat([change, state[:, 8:10]], 1))
             state = following
 
 

@@ -258,3 +258,19 @@ def test_the_traced_encoder_is_traced_once_per_mode_under_concurrent_first_calls
     for i, z in enumerate(results):
         np.testing.assert_array_equal(z, results[i % 2])
     assert set(engine._encoder._graphs) == {True, False}
+
+
+def test_train_cli_refuses_a_bundle_that_cannot_seed_the_stages(tiny_library, tmp_path):
+    """Before any stage runs: another seed than the bundle's, or no bundle at all, exits 2 naming it."""
+    from typer.testing import CliRunner
+
+    from vertiakd.cli import app
+
+    data, bundle_dir = tiny_library
+    runner = CliRunner(env={"COLUMNS": "200"})  # the error box on one line
+    out = tmp_path / "out"
+    args = ["train", "--data", str(data), "--out", str(out), "--seed", "1"]
+    result = runner.invoke(app, [*args, "--reuse", str(bundle_dir)])
+    assert result.exit_code == 2 and "its seed (0 != 1) differ" in " ".join(result.output.split())
+    result = runner.invoke(app, [*args, "--reuse", str(tmp_path / "missing")])
+    assert result.exit_code == 2 and not (out / "bundle").exists()
