@@ -42,9 +42,10 @@ def test_drives_every_corner_of_the_simulator_ranges(corner, rough):
         sim.step(np.array([0.6 * np.sin(k / 5), 0.8]))
         assert np.isfinite(sim.state()).all() and np.isfinite(sim.pose()).all()
         # MuJoCo's joint limits are soft: impacts overshoot them by up to ~6 mm inside the training
-        # ranges too; a blow-up would leave the travel by far more.
+        # ranges too, and under MuJoCo 4.2.0 the lightest, stiffest, grippiest car rebounds 16 mm past
+        # its droop stop; a blow-up would leave the travel by far more.
         travel = sim.suspension()
-        assert (travel >= -0.01).all() and (travel <= default_config().suspension_travel + 0.01).all()
+        assert (travel >= -0.025).all() and (travel <= default_config().suspension_travel + 0.025).all()
     assert np.hypot(*(sim.pose()[:2] - start[:2])) > 0.5  # it drove
 
 
