@@ -70,12 +70,15 @@ def run(seed: int = 0) -> dict[str, Any]:
             [torch.from_numpy(getattr(dataset.logs[i], name)[s : s + HORIZON]).float() for i, s in picked]
         )
 
-    def state_inputs(i: int) -> torch.Tensor:  # (T, 8 + 2H) of log i
-        log = dataset.logs[i]
-        x = torch.from_numpy(log.x).float()
-        return with_history(x, torch.from_numpy(log.episode), models.basis.history)
-
-    x = torch.stack([state_inputs(i)[s : s + HORIZON] for i, s in picked])
+    inputs = {  # (T, 8 + 2H) of every picked log, once
+        i: with_history(
+            torch.from_numpy(dataset.logs[i].x).float(),
+            torch.from_numpy(dataset.logs[i].episode),
+            models.basis.history,
+        )
+        for i in {i for i, _ in picked}
+    }
+    x = torch.stack([inputs[i][s : s + HORIZON] for i, s in picked])
     u, x_next, poses = rows("u"), rows("x_next"), rows("pose")
     worlds = [dataset.logs[i].meta.world_id for i, _ in picked]
     truth = compose(poses, x_next)[..., :2]  # (W, T, 2) true positions after each step

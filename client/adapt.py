@@ -47,8 +47,13 @@ def state_input(states: Sequence[StateMsg], history: int) -> np.ndarray:
         if len(tail) > history or state.seq != tail[-1].seq - 1 or state.episode != tail[-1].episode:
             break
         tail.append(state)
-    x = torch.from_numpy(np.stack([s.x for s in reversed(tail)]).astype(np.float32))
-    return with_history(x, torch.zeros(len(tail), dtype=torch.long), history)[-1].numpy()
+    return _newest_input([s.x for s in reversed(tail)], history).numpy()
+
+
+def _newest_input(xs: Sequence[np.ndarray], history: int) -> torch.Tensor:
+    """The state input (8 + 2H,) float32 of the last of consecutive states x (8,) of one episode."""
+    x = torch.from_numpy(np.stack(xs).astype(np.float32))
+    return with_history(x, torch.zeros(len(xs), dtype=torch.long), history)[-1]
 
 
 @dataclass(frozen=True)
@@ -183,8 +188,7 @@ class OnlineAdaptation:
         if self._recent and self._recent[-1].episode != transition.episode:
             self._recent.clear()
         self._recent.append(transition)
-        x = torch.from_numpy(np.stack([r.x for r in self._recent]))
-        x = with_history(x, torch.zeros(len(x), dtype=torch.long), self.basis.history)[-1:]
+        x = _newest_input([r.x for r in self._recent], self.basis.history)[None]
         G = self.basis(x, torch.from_numpy(transition.u)[None], feats.elev, feats.sem)  # (1, 6, K_b)
         y = increment_targets(x.to(G), torch.from_numpy(transition.x_next)[None].to(G))
         residual = combine(G, torch.from_numpy(self.rls.alpha)) - y

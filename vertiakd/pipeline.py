@@ -453,6 +453,17 @@ def training_windows(
     return WindowDataset.from_logs(logs, vectors, cfg.encoder.window, cfg.descriptors.window_stride)
 
 
+def _autoencoder_tensors(elev_ae: ConvAutoencoder, rgb_ae: ConvAutoencoder) -> dict[str, torch.Tensor]:
+    """The autoencoders stage's checkpoint tensors."""
+    return _prefixed("elev", elev_ae.state_dict()) | _prefixed("rgb", rgb_ae.state_dict())
+
+
+def _descriptor_checkpoint(descriptors: Descriptors) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The descriptors stage's checkpoint: its arrays as tensors and its metadata."""
+    arrays, meta = descriptors.to_arrays()
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}, {"meta": meta}
+
+
 REUSABLE_STAGES = ("autoencoders", "encoder", "descriptors")  # what a bundle holds the whole result of
 STAGE_SECTIONS = ("patch", "autoencoder", "encoder", "descriptors")  # preset sections those depend on
 
@@ -481,16 +492,10 @@ def seed_stages(
                 f"bundle {bundle.version[:12]} cannot seed the stages: its {name}{detail} differ"
             )
     metrics = bundle.manifest.metrics
-    elev_ae, rgb_ae = models.autoencoders
-    ae = _prefixed("elev", elev_ae.state_dict()) | _prefixed("rgb", rgb_ae.state_dict())
-    arrays, desc_meta = models.descriptors.to_arrays()
     seeded = {
-        "autoencoders": (ae, dict(metrics.get("autoencoders", {}))),
+        "autoencoders": (_autoencoder_tensors(*models.autoencoders), dict(metrics.get("autoencoders", {}))),
         "encoder": (models.encoder.state_dict(), dict(metrics.get("encoder", {}))),
-        "descriptors": (
-            {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
-            {"meta": desc_meta},
-        ),
+        "descriptors": _descriptor_checkpoint(models.descriptors),
     }
     for stage in REUSABLE_STAGES:
         tensors, meta = seeded[stage]
@@ -561,12 +566,7 @@ def train(
                     rgb_patches, "rgb", cfg.autoencoder, cfg.patch, seed=seed + 1, progress=prog
                 )
                 ae_meta = {"elevation_mse": elev_hist[-1], "rgb_mse": rgb_hist[-1]}
-                ckpt.save(
-                    "autoencoders",
-                    key,
-                    _prefixed("elev", elev_ae.state_dict()) | _prefixed("rgb", rgb_ae.state_dict()),
-                    ae_meta,
-                )
+                ckpt.save("autoencoders", key, _autoencoder_tensors(elev_ae, rgb_ae), ae_meta)
             else:
                 tensors, ae_meta = hit
                 elev_ae.load_state_dict(_unprefixed("elev", tensors))
@@ -626,13 +626,7 @@ def train(
                     heldout=held,
                     progress=prog,
                 )
-                arrays, desc_meta = descriptors.to_arrays()
-                ckpt.save(
-                    "descriptors",
-                    key,
-                    {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
-                    {"meta": desc_meta},
-                )
+                ckpt.save("descriptors", key, *_descriptor_checkpoint(descriptors))
             else:
                 tensors, saved = hit
                 descriptors = Descriptors.from_arrays(
