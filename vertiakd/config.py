@@ -2,7 +2,7 @@
 
 Every size used by the pipeline is a preset value here, never a constant in the code that uses it.
 Units are given in the field comments. ``preset(name)`` is the only way to obtain one; overrides go
-through ``Preset.model_copy(update=...)`` so the config hash (``Preset.digest``) always names what ran.
+through :func:`with_overrides` (validated) so the config hash (``Preset.digest``) always names what ran.
 """
 
 from __future__ import annotations
@@ -10,10 +10,11 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 # --- State, control and time contract (DESIGN.md "Contracts") ---------------------------------
 DT = 0.1  # s, control and recording period (10 Hz)
@@ -205,6 +206,9 @@ class FunctionEncoderConfig(_Section):
     rollout_steps: int = 16
     steps: int  # gradient steps
     lr: float = 1e-3
+    # Added to the pipeline seed for this stage's initialisation and draws only: another function
+    # encoder on the same descriptors (``vertiakd train --reuse B --set function_encoder.seed_offset=1``).
+    seed_offset: int = Field(default=0, ge=0)
 
 
 class CoefficientsConfig(_Section):
@@ -341,6 +345,33 @@ def _paper() -> Preset:
 
 
 PRESETS = {"quick": _quick, "paper": _paper}
+
+
+def with_overrides(cfg: Preset, assignments: Sequence[str]) -> Preset:
+    """``cfg`` with each ``SECTION.FIELD=VALUE`` (or ``FIELD=VALUE``) of ``assignments`` applied and the
+    whole preset validated again. VALUE is read as JSON (``3000``, ``0.5``, ``[1, 2]``), else as text.
+    Raises a ValueError naming the assignment that is malformed, unknown or invalid."""
+    data = cfg.model_dump(mode="json")
+    for assignment in assignments:
+        path, sep, text = assignment.partition("=")
+        keys = path.strip().split(".")
+        if not sep or not all(keys):
+            raise ValueError(f"override {assignment!r} must read SECTION.FIELD=VALUE")
+        node = data
+        for depth, key in enumerate(keys):
+            if not isinstance(node, dict) or key not in node:
+                raise ValueError(f"override {assignment!r}: the preset has no {'.'.join(keys[: depth + 1])}")
+            if depth < len(keys) - 1:
+                node = node[key]
+        try:
+            node[keys[-1]] = json.loads(text)
+        except json.JSONDecodeError:
+            node[keys[-1]] = text
+    try:
+        return Preset.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise ValueError(f"overrides {list(assignments)} give an invalid preset: {problems}") from None
 
 
 def preset(name: str = "quick") -> Preset:

@@ -667,7 +667,13 @@ def train(
                         f"no descriptor holds {cfg.function_encoder.traj_per_descriptor} segments of "
                         f"{cfg.function_encoder.rollout_steps} steps: collect more data"
                     )
-                trained = train_function_encoder(trainable, map_terrain, cfg.function_encoder, seed, on_step)
+                trained = train_function_encoder(
+                    trainable,
+                    map_terrain,
+                    cfg.function_encoder,
+                    seed + cfg.function_encoder.seed_offset,
+                    on_step,
+                )
                 basis = trained.basis
                 fe_meta = {
                     "final_loss": trained.losses[-1],

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from vertiakd.config import CONFIG_RANGES, ConfigRangeError, VehicleConfig, preset
+from vertiakd.config import CONFIG_RANGES, ConfigRangeError, VehicleConfig, preset, with_overrides
 
 
 def test_parse_normalise_and_range_check():
@@ -33,3 +33,31 @@ def test_presets_are_distinct_and_hashed():
     with pytest.raises(ValueError, match="unknown preset"):
         preset("huge")
     assert set(CONFIG_RANGES) == {"mass_scale", "tire_friction", "spring_scale"}
+
+
+def test_overrides_set_nested_values_and_name_the_bad_assignment():
+    quick = preset("quick")
+    changed = with_overrides(
+        quick,
+        ["seed=3", "function_encoder.steps=3000", "function_encoder.history=0", 'collect.worlds=["4:low"]'],
+    )
+    assert (
+        changed.seed == 3 and changed.function_encoder.steps == 3000 and changed.function_encoder.history == 0
+    )
+    assert changed.collect.worlds == ("4:low",) and changed.digest != quick.digest
+    assert quick.function_encoder.steps == 1500  # the preset itself is untouched
+    assert with_overrides(quick, []) == quick
+    with pytest.raises(
+        ValueError, match=r"'function_encoder.histroy=0': the preset has no function_encoder.histroy"
+    ):
+        with_overrides(quick, ["function_encoder.histroy=0"])
+    with pytest.raises(ValueError, match="the preset has no seed.x"):
+        with_overrides(quick, ["seed.x=1"])
+    with pytest.raises(ValueError, match="must read SECTION.FIELD=VALUE"):
+        with_overrides(quick, ["function_encoder.steps"])
+    with pytest.raises(
+        ValueError, match="function_encoder.history: Input should be greater than or equal to 0"
+    ):
+        with_overrides(quick, ["function_encoder.history=-1"])
+    with pytest.raises(ValueError, match="function_encoder.steps: Input should be a valid integer"):
+        with_overrides(quick, ["function_encoder.steps=many"])

@@ -168,6 +168,14 @@ def test_a_bundle_seeds_the_stages_it_holds_and_only_the_function_encoder_trains
     models = TrainedModels.from_bundle(new)
     assert models.basis.history == 0 and models.preset.function_encoder.history == 0
     assert TrainedModels.from_bundle(earlier).basis.history == cfg.function_encoder.history
+    # A function-encoder seed offset is not another pipeline seed: the same descriptors, another basis.
+    offset = paper_state.model_copy(
+        update={"function_encoder": paper_state.function_encoder.model_copy(update={"seed_offset": 1})}
+    )
+    other_seed = train(data, tmp_path / "h0_offset1", offset, reuse=earlier)
+    assert other_seed.reused == report.reused
+    a, b = new.tensors("function_encoder"), Bundle.open(other_seed.bundle).tensors("function_encoder")
+    assert a.keys() == b.keys() and not all(torch.equal(a[k], b[k]) for k in a)
     # Another seed (or dataset, or encoder setting) would make other stages: refused, nothing written.
     with pytest.raises(ValueError, match=r"its seed \(0 != 1\) differ"):
         train(data, tmp_path / "seed1", cfg.model_copy(update={"seed": 1}), reuse=earlier)
@@ -261,7 +269,8 @@ def test_the_traced_encoder_is_traced_once_per_mode_under_concurrent_first_calls
 
 
 def test_train_cli_refuses_a_bundle_that_cannot_seed_the_stages(tiny_library, tmp_path):
-    """Before any stage runs: another seed than the bundle's, or no bundle at all, exits 2 naming it."""
+    """Before any stage runs: another seed than the bundle's, no bundle at all, or an override the preset
+    does not hold, exits 2 naming it."""
     from typer.testing import CliRunner
 
     from vertiakd.cli import app
@@ -274,3 +283,8 @@ def test_train_cli_refuses_a_bundle_that_cannot_seed_the_stages(tiny_library, tm
     assert result.exit_code == 2 and "its seed (0 != 1) differ" in " ".join(result.output.split())
     result = runner.invoke(app, [*args, "--reuse", str(tmp_path / "missing")])
     assert result.exit_code == 2 and not (out / "bundle").exists()
+    result = runner.invoke(app, [*args, "--set", "function_encoder.histroy=0"])
+    assert result.exit_code == 2 and "the preset has no function_encoder.histroy" in " ".join(
+        result.output.split()
+    )
+    assert not (out / "bundle").exists()

@@ -24,6 +24,11 @@ def train(
         help="a bundle trained on the same data, seed and settings whose autoencoders, mobility encoder "
         "and descriptors are kept: only the function encoder and the coefficients are trained",
     ),
+    overrides: list[str] = typer.Option(
+        [],
+        "--set",
+        help="override a preset value, SECTION.FIELD=VALUE (JSON value), repeatable",
+    ),
 ) -> None:
     """Train autoencoders, mobility encoder, descriptors, function encoder and coefficient library."""
     import time
@@ -32,12 +37,15 @@ def train(
     from rich.table import Table
 
     from vertiakd.bundle import Bundle, BundleError
-    from vertiakd.config import preset
+    from vertiakd.config import preset, with_overrides
     from vertiakd.dataset import MANIFEST
     from vertiakd.pipeline import train as run_train
 
     console = Console()
-    cfg = preset(preset_name).model_copy(update={"seed": seed})
+    try:
+        cfg = with_overrides(preset(preset_name), [f"seed={seed}", *overrides])
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--set") from exc
     seconds: dict[str, float] = {}
     if not (data / MANIFEST).is_file():
         from sim.collect import collect, sample_fleet
@@ -53,7 +61,12 @@ def train(
     try:
         earlier = None if reuse is None else Bundle.open(reuse)
         report = run_train(
-            data, out, cfg, console=console, extra_provenance={"command": "vertiakd train"}, reuse=earlier
+            data,
+            out,
+            cfg,
+            console=console,
+            extra_provenance={"command": "vertiakd train", "overrides": overrides},
+            reuse=earlier,
         )
     except (ValueError, BundleError) as exc:
         raise typer.BadParameter(str(exc)) from exc
