@@ -8,6 +8,7 @@ from safetensors.torch import load_file
 
 from tests.tiny import TINY_VEHICLES, tiny_preset
 from vertiakd.bundle import Bundle
+from vertiakd.config import with_overrides
 from vertiakd.dataset import Dataset
 from vertiakd.function_encoder import refine_coefficients, with_history
 from vertiakd.patches import GridMap
@@ -169,9 +170,7 @@ def test_a_bundle_seeds_the_stages_it_holds_and_only_the_function_encoder_trains
     assert models.basis.history == 0 and models.preset.function_encoder.history == 0
     assert TrainedModels.from_bundle(earlier).basis.history == cfg.function_encoder.history
     # A function-encoder seed offset is not another pipeline seed: the same descriptors, another basis.
-    offset = paper_state.model_copy(
-        update={"function_encoder": paper_state.function_encoder.model_copy(update={"seed_offset": 1})}
-    )
+    offset = with_overrides(paper_state, ["function_encoder.seed_offset=1"])
     other_seed = train(data, tmp_path / "h0_offset1", offset, reuse=earlier)
     assert other_seed.reused == report.reused
     a, b = new.tensors("function_encoder"), Bundle.open(other_seed.bundle).tensors("function_encoder")

@@ -53,11 +53,11 @@ def train(
 
         console.rule(f"collect the {cfg.name} fleet dataset")
         start = time.perf_counter()
-        fleet = [(f"train-{i}", c) for i, c in enumerate(sample_fleet(cfg.collect.fleet_size, seed))]
+        fleet = [(f"train-{i}", c) for i, c in enumerate(sample_fleet(cfg.collect.fleet_size, cfg.seed))]
         worlds = [WorldSpec.parse(w) for w in cfg.collect.worlds]
-        collect(fleet, worlds, data, preset_name=cfg.name, seed=seed, workers=workers)
+        collect(fleet, worlds, data, preset_name=cfg.name, seed=cfg.seed, workers=workers)
         seconds["collect"] = round(time.perf_counter() - start, 2)
-    console.rule(f"train ({cfg.name} preset, seed {seed})")
+    console.rule(f"train ({cfg.name} preset, seed {cfg.seed})")
     try:
         earlier = None if reuse is None else Bundle.open(reuse)
         report = run_train(
