@@ -131,14 +131,15 @@ def libraries(tiny_library: tuple[Path, Path], tmp_path_factory: pytest.TempPath
 
 @pytest.fixture
 def make_fleet(tmp_path: Path, libraries: list[Path]) -> Iterator[Callable[..., Fleet]]:
-    """``make_fleet(active=True, **settings)``: a live server; the first library is active unless not."""
+    """``make_fleet(active=True, library=None, **settings)``: a live server; ``library`` (default: the
+    first of ``libraries``) is published and active unless not ``active``."""
     from fleet_registry import open_registry
     from server.app import create_app
     from server.settings import Settings
 
     stack: list[tuple[LocalServer, Any]] = []
 
-    def make(*, active: bool = True, **overrides: Any) -> Fleet:
+    def make(*, active: bool = True, library: Path | None = None, **overrides: Any) -> Fleet:
         root = tmp_path / f"fleet{len(stack)}"
         values: dict[str, Any] = dict(
             registry_url=f"sqlite:///{root}/registry.db",
@@ -159,7 +160,7 @@ def make_fleet(tmp_path: Path, libraries: list[Path]) -> Iterator[Callable[..., 
             ids[role], keys[role] = registry.create_api_key(f"test-{role}", scopes)
         registry.revoke_api_key(ids["revoked"])
         if active:
-            registry.publish_library(libraries[0], activate=True)
+            registry.publish_library(library or libraries[0], activate=True)
         server = LocalServer(create_app(settings)).__enter__()
         stack.append((server, registry))
         return Fleet(server.url, registry, settings, keys, ids, libraries)

@@ -1,7 +1,8 @@
-"""The vehicle client end to end on loopback: the fleet server (the tiny library, in this process), a
-simulated vehicle process and the client (`vertiakd drive` as a process, or the Navigator in this
-process). The client explores, gets a prior, and drives a short path to its end; a stream lost for a
-second stops the client's commands and they resume; a dead server falls back to the cached prior."""
+"""The vehicle client end to end on loopback: the fleet server (in this process; the committed quick
+library for the drive, the tiny one otherwise), a simulated vehicle process and the client (`vertiakd
+drive` as a process, or the Navigator in this process). The client explores, gets a prior, and drives
+a short path to its end; a stream lost for a second stops the client's commands and they resume; a
+dead server falls back to the cached prior."""
 
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from client.mppi import MPPIConfig
 from client.vehicle_client import NavigationConfig, NavigationResult, Navigator, PriorCache, acquire_prior
 from vertiakd.bundle import Bundle
 from vertiakd.config import MAX_SPEED_MPS
+from vertiakd.experiments.demo import COMMITTED_BUNDLE
 from vertiakd.experiments.processes import free_port, wait_listening
 from vertiakd.logs import read_log
 from vertiakd.pipeline import TrainedModels
@@ -75,8 +77,9 @@ def run_drive(args: list[str], api_key: str, timeout: float = 150) -> tuple[dict
 
 @pytest.mark.system
 def test_explores_gets_a_prior_and_drives_a_path_to_its_end(
-    sim: SimProcess, fleet: Any, tmp_path: Path
+    sim: SimProcess, make_fleet: Callable[..., Any], tmp_path: Path
 ) -> None:
+    fleet = make_fleet(library=COMMITTED_BUNDLE)
     out, cache = tmp_path / "out", tmp_path / "cache"
     args = ["--server", fleet.url, "--vehicle-id", VEHICLE, "--zenoh", sim.endpoint, "--config", CONFIG]
     args += ["--path", "straight", "--path-length", str(PATH_M), "--explore-s", "8", *LIGHT]
@@ -84,11 +87,12 @@ def test_explores_gets_a_prior_and_drives_a_path_to_its_end(
 
     assert summary["success"] and summary["end"] == "goal", stderr
     assert summary["path"]["final_distance_to_goal_m"] <= 1.0
-    # The tiny library's model is barely trained: feedback, not its accuracy, keeps the vehicle near the
-    # path, so only a loose bound here (closed-loop quality is measured by `vertiakd eval navigation`).
-    assert summary["path"]["mean_error_m"] < 0.5 * PATH_M, summary["path"]
-    # Reaching the goal already means within the drive's time limit; how fast depends on the barely
-    # trained model and the machine's load, so only the physical floor is checked here.
+    # The shipped library keeps this unseen vehicle on the path (0.08 m mean, 0.24 m max error measured
+    # on an idle machine); the bounds leave room for a late command on a busy one. The tiny library is
+    # too little trained to drive: it wandered up to 6.8 m off this path and still reached the goal.
+    assert summary["path"]["mean_error_m"] < 0.5 and summary["path"]["max_error_m"] < 1.5, summary["path"]
+    # Reaching the goal already means within the drive's time limit; how fast depends on the plan and
+    # the machine's load, so only the physical floor is checked here.
     assert summary["time_s"] >= PATH_M / MAX_SPEED_MPS
     prior = summary["prior"]
     assert prior["source"] == "server" and prior["conditional"]
