@@ -292,9 +292,10 @@ def _quick() -> Preset:
         # log costs ~13 ms with this encoder (the served prior does it per request) and a training step
         # at batch 64 ~12 ms. With ~100x fewer steps than the paper, Adam runs at 1e-3, not 1e-4.
         autoencoder=AutoencoderConfig(feature_shape=(4, 8, 8), hidden=8, steps=2000, lr=1e-3),
-        # Two blocks of a narrower FFN halve an iteration (~0.23 s at batch 64 on one thread); at the
-        # paper's lr 1e-4 a few hundred iterations left the held-out separation negative (-0.11), at 2e-3
-        # it reached 0.28 in 1200 iterations, still rising, with descriptors that follow the vehicles.
+        # Two blocks of a narrower FFN halve an iteration (~0.14 s at batch 64 on the 2 cores, the final
+        # block computing the CLS output alone); at the paper's lr 1e-4 a few hundred iterations left the
+        # held-out separation negative (-0.11), at 2e-3 it reached 0.28 in 1200 iterations, still rising,
+        # with descriptors that follow the vehicles.
         # Table I then found the SWD weights too flat (7 of 8 descriptors retained, top weight 0.24-0.31)
         # although the top-weighted descriptor was the best one: 2400 iterations separate further.
         encoder=EncoderConfig(
@@ -311,9 +312,10 @@ def _quick() -> Preset:
         # embeddings, where clusters are 84% one vehicle in one world against 55% at 8): the range must
         # hold the peak for the rule to choose K.
         descriptors=DescriptorConfig(pca_dims=8, k_max=20, swd_projections=64, window_stride=16),
-        # ~0.13 s per step on the 2 cores (each rollout step re-crops and encodes all its patches in one
-        # call): 1500 steps are ~3.5 min.
-        function_encoder=FunctionEncoderConfig(hidden=64, steps=1500, lr=3e-3),
+        # ~0.14 s per step on the 2 cores (each rollout step re-crops and encodes all its patches in one
+        # call): 3000 steps are ~7 min. At 1500 every seed of a 3-seed study predicted worse, by 2-13%
+        # over 64 steps and 12-23% over 16 (``reports/history_ab_quick/seeds.md``).
+        function_encoder=FunctionEncoderConfig(hidden=64, steps=3000, lr=3e-3),
         rls=RLSConfig(),
         collect=CollectConfig(
             worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=80.0

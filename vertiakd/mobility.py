@@ -107,6 +107,18 @@ class Block(nn.Module):
         x = h if mod is None else h * (1 + dg2) + db2
         return self.ln2(h + self.ffn(x))
 
+    def first(self, h: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
+        """``forward(h, mod)[:, 0]`` (B, d) for h (B, S, d) and mod (B, 4d), computing only that output.
+
+        Attention and LayerNorm act per query and the FFN per position, so the first token's output needs
+        its own query against every key, and nothing of the other S - 1 outputs: the encoder's final
+        block yields only the CLS embedding, and this cuts its attention and FFN work S-fold.
+        """
+        db1, dg1, db2, dg2 = (m[:, None, :] for m in mod.chunk(4, dim=-1))
+        x = h * (1 + dg1) + db1
+        h0 = self.ln1(h[:, :1] + cross_attention(self.attn, x[:, :1], x))
+        return self.ln2(h0 + self.ffn(h0 * (1 + dg2) + db2))[:, 0]
+
 
 class MobilityEncoder(nn.Module):
     """E_psi: (tokens, terrain, configuration or none) -> CLS embedding z (B, d).
@@ -240,7 +252,7 @@ class MobilityEncoder(nn.Module):
     def head(self, h: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Final AdaLN block on trunk output h (B, L+1, d) with embedding v (B, d) -> z (B, d)."""
         mod = self.adaln_scale * self.phi(v)
-        return self.blocks[-1](h, mod)[:, 0]
+        return self.blocks[-1].first(h, mod)
 
     def forward(
         self,

@@ -39,13 +39,13 @@ def test_overrides_set_nested_values_and_name_the_bad_assignment():
     quick = preset("quick")
     changed = with_overrides(
         quick,
-        ["seed=3", "function_encoder.steps=3000", "function_encoder.history=0", 'collect.worlds=["4:low"]'],
+        ["seed=3", "function_encoder.steps=1200", "function_encoder.history=0", 'collect.worlds=["4:low"]'],
     )
     assert (
-        changed.seed == 3 and changed.function_encoder.steps == 3000 and changed.function_encoder.history == 0
+        changed.seed == 3 and changed.function_encoder.steps == 1200 and changed.function_encoder.history == 0
     )
     assert changed.collect.worlds == ("4:low",) and changed.digest != quick.digest
-    assert quick.function_encoder.steps == 1500  # the preset itself is untouched
+    assert quick.function_encoder.steps == 3000  # the preset itself is untouched
     assert with_overrides(quick, []) == quick
     with pytest.raises(
         ValueError, match=r"'function_encoder.histroy=0': the preset has no function_encoder.histroy"

@@ -112,6 +112,21 @@ def test_adaln_block_without_modulation_is_the_plain_post_ln_block():
     torch.testing.assert_close(((out - ln.bias) / ln.weight).mean(-1), torch.zeros(3, 7), atol=1e-5, rtol=0)
 
 
+def test_the_first_token_alone_equals_the_whole_block_in_value_and_gradient():
+    torch.manual_seed(0)
+    block = Block(32, 4, 64).double()
+    h = torch.randn(3, 9, 32, dtype=torch.float64, requires_grad=True)
+    mod = 0.5 * torch.randn(3, 128, dtype=torch.float64, requires_grad=True)
+    ours, theirs = block.first(h, mod), block(h, mod)[:, 0]
+    assert ours.shape == (3, 32)
+    torch.testing.assert_close(ours, theirs, atol=1e-12, rtol=0)
+    weights = [block.attn.in_proj_weight, block.ffn[0].weight, block.ln1.weight]
+    grads = torch.autograd.grad(ours.square().sum(), [h, mod, *weights])
+    want = torch.autograd.grad(theirs.square().sum(), [h, mod, *weights])
+    for a, b in zip(grads, want, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+
+
 def test_cross_attention_equals_the_module_in_value_and_gradient():
     torch.manual_seed(0)
     attn = torch.nn.MultiheadAttention(32, 4, batch_first=True).double()
