@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import cast
 
 import torch
 from torch import nn
@@ -252,7 +253,8 @@ class MobilityEncoder(nn.Module):
     def head(self, h: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Final AdaLN block on trunk output h (B, L+1, d) with embedding v (B, d) -> z (B, d)."""
         mod = self.adaln_scale * self.phi(v)
-        return self.blocks[-1].first(h, mod)
+        final = cast(Block, self.blocks[-1])
+        return final.first(h, mod)
 
     def forward(
         self,
