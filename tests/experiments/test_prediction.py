@@ -101,6 +101,8 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     assert vehicle["out_of_training_range"] == ["mass_scale=2.4 outside [0.5, 2]"]
     assert "Outside the training ranges: mass_scale=2.4 outside [0.5, 2]" in report
     assert {"collect", "priors", "scratch_training", "coefficients", "evaluation"} <= set(vehicle["wall_s"])
+    assert set(results["phases_s"]) == {"collect_and_prepare", "scratch_training_and_scoring"}
+    assert f"({SETTINGS.workers} processes)" in report
     # From Scratch and the fleet-basis references get their alphas as the library does: Eqn. 2, refined.
     refinement = vehicle["coefficient_refinement"]
     assert set(refinement) == {"scratch", seed1, "own_alpha", "oracle_alpha"}
@@ -185,7 +187,8 @@ def test_acceptance_matches_the_table(table):
 
 def test_reference_alphas_do_not_depend_on_how_many_scratch_seeds_ran(table, tiny_library):
     # The same collected data with one From Scratch seed instead of two: every fleet-basis model, its
-    # refinement draw included, comes out the same.
+    # refinement draw included, comes out the same. The table trained its From Scratch bases in two worker
+    # processes, this run trains its one here: on the same seed and thread count they are the same basis.
     out, results = table
     engine = PriorEngine.from_bundle(Bundle.open(tiny_library[1]))
     threads = torch.get_num_threads()
@@ -200,6 +203,7 @@ def test_reference_alphas_do_not_depend_on_how_many_scratch_seeds_ran(table, tin
     assert f"scratch/seed{SETTINGS.seed + 1}" not in one.record["models"]
     for key in ("own_alpha", "oracle_alpha", "scratch", "fleet_mean", "vertiakd/c/trajectories"):
         assert one.record["models"][key]["alpha"] == two[key]["alpha"], key
+    assert one.record["scratch_training"]["scratch"] == results["vehicles"][0]["scratch_training"]["scratch"]
 
 
 def test_held_out_choice_separates_selection_luck_from_a_real_best():

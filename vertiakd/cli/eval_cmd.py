@@ -41,7 +41,12 @@ def prediction(
         help="From Scratch bases trained per vehicle (seeds SEED, SEED+1, ...); the acceptance uses their "
         "mean. Each adds one From Scratch training (~4-8 min per vehicle on the quick preset)",
     ),
-    workers: int = typer.Option(2, "--workers", help="parallel collection processes"),
+    workers: int = typer.Option(
+        2,
+        "--workers",
+        help="parallel processes of the collection and of the From Scratch trainings (which share "
+        "--threads between them, at least one each)",
+    ),
     threads: int = typer.Option(
         1, "--threads", help="torch threads (one avoids contention on a shared 2-core machine)"
     ),

@@ -29,9 +29,11 @@ components, each step in its own body frame) is reported beside it.
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 import time
 import zlib
 from collections.abc import Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -49,12 +51,13 @@ from rich.progress import Progress
 from sim.collect import collect
 from sim.terrain import WorldSpec
 from vertiakd.bundle import Bundle
-from vertiakd.config import DT, Preset, VehicleConfig
+from vertiakd.config import DT, FunctionEncoderConfig, Preset, VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.experiments import write_report
 from vertiakd.experiments.worlds import default_worlds, trained_on
 from vertiakd.frames import compose, relative_motion
 from vertiakd.function_encoder import (
+    ProgressFn,
     TerrainConditionedBasis,
     TrainResult,
     TrajectorySegments,
@@ -65,6 +68,7 @@ from vertiakd.function_encoder import (
     rollout,
     train_function_encoder,
 )
+from vertiakd.heap import retain_heap
 from vertiakd.logs import Log
 from vertiakd.pipeline import (
     MapTerrain,
@@ -101,7 +105,7 @@ class PredictionSettings:
     # From Scratch bases trained per vehicle, seeds seed, seed + 1, ...: their 64-step errors spread by
     # about a quarter between training seeds on the same data, so one run alone decides little.
     scratch_seeds: int = 1
-    workers: int = 2  # parallel collection processes
+    workers: int = 2  # parallel processes of the collection and of the From Scratch trainings
     path_windows: int = 3  # held-out windows drawn in the path plot
 
     @classmethod
@@ -319,15 +323,55 @@ def _model_key(family: str, mode: str = "", subset: str = "") -> str:
     return "/".join(p for p in (family, mode, subset) if p)
 
 
-def evaluate_vehicle(
+@dataclass
+class PreparedVehicle:
+    """A collected novel vehicle up to its From Scratch training (:func:`prepare_vehicle`): its data,
+    split, priors and the From Scratch trainings it needs (:attr:`jobs`)."""
+
+    vehicle_id: str
+    config: VehicleConfig
+    data_dir: Path
+    logs: list[Log]
+    rows: Rows
+    terrain_fn: MapTerrain
+    split: Split
+    sizes: dict[str, int]  # adaptation subset -> trajectories
+    priors: dict[str, PriorResult]  # "<subset>/<mode>" -> the served prior
+    seg_starts: np.ndarray  # (S,) global row starts of the From Scratch training segments
+    scratch_segments: TrajectorySegments  # (S, rollout_steps) the From Scratch training data
+    jobs: list[ScratchJob]
+    seconds: dict[str, float]  # phase -> wall time (s)
+
+
+@dataclass(frozen=True)
+class ScratchJob:
+    """One From Scratch training (model ``key`` of vehicle ``vehicle_id``). Picklable, so it runs in a
+    worker process (:func:`train_scratch`) as it does in this one."""
+
+    vehicle_id: str
+    key: str
+    seed: int
+    groups: dict[str, TrajectorySegments]
+    terrain_fn: MapTerrain
+    cfg: FunctionEncoderConfig
+
+    @property
+    def name(self) -> str:
+        return f"{self.vehicle_id} From Scratch (seed {self.seed})"
+
+    def run(self, progress: ProgressFn | None = None) -> TrainResult:
+        return train_function_encoder(self.groups, self.terrain_fn, self.cfg, self.seed, progress)
+
+
+def prepare_vehicle(
     engine: PriorEngine,
     vehicle_id: str,
     config: VehicleConfig,
     data_dir: Path,
     settings: PredictionSettings,
-    progress: Progress | None = None,
-) -> VehicleRun:
-    """Split, priors, From Scratch and every model's prediction errors for one collected novel vehicle."""
+) -> PreparedVehicle:
+    """Load a collected novel vehicle, split its episodes, compute its priors and set up its From Scratch
+    trainings."""
     models: TrainedModels = engine.models
     cfg = models.preset
     seconds: dict[str, float] = {}
@@ -371,18 +415,133 @@ def evaluate_vehicle(
     seg_starts = chunk_starts(split.scratch_starts, settings.horizon, fe.rollout_steps)
     scratch_segments = rows.segments(seg_starts, fe.rollout_steps)
     groups = scratch_groups(scratch_segments, fe.traj_per_descriptor)
-    seeds = scratch_seeds(settings)
-    scratch_runs: dict[str, TrainResult] = {}
-    with _timed(seconds, "scratch_training"):
-        for key, seed in seeds.items():
-            name = f"{vehicle_id} From Scratch (seed {seed})"
-            task = progress.add_task(name, total=fe.steps) if progress else None
+    jobs = [
+        ScratchJob(vehicle_id, key, seed, groups, terrain_fn, fe)
+        for key, seed in scratch_seeds(settings).items()
+    ]
+    return PreparedVehicle(
+        vehicle_id,
+        config,
+        data_dir,
+        logs,
+        rows,
+        terrain_fn,
+        split,
+        sizes,
+        priors,
+        seg_starts,
+        scratch_segments,
+        jobs,
+        seconds,
+    )
 
-            def on_step(done: int, total: int, loss: float, task: Any = task, name: str = name) -> None:
-                if progress is not None and task is not None:
-                    progress.update(task, completed=done, description=f"{name} loss {loss:.4f}")
 
-            scratch_runs[key] = train_function_encoder(groups, terrain_fn, fe, seed, on_step)
+def _progress_sink(progress: Progress | None, job: ScratchJob) -> ProgressFn | None:
+    """A training progress callback that shows ``job`` as its own task of ``progress``."""
+    if progress is None:
+        return None
+    task = progress.add_task(job.name, total=job.cfg.steps)
+
+    def on_step(done: int, total: int, loss: float) -> None:
+        progress.update(task, completed=done, description=f"{job.name} loss {loss:.4f}")
+
+    return on_step
+
+
+def _train_in_worker(job: ScratchJob, threads: int, queue: Any) -> TrainResult:
+    """A worker process's From Scratch training on ``threads`` torch threads, its progress sent to
+    ``queue`` as (vehicle id, model key, steps done, loss) every 10 steps and at the end."""
+    torch.set_num_threads(threads)
+    retain_heap()
+
+    def on_step(done: int, total: int, loss: float) -> None:
+        if done % 10 == 0 or done == total:
+            queue.put((job.vehicle_id, job.key, done, loss))
+
+    return job.run(on_step)
+
+
+def train_scratch(
+    jobs: Sequence[ScratchJob], workers: int, progress: Progress | None = None
+) -> Iterator[tuple[ScratchJob, TrainResult]]:
+    """Train every From Scratch job, yielding each with its result as it completes.
+
+    With ``workers`` > 1 the jobs run in that many spawned processes, the torch threads of this process
+    shared out between them (at least one each): one training step runs about as fast on one thread as on
+    two (132 vs 139 ms, quick preset), so two trainings side by side take the time of one. A job's result
+    does not depend on where it ran, given the same number of threads. With ``workers`` <= 1 they run here
+    one after the other.
+    """
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield job, job.run(_progress_sink(progress, job))
+        return
+    threads = max(1, torch.get_num_threads() // workers)
+    sinks = {(j.vehicle_id, j.key): _progress_sink(progress, j) for j in jobs}
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager:
+        queue = manager.Queue()
+
+        def drain() -> None:
+            while not queue.empty():
+                vid, key, done, loss = queue.get()
+                sink = sinks[(vid, key)]
+                if sink is not None:
+                    sink(done, 0, loss)
+
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+            futures = {pool.submit(_train_in_worker, job, threads, queue): job for job in jobs}
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                drain()
+                for future in done:
+                    yield futures[future], future.result()
+            drain()
+
+
+def evaluate_vehicle(
+    engine: PriorEngine,
+    vehicle_id: str,
+    config: VehicleConfig,
+    data_dir: Path,
+    settings: PredictionSettings,
+    progress: Progress | None = None,
+) -> VehicleRun:
+    """Split, priors, From Scratch (trained here) and every model's prediction errors for one collected
+    novel vehicle."""
+    prep = prepare_vehicle(engine, vehicle_id, config, data_dir, settings)
+    with _timed(prep.seconds, "scratch_training"):
+        runs = {job.key: result for job, result in train_scratch(prep.jobs, 1, progress)}
+    return score_vehicle(engine, prep, runs, settings, progress)
+
+
+def score_vehicle(
+    engine: PriorEngine,
+    prep: PreparedVehicle,
+    scratch_runs: dict[str, TrainResult],
+    settings: PredictionSettings,
+    progress: Progress | None = None,
+) -> VehicleRun:
+    """Coefficients and every model's prediction errors for a prepared vehicle whose From Scratch bases
+    (model key -> training result, one per job) are trained."""
+    missing = sorted({j.key for j in prep.jobs} - set(scratch_runs))
+    if missing:
+        raise ValueError(f"{prep.vehicle_id}: From Scratch {missing} not trained")
+    models: TrainedModels = engine.models
+    cfg = models.preset
+    vehicle_id, config, data_dir = prep.vehicle_id, prep.config, prep.data_dir
+    logs, rows, terrain_fn, split, sizes, priors = (
+        prep.logs,
+        prep.rows,
+        prep.terrain_fn,
+        prep.split,
+        prep.sizes,
+        prep.priors,
+    )
+    seg_starts, scratch_segments, seconds = prep.seg_starts, prep.scratch_segments, prep.seconds
+    seeds = {job.key: job.seed for job in prep.jobs}
+    fe = prep.jobs[0].cfg
     lam, coef_cfg = fe.ridge_lambda, cfg.coefficients
     windows = rows.segments(split.eval_starts, settings.horizon)
     refinements: dict[str, dict[str, Any]] = {}
@@ -506,7 +665,7 @@ def evaluate_vehicle(
         },
         "split": {
             "adaptation_trajectories": sizes,
-            "adaptation_transitions": {name: n * window for name, n in sizes.items()},
+            "adaptation_transitions": {name: n * cfg.encoder.window for name, n in sizes.items()},
             "scratch_trajectories": len(split.scratch_starts),
             "scratch_segments": len(seg_starts),
             "heldout_windows": len(split.eval_starts),
@@ -728,36 +887,57 @@ def run_prediction(
     cfg = engine.models.preset
     worlds = list(worlds) if worlds else default_worlds(bundle)
     fleet = training_vehicles(bundle)
-    nearest = [nearest_training_vehicle(c, fleet) for c in novel]
+    nearest = {f"novel-{i}": nearest_training_vehicle(c, fleet) for i, c in enumerate(novel)}
     training = trained_on(bundle)
 
-    runs: list[VehicleRun] = []
-    collect_s: list[float] = []
+    phases: dict[str, float] = {}
+    prepared: list[PreparedVehicle] = []
     progress = progress_display(console)
     with progress:
         overall = progress.add_task("novel vehicles", total=len(novel))
-        for i, config in enumerate(novel):
-            vid = f"novel-{i}"
-            progress.update(overall, description=f"novel vehicles: collecting {vid} {config.label()}")
-            t0 = time.perf_counter()
-            collect(
-                [(vid, config)],
-                worlds,
-                out / "novel" / vid,
-                preset_name=cfg.name,
-                minutes=settings.minutes / len(worlds),
-                seed=settings.seed,
-                workers=settings.workers,
-                show_progress=False,
-                episode_seconds=settings.episode_seconds,
-            )
-            collect_s.append(round(time.perf_counter() - t0, 2))
-            progress.update(overall, description=f"novel vehicles: evaluating {vid} {config.label()}")
-            run = evaluate_vehicle(engine, vid, config, out / "novel" / vid, settings, progress)
-            run.record["wall_s"] = {"collect": collect_s[-1], **run.record["wall_s"]}
-            run.record["nearest_training_vehicle"] = nearest[i]
-            runs.append(run)
-            progress.advance(overall)
+        with _timed(phases, "collect_and_prepare"):
+            for i, config in enumerate(novel):
+                vid = f"novel-{i}"
+                progress.update(overall, description=f"novel vehicles: collecting {vid} {config.label()}")
+                t0 = time.perf_counter()
+                collect(
+                    [(vid, config)],
+                    worlds,
+                    out / "novel" / vid,
+                    preset_name=cfg.name,
+                    minutes=settings.minutes / len(worlds),
+                    seed=settings.seed,
+                    workers=settings.workers,
+                    show_progress=False,
+                    episode_seconds=settings.episode_seconds,
+                )
+                collect_s = round(time.perf_counter() - t0, 2)
+                prep = prepare_vehicle(engine, vid, config, out / "novel" / vid, settings)
+                prep.seconds = {"collect": collect_s, **prep.seconds}
+                prepared.append(prep)
+        # Every vehicle's From Scratch trainings in parallel processes; a vehicle is scored here as soon as
+        # its own are done, while the others still train.
+        progress.update(overall, description="novel vehicles: From Scratch training")
+        trained: dict[str, dict[str, TrainResult]] = {p.vehicle_id: {} for p in prepared}
+        by_id = {p.vehicle_id: p for p in prepared}
+        scored: dict[str, VehicleRun] = {}
+        jobs = [job for p in prepared for job in p.jobs]
+        with _timed(phases, "scratch_training_and_scoring"):
+            for job, result in train_scratch(jobs, settings.workers, progress):
+                trained[job.vehicle_id][job.key] = result
+                prep = by_id[job.vehicle_id]
+                if len(trained[prep.vehicle_id]) < len(prep.jobs):
+                    continue
+                # Each training's own wall time; with several workers they overlap.
+                prep.seconds["scratch_training"] = round(
+                    sum(r.seconds for r in trained[prep.vehicle_id].values()), 2
+                )
+                progress.update(overall, description=f"novel vehicles: evaluating {prep.vehicle_id}")
+                run = score_vehicle(engine, prep, trained[prep.vehicle_id], settings, progress)
+                run.record["nearest_training_vehicle"] = nearest[prep.vehicle_id]
+                scored[prep.vehicle_id] = run
+                progress.advance(overall)
+    runs = [scored[p.vehicle_id] for p in prepared]
 
     with_plots = time.perf_counter()
     plot_error_vs_horizon(runs, out / "error_vs_horizon.png")
@@ -786,6 +966,7 @@ def run_prediction(
             }
         },
         "wall_s": {},
+        "phases_s": phases,
     }
     return write_report(out, results, render_report, start, with_plots)
 
@@ -987,7 +1168,9 @@ def render_report(results: dict[str, Any]) -> str:
             f"{'yes' if a['scratch_beats_vertiakd'] else 'no'}"
             for h, a in acc["by_horizon"].items()
         ),
-        f"- Total wall time {results['wall_s']['total']:.1f} s.",
+        f"- Total wall time {results['wall_s']['total']:.1f} s: collection and preparation "
+        f"{results['phases_s']['collect_and_prepare']:.1f} s, From Scratch training and scoring "
+        f"{results['phases_s']['scratch_training_and_scoring']:.1f} s ({s['workers']} processes).",
         "",
         "Plots: `error_vs_horizon.png`, `paths.png`, `latent.png`; every number in `results.json`.",
         "",
