@@ -8,7 +8,7 @@ import sys
 
 from bench.common import write
 
-BENCHMARKS = ("sim", "mppi", "server", "zenoh", "terrain", "fe_step")
+BENCHMARKS = ("sim", "mppi", "server", "zenoh", "terrain", "fe_step", "scratch")
 
 
 def main(names: list[str]) -> None:

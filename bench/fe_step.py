@@ -39,12 +39,14 @@ def _worker(bundle: str, data: str, steps: int) -> list[float]:
 
     from vertiakd.bundle import Bundle
     from vertiakd.dataset import Dataset
+    from vertiakd.experiments.prediction import scratch_groups
     from vertiakd.function_encoder import train_function_encoder
     from vertiakd.heap import retain_heap
     from vertiakd.pipeline import (
         MapTerrain,
         Rows,
         TrainedModels,
+        chunk_starts,
         descriptor_groups,
         log_features,
         training_windows,
@@ -58,15 +60,23 @@ def _worker(bundle: str, data: str, steps: int) -> list[float]:
     feats = log_features(models.terrain, dataset.logs)
     # The encoder's training split, whose windows the descriptor labels belong to (as in train()).
     train_w, _ = training_windows(dataset.logs, feats, cfg).split(cfg.encoder.val_fraction, cfg.seed)
-    groups = descriptor_groups(
-        Rows.build(dataset.logs, feats, models.basis.history),
-        train_w.starts,
-        models.descriptors.arrays["labels"],
-        cfg.encoder.window,
-        cfg.function_encoder.rollout_steps,
-        cfg.seed,
-    )
+    rows = Rows.build(dataset.logs, feats, models.basis.history)
     fe = cfg.function_encoder.model_copy(update={"steps": steps})
+    labels = models.descriptors.arrays["labels"]
+    if len(labels) == len(train_w.starts):
+        groups = descriptor_groups(
+            rows, train_w.starts, labels, cfg.encoder.window, fe.rollout_steps, cfg.seed
+        )
+    else:
+        # Not the library's dataset (the same seed collects other logs on another CPU): its windows have
+        # no descriptor labels, so group them by world; a step costs the same on any groups.
+        print(
+            f"the dataset holds {len(train_w.starts)} training windows, the library labels {len(labels)}: "
+            "grouping by world",
+            file=sys.stderr,
+        )
+        starts = chunk_starts(train_w.starts, cfg.encoder.window, fe.rollout_steps)
+        groups = scratch_groups(rows.segments(starts, fe.rollout_steps), fe.traj_per_descriptor)
     trainable = {k: g for k, g in groups.items() if len(g) >= fe.traj_per_descriptor}
     terrain = MapTerrain(models.terrain, dataset.maps, cfg.patch.size, cfg.patch.resolution)
     stamps = [time.perf_counter()]
