@@ -467,10 +467,10 @@ def train_scratch(
     """Train every From Scratch job, yielding each with its result as it completes.
 
     With ``workers`` > 1 the jobs run in that many spawned processes, the torch threads of this process
-    shared out between them (at least one each): one training step runs about as fast on one thread as on
-    two (132 vs 139 ms, quick preset), so two trainings side by side take the time of one. A job's result
-    does not depend on where it ran, given the same number of threads. With ``workers`` <= 1 they run here
-    one after the other.
+    shared out between them (at least one each): a training step gains little from a second thread, and
+    two trainings side by side took 0.563 of the time of the same two one after the other (``python -m
+    bench scratch``). A job's result does not depend on where it ran, given the same number of threads.
+    With ``workers`` <= 1 they run here one after the other.
     """
     if workers <= 1 or len(jobs) <= 1:
         for job in jobs:
