@@ -450,13 +450,13 @@ def _progress_sink(progress: Progress | None, job: ScratchJob) -> ProgressFn | N
 
 def _train_in_worker(job: ScratchJob, threads: int, queue: Any) -> TrainResult:
     """A worker process's From Scratch training on ``threads`` torch threads, its progress sent to
-    ``queue`` as (vehicle id, model key, steps done, loss) every 10 steps and at the end."""
+    ``queue`` as (vehicle id, model key, steps done, total steps, loss) every 10 steps and at the end."""
     torch.set_num_threads(threads)
     retain_heap()
 
     def on_step(done: int, total: int, loss: float) -> None:
         if done % 10 == 0 or done == total:
-            queue.put((job.vehicle_id, job.key, done, loss))
+            queue.put((job.vehicle_id, job.key, done, total, loss))
 
     return job.run(on_step)
 
@@ -484,10 +484,10 @@ def train_scratch(
 
         def drain() -> None:
             while not queue.empty():
-                vid, key, done, loss = queue.get()
+                vid, key, done, total, loss = queue.get()
                 sink = sinks[(vid, key)]
                 if sink is not None:
-                    sink(done, 0, loss)
+                    sink(done, total, loss)
 
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
             futures = {pool.submit(_train_in_worker, job, threads, queue): job for job in jobs}
@@ -511,8 +511,7 @@ def evaluate_vehicle(
     """Split, priors, From Scratch (trained here) and every model's prediction errors for one collected
     novel vehicle."""
     prep = prepare_vehicle(engine, vehicle_id, config, data_dir, settings)
-    with _timed(prep.seconds, "scratch_training"):
-        runs = {job.key: result for job, result in train_scratch(prep.jobs, 1, progress)}
+    runs = {job.key: result for job, result in train_scratch(prep.jobs, 1, progress)}
     return score_vehicle(engine, prep, runs, settings, progress)
 
 
@@ -540,6 +539,8 @@ def score_vehicle(
         prep.priors,
     )
     seg_starts, scratch_segments, seconds = prep.seg_starts, prep.scratch_segments, prep.seconds
+    # Each training's own wall time; where several ran side by side, they overlapped.
+    seconds["scratch_training"] = round(sum(run.seconds for run in scratch_runs.values()), 2)
     seeds = {job.key: job.seed for job in prep.jobs}
     fe = prep.jobs[0].cfg
     lam, coef_cfg = fe.ridge_lambda, cfg.coefficients
@@ -928,10 +929,6 @@ def run_prediction(
                 prep = by_id[job.vehicle_id]
                 if len(trained[prep.vehicle_id]) < len(prep.jobs):
                     continue
-                # Each training's own wall time; with several workers they overlap.
-                prep.seconds["scratch_training"] = round(
-                    sum(r.seconds for r in trained[prep.vehicle_id].values()), 2
-                )
                 progress.update(overall, description=f"novel vehicles: evaluating {prep.vehicle_id}")
                 run = score_vehicle(engine, prep, trained[prep.vehicle_id], settings, progress)
                 run.record["nearest_training_vehicle"] = nearest[prep.vehicle_id]
