@@ -21,6 +21,7 @@ Everything is plain arrays (:meth:`Descriptors.to_arrays` / :meth:`Descriptors.f
 from __future__ import annotations
 
 import functools
+import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -79,12 +80,17 @@ def swd_sorted(xs: np.ndarray, ys: np.ndarray) -> float:
     return float(np.sqrt(w2.mean()))
 
 
-def swd_weights(swd: np.ndarray) -> np.ndarray:
-    """Paper, Sec. III-C: relevance weights ``w_k = SWD_k^-2 / sum_j SWD_j^-2`` (K,) from distances (K,)."""
+def swd_weights(swd: np.ndarray, power: float = 2.0) -> np.ndarray:
+    """Paper, Sec. III-C: relevance weights ``w_k = SWD_k^-2 / sum_j SWD_j^-2`` (K,) from distances (K,).
+
+    ``power`` replaces the paper's 2 only in ``vertiakd study transfer``, which asks whether sharper
+    weights would transfer better; the served prior always uses 2."""
     d = np.maximum(np.asarray(swd, dtype=np.float64), _SWD_FLOOR)
     if d.ndim != 1 or not len(d) or not np.isfinite(d).all():
         raise ValueError(f"SWD must be a non-empty finite (K,) array, got {swd}")
-    w = d**-2.0
+    if not (math.isfinite(power) and power > 0):
+        raise ValueError(f"the SWD weights' power must be finite and > 0, got {power}")
+    w = d**-power
     return w / w.sum()
 
 

@@ -61,6 +61,9 @@ def test_swd_weights_are_normalised_inverse_squares():
     assert zero[0] == pytest.approx(1.0) and np.isfinite(zero).all()
     with pytest.raises(ValueError, match="finite"):
         swd_weights(np.array([1.0, np.nan]))
+    np.testing.assert_allclose(swd_weights(np.array([1.0, 2.0]), power=4.0), np.array([16, 1]) / 17)
+    with pytest.raises(ValueError, match="power"):
+        swd_weights(np.array([1.0, 2.0]), power=0.0)
 
 
 def test_retention_keeps_the_shortest_prefix_whose_cumulative_weight_exceeds_the_threshold():

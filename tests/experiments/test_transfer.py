@@ -42,6 +42,11 @@ def test_a_prior_without_some_descriptors_never_uses_them(tiny_library):
     np.testing.assert_allclose(prior_without(engine, logs, None, ()).alpha.numpy(), full.alpha_prior)
     with pytest.raises(ValueError, match="leaves none"):
         prior_without(engine, logs, None, range(k))
+    # Sharper weights keep the ranking and put more weight on the top descriptor.
+    sharp = prior_without(engine, logs, None, removed, power=8.0)
+    np.testing.assert_allclose(sharp.weights, swd_weights(prior.swd, 8.0))
+    assert np.argmax(sharp.weights) == np.argmax(prior.weights)
+    assert sharp.weights.max() >= prior.weights.max()
 
 
 def test_each_vehicle_is_scored_without_its_own_descriptors(tiny_library, tmp_path):
@@ -60,12 +65,24 @@ def test_each_vehicle_is_scored_without_its_own_descriptors(tiny_library, tmp_pa
         assert r["own_best"]["horizon"] == min(scored[k]["horizon"] for k in r["own"])
         assert r["top_weighted"]["descriptor"] == r["retained"][0]
         assert all(np.isfinite(v["horizon"]) and v["horizon"] > 0 for v in scored.values())
+        alternatives = r["alternatives"]
+        assert {"swd^-4", "swd^-8", "uniform"} <= set(alternatives)
+        mixes = {n for n in (2, 3, 4) if n <= len(r["kept"])}
+        assert {k for k in alternatives if k.startswith("hindsight")} == {f"hindsight_best{n}" for n in mixes}
+        assert all(np.isfinite(v["horizon"]) and v["horizon"] > 0 for v in alternatives.values())
     summary = summarize(rows)
     for mode in ("c", "u"):
         group = [r for r in rows if r["mode"] == mode]
         assert summary[mode]["vehicles"] == len(group)
         assert summary[mode]["beats_best_retained"] == sum(
             r["vertiakd"]["horizon"] < r["best_retained"]["horizon"] for r in group
+        )
+        uniform = summary[mode]["alternatives"]["uniform"]
+        assert uniform["beats_vertiakd"] == sum(
+            r["alternatives"]["uniform"]["horizon"] < r["vertiakd"]["horizon"] for r in group
+        )
+        assert uniform["mean_horizon"] == pytest.approx(
+            np.mean([r["alternatives"]["uniform"]["horizon"] for r in group])
         )
 
     out = tmp_path / "transfer"

@@ -268,6 +268,29 @@ def transfer(
             f"steps), the top-weighted one on {v['beats_top_weighted']}; the vehicle's own descriptors beat "
             f"every other on {v['own_beats_others']} ({v['own_beats_others_short']} over {SHORT_HORIZON})"
         )
+    alternatives = Table(
+        title=f"Alternatives to the SWD^-2 weighting: mean pose MSE over {horizon} steps, and on how many "
+        "vehicles each beats the best retained descriptor (first 16 steps) / VertiAKD"
+    )
+    alternatives.add_column("alternative")
+    for mode in summary:
+        alternatives.add_column(mode, justify="right")
+    names = list(next(iter(summary.values()))["alternatives"]) if summary else []
+    alternatives.add_row(
+        "VertiAKD (SWD^-2)", *(f"{v['vertiakd_mean_horizon']:.4f}" for v in summary.values())
+    )
+    for name in names:
+        cells = []
+        for v in summary.values():
+            a = v["alternatives"].get(name)
+            cells.append(
+                "-"
+                if a is None
+                else f"{a['mean_horizon']:.4f}  {a['beats_best_retained']}"
+                f" ({a['beats_best_retained_short']}) / {a['beats_vertiakd']} of {v['vehicles']}"
+            )
+        alternatives.add_row(name, *cells)
+    console.print(alternatives)
     doc = {
         "bundle": bundle.version,
         "data": str(data),

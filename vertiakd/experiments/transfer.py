@@ -10,7 +10,11 @@ descriptors' alphas (what the library would transfer had it kept them) then roll
 horizon on windows of the vehicle's logs that the adaptation trajectories do not touch.
 
 The fleet basis was trained on these vehicles' data, so every model here is helped alike; the question is
-only whether the weighted combination beats the best single retained descriptor, as Table I asks.
+only whether the weighted combination beats the best single retained descriptor, as Table I asks. Two
+kinds of alternative answer why it does or does not: the weighting (no weighting at all: the mean of the
+remaining descriptors' alphas; sharper weights ``SWD^-p`` for p in :data:`SHARPER_POWERS`), and whether
+any mixture could win (the mean alpha of the n descriptors that roll out best on these very windows,
+n in :data:`HINDSIGHT_MIXES`: chosen in hindsight, an optimistic bound no weighting can reach).
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ from vertiakd.pipeline import MapTerrain, Rows, log_features
 from vertiakd.prior import PriorEngine
 
 SHORT_HORIZON = 16  # steps: the function encoder's training rollout, where the simulator is still predictable
+SHARPER_POWERS = (4.0, 8.0)  # SWD^-p weights tried beside the paper's p = 2
+HINDSIGHT_MIXES = (2, 3, 4)  # mixtures of the n descriptors best on the held-out windows
 
 
 @dataclass(frozen=True)
@@ -57,17 +63,21 @@ class LeaveOutPrior:
 
 
 def prior_without(
-    engine: PriorEngine, logs: Sequence[Log], config: VehicleConfig | None, removed: Collection[int]
+    engine: PriorEngine,
+    logs: Sequence[Log],
+    config: VehicleConfig | None,
+    removed: Collection[int],
+    power: float = 2.0,
 ) -> LeaveOutPrior:
     """The served prior's steps (conditional embeddings with ``config``, unconditional without) on the
-    library less the descriptors ``removed``."""
+    library less the descriptors ``removed``, with weights ``SWD^-power`` (the paper's: 2)."""
     descriptors = engine.models.descriptors
     gone = set(removed)
     kept = np.array([k for k in range(descriptors.k) if k not in gone], dtype=np.int64)
     if not len(kept):
         raise ValueError(f"removing descriptors {sorted(removed)} leaves none of the {descriptors.k}")
     match = descriptors.match(engine.embed(logs, config), config is not None)
-    weights = swd_weights(match.swd[kept])
+    weights = swd_weights(match.swd[kept], power)
     local = retain_top(weights, descriptors.retain_weight)
     alpha = alpha_prior(torch.from_numpy(weights[local]), engine.models.alphas[kept[local]].double())
     return LeaveOutPrior(kept, match.swd[kept], weights, kept[local], alpha)
@@ -132,13 +142,28 @@ def leave_one_out(
         held_out = rows.segments(np.sort(starts[trajectories : trajectories + windows]), horizon)
         config = next(log.meta.vehicle_config for log in logs if str(log.meta.vehicle_id) == vehicle)
 
-        descriptor_mse = {
-            k: _pose_mse(models.basis, models.alphas[k], held_out, terrain_fn, horizon)
-            for k in range(models.descriptors.k)
+        def score(alpha: torch.Tensor, windows: TrajectorySegments = held_out) -> tuple[float, float]:
+            return _pose_mse(models.basis, alpha, windows, terrain_fn, horizon)
+
+        descriptor_mse = {k: score(models.alphas[k]) for k in range(models.descriptors.k)}
+        kept = [k for k in range(models.descriptors.k) if k not in own]
+        by_hindsight = sorted(kept, key=lambda k: descriptor_mse[k][0])
+        mixtures = {
+            "uniform": score(models.alphas[kept].double().mean(0)),
+            **{
+                f"hindsight_best{n}": score(models.alphas[by_hindsight[:n]].double().mean(0))
+                for n in HINDSIGHT_MIXES
+                if n <= len(kept)
+            },
         }
         for mode in MODES:
-            prior = prior_without(engine, adaptation, config if mode == "c" else None, own)
-            vertiakd = _pose_mse(models.basis, prior.alpha, held_out, terrain_fn, horizon)
+            given = config if mode == "c" else None
+            prior = prior_without(engine, adaptation, given, own)
+            vertiakd = score(prior.alpha)
+            sharper = {
+                f"swd^-{p:g}": score(prior_without(engine, adaptation, given, own, p).alpha)
+                for p in SHARPER_POWERS
+            }
             retained = [int(k) for k in prior.retained]
             best = min(retained, key=lambda k: descriptor_mse[k][0])
             best_short = min(retained, key=lambda k: descriptor_mse[k][1])
@@ -171,6 +196,9 @@ def leave_one_out(
                     "descriptors": {
                         str(k): {"horizon": h, "short": s} for k, (h, s) in descriptor_mse.items()
                     },
+                    "alternatives": {
+                        name: {"horizon": h, "short": s} for name, (h, s) in (sharper | mixtures).items()
+                    },
                 }
             )
     return out
@@ -183,8 +211,9 @@ def gain(model: float, reference: float) -> float:
 
 def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per mode: on how many vehicles VertiAKD beats the best retained descriptor (over the horizon and
-    its first 16 steps) and the top-weighted one, with the range of its gains in percent, and on how many
-    the vehicle's own descriptors beat every other one (whether the library's alphas carry the vehicle)."""
+    its first 16 steps) and the top-weighted one, with the range of its gains in percent; the same counts
+    and the mean error for each alternative; and on how many the vehicle's own descriptors beat every other
+    one (whether the library's alphas carry the vehicle)."""
     out: dict[str, dict[str, Any]] = {}
     for mode in MODES:
         group = [r for r in rows if r["mode"] == mode]
@@ -201,6 +230,25 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             "gain_vs_best_pct": [min(vs_best), max(vs_best)],
             "gain_vs_best_short_pct": [min(vs_best_short), max(vs_best_short)],
             "gain_vs_top_pct": [min(vs_top), max(vs_top)],
+            # Per alternative: on how many vehicles it beats the best retained descriptor (over the horizon,
+            # then the first 16 steps) and VertiAKD.
+            "alternatives": {
+                name: {
+                    "beats_best_retained": sum(
+                        r["alternatives"][name]["horizon"] < r["best_retained"]["horizon"] for r in group
+                    ),
+                    "beats_best_retained_short": sum(
+                        r["alternatives"][name]["short"] < r["best_retained_short"]["short"] for r in group
+                    ),
+                    "beats_vertiakd": sum(
+                        r["alternatives"][name]["horizon"] < r["vertiakd"]["horizon"] for r in group
+                    ),
+                    "mean_horizon": float(np.mean([r["alternatives"][name]["horizon"] for r in group])),
+                }
+                for name in group[0]["alternatives"]
+                if all(name in r["alternatives"] for r in group)
+            },
+            "vertiakd_mean_horizon": float(np.mean([r["vertiakd"]["horizon"] for r in group])),
             "own_beats_others": sum(r["own_best"]["horizon"] < r["best_other"]["horizon"] for r in group),
             "own_beats_others_short": sum(r["own_best"]["short"] < r["best_other"]["short"] for r in group),
         }
