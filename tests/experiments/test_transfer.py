@@ -1,4 +1,5 @@
 import json
+import math
 
 import numpy as np
 import pytest
@@ -7,10 +8,12 @@ from typer.testing import CliRunner
 
 from vertiakd.bundle import Bundle
 from vertiakd.cli import app
+from vertiakd.config import RLSConfig
 from vertiakd.dataset import Dataset
 from vertiakd.descriptors import swd_weights
 from vertiakd.experiments.identification import descriptor_owners
-from vertiakd.experiments.transfer import gain, leave_one_out, prior_without, summarize
+from vertiakd.experiments.prediction import OneStep
+from vertiakd.experiments.transfer import _refined, gain, leave_one_out, prior_without, summarize
 from vertiakd.function_encoder import alpha_prior
 from vertiakd.prior import PriorEngine
 
@@ -18,6 +21,18 @@ from vertiakd.prior import PriorEngine
 def test_gain_is_positive_when_the_model_is_better():
     assert gain(0.8, 1.0) == pytest.approx(20.0)
     assert gain(1.2, 1.0) == pytest.approx(-20.0)
+
+
+def test_refinement_runs_algorithm_1_over_the_transitions_towards_their_fit():
+    gen = torch.Generator().manual_seed(0)
+    G = torch.randn(200, 6, 4, generator=gen, dtype=torch.float64)
+    truth = torch.tensor([1.0, -0.5, 0.25, 2.0], dtype=torch.float64)
+    prior = torch.zeros(4, dtype=torch.float64)
+    exact = RLSConfig(forgetting=1.0, noise=1e-4, outlier_chi2=math.inf)  # noiseless: no gate needed
+    alpha = _refined(prior, OneStep(G, G @ truth), exact)
+    np.testing.assert_allclose(alpha, truth.numpy(), atol=1e-3)
+    # No transitions: the prior unchanged.
+    np.testing.assert_array_equal(_refined(truth, OneStep(G[:0], G[:0] @ truth), RLSConfig()), truth.numpy())
 
 
 def test_a_prior_without_some_descriptors_never_uses_them(tiny_library):
@@ -66,7 +81,7 @@ def test_each_vehicle_is_scored_without_its_own_descriptors(tiny_library, tmp_pa
         assert r["top_weighted"]["descriptor"] == r["retained"][0]
         assert all(np.isfinite(v["horizon"]) and v["horizon"] > 0 for v in scored.values())
         alternatives = r["alternatives"]
-        assert {"swd^-4", "swd^-8", "uniform"} <= set(alternatives)
+        assert {"swd^-4", "swd^-8", "uniform", "eqn2_adaptation", "rls"} <= set(alternatives)
         mixes = {n for n in (2, 3, 4) if n <= len(r["kept"])}
         assert {k for k in alternatives if k.startswith("hindsight")} == {f"hindsight_best{n}" for n in mixes}
         assert all(np.isfinite(v["horizon"]) and v["horizon"] > 0 for v in alternatives.values())

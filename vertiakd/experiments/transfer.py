@@ -14,7 +14,10 @@ only whether the weighted combination beats the best single retained descriptor,
 kinds of alternative answer why it does or does not: the weighting (no weighting at all: the mean of the
 remaining descriptors' alphas; sharper weights ``SWD^-p`` for p in :data:`SHARPER_POWERS`), and whether
 any mixture could win (the mean alpha of the n descriptors that roll out best on these very windows,
-n in :data:`HINDSIGHT_MIXES`: chosen in hindsight, an optimistic bound no weighting can reach).
+n in :data:`HINDSIGHT_MIXES`: chosen in hindsight, an optimistic bound no weighting can reach). Two
+more ask what the adaptation data alone would give: Eqn. 2 on the adaptation trajectories' transitions
+(the one-step least squares that online refinement tends to), and Algorithm 1 (RLS, the preset's
+``rls``) run over those transitions from VertiAKD's prior, as the vehicle client refines it.
 """
 
 from __future__ import annotations
@@ -31,20 +34,22 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from vertiakd.config import VehicleConfig
+from vertiakd.config import RLSConfig, VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.descriptors import retain_top, swd_weights
 from vertiakd.experiments.identification import descriptor_owners
-from vertiakd.experiments.prediction import MODES, trajectory_logs
+from vertiakd.experiments.prediction import MODES, OneStep, trajectory_logs
 from vertiakd.function_encoder import (
     TerrainConditionedBasis,
     TrajectorySegments,
     alpha_prior,
     prediction_errors,
+    ridge_coefficients,
 )
 from vertiakd.logs import Log
 from vertiakd.pipeline import MapTerrain, Rows, log_features
 from vertiakd.prior import PriorEngine
+from vertiakd.rls import RLS
 
 SHORT_HORIZON = 16  # steps: the function encoder's training rollout, where the simulator is still predictable
 SHARPER_POWERS = (4.0, 8.0)  # SWD^-p weights tried beside the paper's p = 2
@@ -95,6 +100,14 @@ def _vehicle_starts(logs: Sequence[Log], vehicle: str, length: int) -> np.ndarra
     return np.concatenate(starts) if starts else np.zeros(0, dtype=np.int64)
 
 
+def _refined(alpha: torch.Tensor, one_step: OneStep, cfg: RLSConfig) -> np.ndarray:
+    """Algorithm 1 from ``alpha`` (K_b,) over the transitions of ``one_step`` in order -> alpha (K_b,)."""
+    rls = RLS.from_config(alpha, cfg)
+    for G_row, y in zip(one_step.G.double(), one_step.y.double(), strict=True):
+        rls.observe(G_row, y)
+    return rls.alpha
+
+
 def _pose_mse(
     basis: TerrainConditionedBasis,
     alpha: torch.Tensor,
@@ -139,6 +152,7 @@ def leave_one_out(
         if len(starts) < trajectories + 1:
             raise ValueError(f"{vehicle} has {len(starts)} windows of {length}; need {trajectories + 1}")
         adaptation = trajectory_logs(logs, np.sort(starts[:trajectories]), length)
+        one_step = OneStep.of(models.basis, rows.segments(np.sort(starts[:trajectories]), length))
         held_out = rows.segments(np.sort(starts[trajectories : trajectories + windows]), horizon)
         config = next(log.meta.vehicle_config for log in logs if str(log.meta.vehicle_id) == vehicle)
 
@@ -148,8 +162,15 @@ def leave_one_out(
         descriptor_mse = {k: score(models.alphas[k]) for k in range(models.descriptors.k)}
         kept = [k for k in range(models.descriptors.k) if k not in own]
         by_hindsight = sorted(kept, key=lambda k: descriptor_mse[k][0])
-        mixtures = {
+        mode_free = {
             "uniform": score(models.alphas[kept].double().mean(0)),
+            "eqn2_adaptation": score(
+                ridge_coefficients(
+                    one_step.G.reshape(-1, models.basis.n_basis).double(),
+                    one_step.y.reshape(-1).double(),
+                    cfg.function_encoder.ridge_lambda,
+                )
+            ),
             **{
                 f"hindsight_best{n}": score(models.alphas[by_hindsight[:n]].double().mean(0))
                 for n in HINDSIGHT_MIXES
@@ -160,10 +181,11 @@ def leave_one_out(
             given = config if mode == "c" else None
             prior = prior_without(engine, adaptation, given, own)
             vertiakd = score(prior.alpha)
-            sharper = {
+            per_mode = {
                 f"swd^-{p:g}": score(prior_without(engine, adaptation, given, own, p).alpha)
                 for p in SHARPER_POWERS
             }
+            per_mode["rls"] = score(torch.from_numpy(_refined(prior.alpha, one_step, cfg.rls)))
             retained = [int(k) for k in prior.retained]
             best = min(retained, key=lambda k: descriptor_mse[k][0])
             best_short = min(retained, key=lambda k: descriptor_mse[k][1])
@@ -197,7 +219,7 @@ def leave_one_out(
                         str(k): {"horizon": h, "short": s} for k, (h, s) in descriptor_mse.items()
                     },
                     "alternatives": {
-                        name: {"horizon": h, "short": s} for name, (h, s) in (sharper | mixtures).items()
+                        name: {"horizon": h, "short": s} for name, (h, s) in (per_mode | mode_free).items()
                     },
                 }
             )
@@ -257,7 +279,8 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 
 def plot(rows: Sequence[dict[str, Any]], path: Path) -> None:
     """Bars of pose MSE per vehicle, one panel per horizon and mode: VertiAKD without the vehicle's own
-    descriptors, the top-weighted and the best retained descriptor, and the best own descriptor."""
+    descriptors, the top-weighted and the best retained descriptor, the best own descriptor, the
+    unweighted mean alpha and VertiAKD refined by RLS on its adaptation transitions."""
     modes = [m for m in MODES if any(r["mode"] == m for r in rows)]
     fig, axes = plt.subplots(2, len(modes), figsize=(6.5 * len(modes), 7), squeeze=False)
     bars = (
@@ -273,7 +296,10 @@ def plot(rows: Sequence[dict[str, Any]], path: Path) -> None:
             lambda r, h: r["best_retained" if h == "horizon" else "best_retained_short"][h],
         ),
         ("best own descriptor", "0.5", lambda r, h: r["own_best"][h]),
+        ("no weighting (mean alpha)", "C4", lambda r, h: r["alternatives"]["uniform"][h]),
+        ("VertiAKD refined by RLS", "C5", lambda r, h: r["alternatives"]["rls"][h]),
     )
+    width = 0.8 / len(bars)
     for col, mode in enumerate(modes):
         group = [r for r in rows if r["mode"] == mode]
         x = np.arange(len(group))
@@ -282,11 +308,13 @@ def plot(rows: Sequence[dict[str, Any]], path: Path) -> None:
         ):
             ax = axes[row][col]
             for i, (label, color, value) in enumerate(bars):
-                ax.bar(x + (i - 1.5) * 0.2, [value(r, horizon) for r in group], 0.2, label=label, color=color)
+                offset = (i - (len(bars) - 1) / 2) * width
+                ax.bar(x + offset, [value(r, horizon) for r in group], width, label=label, color=color)
             ax.set_xticks(x, [r["vehicle"] for r in group])
             ax.set_ylabel("pose MSE (m², rad²)")
             ax.set_title(f"{MODES[mode]}, {title}")
-            ax.legend(fontsize=7)
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
