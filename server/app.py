@@ -8,6 +8,7 @@ once; routes under ``/v1`` (OpenAPI at ``/docs``), probes and metrics at the roo
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -37,6 +38,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         torch.set_num_threads(settings.torch_threads)
+        log.info(
+            "priors on %d slot(s) of %d torch thread(s), GOMP_SPINCOUNT=%s",
+            settings.prior_slots,
+            settings.torch_threads,
+            os.environ.get("GOMP_SPINCOUNT", "libgomp's default"),
+        )
         if settings.retain_heap and not retain_heap():
             log.info("retain_heap: malloc is not glibc's, left as it is")
         registry = await run_in_threadpool(open_registry, settings.registry_url, settings.artifact_dir)

@@ -17,6 +17,7 @@ from tests.fleet_server_fixtures import make_test_log
 from vertiakd.api import PriorResponse
 from vertiakd.bundle import Bundle
 from vertiakd.cli import app
+from vertiakd.cli.server_cmd import OMP_SPINCOUNT
 from vertiakd.logs import write_log
 
 runner = CliRunner()
@@ -88,9 +89,8 @@ def test_serve_runs_the_server(tmp_path):
         str(vertiakd), "serve", "--port", str(port),
         "--registry-url", f"sqlite:///{tmp_path}/registry.db", "--artifacts", str(tmp_path / "artifacts"),
     ]  # fmt: skip
-    process = subprocess.Popen(
-        command, cwd=tmp_path, env={**os.environ, "PYTHONUNBUFFERED": "1"}, stderr=subprocess.PIPE, text=True
-    )
+    env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"} | {"PYTHONUNBUFFERED": "1"}
+    process = subprocess.Popen(command, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
         while True:
@@ -108,3 +108,10 @@ def test_serve_runs_the_server(tmp_path):
         process.terminate()
         _, err = process.communicate(timeout=30)
     assert "Uvicorn running" in err or "Application startup complete" in err
+    assert f"GOMP_SPINCOUNT={OMP_SPINCOUNT}" in err  # the server process got serve's default
+
+
+def test_the_cli_loads_torch_only_in_a_command():
+    # `vertiakd serve` sets GOMP_SPINCOUNT before torch loads: importing the CLI must not load it.
+    code = "import sys, vertiakd.cli; assert 'torch' not in sys.modules, 'vertiakd.cli loaded torch'"
+    subprocess.run([sys.executable, "-c", code], check=True)

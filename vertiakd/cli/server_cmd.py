@@ -26,6 +26,12 @@ API_KEY_ENV = "VERTIAKD_API_KEY"
 SERVER_ENV = "VERTIAKD_SERVER_URL"
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 _SERVER_HELP = f"fleet server URL (default: ${SERVER_ENV} or {DEFAULT_SERVER})"
+# How long torch's idle OpenMP workers spin before they sleep (libgomp's GOMP_SPINCOUNT; its own default
+# is 300,000). Asleep, they wake for each prior late and on cold cores: on 2 cores (bench.server,
+# 2026-12-21, runs alternating) 3,000,000 gave POST /v1/priors p50 37.8 / 37.6 ms against 47.7 / 45.3
+# ms at libgomp's, the same requests per second at 8 and 32 clients, for about 0.1 s of one core spent
+# spinning after each request; 30,000,000 spun 0.8 s per request for 35 ms.
+OMP_SPINCOUNT = 3_000_000
 
 
 @app.command()
@@ -40,8 +46,17 @@ def serve(
         None, "--artifacts", help="artifact folder (default: runs/registry/artifacts)"
     ),
     log_level: str | None = typer.Option(None, "--log-level", help="critical, error, warning, info, debug"),
+    omp_spincount: int = typer.Option(
+        OMP_SPINCOUNT,
+        "--omp-spincount",
+        envvar="VERTIAKD_OMP_SPINCOUNT",
+        min=0,
+        help="GOMP_SPINCOUNT for torch's OpenMP workers, unless the environment sets GOMP_SPINCOUNT",
+    ),
 ) -> None:
     """Run the fleet server under uvicorn (settings: VERTIAKD_* variables, .env; options override)."""
+    # First: libgomp reads it once, as torch loads, and the settings' imports load torch.
+    os.environ.setdefault("GOMP_SPINCOUNT", str(omp_spincount))
     import uvicorn
     from pydantic import ValidationError
     from uvicorn.config import LOGGING_CONFIG
