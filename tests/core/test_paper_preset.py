@@ -1,0 +1,55 @@
+"""The paper preset is for a GPU, but every stage must build at its sizes and run a few steps here: a
+short 128 px dataset, each stage's step count cut to a handful, the architecture left as the paper's."""
+
+import numpy as np
+import pytest
+
+from sim.collect import collect
+from sim.terrain import WorldSpec
+from vertiakd.bundle import Bundle
+from vertiakd.config import VehicleConfig, preset
+from vertiakd.dataset import Dataset
+from vertiakd.pipeline import train
+from vertiakd.prior import PriorEngine
+
+
+def test_every_stage_of_the_paper_preset_runs_at_the_papers_sizes(tmp_path):
+    paper = preset("paper")
+    vehicles = [("p-a", VehicleConfig.parse("0.6,0.65,0.8")), ("p-b", VehicleConfig.parse("1.8,0.85,1.6"))]
+    data = tmp_path / "data"
+    collect(
+        vehicles,
+        [WorldSpec.parse("1:low")],
+        data,
+        preset_name="paper",
+        minutes=0.5,
+        seed=0,
+        show_progress=False,
+        episode_seconds=15.0,
+    )
+    few_steps = paper.model_copy(
+        update={
+            "autoencoder": paper.autoencoder.model_copy(update={"steps": 3}),
+            "encoder": paper.encoder.model_copy(
+                update={"max_iters": 4, "eval_every": 2, "pool_refresh": 2, "eval_windows": 16}
+            ),
+            "descriptors": paper.descriptors.model_copy(update={"k_max": 3, "ood_repeats": 4}),
+            "function_encoder": paper.function_encoder.model_copy(update={"steps": 2}),
+            "coefficients": paper.coefficients.model_copy(
+                update={"refine_steps": 1, "refine_trajectories": 2}
+            ),
+        }
+    )
+    with pytest.warns(UserWarning, match="silhouette is highest at K=3"):  # k_max cut to 3 as well
+        report = train(data, tmp_path / "train", few_steps)
+
+    engine = PriorEngine.from_bundle(Bundle.open(report.bundle))
+    models = engine.models
+    assert models.preset.name == "paper" and models.preset.patch.size == 128
+    assert models.terrain.feature_shape == (18, 16, 16)  # Sec. IV-A: 128 x 128 -> 18 x 16 x 16
+    assert models.basis.n_basis == 8 and models.alphas.shape == (models.descriptors.k, 8)
+    log = Dataset.load(data).logs[0]
+    result = engine.prior(log, vehicles[0][1])
+    assert result.conditional and result.windows > 0
+    assert np.isfinite(result.alpha_prior).all() and result.alpha_prior.shape == (8,)
+    assert sum(d.weight for d in result.descriptors) == pytest.approx(1.0)
