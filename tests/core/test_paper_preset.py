@@ -1,6 +1,8 @@
 """The paper preset is for a GPU, but every stage must build at its sizes and run a few steps here: a
 short 128 px dataset, each stage's step count cut to a handful, the architecture left as the paper's."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -40,7 +42,8 @@ def test_every_stage_of_the_paper_preset_runs_at_the_papers_sizes(tmp_path):
             ),
         }
     )
-    with pytest.warns(UserWarning, match="silhouette is highest at K=3"):  # k_max cut to 3 as well
+    with warnings.catch_warnings():  # k_max is cut to 3 as well: the silhouette may peak at the top
+        warnings.filterwarnings("ignore", "the silhouette is highest", UserWarning)
         report = train(data, tmp_path / "train", few_steps)
 
     engine = PriorEngine.from_bundle(Bundle.open(report.bundle))
