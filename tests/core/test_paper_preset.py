@@ -9,7 +9,7 @@ import pytest
 from sim.collect import collect
 from sim.terrain import WorldSpec
 from vertiakd.bundle import Bundle
-from vertiakd.config import VehicleConfig, preset
+from vertiakd.config import VehicleConfig, preset, with_overrides
 from vertiakd.dataset import Dataset
 from vertiakd.pipeline import train
 from vertiakd.prior import PriorEngine
@@ -29,18 +29,20 @@ def test_every_stage_of_the_paper_preset_runs_at_the_papers_sizes(tmp_path):
         show_progress=False,
         episode_seconds=15.0,
     )
-    few_steps = paper.model_copy(
-        update={
-            "autoencoder": paper.autoencoder.model_copy(update={"steps": 3}),
-            "encoder": paper.encoder.model_copy(
-                update={"max_iters": 4, "eval_every": 2, "pool_refresh": 2, "eval_windows": 16}
-            ),
-            "descriptors": paper.descriptors.model_copy(update={"k_max": 3, "ood_repeats": 4}),
-            "function_encoder": paper.function_encoder.model_copy(update={"steps": 2}),
-            "coefficients": paper.coefficients.model_copy(
-                update={"refine_steps": 1, "refine_trajectories": 2}
-            ),
-        }
+    few_steps = with_overrides(
+        paper,
+        [
+            "autoencoder.steps=3",
+            "encoder.max_iters=4",
+            "encoder.eval_every=2",
+            "encoder.pool_refresh=2",
+            "encoder.eval_windows=16",
+            "descriptors.k_max=3",
+            "descriptors.ood_repeats=4",
+            "function_encoder.steps=2",
+            "coefficients.refine_steps=1",
+            "coefficients.refine_trajectories=2",
+        ],
     )
     with warnings.catch_warnings():  # k_max is cut to 3 as well: the silhouette may peak at the top
         warnings.filterwarnings("ignore", "the silhouette is highest", UserWarning)

@@ -13,7 +13,14 @@ from vertiakd.dataset import Dataset
 from vertiakd.descriptors import swd_weights
 from vertiakd.experiments.identification import descriptor_owners
 from vertiakd.experiments.prediction import OneStep
-from vertiakd.experiments.transfer import _refined, gain, leave_one_out, prior_without, summarize
+from vertiakd.experiments.transfer import (
+    _refined,
+    gain,
+    leave_one_out,
+    prior_without,
+    reweighted,
+    summarize,
+)
 from vertiakd.function_encoder import alpha_prior
 from vertiakd.prior import PriorEngine
 
@@ -58,7 +65,7 @@ def test_a_prior_without_some_descriptors_never_uses_them(tiny_library):
     with pytest.raises(ValueError, match="leaves none"):
         prior_without(engine, logs, None, range(k))
     # Sharper weights keep the ranking and put more weight on the top descriptor.
-    sharp = prior_without(engine, logs, None, removed, power=8.0)
+    sharp = reweighted(engine, prior, 8.0)
     np.testing.assert_allclose(sharp.weights, swd_weights(prior.swd, 8.0))
     assert np.argmax(sharp.weights) == np.argmax(prior.weights)
     assert sharp.weights.max() >= prior.weights.max()

@@ -62,30 +62,37 @@ class LeaveOutPrior:
 
     kept: np.ndarray  # (K',) descriptor ids left in the library
     swd: np.ndarray  # (K',) SWD to each kept descriptor
-    weights: np.ndarray  # (K',) SWD^-2 weights normalised over the kept descriptors
+    weights: np.ndarray  # (K',) SWD^-2 weights (SWD^-p when reweighted) normalised over the kept descriptors
     retained: np.ndarray  # (R,) descriptor ids retained by the 0.9 rule, best first
     alpha: torch.Tensor  # (K_b,) float64 alpha_prior over the retained descriptors
 
 
 def prior_without(
-    engine: PriorEngine,
-    logs: Sequence[Log],
-    config: VehicleConfig | None,
-    removed: Collection[int],
-    power: float = 2.0,
+    engine: PriorEngine, logs: Sequence[Log], config: VehicleConfig | None, removed: Collection[int]
 ) -> LeaveOutPrior:
     """The served prior's steps (conditional embeddings with ``config``, unconditional without) on the
-    library less the descriptors ``removed``, with weights ``SWD^-power`` (the paper's: 2)."""
+    library less the descriptors ``removed``."""
     descriptors = engine.models.descriptors
     gone = set(removed)
     kept = np.array([k for k in range(descriptors.k) if k not in gone], dtype=np.int64)
     if not len(kept):
         raise ValueError(f"removing descriptors {sorted(removed)} leaves none of the {descriptors.k}")
     match = descriptors.match(engine.embed(logs, config), config is not None)
-    weights = swd_weights(match.swd[kept], power)
-    local = retain_top(weights, descriptors.retain_weight)
+    return _weighted(engine, kept, match.swd[kept], 2.0)
+
+
+def reweighted(engine: PriorEngine, prior: LeaveOutPrior, power: float) -> LeaveOutPrior:
+    """``prior``'s distances weighted ``SWD^-power`` instead of the paper's ``SWD^-2``."""
+    return _weighted(engine, prior.kept, prior.swd, power)
+
+
+def _weighted(engine: PriorEngine, kept: np.ndarray, swd: np.ndarray, power: float) -> LeaveOutPrior:
+    """Weights ``SWD^-power`` over the ``kept`` descriptors (K',) at distances ``swd`` (K',), the 0.9
+    rule and alpha_prior."""
+    weights = swd_weights(swd, power)
+    local = retain_top(weights, engine.models.descriptors.retain_weight)
     alpha = alpha_prior(torch.from_numpy(weights[local]), engine.models.alphas[kept[local]].double())
-    return LeaveOutPrior(kept, match.swd[kept], weights, kept[local], alpha)
+    return LeaveOutPrior(kept, swd, weights, kept[local], alpha)
 
 
 def _vehicle_starts(logs: Sequence[Log], vehicle: str, length: int) -> np.ndarray:
@@ -181,10 +188,7 @@ def leave_one_out(
             given = config if mode == "c" else None
             prior = prior_without(engine, adaptation, given, own)
             vertiakd = score(prior.alpha)
-            per_mode = {
-                f"swd^-{p:g}": score(prior_without(engine, adaptation, given, own, p).alpha)
-                for p in SHARPER_POWERS
-            }
+            per_mode = {f"swd^-{p:g}": score(reweighted(engine, prior, p).alpha) for p in SHARPER_POWERS}
             per_mode["rls"] = score(torch.from_numpy(_refined(prior.alpha, one_step, cfg.rls)))
             retained = [int(k) for k in prior.retained]
             best = min(retained, key=lambda k: descriptor_mse[k][0])
