@@ -157,6 +157,11 @@ class EncoderConfig(_Section):
     ffn: int = 128  # hidden width of each Transformer block's feed-forward network (paper: unstated)
     window: int = 64  # L, transitions per trajectory window
     margin: float = 2.0  # triplet margin delta
+    # "fixed": the paper's delta for every negative. "config": a negative from another vehicle on
+    # similar terrain gets delta times its configuration distance to the anchor over the fleet's largest
+    # (normalised configurations), so that distances between vehicles grow with their physical
+    # difference instead of being pushed to one margin (:func:`vertiakd.triplets.triplet_margins`).
+    margin_grading: Literal["fixed", "config"] = "fixed"
     w_u: float = 1.0
     w_c: float = 1.0
     w_v: float = 0.1

@@ -8,7 +8,7 @@
   iterations; for each anchor ``candidates`` windows from the pool (half from the anchor's vehicle, half
   from the others) pick the positive and the negative by the KL rule stated on the class.
 * Losses ``L_u``, ``L_c`` (:func:`triplet_loss`), ``L_var`` (:func:`variance_loss`) and their weighted sum
-  (:func:`mobility_loss`).
+  (:func:`mobility_loss`); optionally margins graded by configuration distance (:func:`triplet_margins`).
 * :func:`train_mobility_encoder`: Adam, early stopping on the held-out *conditional embedding
   separation* (:func:`embedding_separation`: silhouette of z^c by vehicle-world group).
 """
@@ -376,10 +376,39 @@ class TripletSampler:
         )
 
 
-def triplet_loss(za: torch.Tensor, zp: torch.Tensor, zn: torch.Tensor, margin: float) -> torch.Tensor:
+def triplet_loss(
+    za: torch.Tensor, zp: torch.Tensor, zn: torch.Tensor, margin: float | torch.Tensor
+) -> torch.Tensor:
     """Paper, Sec. III-B, L_u and L_c: ``max(||z_a - z_p||_2 - ||z_a - z_n||_2 + delta, 0)``, averaged
-    over the batch of (B, D) embeddings."""
+    over the batch of (B, D) embeddings; ``margin`` is delta, one for all or one per triplet (B,)."""
+    if isinstance(margin, torch.Tensor) and margin.shape != za.shape[:1]:
+        raise ValueError(f"per-triplet margins must be ({za.shape[0]},), got {tuple(margin.shape)}")
     return torch.relu((za - zp).norm(dim=-1) - (za - zn).norm(dim=-1) + margin).mean()
+
+
+def config_span(config: torch.Tensor) -> float:
+    """Largest Euclidean distance between two of the (M, 3) normalised configurations."""
+    fleet = torch.unique(config.double(), dim=0)
+    return float(torch.cdist(fleet, fleet).max())
+
+
+def triplet_margins(
+    trip: Triplets, config: torch.Tensor, margin: float, span: float, rows: np.ndarray
+) -> torch.Tensor:
+    """Per-triplet delta (B',) for the triplets ``rows`` of ``trip`` under ``margin_grading="config"``.
+
+    A negative of another vehicle on similar terrain (kind 0) differs from its anchor only by the vehicle,
+    so its margin is ``margin * ||c_a - c_n|| / span``: the fleet's two most different vehicles keep the
+    paper's delta and near-identical ones are not pushed apart. Negatives on dissimilar terrain (kinds 1
+    and 2) keep ``margin``. ``config`` (M, 3) holds the dataset windows' normalised configurations and
+    ``span`` their largest pairwise distance (:func:`config_span`).
+    """
+    if span <= 0:
+        raise ValueError("graded margins need at least two distinct vehicle configurations")
+    a, n = trip.anchor[rows], trip.negative[rows]
+    distance = (config[a].double() - config[n].double()).norm(dim=-1) / span
+    graded = torch.from_numpy(trip.negative_kind[rows] == 0)
+    return torch.where(graded, margin * distance, torch.full_like(distance, margin)).float()
 
 
 def variance_loss(z: torch.Tensor, target: float, eps: float = 1e-4) -> torch.Tensor:
@@ -388,17 +417,19 @@ def variance_loss(z: torch.Tensor, target: float, eps: float = 1e-4) -> torch.Te
 
 
 def mobility_loss(
-    z_u: torch.Tensor, z_c: torch.Tensor, cfg: EncoderConfig
+    z_u: torch.Tensor, z_c: torch.Tensor, cfg: EncoderConfig, margins: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Paper, Sec. III-B: ``L = w_u L_u + w_c L_c + w_v L_var``.
 
     ``z_u``, ``z_c`` (3, B, D) stack anchor, positive and negative embeddings; L_var is taken over all
-    3B embeddings of each kind and averaged over the two kinds.
+    3B embeddings of each kind and averaged over the two kinds. ``margins`` (B,) replaces ``cfg.margin``
+    per triplet (:func:`triplet_margins`).
     """
     if z_u.ndim != 3 or z_u.shape[0] != 3 or z_u.shape != z_c.shape:
         raise ValueError(f"z_u and z_c must both be (3, B, D), got {tuple(z_u.shape)} and {tuple(z_c.shape)}")
-    l_u = triplet_loss(z_u[0], z_u[1], z_u[2], cfg.margin)
-    l_c = triplet_loss(z_c[0], z_c[1], z_c[2], cfg.margin)
+    delta: float | torch.Tensor = cfg.margin if margins is None else margins.to(z_u.device)
+    l_u = triplet_loss(z_u[0], z_u[1], z_u[2], delta)
+    l_c = triplet_loss(z_c[0], z_c[1], z_c[2], delta)
     l_var = 0.5 * (
         variance_loss(z_u.flatten(0, 1), cfg.var_target) + variance_loss(z_c.flatten(0, 1), cfg.var_target)
     )
@@ -482,7 +513,8 @@ def train_mobility_encoder(
 
     Each iteration draws ``cfg.batch`` triplets, computes z^u (null embedding) and z^c (configuration,
     replaced by the null embedding with probability ``cfg.null_p``) and takes an Adam step on
-    :func:`mobility_loss`. Every ``cfg.eval_every`` iterations (and at 0 and the end) the conditional
+    :func:`mobility_loss` (with :func:`triplet_margins` when ``cfg.margin_grading`` is ``"config"``).
+    Every ``cfg.eval_every`` iterations (and at 0 and the end) the conditional
     separation (:func:`embedding_separation` by vehicle-world group) is measured on up to
     ``cfg.eval_windows`` held-out windows; training stops after ``cfg.patience`` evaluations without
     improvement and the best weights are kept.
@@ -510,6 +542,9 @@ def train_mobility_encoder(
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sampler = TripletSampler(data, cfg, rng)
+    config_all = data.config
+    assert config_all is not None  # checked on entry
+    span = config_span(config_all) if cfg.margin_grading == "config" else 0.0
     eval_index = np.sort(rng.choice(len(val), size=min(cfg.eval_windows, len(val)), replace=False))
     eval_groups = val.group[eval_index]
 
@@ -536,7 +571,12 @@ def train_mobility_encoder(
             z_u, z_c = model.forward_pair(
                 tokens.to(device), terrain.to(device), config.to(device), use_null.to(device)
             )
-            loss, parts = mobility_loss(z_u.view(3, len(keep), -1), z_c.view(3, len(keep), -1), cfg)
+            margins = (
+                triplet_margins(trip, config_all, cfg.margin, span, keep)
+                if cfg.margin_grading == "config"
+                else None
+            )
+            loss, parts = mobility_loss(z_u.view(3, len(keep), -1), z_c.view(3, len(keep), -1), cfg, margins)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -11,6 +11,7 @@ from vertiakd.logs import LogMeta, make_log
 from vertiakd.triplets import (
     TripletSampler,
     WindowDataset,
+    config_span,
     embedding_separation,
     encode_windows,
     mobility_loss,
@@ -18,6 +19,7 @@ from vertiakd.triplets import (
     terrain_signature,
     train_mobility_encoder,
     triplet_loss,
+    triplet_margins,
     variance_loss,
 )
 
@@ -142,6 +144,55 @@ def test_losses():
     assert float(total) == pytest.approx(expected, rel=1e-6)
     with pytest.raises(ValueError, match=r"\(3, B, D\)"):
         mobility_loss(z[:2], z[:2], cfg)
+
+
+def test_triplet_loss_takes_one_margin_per_triplet():
+    za, zp = torch.zeros(2, 2), torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    zn = torch.tensor([[3.0, 0.0], [2.0, 0.0]])
+    # Rows: max(1 - 3 + delta_0, 0) and max(1 - 2 + delta_1, 0).
+    assert float(triplet_loss(za, zp, zn, torch.tensor([0.0, 2.0]))) == pytest.approx(0.5)
+    assert float(triplet_loss(za, zp, zn, torch.tensor([3.0, 2.0]))) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match=r"per-triplet margins must be \(2,\)"):
+        triplet_loss(za, zp, zn, torch.tensor([1.0, 1.0, 1.0]))
+
+
+def test_graded_margins_scale_other_vehicle_negatives_by_configuration_distance():
+    data = synthetic_windows()
+    assert data.config is not None
+    fleet = torch.unique(data.config.double(), dim=0)
+    assert len(fleet) == 3
+    span = config_span(data.config)
+    assert span == pytest.approx(max(float((a - b).norm()) for a in fleet for b in fleet))
+    trip = TripletSampler(data, _cfg(pool_size=200), np.random.default_rng(0)).sample(256)
+    rows = np.flatnonzero(trip.valid)
+    margins = triplet_margins(trip, data.config, 2.0, span, rows)
+    assert margins.shape == (len(rows),)
+    kind = trip.negative_kind[rows]
+    assert set(kind.tolist()) == {0, 1, 2}
+    distance = (data.config[trip.anchor[rows]] - data.config[trip.negative[rows]]).norm(dim=-1)
+    torch.testing.assert_close(margins[kind == 0], 2.0 * distance[kind == 0] / span)
+    assert bool((margins[kind != 0] == 2.0).all())  # dissimilar terrain keeps the paper's delta
+    assert 0 < float(margins[kind == 0].min()) and float(margins.max()) <= 2.0 + 1e-6
+    with pytest.raises(ValueError, match="two distinct vehicle configurations"):
+        triplet_margins(trip, data.config, 2.0, 0.0, rows)
+
+
+def test_graded_margins_leave_vehicles_with_one_configuration_together():
+    # Vehicles 0 and 1 drive differently but share a configuration; vehicle 2 has its own. The paper's
+    # fixed margin pushes all three apart; graded by configuration, 0 and 1 stay nearer each other
+    # than to 2 in the unconditional latent.
+    data = synthetic_windows()
+    assert data.config is not None
+    config = data.config.clone()
+    config[torch.from_numpy(data.vehicle == 1)] = config[torch.from_numpy(data.vehicle == 0)][0]
+    data = replace(data, config=config)
+    ratios = {}
+    for grading in ("fixed", "config"):
+        cfg = _cfg(max_iters=60, margin_grading=grading, patience=100)
+        z = encode_windows(train_mobility_encoder(data, cfg, seed=0).model, data, conditional=False).numpy()
+        c = [z[data.vehicle == v].mean(axis=0) for v in range(3)]
+        ratios[grading] = np.linalg.norm(c[0] - c[1]) / np.linalg.norm(c[0] - c[2])
+    assert ratios["config"] < 0.7 * ratios["fixed"], ratios
 
 
 def test_dataset_refuses_windows_across_episodes_and_splits_by_episode():

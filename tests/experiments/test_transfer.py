@@ -8,13 +8,14 @@ from typer.testing import CliRunner
 
 from vertiakd.bundle import Bundle
 from vertiakd.cli import app
-from vertiakd.config import RLSConfig
+from vertiakd.config import RLSConfig, VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.descriptors import swd_weights
 from vertiakd.experiments.identification import descriptor_owners
 from vertiakd.experiments.prediction import OneStep
 from vertiakd.experiments.transfer import (
     _refined,
+    config_distances,
     gain,
     leave_one_out,
     prior_without,
@@ -40,6 +41,19 @@ def test_refinement_runs_algorithm_1_over_the_transitions_towards_their_fit():
     np.testing.assert_allclose(alpha, truth.numpy(), atol=1e-3)
     # No transitions: the prior unchanged.
     np.testing.assert_array_equal(_refined(truth, OneStep(G[:0], G[:0] @ truth), RLSConfig()), truth.numpy())
+
+
+def test_config_distances_average_over_each_descriptors_windows():
+    configs = {"a": VehicleConfig.parse("0.5,0.6,0.6"), "b": VehicleConfig.parse("2.0,0.9,1.8")}
+    composition = [
+        {"descriptor": 0, "vehicles": {"a": 10}},
+        {"descriptor": 1, "vehicles": {"a": 1, "b": 3}},
+    ]
+    # a is the corner (0, 0, 0) of the normalised ranges, b the opposite corner at sqrt(3).
+    distance = config_distances(composition, configs, configs["a"])
+    np.testing.assert_allclose(distance, [0.0, 0.75 * math.sqrt(3)])
+    with pytest.raises(ValueError, match=r"vehicles \['c'\] of unknown configuration"):
+        config_distances([{"descriptor": 0, "vehicles": {"c": 2}}], configs, configs["a"])
 
 
 def test_a_prior_without_some_descriptors_never_uses_them(tiny_library):
@@ -88,7 +102,7 @@ def test_each_vehicle_is_scored_without_its_own_descriptors(tiny_library, tmp_pa
         assert r["top_weighted"]["descriptor"] == r["retained"][0]
         assert all(np.isfinite(v["horizon"]) and v["horizon"] > 0 for v in scored.values())
         alternatives = r["alternatives"]
-        assert {"swd^-4", "swd^-8", "uniform", "eqn2_adaptation", "rls"} <= set(alternatives)
+        assert {"swd^-4", "swd^-8", "uniform", "eqn2_adaptation", "rls", "config^-2"} <= set(alternatives)
         mixes = {n for n in (2, 3, 4) if n <= len(r["kept"])}
         assert {k for k in alternatives if k.startswith("hindsight")} == {f"hindsight_best{n}" for n in mixes}
         assert all(np.isfinite(v["horizon"]) and v["horizon"] > 0 for v in alternatives.values())

@@ -17,7 +17,10 @@ any mixture could win (the mean alpha of the n descriptors that roll out best on
 n in :data:`HINDSIGHT_MIXES`: chosen in hindsight, an optimistic bound no weighting can reach). Two
 more ask what the adaptation data alone would give: Eqn. 2 on the adaptation trajectories' transitions
 (the one-step least squares that online refinement tends to), and Algorithm 1 (RLS, the preset's
-``rls``) run over those transitions from VertiAKD's prior, as the vehicle client refines it.
+``rls``) run over those transitions from VertiAKD's prior, as the vehicle client refines it. A last one
+asks what a latent whose distances followed the vehicles' configurations would give: the same weights,
+0.9 rule and prior with each descriptor's SWD replaced by its configuration distance
+(:func:`config_distances`), which no served prior can know for a descriptor of mixed vehicles.
 """
 
 from __future__ import annotations
@@ -86,13 +89,34 @@ def reweighted(engine: PriorEngine, prior: LeaveOutPrior, power: float) -> Leave
     return _weighted(engine, prior.kept, prior.swd, power)
 
 
-def _weighted(engine: PriorEngine, kept: np.ndarray, swd: np.ndarray, power: float) -> LeaveOutPrior:
-    """Weights ``SWD^-power`` over the ``kept`` descriptors (K',) at distances ``swd`` (K',), the 0.9
-    rule and alpha_prior."""
-    weights = swd_weights(swd, power)
+def _weighted(engine: PriorEngine, kept: np.ndarray, distance: np.ndarray, power: float) -> LeaveOutPrior:
+    """Weights ``distance^-power`` over the ``kept`` descriptors (K',) at distances (K',) (the SWD but
+    for :func:`config_distances`), the 0.9 rule and alpha_prior."""
+    weights = swd_weights(distance, power)
     local = retain_top(weights, engine.models.descriptors.retain_weight)
     alpha = alpha_prior(torch.from_numpy(weights[local]), engine.models.alphas[kept[local]].double())
-    return LeaveOutPrior(kept, swd, weights, kept[local], alpha)
+    return LeaveOutPrior(kept, distance, weights, kept[local], alpha)
+
+
+def config_distances(
+    composition: Sequence[dict[str, Any]], configs: dict[str, VehicleConfig], vehicle: VehicleConfig
+) -> np.ndarray:
+    """Each descriptor's configuration distance to ``vehicle`` (K,): the Euclidean distance between
+    normalised configurations, averaged over the descriptor's windows (``composition``,
+    :meth:`vertiakd.descriptors.Descriptors.composition`, vehicles by name in ``configs``)."""
+    me = vehicle.normalized()
+    out = []
+    for entry in composition:
+        counts = entry["vehicles"]
+        if missing := sorted(set(counts) - set(configs)):
+            raise ValueError(
+                f"descriptor {entry['descriptor']} holds vehicles {missing} of unknown configuration"
+            )
+        total = sum(counts.values())
+        out.append(
+            sum(n * float(np.linalg.norm(configs[v].normalized() - me)) for v, n in counts.items()) / total
+        )
+    return np.asarray(out)
 
 
 def _vehicle_starts(logs: Sequence[Log], vehicle: str, length: int) -> np.ndarray:
@@ -149,6 +173,8 @@ def leave_one_out(
         raise ValueError("none of the dataset's vehicles owns a descriptor of this library")
     rows = Rows.build(logs, log_features(models.terrain, logs), models.basis.history)
     terrain_fn = MapTerrain(models.terrain, dataset.maps, cfg.patch.size, cfg.patch.resolution)
+    configs = {str(log.meta.vehicle_id): log.meta.vehicle_config for log in logs if log.meta.vehicle_config}
+    composition = models.descriptors.composition()
     rng = np.random.default_rng(seed)
     out = []
     for vehicle in fleet:
@@ -162,6 +188,8 @@ def leave_one_out(
         one_step = OneStep.of(models.basis, rows.segments(np.sort(starts[:trajectories]), length))
         held_out = rows.segments(np.sort(starts[trajectories : trajectories + windows]), horizon)
         config = next(log.meta.vehicle_config for log in logs if str(log.meta.vehicle_id) == vehicle)
+        if config is None:
+            raise ValueError(f"{vehicle}'s logs carry no vehicle configuration")
 
         def score(alpha: torch.Tensor, windows: TrajectorySegments = held_out) -> tuple[float, float]:
             return _pose_mse(models.basis, alpha, windows, terrain_fn, horizon)
@@ -169,8 +197,10 @@ def leave_one_out(
         descriptor_mse = {k: score(models.alphas[k]) for k in range(models.descriptors.k)}
         kept = [k for k in range(models.descriptors.k) if k not in own]
         by_hindsight = sorted(kept, key=lambda k: descriptor_mse[k][0])
+        by_config = config_distances(composition, configs, config)[kept]
         mode_free = {
             "uniform": score(models.alphas[kept].double().mean(0)),
+            "config^-2": score(_weighted(engine, np.asarray(kept), by_config, 2.0).alpha),
             "eqn2_adaptation": score(
                 ridge_coefficients(
                     one_step.G.reshape(-1, models.basis.n_basis).double(),
@@ -284,7 +314,8 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 def plot(rows: Sequence[dict[str, Any]], path: Path) -> None:
     """Bars of pose MSE per vehicle, one panel per horizon and mode: VertiAKD without the vehicle's own
     descriptors, the top-weighted and the best retained descriptor, the best own descriptor, the
-    unweighted mean alpha and VertiAKD refined by RLS on its adaptation transitions."""
+    unweighted mean alpha, the alphas weighted by configuration distance and VertiAKD refined by RLS on
+    its adaptation transitions."""
     modes = [m for m in MODES if any(r["mode"] == m for r in rows)]
     fig, axes = plt.subplots(2, len(modes), figsize=(6.5 * len(modes), 7), squeeze=False)
     bars = (
@@ -301,6 +332,7 @@ def plot(rows: Sequence[dict[str, Any]], path: Path) -> None:
         ),
         ("best own descriptor", "0.5", lambda r, h: r["own_best"][h]),
         ("no weighting (mean alpha)", "C4", lambda r, h: r["alternatives"]["uniform"][h]),
+        ("weighted by configuration distance", "C6", lambda r, h: r["alternatives"]["config^-2"][h]),
         ("VertiAKD refined by RLS", "C5", lambda r, h: r["alternatives"]["rls"][h]),
     )
     width = 0.8 / len(bars)
@@ -318,7 +350,7 @@ def plot(rows: Sequence[dict[str, Any]], path: Path) -> None:
             ax.set_ylabel("pose MSE (m², rad²)")
             ax.set_title(f"{MODES[mode]}, {title}")
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8)
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8)
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
