@@ -538,13 +538,15 @@ def train(
             data_key,
         )
     }
+    # The encoder reads only the window stride of the descriptor settings (training_windows): another K
+    # range or SWD setting refits the descriptors on the same encoder.
     stage_keys["encoder"] = _key(
         "encoder",
         stage_keys["autoencoders"],
         cfg.encoder.model_dump_json(),
-        cfg.descriptors.model_dump_json(),
+        str(cfg.descriptors.window_stride),
     )
-    stage_keys["descriptors"] = _key("descriptors", stage_keys["encoder"])
+    stage_keys["descriptors"] = _key("descriptors", stage_keys["encoder"], cfg.descriptors.model_dump_json())
     if reuse is not None:
         seed_stages(ckpt, stage_keys, reuse, cfg, data_key)
     with progress_cm as progress:

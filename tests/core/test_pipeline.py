@@ -150,6 +150,17 @@ def test_coefficient_settings_rerun_only_the_library_and_no_refinement_is_eqn2(t
     assert not torch.equal(refined.to(eqn2), eqn2)
 
 
+def test_descriptor_settings_refit_the_descriptors_on_the_same_encoder(tiny_library, tmp_path):
+    data, bundle_dir = tiny_library
+    shutil.copytree(bundle_dir.parent / "stages", tmp_path / "stages")
+    cfg = tiny_preset()
+    projections = with_overrides(cfg, [f"descriptors.swd_projections={cfg.descriptors.swd_projections + 1}"])
+    assert train(data, tmp_path, projections).reused == ["autoencoders", "encoder"]
+    # The window stride changes the encoder's training windows: everything after the autoencoders.
+    stride = with_overrides(cfg, [f"descriptors.window_stride={cfg.descriptors.window_stride + 1}"])
+    assert train(data, tmp_path, stride).reused == ["autoencoders"]
+
+
 def test_a_bundle_seeds_the_stages_it_holds_and_only_the_function_encoder_trains(tiny_library, tmp_path):
     """``train(reuse=bundle)`` in an empty folder keeps the bundle's autoencoders, encoder and descriptors
     bit for bit and trains the function encoder anew (here: the paper's state, history 0)."""
