@@ -179,6 +179,9 @@ class EncoderConfig(_Section):
     max_iters: int
     eval_every: int
     patience: int = 10  # evaluations without improvement before early stopping
+    # False: train all max_iters and keep the last weights. Graded margins trade the vehicle-world
+    # separation that early stopping selects on for graded distances between vehicles.
+    early_stopping: bool = True
 
 
 class DescriptorConfig(_Section):

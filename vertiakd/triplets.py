@@ -517,7 +517,8 @@ def train_mobility_encoder(
     Every ``cfg.eval_every`` iterations (and at 0 and the end) the conditional
     separation (:func:`embedding_separation` by vehicle-world group) is measured on up to
     ``cfg.eval_windows`` held-out windows; training stops after ``cfg.patience`` evaluations without
-    improvement and the best weights are kept.
+    improvement and the best weights are kept (with ``cfg.early_stopping`` off: every iteration runs
+    and the last weights are kept).
 
     Args:
         data: training windows with configurations; when ``val`` is None, whole episodes are held out
@@ -594,9 +595,12 @@ def train_mobility_encoder(
             progress.update(
                 task, advance=1, description=f"mobility encoder loss {loss_text} sep {evaluations[-1][1]:.3f}"
             )
-        if stale >= cfg.patience:
+        if cfg.early_stopping and stale >= cfg.patience:
             stopped = True
             break
-    model.load_state_dict(best_state)
+    if cfg.early_stopping:
+        model.load_state_dict(best_state)
+    else:
+        best_iteration = evaluations[-1][0]
     model.eval()
     return EncoderTraining(model.cpu(), history, evaluations, best_iteration, stopped, data, val)

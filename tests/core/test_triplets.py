@@ -274,5 +274,12 @@ def test_training_is_deterministic_for_a_seed_and_stops_early():
     # With zero learning rate nothing improves: patience 1 stops at the first evaluation after 0.
     frozen = train_mobility_encoder(data, cfg.model_copy(update={"lr": 0.0, "patience": 1}), seed=3)
     assert frozen.stopped_early and len(frozen.history) == 2 and frozen.best_iteration == 0
+    # Without early stopping every iteration runs and the last weights are returned.
+    full_cfg = cfg.model_copy(update={"patience": 1, "early_stopping": False})
+    full = train_mobility_encoder(data, full_cfg, seed=3)
+    assert not full.stopped_early and len(full.history) == 6 and full.best_iteration == 6
+    # Same seed, same steps: the last weights are the early-stopped run's only where its best was the last.
+    last, kept = full.model.state_dict(), a.model.state_dict()
+    assert all(torch.equal(last[k], kept[k]) for k in last) == (a.best_iteration == 6)
     with pytest.raises(ValueError, match="configuration"):
         train_mobility_encoder(replace(data, config=None), cfg, seed=0)
