@@ -97,6 +97,10 @@ class VehicleConfig(BaseModel):
         hi = np.array([CONFIG_RANGES[f][1] for f in CONFIG_FIELDS])
         return (self.as_array() - lo) / (hi - lo)
 
+    def distance(self, other: VehicleConfig) -> float:
+        """Euclidean distance to ``other`` between the normalised configurations (:meth:`normalized`)."""
+        return float(np.linalg.norm(self.normalized() - other.normalized()))
+
     def out_of_range(self, ranges: dict[str, tuple[float, float]] = CONFIG_RANGES) -> list[str]:
         """Names and values of entries outside ``ranges`` (default the training ranges; empty when all
         are inside)."""

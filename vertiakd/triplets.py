@@ -545,7 +545,7 @@ def train_mobility_encoder(
     sampler = TripletSampler(data, cfg, rng)
     config_all = data.config
     assert config_all is not None  # checked on entry
-    span = config_span(config_all) if cfg.margin_grading == "config" else 0.0
+    span = config_span(config_all) if cfg.margin_grading == "config" else None
     eval_index = np.sort(rng.choice(len(val), size=min(cfg.eval_windows, len(val)), replace=False))
     eval_groups = val.group[eval_index]
 
@@ -572,11 +572,7 @@ def train_mobility_encoder(
             z_u, z_c = model.forward_pair(
                 tokens.to(device), terrain.to(device), config.to(device), use_null.to(device)
             )
-            margins = (
-                triplet_margins(trip, config_all, cfg.margin, span, keep)
-                if cfg.margin_grading == "config"
-                else None
-            )
+            margins = None if span is None else triplet_margins(trip, config_all, cfg.margin, span, keep)
             loss, parts = mobility_loss(z_u.view(3, len(keep), -1), z_c.view(3, len(keep), -1), cfg, margins)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -152,7 +152,7 @@ def nearest_training_vehicle(config: VehicleConfig, fleet: dict[str, VehicleConf
     """The training vehicle closest in the normalised configuration space; refuses an identical one."""
     if not fleet:
         return {}
-    dist = {vid: float(np.linalg.norm(config.normalized() - c.normalized())) for vid, c in fleet.items()}
+    dist = {vid: config.distance(c) for vid, c in fleet.items()}
     vid = min(dist, key=dist.__getitem__)
     if dist[vid] < 1e-9:
         raise ValueError(

@@ -104,7 +104,6 @@ def config_distances(
     """Each descriptor's configuration distance to ``vehicle`` (K,): the Euclidean distance between
     normalised configurations, averaged over the descriptor's windows (``composition``,
     :meth:`vertiakd.descriptors.Descriptors.composition`, vehicles by name in ``configs``)."""
-    me = vehicle.normalized()
     out = []
     for entry in composition:
         counts = entry["vehicles"]
@@ -113,9 +112,7 @@ def config_distances(
                 f"descriptor {entry['descriptor']} holds vehicles {missing} of unknown configuration"
             )
         total = sum(counts.values())
-        out.append(
-            sum(n * float(np.linalg.norm(configs[v].normalized() - me)) for v, n in counts.items()) / total
-        )
+        out.append(sum(n * vehicle.distance(configs[v]) for v, n in counts.items()) / total)
     return np.asarray(out)
 
 
