@@ -300,10 +300,12 @@ def _quick() -> Preset:
     return Preset(
         name="quick",
         patch=PatchConfig(size=32, resolution=0.1, local_map_size=128),
-        # Measured on the 2-core machine (one torch thread): encoding the 2 x 600 patches of a one-minute
-        # log costs ~13 ms with this encoder (the served prior does it per request) and a training step
-        # at batch 64 ~12 ms. With ~100x fewer steps than the paper, Adam runs at 1e-3, not 1e-4.
-        autoencoder=AutoencoderConfig(feature_shape=(4, 8, 8), hidden=8, steps=2000, lr=1e-3),
+        # The served prior encodes the 2 x 600 patches of a one-minute log per request, at the machine's
+        # peak FLOP rate already (2 cores): 4 hidden channels instead of 8 took the engine from 17.2 to
+        # 14.3 ms (paired median ratio 0.836), for reconstruction MSE 1.4e-4 / 0.015 (elevation / RGB)
+        # against 7.8e-5 / 0.010, and a library that transfers as well (reports/transfer_quick). With
+        # ~100x fewer steps than the paper, Adam runs at 1e-3, not 1e-4.
+        autoencoder=AutoencoderConfig(feature_shape=(4, 8, 8), hidden=4, steps=2000, lr=1e-3),
         # Two blocks of a narrower FFN halve an iteration (~0.14 s at batch 64 on the 2 cores, the final
         # block computing the CLS output alone); at the paper's lr 1e-4 a few hundred iterations left the
         # held-out separation negative (-0.11), at 2e-3 it reached 0.28 in 1200 iterations, still rising,
