@@ -303,8 +303,9 @@ def _quick() -> Preset:
         # The served prior encodes the 2 x 600 patches of a one-minute log per request, at the machine's
         # peak FLOP rate already (2 cores): 4 hidden channels instead of 8 took the engine from 17.2 to
         # 14.3 ms (paired median ratio 0.836), for reconstruction MSE 1.4e-4 / 0.015 (elevation / RGB)
-        # against 7.8e-5 / 0.010, and a library that transfers as well (reports/transfer_quick). With
-        # ~100x fewer steps than the paper, Adam runs at 1e-3, not 1e-4.
+        # against 7.8e-5 / 0.010; trained from scratch, its library predicts better than 8 channels' at
+        # both of Table I's horizons (reports/README.md). With ~100x fewer steps than the paper, Adam
+        # runs at 1e-3, not 1e-4.
         autoencoder=AutoencoderConfig(feature_shape=(4, 8, 8), hidden=4, steps=2000, lr=1e-3),
         # Two blocks of a narrower FFN halve an iteration (~0.14 s at batch 64 on the 2 cores, the final
         # block computing the CLS output alone); at the paper's lr 1e-4 a few hundred iterations left the
