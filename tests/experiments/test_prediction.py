@@ -16,9 +16,11 @@ from vertiakd.cli import app
 from vertiakd.config import VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.experiments.prediction import (
+    MODES,
     PredictionSettings,
     evaluate_vehicle,
     held_out_choice,
+    horizon_diagnosis,
     minute_trajectories,
     nearest_training_vehicle,
     paired_difference,
@@ -149,6 +151,28 @@ def test_acceptance_is_also_judged_on_the_first_quarter_and_half_of_the_horizon(
         first = float(np.mean(np.asarray(m["errors"]["pose"]["step_mse"])[:4]))
         row = next(line for line in report.splitlines() if line.startswith(f"| {m['label']} | "))
         assert f" | {first:.4f} | " in row
+
+
+def test_the_report_says_how_the_full_horizon_winner_travels_and_scores_early(table):
+    out, results = table
+    vehicle = results["vehicles"][0]
+    report = (out / "report.md").read_text()
+    assert f"- Why, over the full {SETTINGS.horizon} steps:" in report
+    for mode, a in vehicle["acceptance"].items():
+        d = horizon_diagnosis(vehicle, mode)
+        best = vehicle["models"][f"descriptor{a['best_retained_descriptor']}"]
+        assert d["early_horizon"] == 4
+        assert d["travel"]["best_retained"] == best["errors"]["forward_travel_ratio"]
+        # The first-quarter errors are those the acceptance over the first 4 steps judges.
+        early = vehicle["acceptance_by_horizon"]["4"][mode]
+        assert d["early_mse"]["vertiakd"] == pytest.approx(early["vertiakd_mse"], rel=1e-6)
+        oracle = np.mean(np.asarray(vehicle["models"]["oracle_alpha"]["errors"]["pose"]["step_mse"])[:4])
+        assert d["oracle_early_gain_over_vertiakd"] == pytest.approx(
+            1 - oracle / early["vertiakd_mse"], rel=1e-6
+        )
+        line = next(x for x in report.splitlines() if x.startswith(f"  - {MODES[mode]}: forward travel"))
+        assert f"VertiAKD {d['travel']['vertiakd']:.2f}" in line
+        assert f"{100 * d['oracle_early_gain_over_vertiakd']:+.1f}% over VertiAKD" in line
 
 
 def test_priors_from_trajectories_and_from_more_data(table):

@@ -968,6 +968,37 @@ def run_prediction(
     return write_report(out, results, render_report, start, with_plots)
 
 
+def horizon_diagnosis(vehicle: dict[str, Any], mode: str) -> dict[str, Any]:
+    """Why the full-horizon acceptance went as it did, from one ``results["vehicles"]`` entry: the forward
+    travel (predicted over true) of VertiAKD, the best retained descriptor and From Scratch, and each one's
+    pose MSE over the first quarter of the horizon, with the alpha refined on the held-out windows
+    themselves (``oracle_alpha``) as the most any weighting of the fleet basis reaches there.
+
+    Far ahead, the simulator's divergence rewards a prediction pulled towards the start
+    (:func:`shorter_horizons`): a full-horizon winner that travels less than VertiAKD and loses to it over
+    the first quarter won by shrinking, not by knowing the vehicle better.
+    """
+    models, a = vehicle["models"], vehicle["acceptance"][mode]
+    horizon = len(models["scratch"]["errors"]["pose"]["step_mse"])
+    early = (shorter_horizons(horizon) or (horizon,))[0]
+    keys = {
+        "vertiakd": _model_key("vertiakd", mode, "trajectories"),
+        "best_retained": _model_key(f"descriptor{a['best_retained_descriptor']}"),
+        "scratch": "scratch",
+        "oracle_alpha": "oracle_alpha",
+    }
+
+    def first(key: str) -> float:
+        return float(np.mean(np.asarray(models[key]["errors"]["pose"]["step_mse"])[:early]))
+
+    return {
+        "early_horizon": early,
+        "travel": {name: models[key]["errors"]["forward_travel_ratio"] for name, key in keys.items()},
+        "early_mse": {name: first(key) for name, key in keys.items()},
+        "oracle_early_gain_over_vertiakd": 1.0 - first(keys["oracle_alpha"]) / first(keys["vertiakd"]),
+    }
+
+
 def _overall(per_vehicle: list[dict[str, Any]]) -> dict[str, bool]:
     """Both acceptance criteria over every vehicle and mode."""
     return {
@@ -1113,6 +1144,18 @@ def render_report(results: dict[str, Any]) -> str:
                 f"{100 * h['gain_over_chosen_on_other_half']:+.1f}% "
                 f"over it ({100 * h['gain_over_hindsight_best']:+.1f}% over the hindsight best of that half; "
                 f"same choice in {100 * h['choice_agreement']:.0f}% of {h['splits']} splits)"
+            )
+        lines.append(f"- Why, over the full {s['horizon']} steps:")
+        for mode in v["acceptance"]:
+            d = horizon_diagnosis(v, mode)
+            travel, early_mse = d["travel"], d["early_mse"]
+            lines.append(
+                f"  - {MODES[mode]}: forward travel predicted over true: VertiAKD "
+                f"{travel['vertiakd']:.2f}, best retained descriptor {travel['best_retained']:.2f}, From "
+                f"Scratch {travel['scratch']:.2f}; over the first {d['early_horizon']} steps VertiAKD "
+                f"{early_mse['vertiakd']:.4f}, that descriptor {early_mse['best_retained']:.4f}, From "
+                f"Scratch {early_mse['scratch']:.4f}; the alpha refined on the held-out windows themselves "
+                f"gains {100 * d['oracle_early_gain_over_vertiakd']:+.1f}% over VertiAKD there"
             )
         for h, modes in v["acceptance_by_horizon"].items():
             lines.append(f"- Over the first {h} steps only:")
