@@ -162,7 +162,16 @@ def test_the_report_says_how_the_full_horizon_winner_travels_and_scores_early(ta
         d = horizon_diagnosis(vehicle, mode)
         best = vehicle["models"][f"descriptor{a['best_retained_descriptor']}"]
         assert d["early_horizon"] == 4
-        assert d["travel"]["best_retained"] == best["errors"]["forward_travel_ratio"]
+        assert d["travel"]["best_retained"] == pytest.approx(
+            best["errors"]["forward_travel_ratio"], rel=1e-12
+        )
+        # From Scratch is the mean of its training seeds, as in the acceptance.
+        seeds = [vehicle["models"][k]["errors"]["forward_travel_ratio"] for k in a["scratch_seed_mse"]]
+        assert len(seeds) == SETTINGS.scratch_seeds and d["travel"]["scratch"] == pytest.approx(
+            np.mean(seeds)
+        )
+        early_scratch = vehicle["acceptance_by_horizon"]["4"][mode]["scratch_mse"]
+        assert d["early_mse"]["scratch"] == pytest.approx(early_scratch, rel=1e-6)
         # The first-quarter errors are those the acceptance over the first 4 steps judges.
         early = vehicle["acceptance_by_horizon"]["4"][mode]
         assert d["early_mse"]["vertiakd"] == pytest.approx(early["vertiakd_mse"], rel=1e-6)

@@ -972,7 +972,8 @@ def horizon_diagnosis(vehicle: dict[str, Any], mode: str) -> dict[str, Any]:
     """Why the full-horizon acceptance went as it did, from one ``results["vehicles"]`` entry: the forward
     travel (predicted over true) of VertiAKD, the best retained descriptor and From Scratch, and each one's
     pose MSE over the first quarter of the horizon, with the alpha refined on the held-out windows
-    themselves (``oracle_alpha``) as the most any weighting of the fleet basis reaches there.
+    themselves (``oracle_alpha``) as the most any weighting of the fleet basis reaches there. From Scratch
+    is the mean over its training seeds, as in the acceptance.
 
     Far ahead, the simulator's divergence rewards a prediction pulled towards the start
     (:func:`shorter_horizons`): a full-horizon winner that travels less than VertiAKD and loses to it over
@@ -982,19 +983,22 @@ def horizon_diagnosis(vehicle: dict[str, Any], mode: str) -> dict[str, Any]:
     horizon = len(models["scratch"]["errors"]["pose"]["step_mse"])
     early = (shorter_horizons(horizon) or (horizon,))[0]
     keys = {
-        "vertiakd": _model_key("vertiakd", mode, "trajectories"),
-        "best_retained": _model_key(f"descriptor{a['best_retained_descriptor']}"),
-        "scratch": "scratch",
-        "oracle_alpha": "oracle_alpha",
+        "vertiakd": [_model_key("vertiakd", mode, "trajectories")],
+        "best_retained": [_model_key(f"descriptor{a['best_retained_descriptor']}")],
+        "scratch": list(a["scratch_seed_mse"]),
+        "oracle_alpha": ["oracle_alpha"],
     }
 
-    def first(key: str) -> float:
-        return float(np.mean(np.asarray(models[key]["errors"]["pose"]["step_mse"])[:early]))
+    def travel(group: list[str]) -> float:
+        return float(np.mean([models[k]["errors"]["forward_travel_ratio"] for k in group]))
+
+    def first(group: list[str]) -> float:
+        return float(np.mean([np.mean(models[k]["errors"]["pose"]["step_mse"][:early]) for k in group]))
 
     return {
         "early_horizon": early,
-        "travel": {name: models[key]["errors"]["forward_travel_ratio"] for name, key in keys.items()},
-        "early_mse": {name: first(key) for name, key in keys.items()},
+        "travel": {name: travel(group) for name, group in keys.items()},
+        "early_mse": {name: first(group) for name, group in keys.items()},
         "oracle_early_gain_over_vertiakd": 1.0 - first(keys["oracle_alpha"]) / first(keys["vertiakd"]),
     }
 
