@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test lint bench clean
+.PHONY: install demo test lint bench bundle clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,13 @@ test: $(STAMP) lint
 
 bench: $(STAMP)
 	$(PY) -m bench
+
+# Rebuild the committed quick library from scratch on this simulator: collection, every training stage.
+# One torch thread: on a shared 2-core machine OpenMP threads stall each other.
+bundle: $(STAMP)
+	rm -rf runs/quick
+	OMP_NUM_THREADS=1 $(VENV)/bin/vertiakd train --preset quick --seed 0 --data runs/quick/data --out runs/quick
+	rm -rf bundles/quick && cp -r runs/quick/bundle bundles/quick
 
 clean:
 	rm -rf $(VENV) runs

@@ -1,7 +1,8 @@
 """Collection speed: simulated seconds per wall second on one core while recording patches.
 
 The figure that matters is ``real_time_factor``: the median over repeats of recording exploration
-(physics, per-class friction, state extraction and both patches at 10 Hz) in one process with one
+(physics with the tyre planes and blurred friction placed every physics step, state extraction and
+both patches at 10 Hz) in one process with one
 torch thread, in simulated seconds per wall second. Target: at least 20. On a shared machine the wall
 figure drops with the load, so ``real_time_factor_cpu`` (per second of this process's CPU time) and
 the load average are recorded beside it.
@@ -19,6 +20,7 @@ import torch
 from sim.collect import CollectJob, record
 from sim.env import VehicleSim
 from sim.terrain import WorldSpec, generate
+from sim.vehicle import SIMULATOR
 from vertiakd.config import VehicleConfig, preset
 
 SIM_SECONDS = 60.0
@@ -27,7 +29,12 @@ REPEATS = 3
 
 def run() -> dict[str, Any]:
     torch.set_num_threads(1)
-    out: dict[str, Any] = {"sim_seconds_per_repeat": SIM_SECONDS, "repeats": REPEATS, "presets": {}}
+    out: dict[str, Any] = {
+        "simulator": SIMULATOR,
+        "sim_seconds_per_repeat": SIM_SECONDS,
+        "repeats": REPEATS,
+        "presets": {},
+    }
     for name in ("quick", "paper"):
         cfg = preset(name)
         per_world = {}

@@ -1,7 +1,8 @@
 """Data collection: sinusoidal exploration recorded at 10 Hz into the log format, for one vehicle or a fleet.
 
 Each (vehicle, world) job runs in its own process with its own seed, derived from the base seed, the
-vehicle id and the world id, so the same seeds give identical logs whatever the worker count or order.
+vehicle id and the world id (the world id alone with ``shared_commands``), so the same seeds give
+identical logs whatever the worker count or order.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 
 from sim.env import VehicleSim
 from sim.terrain import World, WorldSpec, generate
+from sim.vehicle import SIMULATOR
 from vertiakd.config import (
     CONFIG_FIELDS,
     CONFIG_RANGES,
@@ -154,6 +156,7 @@ def record(
         vehicle_config=job.vehicle,
         vehicle_id=job.vehicle_id,
         source="sim",
+        simulator=SIMULATOR,
         episode_end=ends,
         extra={"seed": job.seed, "world_spec": world.spec.model_dump(mode="json")},
     )
@@ -216,10 +219,13 @@ def collect(
     workers: int = 2,
     show_progress: bool = True,
     episode_seconds: float | None = None,
+    shared_commands: bool = False,
 ) -> DatasetManifest:
     """Collect every vehicle on every world in parallel processes and write a dataset to ``out``.
 
-    ``minutes`` and ``episode_seconds`` default to the preset's ``collect`` values.
+    ``minutes`` and ``episode_seconds`` default to the preset's ``collect`` values. With
+    ``shared_commands`` every vehicle draws the same start poses and exploration signals on a world, so
+    that its logs differ by the vehicle alone (until the edge guard answers a different pose).
     """
     cfg = preset(preset_name)
     if not vehicles or not worlds:
@@ -240,7 +246,9 @@ def collect(
         raise ValueError(f"minutes must be positive, got {mins}")
     episode = cfg.collect.episode_seconds if episode_seconds is None else episode_seconds
     jobs = [
-        CollectJob(config, vid, spec, mins, job_seed(seed, vid, spec.world_id), episode)
+        CollectJob(
+            config, vid, spec, mins, job_seed(seed, "" if shared_commands else vid, spec.world_id), episode
+        )
         for vid, config in vehicles
         for spec in worlds
     ]
@@ -252,6 +260,7 @@ def collect(
         seed=seed,
         patch_size=cfg.patch.size,
         patch_resolution=cfg.patch.resolution,
+        simulator=SIMULATOR,
         vehicles=[VehicleEntry(vehicle_id=v, config=c) for v, c in vehicles],
         worlds=world_entries,
         logs=entries,

@@ -1,15 +1,17 @@
 """One simulated vehicle on one world: reset, 10 Hz control steps, state, pose and terrain patches.
 
-Inside each 0.1 s control period (``vertiakd.config.DT``) the command is held while the physics runs in
-batches of ``VehicleParams.control_substeps`` steps (20 ms). Before every batch, as on the real platform:
+Inside each 0.1 s control period (``vertiakd.config.DT``) the command is held. The ESC is open loop,
+as on a hobby car: the motors get duty ``speed`` and the wheel hinges a brake torque that fades out
+linearly from ``brake_torque`` at zero throttle to none at ``|speed| = brake_band`` (on top of rolling
+resistance). No hidden loop restores a commanded speed, so the vehicle's mass shows in how it
+accelerates, climbs and stops.
 
-* the speed controller sets the wheel servo targets: a PI on wheel speed (the velocity servos are its P
-  part, an integral here removes their steady-state error), with a kinematic differential so the four
-  wheels agree in a turn. Like an ESC it measures the wheels, not the ground: a controller on ground
-  speed spins the wheels up whenever the car slides, and then it spins out;
-* every tyre's friction becomes ``tire_friction * friction(class under the wheel)``.
+Before every physics step, for each wheel (one vectorised :meth:`sim.terrain.WheelSurface.query`):
 
-Before every physics step each wheel's ground plane is placed on the terrain (see :mod:`sim.vehicle`).
+* its ground plane is placed on the terrain (see :mod:`sim.vehicle`);
+* its tyre friction becomes ``tire_friction * friction(x, y)``, the surface-class friction blurred over
+  the tyre patch (``friction_blur_m``) and interpolated at the wheel, so it changes smoothly across
+  class boundaries and in time.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import mujoco
 import numpy as np
 
 from sim.terrain import World
-from sim.vehicle import FRONT, WHEELS, VehicleParams, build_model, default_config
+from sim.vehicle import FRONT, WHEELS, VehicleParams, build_model, default_config, rolling_torque
 from vertiakd.config import CONTROL_DIM, DT, MAX_SPEED_MPS, MAX_STEER_RAD, PatchConfig, VehicleConfig
 from vertiakd.frames import quat_to_rpy, relative_motion, rpy_to_quat, state_vector, wrap_angle, yaw_rate
 from vertiakd.patches import crop_patches
@@ -30,21 +32,6 @@ START_MARGIN_M = 1.0  # m, start poses must lie this far inside the map border
 
 class SimulationError(RuntimeError):
     """The physics diverged (MuJoCo reported unstable accelerations)."""
-
-
-def wheel_speed_ratios(steer_rad: float, params: VehicleParams) -> np.ndarray:
-    """(4,) wheel ground speed / chassis-centre speed in a steady turn (kinematic, no slip), WHEELS order.
-
-    With curvature ``k = tan(steer) / wheelbase`` about the rear axle, a rear wheel at lateral offset
-    ``+-track/2`` runs at ``1 -+ k track/2`` times the rear-axle speed, a front wheel at
-    ``sqrt((1 -+ k track/2)^2 + (k wheelbase)^2)`` and the chassis centre at
-    ``sqrt(1 + (k wheelbase/2)^2)``.
-    """
-    k = math.tan(steer_rad) / params.wheelbase
-    side = k * params.track / 2
-    rear = np.array([1 - side, 1 + side])
-    front = np.sqrt(rear**2 + (k * params.wheelbase) ** 2)
-    return np.concatenate([front, rear]) / math.hypot(1.0, k * params.wheelbase / 2)
 
 
 class VehicleSim:
@@ -63,13 +50,12 @@ class VehicleSim:
         self._params = params or default_config()
         self.model = build_model(vehicle, world, self._params)
         self.data = mujoco.MjData(self.model)
-        steps = DT / self._params.timestep / self._params.control_substeps
+        steps = DT / self._params.timestep
         if abs(steps - round(steps)) > 1e-6:
             raise ValueError(
-                f"DT={DT} s must be a whole number of batches of {self._params.control_substeps} "
-                f"steps of {self._params.timestep} s"
+                f"DT={DT} s must be a whole number of physics steps of {self._params.timestep} s"
             )
-        self._batches = round(steps)
+        self._steps = round(steps)
 
         def ids(kind: mujoco.mjtObj, names: list[str]) -> np.ndarray:
             return np.array([mujoco.mj_name2id(self.model, kind, n) for n in names], dtype=np.intp)
@@ -85,11 +71,15 @@ class VehicleSim:
             ids(mujoco.mjtObj.mjOBJ_JOINT, [f"wheel_{n}" for n in WHEELS])
         ]
         self._chassis = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "chassis")
-        self._class_friction = vehicle.tire_friction * np.array([c.friction for c in world.spec.classes])
+        self._rolling = rolling_torque(vehicle, self._params)  # N m per wheel
         self._grid = world.grid_map()
-        self._surface = world.wheel_surface(self._params.wheel_radius)
-        self._integral = 0.0  # m, speed error integral of the PI controller
+        self._surface = world.wheel_surface(self._params.wheel_radius, self._params.friction_blur_m)
         self._prev_pose: np.ndarray | None = None  # pose at the start of the last control step
+        self._touching = np.zeros(4, dtype=bool)  # which tyres touched their ground in the last step
+        self.physics_steps = 0  # since the last reset (after settling)
+        self.contact_changes = (
+            0  # physics steps since the last reset at which the set of touching tyres changed
+        )
         self.reset()
 
     # --- properties ---------------------------------------------------------------------------
@@ -116,10 +106,15 @@ class VehicleSim:
         return float(self.data.xmat[self._chassis, 8]) < self._params.rollover_up_z
 
     # --- episode ------------------------------------------------------------------------------
-    def reset(self, x: float = 0.0, y: float = 0.0, yaw: float = 0.0) -> None:
-        """Drop the vehicle onto the terrain at (x, y) m heading ``yaw`` rad, settle braked; time is 0."""
-        if not all(math.isfinite(v) for v in (x, y, yaw)):
-            raise ValueError(f"start pose must be finite, got x={x}, y={y}, yaw={yaw}")
+    def reset(self, x: float = 0.0, y: float = 0.0, yaw: float = 0.0, speed: float = 0.0) -> None:
+        """Drop the vehicle onto the terrain at (x, y) m heading ``yaw`` rad and settle it braked; then,
+        with ``speed`` m/s, give chassis and wheels that forward speed (rolling without slip); time is 0."""
+        if not all(math.isfinite(v) for v in (x, y, yaw, speed)):
+            raise ValueError(
+                f"start pose and speed must be finite, got x={x}, y={y}, yaw={yaw}, speed={speed}"
+            )
+        if abs(speed) > MAX_SPEED_MPS:
+            raise ValueError(f"start speed must lie within +-{MAX_SPEED_MPS} m/s, got {speed}")
         if not self._world.contains(x, y, margin=START_MARGIN_M):
             raise ValueError(
                 f"start ({x:.2f}, {y:.2f}) m is not {START_MARGIN_M} m inside the "
@@ -135,13 +130,19 @@ class VehicleSim:
         z = rest + p.wheel_drop + 0.01  # m, chassis centre 1 cm above its resting height at full droop
         self.data.qpos[:3] = (x, y, z)
         self.data.qpos[3:7] = rpy_to_quat(np.array([0.0, 0.0, yaw]))
-        self.data.ctrl[:] = 0.0  # steering straight, wheels braked
+        self._command(0.0, 0.0)  # steering straight, wheels braked
         mujoco.mj_forward(self.model, self.data)
         self._place_ground()
-        self._integral = 0.0
         self._run(round(p.settle_s / p.timestep))
+        if speed != 0.0:
+            forward = self.data.xmat[self._chassis].reshape(3, 3)[:, 0]
+            self.data.qvel[:3] += speed * forward
+            self.data.qvel[self._wheel_dofs] = speed / p.wheel_radius
+            mujoco.mj_forward(self.model, self.data)
         self.data.time = 0.0
         self._prev_pose = None
+        self.physics_steps = 0
+        self.contact_changes = 0
 
     def step(self, u: np.ndarray) -> None:
         """Hold ``u = [steer, speed]`` (each clipped to [-1, 1]) for DT = 0.1 s."""
@@ -151,53 +152,57 @@ class VehicleSim:
         if not np.isfinite(u).all():
             raise ValueError(f"u must be finite, got {u}")
         steer, speed = np.clip(u, -1.0, 1.0)
-        steer_rad = float(steer) * MAX_STEER_RAD
-        v_cmd = float(speed) * MAX_SPEED_MPS  # m/s
-        self.data.ctrl[self._steer] = steer_rad
-        ratios = wheel_speed_ratios(steer_rad, self._params) / self._params.wheel_radius  # rad/m
-        p = self._params
-        batch_dt = p.timestep * p.control_substeps  # s
+        self._command(float(steer), float(speed))
         self._prev_pose = self.pose()
-        for _ in range(self._batches):
-            # Chassis-centre speed implied by the wheels (m/s); the ESC sees wheel speed, not ground speed.
-            wheel_speed = float(np.mean(self.data.qvel[self._wheel_dofs] / ratios))  # m/s
-            error = v_cmd - wheel_speed
-            limit = p.speed_integral_limit
-            self._integral = min(max(self._integral + error * batch_dt, -limit), limit)
-            self.data.ctrl[self._drive] = (v_cmd + p.speed_ki * self._integral) * ratios
-            self._run(p.control_substeps)
+        self._run(self._steps, count=True)
 
-    def _run(self, steps: int) -> None:
-        """``steps`` physics steps, each on freshly placed tyre ground planes, with the friction of the
-        surface classes under the wheels at the start."""
-        xy = self.data.mocap_pos[self._ground, :2]
-        row, col = self._world.cell(xy[:, 0], xy[:, 1])
-        self.model.pair_friction[self._tyres, :2] = self._class_friction[self._world.classes[row, col], None]
+    def _command(self, steer: float, speed: float) -> None:
+        """The steering servo target, and the ESC: motor duty ``speed``, brake fading out with |speed|."""
+        p = self._params
+        self.data.ctrl[self._steer] = steer * MAX_STEER_RAD
+        self.data.ctrl[self._drive] = speed
+        brake = p.brake_torque * max(0.0, 1.0 - abs(speed) / p.brake_band)
+        self.model.dof_frictionloss[self._wheel_dofs] = self._rolling + brake
+
+    def _run(self, steps: int, count: bool = False) -> None:
+        """``steps`` physics steps, each on freshly placed tyre ground planes and friction; with ``count``,
+        counted in ``physics_steps`` and ``contact_changes``."""
         unstable = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         for _ in range(steps):
-            self._place_ground()
+            touching = self._place_ground()
             mujoco.mj_step(self.model, self.data)
+            if count:
+                self.contact_changes += int((touching != self._touching).any())
+                self.physics_steps += 1
+            self._touching = touching
         if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number != unstable:
             raise SimulationError(f"MuJoCo reported unstable accelerations at t={self.time:.3f} s")
 
-    def _place_ground(self) -> None:
+    def _place_ground(self) -> np.ndarray:
         """Put each wheel's ground plane where a sphere resting at the wheel's (x, y) would touch the
-        terrain (:class:`sim.terrain.WheelSurface`)."""
+        terrain (:class:`sim.terrain.WheelSurface`), with the surface friction there. Returns (4,) bool:
+        which tyres penetrate their plane, i.e. touch in the physics step that follows (a wheel centre
+        below its resting height ``Z``)."""
         centre = self.data.xpos[self._wheel_bodies]  # (4, 3) m
-        surface = self._surface.query(centre[:, :2])  # (4, 3) [Z, dZ/dx, dZ/dy]
-        n_z = 1.0 / np.sqrt(1.0 + (surface[:, 1:] ** 2).sum(axis=1))  # normal ~ (-dZ/dx, -dZ/dy, 1)
-        normal = np.empty((4, 3))
-        normal[:, :2] = surface[:, 1:] * -n_z[:, None]
-        normal[:, 2] = n_z
-        contact = centre.copy()
-        contact[:, 2] = surface[:, 0]
-        self.data.mocap_pos[self._ground] = contact - self._params.wheel_radius * normal
+        surface = self._surface.query(centre[:, :2])  # (4, 4) [Z, dZ/dx, dZ/dy, friction]
+        self.model.pair_friction[self._tyres, :2] = self._vehicle.tire_friction * surface[:, 3:]
+        grad = surface[:, 1:3]
+        n_z = 1.0 / np.sqrt(1.0 + grad[:, 0] ** 2 + grad[:, 1] ** 2)  # normal ~ (-dZ/dx, -dZ/dy, 1)
+        r = self._params.wheel_radius
+        touching = centre[:, 2] < surface[:, 0]
+        # Plane point: the resting centre (x, y, Z) minus r along the normal.
+        plane = centre
+        plane[:, :2] += r * n_z[:, None] * grad
+        plane[:, 2] = surface[:, 0] - r * n_z
+        self.data.mocap_pos[self._ground] = plane
         # Quaternion turning the plane's z-axis onto n: [1 + n_z, -n_y, n_x, 0] / sqrt(2 (1 + n_z)).
+        scale = 1.0 / np.sqrt(2.0 * (1.0 + n_z))
         quat = np.zeros((4, 4))
-        quat[:, 0] = 1.0 + n_z
-        quat[:, 1] = -normal[:, 1]
-        quat[:, 2] = normal[:, 0]
-        self.data.mocap_quat[self._ground] = quat / np.sqrt(2.0 * quat[:, :1])
+        quat[:, 0] = (1.0 + n_z) * scale
+        quat[:, 1] = grad[:, 1] * n_z * scale
+        quat[:, 2] = -grad[:, 0] * n_z * scale
+        self.data.mocap_quat[self._ground] = quat
+        return touching
 
     # --- observations -------------------------------------------------------------------------
     def pose(self) -> np.ndarray:

@@ -1,277 +1,519 @@
-"""Divergence study: how far trajectories drift apart under the same commands on the same world.
+"""Divergence study: how the simulator responds to perturbations too small for any descriptor to see.
 
-Each comparison drives two *arms* (a vehicle configuration on a surface layout, from a start pose)
-with the same command sequence, the paper's sinusoidal exploration (:mod:`sim.explore`), and measures
-the planar distance between the two chassis positions (m) at 1, 2 and 4 s. The first comparison is the
-deterministic-chaos baseline, the same vehicle started 1 micrometre apart; the configuration and
-terrain-class effects must be far larger than it for the simulator to tell vehicles apart. The second
-perturbs the chassis mass by 0.1%, a vehicle no descriptor could tell from the nominal one: the
-trajectories stay close for the first seconds and then part (stick-slip and saturated motors make the
-response to a parameter rough), which bounds how well any smooth model can predict far ahead.
-Besides the planar distance it scores Table I's pose MSE between the two arms
-(:meth:`StudyResult.pose_mse`) next to the zero-motion error, over the first steps of each trial. Per arm it
-also pools roll, pitch, suspension compression, speed and wheel slip over all trials.
+Each trial drives the nominal vehicle once under the paper's sinusoidal exploration
+(:class:`vertiakd.exploration.SinusoidalExploration`) from (0, 0), the world's clearing, at a start
+forward speed, and then once per *arm* (kind, magnitude ``eps``) under the same commands:
 
-A trial draws one exploration signal and start heading from ``(seed, attempt)``; all arms start at
-(0, 0), in the world's clearing. A trial in which any arm leaves the map is drawn again, so that no
-divergence comes from falling off an edge.
+* ``yaw``: the start heading + ``eps`` rad (absolute: a heading has no scale);
+* ``speed``: the start forward speed x (1 + eps);
+* ``mass_scale``, ``tire_friction``, ``spring_scale``: that configuration entry x (1 + eps).
+
+It records each arm's planar distance (m) from the nominal chassis position at every control step,
+up to 6.4 s (Table I's 64 steps). A smooth simulator moves the end point in proportion to ``eps``: a
+decade more perturbation moves it 10x further (:func:`decade_ratios`, :func:`linear_counts`), and a
+1e-3 change of a configuration entry, far below what a descriptor can tell, moves it by centimetres.
+Contact-set changes (physics steps at which the set of touching tyres changes) say where roughness
+comes from: counted per 1000 physics steps under the exploration and in a steady turn.
+
+A trial draws its command sequence and start heading from ``(seed, attempt)``; a trial in which any
+arm leaves the map is drawn again, so that no divergence comes from falling off an edge.
+:attr:`DivergenceStudy.targets` scores the issue's targets; the study is a measurement and does not fail
+when they miss.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
 
 from sim.env import VehicleSim
 from sim.terrain import World
-from vertiakd.config import DT, PatchConfig, VehicleConfig
+from sim.vehicle import SIMULATOR
+from vertiakd.config import CONFIG_FIELDS, DT, MAX_SPEED_MPS, ConfigRangeError, PatchConfig, VehicleConfig
 from vertiakd.exploration import SinusoidalExploration
-from vertiakd.frames import relative_motion, wrap_angle
 
-HORIZONS_S = (1.0, 2.0, 4.0, 6.4)  # s; 6.4 s is Table I's 64-step horizon
+KINDS = ("yaw", "speed", *CONFIG_FIELDS)
+MAGNITUDES = (1e-6, 1e-5, 1e-4, 1e-3)  # rad for yaw, relative for the rest
+MAX_MAGNITUDE = 0.1  # larger changes are different vehicles, not perturbations
+STEPS = 64  # control steps per trial, 6.4 s
+START_SPEED_MPS = 1.0  # m/s, a moving start so that the speed perturbation has a scale
 NOMINAL = VehicleConfig(mass_scale=1.25, tire_friction=0.75, spring_scale=1.2)  # centre of the box
 EDGE_MARGIN_M = 0.5  # m, a trial is redrawn when an arm comes this close to the map edge
 MAX_ATTEMPTS_PER_TRIAL = 5
+LINEAR_FACTOR = 3.0  # a decade ratio within this factor of the magnitude ratio (10) counts as linear
+
+STEADY_TURN = (0.5, 0.5)  # [steer, speed] held from rest
+STEADY_TURN_S = 10.0  # s, driven in all
+STEADY_SKIP_S = 2.0  # s, the spin-up not counted
+
+# The issue's targets. Distance: median end-point distance at DISTANCE_EPS for each configuration
+# entry; low lies between flat and mid and is held to their bound.
+DISTANCE_EPS = 1e-3
+DISTANCE_TARGET_M = {"flat": 0.05, "low": 0.05, "mid": 0.05, "high": 0.2}
+# Linearity: trials whose d(1e-5)/d(1e-6) is linear, at least 10 of 12, on flat and mid (and low).
+LINEAR_PAIR = (1e-6, 1e-5)
+LINEAR_SHARE = (10, 12)
+LINEAR_DIFFICULTIES = ("flat", "low", "mid")
+STEADY_TARGET_PER_1000 = 50.0  # contact-set changes per 1000 physics steps (5%) in the steady turn
 
 
 @dataclass(frozen=True)
-class Arm:
-    """One side of a comparison."""
+class Perturbation:
+    kind: str  # one of KINDS
+    eps: float  # rad for yaw, relative for the rest
 
-    label: str
-    vehicle: VehicleConfig
-    surface: str | None = None  # one surface class over the whole relief; None keeps the world's layout
-    start_offset_m: float = 0.0  # m, added to the start x
+    def vehicle(self, nominal: VehicleConfig) -> VehicleConfig:
+        if self.kind not in CONFIG_FIELDS:
+            return nominal
+        values = nominal.as_array()
+        values[CONFIG_FIELDS.index(self.kind)] *= 1.0 + self.eps
+        return VehicleConfig.from_array(values).require_simulable()
+
+    def start(self, yaw: float, speed: float) -> tuple[float, float]:
+        """(yaw rad, forward speed m/s) of the start."""
+        if self.kind == "yaw":
+            return yaw + self.eps, speed
+        if self.kind == "speed":
+            return yaw, speed * (1.0 + self.eps)
+        return yaw, speed
 
 
-@dataclass(frozen=True)
-class Comparison:
-    name: str
-    a: Arm
-    b: Arm
+def check_inputs(
+    vehicle: VehicleConfig, magnitudes: Sequence[float], kinds: Sequence[str], start_speed: float
+) -> tuple[float, ...]:
+    """The magnitudes in increasing order; ValueError, saying why, for inputs the study cannot use."""
+    listed = ", ".join(f"{m:g}" for m in magnitudes)  # no brackets: the CLI prints messages as rich markup
+    if not kinds or len(set(kinds)) != len(kinds) or not set(kinds) <= set(KINDS):
+        raise ValueError(f"kinds must be distinct entries of {', '.join(KINDS)}, got {', '.join(kinds)}")
+    if not magnitudes or not all(math.isfinite(m) and 0.0 < m <= MAX_MAGNITUDE for m in magnitudes):
+        raise ValueError(f"magnitudes must lie in (0, {MAX_MAGNITUDE:g}], got {listed}")
+    if len(set(magnitudes)) != len(magnitudes):
+        raise ValueError(f"magnitudes must be distinct, got {listed}")
+    if not 0.0 < start_speed * (1.0 + max(magnitudes)) <= MAX_SPEED_MPS:
+        raise ValueError(
+            f"start speed x (1 + largest magnitude) must lie in (0, {MAX_SPEED_MPS:g}] m/s, got {start_speed}"
+        )
+    vehicle.require_simulable()
+    for kind in set(kinds) & set(CONFIG_FIELDS):  # the largest change must stay simulable too
+        try:
+            Perturbation(kind, max(magnitudes)).vehicle(vehicle)
+        except ConfigRangeError as exc:
+            raise ValueError(f"{kind} x (1 + {max(magnitudes):g}): {exc}") from exc
+    return tuple(sorted(magnitudes))
 
 
-def _vary(label: str, **update: float) -> Arm:
-    return Arm(label, NOMINAL.model_copy(update=update))
+def decade_ratios(distances: np.ndarray) -> np.ndarray:
+    """(..., M-1, N) ratios d(m[k+1]) / d(m[k]) of distances (..., M, N) at M increasing magnitudes ``m``
+    over N trials: inf where only the smaller one is 0, nan where both are."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return distances[..., 1:, :] / distances[..., :-1, :]
 
 
-COMPARISONS: tuple[Comparison, ...] = (
-    Comparison("1 um start perturbation", Arm("nominal", NOMINAL), Arm("nominal +1 um", NOMINAL, None, 1e-6)),
-    Comparison(
-        "mass +0.1%", Arm("nominal", NOMINAL), _vary("mass +0.1%", mass_scale=NOMINAL.mass_scale * 1.001)
-    ),
-    Comparison("mass 0.5 vs 2.0", _vary("mass 0.5", mass_scale=0.5), _vary("mass 2.0", mass_scale=2.0)),
-    Comparison(
-        "friction 0.6 vs 0.9",
-        _vary("friction 0.6", tire_friction=0.6),
-        _vary("friction 0.9", tire_friction=0.9),
-    ),
-    Comparison(
-        "spring 0.6 vs 1.8", _vary("spring 0.6", spring_scale=0.6), _vary("spring 1.8", spring_scale=1.8)
-    ),
-    Comparison("rock vs mud surface", Arm("on rock", NOMINAL, "rock"), Arm("on mud", NOMINAL, "mud")),
-)
+def is_linear(ratio: np.ndarray, expected: float | np.ndarray) -> np.ndarray:
+    """Whether each ratio lies within LINEAR_FACTOR of the ``expected`` magnitude ratio (10 per decade)."""
+    return (ratio >= expected / LINEAR_FACTOR) & (ratio <= expected * LINEAR_FACTOR)
+
+
+def linear_counts(distances: np.ndarray, magnitudes: Sequence[float]) -> np.ndarray:
+    """(..., M-1) number of trials whose step from m[k] to m[k+1] is linear, from distances (..., M, N)."""
+    m = np.asarray(magnitudes, dtype=np.float64)
+    expected = (m[1:] / m[:-1])[:, None]
+    return is_linear(decade_ratios(distances), expected).sum(axis=-1)
+
+
+def _drive(sim: VehicleSim, yaw: float, speed: float, commands: np.ndarray) -> np.ndarray:
+    """(T+1, 2) planar chassis position (m) at each control step from (0, 0) under commands (T, 2)."""
+    sim.reset(0.0, 0.0, yaw, speed=speed)
+    xy = [sim.pose()[:2]]
+    for u in commands:
+        sim.step(u)
+        xy.append(sim.pose()[:2])
+    return np.array(xy)
+
+
+def _per_1000(sim: VehicleSim) -> float:
+    """Contact-set changes per 1000 physics steps since the last reset."""
+    return 1000.0 * sim.contact_changes / sim.physics_steps
+
+
+def build_sims(
+    world: World, patch: PatchConfig, nominal: VehicleConfig, perturbations: Sequence[Perturbation]
+) -> dict[VehicleConfig, VehicleSim]:
+    """One simulator per distinct configuration: building one is the expensive part, a reset is cheap."""
+    sims: dict[VehicleConfig, VehicleSim] = {}
+    for vehicle in (nominal, *(p.vehicle(nominal) for p in perturbations)):
+        if vehicle not in sims:
+            sims[vehicle] = VehicleSim(vehicle, world, patch)
+    return sims
+
+
+def drive_arms(
+    sims: dict[VehicleConfig, VehicleSim],
+    nominal: VehicleConfig,
+    perturbations: Sequence[Perturbation],
+    yaw: float,
+    speed: float,
+    commands: np.ndarray,
+) -> tuple[np.ndarray, float]:
+    """Planar paths (1+P, T+1, 2) in m, the nominal one first, and the nominal arm's contact-set changes
+    per 1000 physics steps; the nominal start is heading ``yaw`` rad at ``speed`` m/s."""
+    paths = [_drive(sims[nominal], yaw, speed, commands)]
+    contacts = _per_1000(sims[nominal])
+    for p in perturbations:
+        paths.append(_drive(sims[p.vehicle(nominal)], *p.start(yaw, speed), commands))
+    return np.array(paths), contacts
+
+
+def steady_turn_contacts(sim: VehicleSim) -> float:
+    """Contact-set changes per 1000 physics steps holding STEADY_TURN from rest at (0, 0), after the
+    first STEADY_SKIP_S."""
+    u = np.array(STEADY_TURN)
+    sim.reset(0.0, 0.0, 0.0)
+    for _ in range(round(STEADY_SKIP_S / DT)):
+        sim.step(u)
+    changes, steps = sim.contact_changes, sim.physics_steps
+    for _ in range(round((STEADY_TURN_S - STEADY_SKIP_S) / DT)):
+        sim.step(u)
+        x, y = sim.pose()[:2]
+        if not sim.world.contains(x, y, EDGE_MARGIN_M):
+            raise RuntimeError(f"the steady turn left {sim.world.spec.world_id}; use a larger world")
+    return 1000.0 * (sim.contact_changes - changes) / (sim.physics_steps - steps)
 
 
 @dataclass
-class Track:
-    """One arm's recordings in one trial, at the 10 Hz control steps ``0..T``."""
-
-    poses: np.ndarray  # (T+1, 6) world pose [x, y, z, roll, pitch, yaw], m and rad
-    suspension: np.ndarray  # (T+1, 4) spring compression, m
-    speed: np.ndarray  # (T+1,) longitudinal speed, m/s
-    slip: np.ndarray  # (T+1,) mean wheel rim speed minus longitudinal speed, m/s
-
-
-@dataclass
-class StudyResult:
+class WorldResult:
     world_id: str
+    difficulty: str
+    curves: np.ndarray  # (K, M, N, T+1) planar distance from the nominal arm, m, at every control step
+    attempts: list[int]  # the draw each kept trial came from
+    start_yaw: list[float]  # rad, nominal start heading per trial
+    exploration_contacts: np.ndarray  # (N,) nominal arm's contact-set changes per 1000 physics steps
+    steady_turn_contacts: float  # per 1000 physics steps
+    redrawn: int  # trials drawn again because an arm left the map
+
+    @property
+    def end(self) -> np.ndarray:
+        """(K, M, N) planar end-point distance, m."""
+        return self.curves[..., -1]
+
+
+@dataclass
+class DivergenceStudy:
+    vehicle: VehicleConfig
+    kinds: tuple[str, ...]
+    magnitudes: tuple[float, ...]  # increasing
     seed: int
-    horizons_s: tuple[float, ...]
-    comparisons: tuple[Comparison, ...]
-    tracks: dict[str, list[Track]] = field(default_factory=dict)  # arm label -> one Track per trial
-    redrawn: int = 0  # trials drawn again because an arm left the map
+    steps: int
+    start_speed: float  # m/s
+    worlds: list[WorldResult]
 
     @property
     def trials(self) -> int:
-        return len(self.tracks[self.comparisons[0].a.label]) if self.tracks else 0
+        return self.worlds[0].curves.shape[2]
 
-    def curves(self, comparison: Comparison) -> np.ndarray:
-        """(trials, T+1) planar distance in m between the two arms at every control step."""
-        pairs = zip(self.tracks[comparison.a.label], self.tracks[comparison.b.label], strict=True)
-        return np.array([np.hypot(*(a.poses[:, :2] - b.poses[:, :2]).T) for a, b in pairs])
+    def _index(self, eps: float) -> int | None:
+        found = [k for k, m in enumerate(self.magnitudes) if math.isclose(m, eps, rel_tol=1e-9)]
+        return found[0] if found else None
 
-    def distances(self, comparison: Comparison) -> np.ndarray:
-        """(trials, horizons) planar distance in m between the two arms at each horizon."""
-        return self.curves(comparison)[:, [round(h / DT) for h in self.horizons_s]]
+    def pair_counts(self, world: WorldResult, pair: tuple[float, float]) -> np.ndarray | None:
+        """(K,) trials per kind whose d(pair[1]) / d(pair[0]) is linear; None when a magnitude is missing."""
+        a, b = self._index(pair[0]), self._index(pair[1])
+        if a is None or b is None:
+            return None
+        ratio = decade_ratios(world.end[:, [a, b]])[:, 0]
+        return is_linear(ratio, pair[1] / pair[0]).sum(axis=-1)
 
-    def _relative(self, label: str, steps: int) -> np.ndarray:
-        """(trials, steps, 6) pose after each of the first ``steps`` steps relative to the arm's start."""
-        return np.array([relative_motion(t.poses[:1], t.poses[1 : steps + 1]) for t in self.tracks[label]])
+    @property
+    def targets(self) -> list[dict]:
+        """The issue's targets per world, each with its measured value, threshold and pass; a target is
+        left out where its magnitudes were not measured."""
+        rows: list[dict] = []
 
-    @staticmethod
-    def _mse(err: np.ndarray) -> np.ndarray:
-        """(trials,) mean square of pose errors (trials, steps, 6), angles wrapped."""
-        err[..., 3:] = wrap_angle(err[..., 3:])
-        return (err**2).mean(axis=(1, 2))
+        def add(world: WorldResult, name: str, measured: float, op: str, threshold: float) -> None:
+            passed = measured <= threshold if op == "<=" else measured >= threshold
+            rows.append(
+                {
+                    "world": world.world_id,
+                    "target": name,
+                    "measured": measured,
+                    "op": op,
+                    "threshold": threshold,
+                    "pass": bool(passed),
+                }
+            )
 
-    def pose_mse(self, comparison: Comparison, steps: int) -> np.ndarray:
-        """(trials,) Table I's pose MSE between the two arms: their poses after each of the first ``steps``
-        steps relative to their own start, [x, y, z] m^2 and [roll, pitch, yaw] rad^2 (wrapped), mean over
-        the 6 components and the steps."""
-        return self._mse(
-            self._relative(comparison.b.label, steps) - self._relative(comparison.a.label, steps)
-        )
-
-    def zero_motion_pose_mse(self, label: str, steps: int) -> np.ndarray:
-        """(trials,) the same error for a prediction that the arm stays where it started."""
-        return self._mse(self._relative(label, steps))
-
-    def arm_stats(self, label: str) -> dict[str, float]:
-        """Roll and pitch (deg), suspension compression (mm), speed and slip (m/s): mean and std over every
-        step after the start of every trial."""
-        tracks = self.tracks[label]
-        roll = np.degrees(np.concatenate([t.poses[1:, 3] for t in tracks]))
-        pitch = np.degrees(np.concatenate([t.poses[1:, 4] for t in tracks]))
-        suspension = 1000.0 * np.concatenate([t.suspension[1:].ravel() for t in tracks])
-        speed = np.concatenate([t.speed[1:] for t in tracks])
-        slip = np.concatenate([t.slip[1:] for t in tracks])
-        stats = {}
-        for name, values in (
-            ("roll_deg", roll),
-            ("pitch_deg", pitch),
-            ("suspension_mm", suspension),
-            ("speed_mps", speed),
-            ("slip_mps", slip),
-        ):
-            stats[f"{name}_mean"] = float(values.mean())
-            stats[f"{name}_std"] = float(values.std())
-        return stats
-
-    def arms(self) -> dict[str, Arm]:
-        """Every arm by label, in comparison order."""
-        return {arm.label: arm for c in self.comparisons for arm in (c.a, c.b)}
+        at = self._index(DISTANCE_EPS)
+        needed = math.ceil(LINEAR_SHARE[0] * self.trials / LINEAR_SHARE[1])
+        for w in self.worlds:
+            if at is not None and w.difficulty in DISTANCE_TARGET_M:
+                for k, kind in enumerate(self.kinds):
+                    if kind in CONFIG_FIELDS:
+                        median = float(np.median(w.end[k, at]))
+                        name = f"{kind} x (1 + {DISTANCE_EPS:g}): median end distance (m)"
+                        add(w, name, median, "<=", DISTANCE_TARGET_M[w.difficulty])
+            counts = self.pair_counts(w, LINEAR_PAIR)
+            if counts is not None and w.difficulty in LINEAR_DIFFICULTIES:
+                for kind, count in zip(self.kinds, counts, strict=True):
+                    name = f"{kind}: trials linear {LINEAR_PAIR[0]:g}->{LINEAR_PAIR[1]:g}"
+                    add(w, name, int(count), ">=", needed)
+            add(
+                w,
+                "steady turn: contact changes per 1000 steps",
+                w.steady_turn_contacts,
+                "<=",
+                STEADY_TARGET_PER_1000,
+            )
+        return rows
 
     def to_json(self) -> dict:
-        def summary(d: np.ndarray) -> dict[str, dict[str, float | list[float]]]:
-            return {
-                f"{h:g}s": {
-                    "mean": float(d[:, k].mean()),
-                    "max": float(d[:, k].max()),
-                    "trials": d[:, k].tolist(),
-                }
-                for k, h in enumerate(self.horizons_s)
-            }
+        def finite(values: np.ndarray) -> list[float | None]:
+            return [float(v) if math.isfinite(v) else None for v in values]
 
+        worlds = {}
+        for w in self.worlds:
+            ratios = decade_ratios(w.end)
+            counts = linear_counts(w.end, self.magnitudes)
+            worlds[w.world_id] = {
+                "difficulty": w.difficulty,
+                "attempts": w.attempts,
+                "start_yaw_rad": w.start_yaw,
+                "redrawn": w.redrawn,
+                "distance_m": {
+                    kind: {
+                        f"{m:g}": {
+                            "median": float(np.median(w.end[k, j])),
+                            "max": float(w.end[k, j].max()),
+                            "trials": w.end[k, j].tolist(),
+                            "median_curve": np.median(w.curves[k, j], axis=0).tolist(),
+                        }
+                        for j, m in enumerate(self.magnitudes)
+                    }
+                    for k, kind in enumerate(self.kinds)
+                },
+                "decade_ratios": {
+                    kind: {
+                        f"{a:g}->{b:g}": {"linear_trials": int(counts[k, j]), "trials": finite(ratios[k, j])}
+                        for j, (a, b) in enumerate(pairwise(self.magnitudes))
+                    }
+                    for k, kind in enumerate(self.kinds)
+                },
+                "contact_changes_per_1000_steps": {
+                    "exploration_mean": float(w.exploration_contacts.mean()),
+                    "exploration_trials": w.exploration_contacts.tolist(),
+                    "steady_turn": w.steady_turn_contacts,
+                },
+            }
+        targets = self.targets
         return {
-            "world_id": self.world_id,
+            "simulator": SIMULATOR,
+            "vehicle": self.vehicle.model_dump(),
             "seed": self.seed,
             "trials": self.trials,
-            "redrawn": self.redrawn,
-            "horizons_s": list(self.horizons_s),
-            "divergence_m": {c.name: summary(self.distances(c)) for c in self.comparisons},
-            "pose_mse": {
-                c.name: {f"{h:g}s": float(self.pose_mse(c, round(h / DT)).mean()) for h in self.horizons_s}
-                for c in self.comparisons
-            },
-            "zero_motion_pose_mse": {
-                f"{h:g}s": float(self.zero_motion_pose_mse(self.comparisons[0].a.label, round(h / DT)).mean())
-                for h in self.horizons_s
-            },
-            "arms": {
-                label: {
-                    "vehicle": arm.vehicle.as_array().tolist(),
-                    "surface": arm.surface,
-                    **self.arm_stats(label),
-                }
-                for label, arm in self.arms().items()
-            },
+            "steps": self.steps,
+            "dt_s": DT,
+            "start_speed_mps": self.start_speed,
+            "kinds": list(self.kinds),
+            "magnitudes": list(self.magnitudes),
+            "magnitude_units": {k: "rad" if k == "yaw" else "relative" for k in self.kinds},
+            "linear_factor": LINEAR_FACTOR,
+            "steady_turn": {"u": list(STEADY_TURN), "duration_s": STEADY_TURN_S, "skipped_s": STEADY_SKIP_S},
+            "worlds": worlds,
+            "targets": targets,
+            "targets_passed": all(t["pass"] for t in targets),
         }
 
+    def report(self) -> str:
+        """A short Markdown report: distances, linearity, contact changes and the targets."""
+        horizon = f"{self.steps * DT:g} s"
+        mags = [f"{m:g}" for m in self.magnitudes]
+        pairs = [f"{a:g}->{b:g}" for a, b in pairwise(self.magnitudes)]
+        lines = [
+            "# Divergence study",
+            "",
+            f"Simulator `{SIMULATOR}`, vehicle {self.vehicle.label()}, {self.trials} trials, "
+            f"seed {self.seed}, {self.steps} steps ({horizon}) from {self.start_speed:g} m/s. "
+            "Perturbations: yaw in rad, the rest relative.",
+        ]
+        for w in self.worlds:
+            redrawn = f", {w.redrawn} trials redrawn after leaving the map" if w.redrawn else ""
+            lines += [
+                "",
+                f"## {w.world_id}{redrawn}",
+                "",
+                f"Planar distance at {horizon}, median / max (m):",
+                "",
+            ]
+            lines += [_row(["kind", *mags]), _row(["---"] * (len(mags) + 1))]
+            for k, kind in enumerate(self.kinds):
+                cells = [f"{np.median(w.end[k, j]):.2e} / {w.end[k, j].max():.2e}" for j in range(len(mags))]
+                lines.append(_row([kind, *cells]))
+            if pairs:
+                counts = linear_counts(w.end, self.magnitudes)
+                lines += [
+                    "",
+                    f"Trials whose distance grows by the magnitude ratio within x{LINEAR_FACTOR:g}:",
+                    "",
+                ]
+                lines += [_row(["kind", *pairs]), _row(["---"] * (len(pairs) + 1))]
+                for k, kind in enumerate(self.kinds):
+                    lines.append(_row([kind, *(f"{c}/{self.trials}" for c in counts[k])]))
+            lines += [
+                "",
+                f"Contact-set changes per 1000 physics steps: {w.exploration_contacts.mean():.1f} under the "
+                f"exploration (nominal arm, mean of trials), {w.steady_turn_contacts:.1f} in the steady turn "
+                f"(u = {list(STEADY_TURN)} from rest, after the first {STEADY_SKIP_S:g} s "
+                f"of {STEADY_TURN_S:g} s).",
+            ]
+        lines += ["", "## Targets", "", _row(["world", "target", "measured", "threshold", "result"])]
+        lines.append(_row(["---"] * 5))
+        for t in self.targets:
+            lines.append(
+                _row(
+                    [
+                        t["world"],
+                        t["target"],
+                        _value(t["measured"]),
+                        f"{t['op']} {_value(t['threshold'])}",
+                        "PASS" if t["pass"] else "FAIL",
+                    ]
+                )
+            )
+        return "\n".join(lines) + "\n"
 
-def plot(result: StudyResult, path: str | Path) -> None:
-    """PNG of the mean divergence of every comparison over time (log scale)."""
-    import matplotlib
+    def plot(self, path: str | Path) -> None:
+        """PNG, one column per world: the median end-point distance against the magnitude per kind
+        (log-log, with a 10x-per-decade reference), and below it the median distance over time at the
+        largest magnitude."""
+        import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for comparison in result.comparisons:
-        curve = result.curves(comparison).mean(axis=0)
-        ax.semilogy(np.arange(len(curve)) * DT, np.maximum(curve, 1e-9), label=comparison.name)
-    for h in result.horizons_s:
-        ax.axvline(h, color="0.8", lw=0.8, zorder=0)
-    ax.set_xlabel("time under the same commands (s)")
-    ax.set_ylabel("planar distance between the arms (m)")
-    ax.set_title(f"Trajectory divergence on {result.world_id}, mean of {result.trials} trials")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+        n = len(self.worlds)
+        fig, axes = plt.subplots(2, n, figsize=(4.5 * n, 7), squeeze=False)
+        mags = np.array(self.magnitudes)
+        t = np.arange(self.steps + 1) * DT
+        for col, w in enumerate(self.worlds):
+            top, bottom = axes[0, col], axes[1, col]
+            medians = np.median(w.end, axis=2)  # (K, M)
+            for k, kind in enumerate(self.kinds):
+                top.loglog(mags, np.where(medians[k] > 0, medians[k], np.nan), "o-", label=kind)
+                curve = np.median(w.curves[k, -1], axis=0)
+                bottom.semilogy(t, np.where(curve > 0, curve, np.nan), label=kind)
+            positive = medians[:, 0][medians[:, 0] > 0]
+            if positive.size:  # through the kinds' geometric mean at the smallest magnitude
+                top.loglog(
+                    mags,
+                    np.exp(np.log(positive).mean()) * mags / mags[0],
+                    "k--",
+                    lw=0.8,
+                    label="10x / decade",
+                )
+            if w.difficulty in DISTANCE_TARGET_M and math.isclose(mags[-1], DISTANCE_EPS):
+                bottom.axhline(DISTANCE_TARGET_M[w.difficulty], color="0.5", lw=0.8, ls=":", label="target")
+            top.set_title(w.world_id)
+            top.set_xlabel("perturbation (rad for yaw, relative otherwise)")
+            top.set_ylabel(f"median distance at {self.steps * DT:g} s (m)")
+            bottom.set_xlabel("time (s)")
+            bottom.set_ylabel(f"median distance at {mags[-1]:g} (m)")
+        axes[0, 0].legend(fontsize=7)
+        axes[1, 0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
 
 
-def _record(sim: VehicleSim, start: tuple[float, float, float], commands: np.ndarray) -> Track:
-    sim.reset(*start)
-    poses, suspension, speed, slip = [sim.pose()], [sim.suspension()], [sim.state()[7]], [0.0]
-    for u in commands:
-        sim.step(u)
-        poses.append(sim.pose())
-        suspension.append(sim.suspension())
-        speed.append(sim.state()[7])
-        slip.append(float(sim.wheel_speeds().mean()) - speed[-1])
-    return Track(np.array(poses), np.array(suspension), np.array(speed), np.array(slip))
+def _row(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
 
 
-def divergence_study(
+def _value(v: float) -> str:
+    return str(v) if isinstance(v, int) else f"{v:.3g}"
+
+
+def world_divergence(
     world: World,
     patch: PatchConfig,
-    trials: int = 4,
-    seed: int = 0,
-    comparisons: tuple[Comparison, ...] = COMPARISONS,
-    horizons_s: tuple[float, ...] = HORIZONS_S,
+    vehicle: VehicleConfig,
+    kinds: Sequence[str],
+    magnitudes: Sequence[float],
+    trials: int,
+    seed: int,
+    steps: int,
+    start_speed: float,
     on_trial: Callable[[bool], None] | None = None,
-) -> StudyResult:
-    """Run every comparison for ``trials`` trials on ``world``; ``on_trial(kept)`` follows each draw."""
-    if trials < 1:
-        raise ValueError(f"trials must be >= 1, got {trials}")
-    result = StudyResult(world.spec.world_id, seed, horizons_s, comparisons)
-    arms = result.arms()
-    variants = {
-        arm.surface: world if arm.surface is None else world.with_uniform_class(arm.surface)
-        for arm in arms.values()
-    }
-    sims: dict[tuple[VehicleConfig, str | None], VehicleSim] = {}
-    for arm in arms.values():
-        key = (arm.vehicle, arm.surface)
-        if key not in sims:
-            sims[key] = VehicleSim(arm.vehicle, variants[arm.surface], patch)
-    steps = round(max(horizons_s) / DT)
-    result.tracks = {label: [] for label in arms}
+) -> WorldResult:
+    """Every (kind, magnitude) arm for ``trials`` trials on ``world``; ``on_trial(kept)`` follows each
+    draw."""
+    perturbations = [Perturbation(kind, m) for kind in kinds for m in magnitudes]
+    sims = build_sims(world, patch, vehicle, perturbations)
+    curves: list[np.ndarray] = []  # per trial (P, T+1)
+    attempts: list[int] = []
+    yaws: list[float] = []
+    contacts: list[float] = []
     attempt = 0
-    while result.trials < trials:
+    while len(curves) < trials:
         if attempt >= MAX_ATTEMPTS_PER_TRIAL * trials:
             raise RuntimeError(
                 f"{attempt} trials on {world.spec.world_id} drove off the map; use a larger world"
             )
         rng = np.random.default_rng([seed, attempt])
-        attempt += 1
         signal = SinusoidalExploration.sample(rng)
         yaw = float(rng.uniform(-math.pi, math.pi))
         commands = np.array([signal.command(k * DT) for k in range(steps)])
-        trial = {}
-        for label, arm in arms.items():
-            trial[label] = _record(sims[(arm.vehicle, arm.surface)], (arm.start_offset_m, 0.0, yaw), commands)
-        kept = all(world.contains(p[0], p[1], EDGE_MARGIN_M) for t in trial.values() for p in t.poses)
+        paths, rate = drive_arms(sims, vehicle, perturbations, yaw, start_speed, commands)
+        kept = all(world.contains(x, y, EDGE_MARGIN_M) for x, y in paths.reshape(-1, 2))
         if kept:
-            for label, track in trial.items():
-                result.tracks[label].append(track)
-        else:
-            result.redrawn += 1
+            curves.append(np.hypot(*(paths[1:] - paths[0]).transpose(2, 0, 1)))
+            attempts.append(attempt)
+            yaws.append(yaw)
+            contacts.append(rate)
+        attempt += 1
         if on_trial is not None:
             on_trial(kept)
-    return result
+    grid = np.stack(curves, axis=1).reshape(len(kinds), len(magnitudes), trials, steps + 1)
+    return WorldResult(
+        world.spec.world_id,
+        world.spec.difficulty,
+        grid,
+        attempts,
+        yaws,
+        np.array(contacts),
+        steady_turn_contacts(sims[vehicle]),
+        attempt - trials,
+    )
+
+
+def divergence_study(
+    worlds: Sequence[World],
+    patch: PatchConfig,
+    vehicle: VehicleConfig = NOMINAL,
+    trials: int = 12,
+    seed: int = 0,
+    kinds: Sequence[str] = KINDS,
+    magnitudes: Sequence[float] = MAGNITUDES,
+    steps: int = STEPS,
+    start_speed: float = START_SPEED_MPS,
+    on_trial: Callable[[str, bool], None] | None = None,
+) -> DivergenceStudy:
+    """The study on each world, the same draws on each; ``on_trial(world_id, kept)`` follows each draw.
+    Inputs are checked before anything is driven (ValueError)."""
+    if trials < 1 or steps < 1:
+        raise ValueError(f"trials and steps must be >= 1, got {trials} and {steps}")
+    ids = [w.spec.world_id for w in worlds]
+    if not ids or len(set(ids)) != len(ids):
+        raise ValueError(f"worlds must be distinct and at least one, got {ids}")
+    ordered = check_inputs(vehicle, magnitudes, kinds, start_speed)
+    results = []
+    for world in worlds:
+        follow = None if on_trial is None else partial(on_trial, world.spec.world_id)
+        results.append(
+            world_divergence(world, patch, vehicle, kinds, ordered, trials, seed, steps, start_speed, follow)
+        )
+    return DivergenceStudy(vehicle, tuple(kinds), ordered, seed, steps, start_speed, results)

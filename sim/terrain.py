@@ -227,7 +227,9 @@ class World:
     rgb: np.ndarray  # (H, W, 3) uint8, class colour plus texture noise
     origin: tuple[float, float]  # m, world (x, y) of cell (0, 0)
     _grid: GridMap | None = field(default=None, init=False, repr=False, compare=False)
-    _surfaces: dict[float, WheelSurface] = field(default_factory=dict, init=False, repr=False, compare=False)
+    _surfaces: dict[tuple[float, float], WheelSurface] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     def __post_init__(self) -> None:
         n = self.spec.cells
@@ -259,11 +261,13 @@ class World:
             self._grid = GridMap.from_arrays(self.elevation, self.rgb, self.origin, self.resolution)
         return self._grid
 
-    def wheel_surface(self, radius: float) -> WheelSurface:
-        """The :class:`WheelSurface` of wheels of ``radius`` m on this world (built once per radius)."""
-        if radius not in self._surfaces:
-            self._surfaces[radius] = WheelSurface.build(self, radius)
-        return self._surfaces[radius]
+    def wheel_surface(self, radius: float, friction_blur_m: float) -> WheelSurface:
+        """The :class:`WheelSurface` of wheels of ``radius`` m whose tyre patch averages the surface
+        friction over ``friction_blur_m`` m on this world (built once per pair)."""
+        key = (radius, friction_blur_m)
+        if key not in self._surfaces:
+            self._surfaces[key] = WheelSurface.build(self, radius, friction_blur_m)
+        return self._surfaces[key]
 
     def cell(self, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Nearest (row, col) indices of world points (m), clamped to the map border."""
@@ -322,31 +326,43 @@ class World:
 class WheelSurface:
     """Where a wheel (a sphere) rests on the terrain: the terrain dilated by the sphere.
 
-    ``maps[i, j] = [Z, dZ/dx, dZ/dy]`` at world ``origin + (j, i) * resolution``, with ``Z`` the height
-    (m) of the centre of a sphere of ``radius`` resting on the terrain above that point. A sphere whose
-    centre lies below ``Z`` penetrates the terrain by about ``(Z - z) * n_z``, along the normal
+    ``maps[i, j] = [Z, dZ/dx, dZ/dy, mu]`` at world ``origin + (j, i) * resolution``, with ``Z`` the
+    height (m) of the centre of a sphere of ``radius`` resting on the terrain above that point. A sphere
+    whose centre lies below ``Z`` penetrates the terrain by about ``(Z - z) * n_z``, along the normal
     ``n ~ (-dZ/dx, -dZ/dy, 1)``. Bilinear interpolation makes height and normal continuous in the wheel
     position, unlike per-triangle heightfield collisions whose contacts appear and vanish at cell edges.
+    ``mu`` is the surface classes' friction multiplier blurred by a Gaussian over the tyre patch, so a
+    tyre straddling two classes gets a blend and its friction never jumps from one cell to the next.
     """
 
-    maps: np.ndarray  # (H', W', 3) float64: Z (m), dZ/dx, dZ/dy
+    maps: np.ndarray  # (H', W', 4) float64: Z (m), dZ/dx, dZ/dy, friction multiplier
     origin: tuple[float, float]  # m, world (x, y) of cell (0, 0)
     resolution: float  # m per cell
     radius: float  # m
 
     @classmethod
-    def build(cls, world: World, radius: float, upsample: int = 2) -> WheelSurface:
-        """Dilate ``world``'s elevation (bilinearly upsampled ``upsample`` times) by a ``radius`` m sphere."""
-        if radius <= 0:
-            raise ValueError(f"wheel radius must be positive, got {radius}")
+    def build(cls, world: World, radius: float, friction_blur_m: float, upsample: int = 2) -> WheelSurface:
+        """Dilate ``world``'s elevation (bilinearly upsampled ``upsample`` times) by a ``radius`` m sphere,
+        and blur its class friction by a Gaussian of ``friction_blur_m`` m."""
+        if radius <= 0 or friction_blur_m <= 0:
+            raise ValueError(
+                f"wheel radius and friction blur must be positive, got {radius}, {friction_blur_m}"
+            )
         res = world.resolution / upsample
         n = world.spec.cells
         fine = np.linspace(0, n - 1, (n - 1) * upsample + 1)
         i0 = np.minimum(np.floor(fine).astype(np.intp), n - 2)
         t = fine - i0
-        elev = world.elevation.astype(np.float64)
-        rows = elev[i0] * (1 - t)[:, None] + elev[i0 + 1] * t[:, None]
-        ground = rows[:, i0] * (1 - t)[None, :] + rows[:, i0 + 1] * t[None, :]
+
+        def upsampled(field_: np.ndarray) -> np.ndarray:
+            rows = field_[i0] * (1 - t)[:, None] + field_[i0 + 1] * t[:, None]
+            return rows[:, i0] * (1 - t)[None, :] + rows[:, i0 + 1] * t[None, :]
+
+        ground = upsampled(world.elevation.astype(np.float64))
+        class_friction = np.array([c.friction for c in world.spec.classes])[world.classes]
+        edge = int(np.ceil(4 * friction_blur_m / world.resolution))  # the FFT blur wraps; pad past its reach
+        blurred = smooth(np.pad(class_friction, edge, mode="edge"), friction_blur_m, world.resolution)
+        friction = upsampled(blurred[edge:-edge, edge:-edge])
         reach = int(np.floor(radius / res))
         padded = np.pad(ground, reach, mode="edge")
         height = np.full_like(ground, -np.inf)
@@ -361,12 +377,11 @@ class WheelSurface:
         pad = 4 * upsample
         height = smooth(np.pad(height, pad, mode="edge"), res, res)[pad:-pad, pad:-pad]
         grad_y, grad_x = np.gradient(height, res)
-        return cls(
-            np.ascontiguousarray(np.stack([height, grad_x, grad_y], axis=-1)), world.origin, res, radius
-        )
+        maps = np.stack([height, grad_x, grad_y, friction], axis=-1)
+        return cls(np.ascontiguousarray(maps), world.origin, res, radius)
 
     def query(self, xy: np.ndarray) -> np.ndarray:
-        """(N, 3) bilinear ``[Z, dZ/dx, dZ/dy]`` at world points ``xy`` (N, 2) float64 m, border-clamped.
+        """(N, 4) bilinear ``[Z, dZ/dx, dZ/dy, mu]`` at world points ``xy`` (N, 2) float64 m, border-clamped.
 
         Called for every wheel at every physics step, hence the few, plain numpy operations.
         """
@@ -377,7 +392,7 @@ class WheelSurface:
         corner = cells.astype(np.intp)
         frac = cells - corner
         k = corner[:, 1] * w + corner[:, 0]
-        c = self.maps.reshape(-1, 3)[k[:, None] + (0, 1, w, w + 1)]  # (N, 4, 3)
+        c = self.maps.reshape(-1, self.maps.shape[2])[k[:, None] + (0, 1, w, w + 1)]  # (N, 4, 4)
         tx, ty = frac[:, :1], frac[:, 1:]
         low = c[:, 0] + (c[:, 1] - c[:, 0]) * tx
         high = c[:, 2] + (c[:, 3] - c[:, 2]) * tx

@@ -5,18 +5,30 @@ corner a suspension carrier on a vertical slide joint (spring ``spring_stiffness
 damper; joint position = compression in m, 0 at full droop, bump stop at ``suspension_travel``); front
 carriers hold a steering knuckle on a vertical hinge (position servo, both front wheels at the same
 angle); every wheel is a sphere on a spin hinge driven by a torque-limited velocity servo (four-wheel
-drive). The speed controller that sets the servo targets lives in :mod:`sim.env`.
+drive by a brushed DC motor). The ESC that turns ``speed`` into motor duty and brake lives in
+:mod:`sim.env`.
 
 Controls (``vertiakd.config``): ``u = [steer, speed]`` in [-1, 1]; ``steer * MAX_STEER_RAD`` (0.45 rad)
-is the front wheel angle (positive steers left) and ``speed * MAX_SPEED_MPS`` (5 m/s) the commanded
-longitudinal speed (negative drives backwards).
+is the front wheel angle (positive steers left). ``speed`` is the throttle, as on a hobby ESC: the
+motors get duty ``speed``, so with no load the wheel rims would run at ``speed * no_load_speed_factor *
+MAX_SPEED_MPS`` (1.15 x 5 m/s at full throttle). There is no speed loop: the speed a car reaches is
+where motor torque meets rolling resistance, slope and drag, so it depends on the car (negative drives
+backwards; near zero throttle the ESC brakes).
+
+Drivetrain (:data:`SIM_VERSION` 2). Each wheel's motor, reduced to the wheel, gives the torque
+``stall * (duty - omega / omega_0)`` (back-EMF: the torque falls linearly to zero at the no-load
+speed ``omega_0``), capped at the stall torque (the ESC's current limit); MuJoCo applies it as an
+affine actuator, so it is exact at every physics step. Rolling resistance (``rolling_resistance *
+normal load * radius``) and the brake act as Coulomb friction on the wheel hinges.
 
 How the configuration ``c = [mass_scale, tire_friction, spring_scale]`` enters:
 
-* ``mass_scale`` scales the chassis mass (and its inertia with it). The wheel motors have a fixed
-  torque limit, so a heavier car accelerates, brakes and climbs more slowly and sags more.
-* ``tire_friction`` is the tyre friction coefficient; :mod:`sim.env` multiplies it by the friction of
-  the surface class under each wheel.
+* ``mass_scale`` scales the vehicle's total mass as a payload would: the sprung chassis carries the
+  whole difference (its inertia scales with its mass), the unsprung wheels, carriers and knuckles keep
+  their nominal mass. The motors are the same for every car, so a heavier one accelerates, climbs,
+  stops and tops out on a slope differently, and sags more; rolling resistance grows with the load.
+* ``tire_friction`` is the tyre friction coefficient; :mod:`sim.env` multiplies it by the surface
+  friction under each wheel, interpolated at every physics step.
 * ``spring_scale`` scales the suspension stiffness: soft springs sag, roll and pitch more and bottom out.
 
 Wheel contact. Each wheel touches its own ground plane (a mocap body and an explicit contact ``pair``,
@@ -24,7 +36,11 @@ whose friction :mod:`sim.env` sets), placed before every physics step where a sp
 wheel's (x, y) would touch the terrain (:class:`sim.terrain.WheelSurface`). MuJoCo's own
 sphere-heightfield collision creates and drops per-triangle contacts at cell edges, and those kicks
 made a 1 micrometre start offset grow to decimetres within 4 s even on flat ground; the smooth contact
-keeps it at micrometres there (see ``vertiakd study divergence``).
+keeps it at micrometres there (see ``vertiakd study divergence``). The tyre is compliant: a soft
+contact (``tyre_timeconst``, ``tyre_solimp``) that deflects a few millimetres under the static load,
+so that sub-millimetre wheel motion does not lift a wheel off for a physics step (a stiff contact made
+the set of touching tyres change on most physics steps, and every change is a discrete event that
+parts two nearby trajectories).
 
 Terrain. The heightfield still carries the belly contacts. MuJoCo rescales a heightfield's own data to
 [0, 1], so the MJCF only declares its grid (``nrow``/``ncol``) and :func:`build_model` writes the
@@ -40,6 +56,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sim.terrain import World
 from vertiakd.config import MAX_SPEED_MPS, MAX_STEER_RAD, VehicleConfig
+
+# The simulator's physics version: logs, world specs and bundles carry it, so data from another
+# physics is named and refused instead of mixed (2: DC-motor drive, compliant tyres, smooth friction).
+SIM_VERSION = 2
+SIMULATOR = f"vertiakd-mujoco-four-wheeler/{SIM_VERSION}"
+GRAVITY = 9.81  # m/s^2
+STEER_RANGE_MARGIN = 1.2  # steering hinge range / servo range
 
 # Wheel order used everywhere (suspension(), actuators, tyre pairs): front-left, front-right, rear-left,
 # rear-right.
@@ -59,33 +82,39 @@ class VehicleParams(BaseModel):
     chassis_size: tuple[float, float, float] = (0.40, 0.20, 0.07)  # m, box length, width, height
     wheel_drop: float = Field(default=0.06, gt=0)  # m, wheel centre below chassis centre at full droop
     # Masses
-    chassis_mass: float = Field(default=1.5, gt=0)  # kg, at mass_scale = 1
-    carrier_mass: float = Field(default=0.05, gt=0)  # kg, each suspension carrier (unsprung)
-    knuckle_mass: float = Field(default=0.05, gt=0)  # kg, each front steering knuckle
-    wheel_mass: float = Field(default=0.12, gt=0)  # kg, each wheel
+    chassis_mass: float = Field(default=1.9, gt=0)  # kg, sprung, at mass_scale = 1
+    carrier_mass: float = Field(default=0.03, gt=0)  # kg, each suspension carrier (unsprung)
+    knuckle_mass: float = Field(default=0.03, gt=0)  # kg, each front steering knuckle (unsprung)
+    wheel_mass: float = Field(default=0.08, gt=0)  # kg, each wheel (unsprung)
     # Suspension (per corner)
-    spring_stiffness: float = Field(default=245.0, gt=0)  # N/m at spring_scale = 1 (about 15 mm static sag)
-    spring_damping: float = Field(default=6.0, ge=0)  # N s/m
+    spring_stiffness: float = Field(default=350.0, gt=0)  # N/m at spring_scale = 1 (about 15 mm static sag)
+    spring_damping: float = Field(default=9.0, ge=0)  # N s/m (damping ratio about 0.3 at the nominal load)
     suspension_travel: float = Field(default=0.06, gt=0)  # m, droop to bump stop
-    # Drive: a torque-limited velocity servo per wheel
-    wheel_torque_limit: float = Field(default=0.21, gt=0)  # N m per wheel (4 wheels: ~14 N of traction)
-    wheel_servo_gain: float = Field(default=0.05, gt=0)  # N m s/rad
+    # Drive: one brushed DC motor per wheel, reduced to the wheel
+    stall_torque: float = Field(default=0.35, gt=0)  # N m per wheel at full duty and standstill
+    no_load_speed_factor: float = Field(default=1.15, gt=1)  # unloaded rim speed / MAX_SPEED_MPS at duty 1
     wheel_armature: float = Field(default=3e-4, ge=0)  # kg m^2, motor and gearbox inertia at the wheel
-    wheel_damping: float = Field(default=2e-4, ge=0)  # N m s/rad, drivetrain losses
+    wheel_damping: float = Field(default=2e-4, ge=0)  # N m s/rad, viscous drivetrain losses
+    rolling_resistance: float = Field(default=0.03, ge=0)  # rolling resistance coefficient (force / load)
+    brake_torque: float = Field(default=0.12, ge=0)  # N m per wheel at zero throttle
+    brake_band: float = Field(default=0.08, gt=0)  # the brake fades out linearly up to this |throttle|
     # Steering servo
     steer_kp: float = Field(default=3.0, gt=0)  # N m/rad
     steer_torque_limit: float = Field(default=0.6, gt=0)  # N m
     steer_damping: float = Field(default=0.15, ge=0)  # N m s/rad
     steer_armature: float = Field(default=2e-3, ge=0)  # kg m^2
-    # Speed controller: PI on wheel speed; the servo gain above is its P part, this adds the I part
-    speed_ki: float = Field(default=2.0, ge=0)  # 1/s
-    speed_integral_limit: float = Field(default=0.25, ge=0)  # m, anti-windup bound on the error integral
     # Contacts and solver
     chassis_friction: float = Field(default=0.4, gt=0)  # skid plate on terrain
     skid_radius: float = Field(default=0.04, gt=0)  # m, the three belly spheres that touch the terrain
-    contact_timeconst: float = Field(default=0.01, gt=0)  # s, contact spring time constant (solref)
+    contact_timeconst: float = Field(default=0.01, gt=0)  # s, belly contacts (solref)
+    # Suspension stops are rubber: soft and engaging progressively (impedance rising over 5 mm). A stop
+    # that bites at once applies its damping force in whichever physics step it is first reached.
+    stop_timeconst: float = Field(default=0.01, gt=0)  # s (solref)
+    stop_solimp: tuple[float, float, float] = (0.1, 0.95, 0.005)
+    tyre_timeconst: float = Field(default=0.03, gt=0)  # s, compliant tyre contact (solref)
+    tyre_solimp: tuple[float, float, float] = (0.1, 0.95, 0.005)  # impedance rising over 5 mm of deflection
+    friction_blur_m: float = Field(default=0.05, gt=0)  # m, the tyre patch that averages surface friction
     timestep: float = Field(default=0.004, gt=0)  # s, physics step
-    control_substeps: int = Field(default=5, ge=1)  # physics steps per controller/friction update
     solver_iterations: int = Field(default=20, ge=1)
     solver_ls_iterations: int = Field(default=10, ge=1)
     # Episode
@@ -98,12 +127,38 @@ def default_config() -> VehicleParams:
     return VehicleParams()
 
 
-def _wheel_body(name: str, params: VehicleParams) -> str:
-    """MJCF of the wheel body (spin hinge and sphere geom)."""
+def unsprung_mass(params: VehicleParams) -> float:
+    """kg of wheels, carriers and knuckles (not scaled by ``mass_scale``)."""
+    return 4 * (params.wheel_mass + params.carrier_mass) + 2 * params.knuckle_mass
+
+
+def total_mass(vehicle: VehicleConfig, params: VehicleParams) -> float:
+    """kg of the whole vehicle: ``mass_scale`` times the nominal total."""
+    return vehicle.mass_scale * (params.chassis_mass + unsprung_mass(params))
+
+
+def sprung_mass(vehicle: VehicleConfig, params: VehicleParams) -> float:
+    """kg of the chassis with its payload: the total less the fixed unsprung mass."""
+    mass = total_mass(vehicle, params) - unsprung_mass(params)
+    if mass <= 0:
+        raise ValueError(
+            f"mass_scale {vehicle.mass_scale} leaves no sprung mass: the unsprung parts alone weigh "
+            f"{unsprung_mass(params):.2f} kg"
+        )
+    return mass
+
+
+def rolling_torque(vehicle: VehicleConfig, params: VehicleParams) -> float:
+    """N m of rolling resistance per wheel at the static load (a quarter of the total weight)."""
+    return params.rolling_resistance * total_mass(vehicle, params) * GRAVITY / 4 * params.wheel_radius
+
+
+def _wheel_body(name: str, params: VehicleParams, rolling: float) -> str:
+    """MJCF of the wheel body (spin hinge with ``rolling`` N m of Coulomb friction, and sphere geom)."""
     return f"""
         <body name="wheel_{name}">
           <joint name="wheel_{name}" type="hinge" axis="0 1 0" damping="{params.wheel_damping}"
-                 armature="{params.wheel_armature}"/>
+                 armature="{params.wheel_armature}" frictionloss="{rolling}"/>
           <geom name="wheel_{name}" type="sphere" size="{params.wheel_radius}" mass="{params.wheel_mass}"
                 contype="0" conaffinity="0" rgba="0.1 0.1 0.1 1"/>
         </body>"""
@@ -112,11 +167,14 @@ def _wheel_body(name: str, params: VehicleParams) -> str:
 def _corner(name: str, pos: tuple[float, float, float], params: VehicleParams, vehicle: VehicleConfig) -> str:
     """MJCF of one corner: suspension carrier, (front) steering knuckle, wheel."""
     stiffness = params.spring_stiffness * vehicle.spring_scale
-    wheel = _wheel_body(name, params)
+    solimp = " ".join(f"{v:g}" for v in params.stop_solimp)
+    # The hinge's range lies past the servo's: a servo holding full lock never sits on a joint limit.
+    lock = STEER_RANGE_MARGIN * MAX_STEER_RAD
+    wheel = _wheel_body(name, params, rolling_torque(vehicle, params))
     if name in FRONT:
         wheel = f"""
         <body name="knuckle_{name}">
-          <joint name="steer_{name}" type="hinge" axis="0 0 1" range="{-MAX_STEER_RAD} {MAX_STEER_RAD}"
+          <joint name="steer_{name}" type="hinge" axis="0 0 1" range="{-lock} {lock}"
                  damping="{params.steer_damping}" armature="{params.steer_armature}"/>
           <inertial pos="0 0 0" mass="{params.knuckle_mass}" diaginertia="2e-5 2e-5 2e-5"/>
           {wheel}
@@ -125,7 +183,7 @@ def _corner(name: str, pos: tuple[float, float, float], params: VehicleParams, v
       <body name="carrier_{name}" pos="{pos[0]} {pos[1]} {pos[2]}">
         <joint name="susp_{name}" type="slide" axis="0 0 1" range="0 {params.suspension_travel}"
                stiffness="{stiffness}" springref="0" damping="{params.spring_damping}"
-               solreflimit="{params.contact_timeconst} 1"/>
+               solreflimit="{params.stop_timeconst} 1" solimplimit="{solimp} 0.5 2"/>
         <inertial pos="0 0 0" mass="{params.carrier_mass}" diaginertia="2e-5 2e-5 2e-5"/>
         {wheel}
       </body>"""
@@ -146,17 +204,18 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
         "rr": (-p.wheelbase / 2, -p.track / 2, -p.wheel_drop),
     }
     bodies = "".join(_corner(name, corners[name], p, vehicle) for name in WHEELS)
-    max_wheel_speed = 1.5 * MAX_SPEED_MPS / p.wheel_radius  # rad/s, servo target range
+    omega_0 = p.no_load_speed_factor * MAX_SPEED_MPS / p.wheel_radius  # rad/s, motor no-load speed
     steer = "".join(
         f'<position name="steer_{n}" joint="steer_{n}" kp="{p.steer_kp}" '
         f'ctrlrange="{-MAX_STEER_RAD} {MAX_STEER_RAD}" '
         f'forcerange="{-p.steer_torque_limit} {p.steer_torque_limit}"/>'
         for n in FRONT
     )
+    # DC motor: torque = stall * duty - (stall / omega_0) * omega, capped at the stall torque.
     drive = "".join(
-        f'<velocity name="drive_{n}" joint="wheel_{n}" kv="{p.wheel_servo_gain}" '
-        f'ctrlrange="{-max_wheel_speed} {max_wheel_speed}" '
-        f'forcerange="{-p.wheel_torque_limit} {p.wheel_torque_limit}"/>'
+        f'<general name="drive_{n}" joint="wheel_{n}" gainprm="{p.stall_torque}" biastype="affine" '
+        f'biasprm="0 0 {-p.stall_torque / omega_0}" ctrlrange="-1 1" '
+        f'forcerange="{-p.stall_torque} {p.stall_torque}"/>'
         for n in WHEELS
     )
     # The belly collides through spheres: sphere-heightfield collisions are cheap, a box's are not.
@@ -173,9 +232,10 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
         for n in WHEELS
     )
     mu = vehicle.tire_friction
+    solimp = " ".join(f"{v:g}" for v in p.tyre_solimp)
     tyres = "".join(
         f'<pair name="tyre_{n}" geom1="wheel_{n}" geom2="ground_{n}" condim="3" '
-        f'friction="{mu} {mu} 0.005 0.0001 0.0001" solref="{p.contact_timeconst} 1"/>'
+        f'friction="{mu} {mu} 0.005 0.0001 0.0001" solref="{p.tyre_timeconst} 1" solimp="{solimp} 0.5 2"/>'
         for n in WHEELS
     )
     return f"""<mujoco model="vertiakd-four-wheeler">
@@ -192,7 +252,7 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
     <body name="chassis" pos="0 0 {p.wheel_drop + p.wheel_radius + zmin + zrange}">
       <freejoint name="chassis"/>
       <geom name="chassis" type="box" size="{length / 2} {width / 2} {height / 2}"
-            mass="{p.chassis_mass * vehicle.mass_scale}" contype="0" conaffinity="0" rgba="0.8 0.3 0.1 1"/>
+            mass="{sprung_mass(vehicle, p)}" contype="0" conaffinity="0" rgba="0.8 0.3 0.1 1"/>
       {skids}
       {bodies}
     </body>

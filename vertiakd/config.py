@@ -54,8 +54,10 @@ class VehicleConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True)
 
-    mass_scale: float = Field(gt=0, description="chassis mass / nominal chassis mass")
-    tire_friction: float = Field(gt=0, description="rigid tyre friction coefficient")
+    mass_scale: float = Field(
+        gt=0, description="vehicle mass / nominal vehicle mass (a payload on the sprung chassis)"
+    )
+    tire_friction: float = Field(gt=0, description="tyre friction coefficient")
     spring_scale: float = Field(gt=0, description="suspension stiffness / nominal stiffness")
 
     @field_validator("mass_scale", "tire_friction", "spring_scale")
@@ -209,8 +211,8 @@ class FunctionEncoderConfig(_Section):
     hidden: int  # width of each basis MLP
     # Previous steps over which the change of [yaw rate, speed] extends the basis' state input
     # (function_encoder.with_history; 0: the paper's x_t alone).
-    # The paper's state holds no acceleration and this simulator's drivetrain answers with a lag:
-    # one previous step cut the unexplained variance of dx by 2.5x (``reports/history_quick``).
+    # The paper's state holds no acceleration, and a motor-driven car's next step depends on it
+    # (``vertiakd study history`` measures what the previous steps add).
     history: int = Field(default=1, ge=0)
     descriptors_per_step: int = 2
     traj_per_descriptor: int = 12
@@ -228,13 +230,9 @@ class CoefficientsConfig(_Section):
 
     The refinement rolls out ``refine_horizon`` steps, the horizon the function encoder is trained on,
     from every segment of that length in the sampled windows. Refined on whole 64-step windows instead,
-    the alphas learned to shrink: the simulator's own far-horizon divergence (a chassis 0.1% heavier
-    ends metres apart after 6.4 s, ``reports/divergence_quick``) rewards a prediction pulled towards
-    the start, and those alphas predicted 56-70% of a novel vehicle's forward travel (Eqn. 2: 102-105%)
-    with up to 21% more error than Eqn. 2 over the first 16 steps. Refined on 16 steps, the same basis'
-    VertiAKD priors predict 88-97% of it, with 16-26% less error over the first 16 steps and 2% less to
-    24% more over 64 (``reports/table1_quick``, bundle 545da97d8d00, now f9b08e1285cc with
-    the same figures to the fourth digit, against 8e28e913c84a).
+    the alphas learned to shrink the predicted motion: far ahead, the trajectories of nearly identical
+    vehicles part, and a prediction pulled towards the start scores better there while it predicts
+    the first steps worse.
     """
 
     refine_steps: int = Field(default=40, ge=0)  # Adam steps on the rollout pose error (0: Eqn. 2 alone)
@@ -328,8 +326,8 @@ def _quick() -> Preset:
         # hold the peak for the rule to choose K.
         descriptors=DescriptorConfig(pca_dims=8, k_max=20, swd_projections=64, window_stride=16),
         # ~0.14 s per step on the 2 cores (each rollout step re-crops and encodes all its patches in one
-        # call): 3000 steps are ~7 min. At 1500 every seed of a 3-seed study predicted worse, by 2-13%
-        # over 64 steps and 12-23% over 16 (``reports/history_ab_quick/seeds.md``).
+        # call): 3000 steps are ~7 min. At 1500 every seed of a 3-seed study predicted worse at both of
+        # Table I's horizons.
         function_encoder=FunctionEncoderConfig(hidden=64, steps=3000, lr=3e-3),
         rls=RLSConfig(),
         collect=CollectConfig(

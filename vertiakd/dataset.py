@@ -64,6 +64,7 @@ class DatasetManifest(BaseModel):
     seed: int
     patch_size: int
     patch_resolution: float
+    simulator: str | None = None  # what recorded the logs (``sim.vehicle.SIMULATOR``); None: unknown
     vehicles: list[VehicleEntry]
     worlds: list[WorldEntry]
     logs: list[LogEntry]

@@ -378,11 +378,13 @@ class TerrainConditionedBasis(nn.Module):
 # --- Coefficients ---------------------------------------------------------------------------------
 
 
-def ridge_coefficients(G: Tensor, y: Tensor, lam: float) -> Tensor:
+def ridge_coefficients(G: Tensor, y: Tensor, lam: float, centre: Tensor | None = None) -> Tensor:
     """Eqn. 2: alpha* = (G^T G + lam I)^{-1} G^T y, by a Cholesky solve in float64.
 
     G (..., R, K) stacks the basis outputs of R target rows (n transitions x 6 components), y (..., R)
     the true increments; leading dims are batched. Returns alpha* (..., K) in G's dtype, differentiable.
+    With ``centre`` (K,), the ridge pulls alpha towards it instead of towards zero:
+    alpha* = argmin |G alpha - y|^2 + lam |alpha - centre|^2 = (G^T G + lam I)^{-1} (G^T y + lam centre).
     """
     if G.ndim < 2:
         raise ValueError(f"G must be (..., R, K), got shape {tuple(G.shape)}")
@@ -392,12 +394,19 @@ def ridge_coefficients(G: Tensor, y: Tensor, lam: float) -> Tensor:
         )
     if not lam >= 0:
         raise ValueError(f"ridge lambda must be >= 0, got {lam}")
+    if centre is not None and centre.shape != G.shape[-1:]:
+        raise ValueError(
+            f"centre must have shape ({G.shape[-1]},) to match G {tuple(G.shape)}, got {tuple(centre.shape)}"
+        )
     Gd, yd = G.double(), y.double()
     A = Gd.mT @ Gd + lam * torch.eye(G.shape[-1], dtype=torch.float64, device=G.device)
     chol, info = torch.linalg.cholesky_ex(A)
     if bool((info != 0).any()):
         raise ValueError("G^T G + lam I is not positive definite: G is rank-deficient and lam too small")
-    return torch.cholesky_solve((Gd.mT @ yd.unsqueeze(-1)), chol).squeeze(-1).to(G.dtype)
+    rhs = Gd.mT @ yd.unsqueeze(-1)
+    if centre is not None:
+        rhs = rhs + lam * centre.to(device=G.device, dtype=torch.float64).unsqueeze(-1)
+    return torch.cholesky_solve(rhs, chol).squeeze(-1).to(G.dtype)
 
 
 def alpha_prior(weights: Tensor | np.ndarray, alphas: Tensor | np.ndarray) -> Tensor:
@@ -572,12 +581,17 @@ def _one_step_outputs(
 
 
 def fit_coefficients(
-    basis: TerrainConditionedBasis, segments: TrajectorySegments, lam: float, batch: int = 4096
+    basis: TerrainConditionedBasis,
+    segments: TrajectorySegments,
+    lam: float,
+    batch: int = 4096,
+    centre: Tensor | None = None,
 ) -> Tensor:
-    """alpha*_k (K_b,) of one descriptor: one-step basis outputs over all its transitions, then Eqn. 2."""
+    """alpha*_k (K_b,) of one descriptor: one-step basis outputs over all its transitions, then Eqn. 2
+    (its ridge centred on ``centre`` (K_b,) when given)."""
     with torch.no_grad():
         G, y = _one_step_outputs(basis, segments, batch)
-    return ridge_coefficients(G.reshape(-1, basis.n_basis), y.reshape(-1), lam)
+    return ridge_coefficients(G.reshape(-1, basis.n_basis), y.reshape(-1), lam, centre)
 
 
 @dataclass

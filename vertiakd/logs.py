@@ -71,6 +71,9 @@ class LogMeta(BaseModel):
     vehicle_config: VehicleConfig | None = None
     vehicle_id: str | None = None
     source: str = "sim"
+    # The simulator and physics version that recorded a sim log (``sim.vehicle.SIMULATOR``); None for a
+    # real robot or a log older than the field. Data of different physics must not be mixed.
+    simulator: str | None = None
     # Why each episode ended, by episode id ("time_limit", "rollover", "stuck", ...).
     episode_end: dict[str, str] = Field(default_factory=dict)
     extra: dict[str, Any] = Field(default_factory=dict)

@@ -741,6 +741,7 @@ def train(
         "seed": seed,
         "config_digest": cfg.digest,
         "dataset_sha256": data_key,
+        "simulator": dataset.manifest.simulator,
         "vehicles": {v.vehicle_id: v.config.label() for v in dataset.manifest.vehicles},
         "worlds": [w.world_id for w in dataset.manifest.worlds],
         **({"stages_from": {stage: reuse.version for stage in REUSABLE_STAGES}} if reuse else {}),

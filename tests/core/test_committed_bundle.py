@@ -1,5 +1,6 @@
 import numpy as np
 
+from sim.vehicle import SIMULATOR
 from vertiakd.bundle import Bundle
 from vertiakd.config import preset
 from vertiakd.dataset import Dataset
@@ -12,6 +13,8 @@ def test_committed_quick_bundle_loads_and_serves_a_prior(tiny_library):
     assert bundle.manifest.preset == "quick"
     prov = bundle.manifest.provenance
     assert prov["seed"] == 0 and prov["commit"] and prov["dataset_sha256"]
+    # Trained on data of today's physics: a change to the simulator without a retrained bundle fails here.
+    assert prov["simulator"] == SIMULATOR
     # Trained with today's quick preset: a change to a training section without a retrained bundle fails
     # here (run-time sections such as rls and eval, and the evaluation's novel_minutes, may change without
     # retraining).

@@ -167,6 +167,24 @@ def test_ridge_least_squares_recovers_known_coefficients_and_matches_the_closed_
     assert ridge_coefficients(G.float(), y.float(), 1e-3).dtype == torch.float32
 
 
+def test_ridge_centred_on_a_prior_matches_the_closed_form_and_its_limits():
+    g = torch.Generator().manual_seed(1)
+    G = torch.randn(30 * 6, 8, generator=g, dtype=torch.float64)
+    y = torch.randn(30 * 6, generator=g, dtype=torch.float64)
+    centre = torch.randn(8, generator=g, dtype=torch.float64)
+    lam = 4.0
+    a, b, c = G.numpy(), y.numpy(), centre.numpy()
+    closed = np.linalg.solve(a.T @ a + lam * np.eye(8), a.T @ b + lam * c)
+    torch.testing.assert_close(ridge_coefficients(G, y, lam, centre), torch.from_numpy(closed))
+    # A huge ridge returns the centre; a zero centre is the plain Eqn. 2.
+    torch.testing.assert_close(ridge_coefficients(G, y, 1e12, centre), centre, atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        ridge_coefficients(G, y, lam, torch.zeros(8, dtype=torch.float64)), ridge_coefficients(G, y, lam)
+    )
+    with pytest.raises(ValueError, match=r"centre must have shape \(8,\)"):
+        ridge_coefficients(G, y, lam, torch.zeros(7, dtype=torch.float64))
+
+
 def test_ridge_refuses_bad_shapes_and_singular_systems():
     G = torch.randn(12, 4, dtype=torch.float64)
     with pytest.raises(ValueError, match=r"y must have shape \(12,\)"):

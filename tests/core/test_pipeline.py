@@ -298,3 +298,24 @@ def test_train_cli_refuses_a_bundle_that_cannot_seed_the_stages(tiny_library, tm
         result.output.split()
     )
     assert not (out / "bundle").exists()
+
+
+def test_train_cli_refuses_a_dataset_of_another_physics(tiny_library, tmp_path):
+    """Data recorded by another simulator version is named and refused, not mixed into a library."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from vertiakd.cli import app
+    from vertiakd.dataset import read_manifest, write_manifest
+
+    data, _ = tiny_library
+    old = tmp_path / "old"
+    shutil.copytree(data, old)
+    write_manifest(old, read_manifest(old).model_copy(update={"simulator": None}))
+    out = tmp_path / "out"
+    result = CliRunner(env={"COLUMNS": "200"}).invoke(app, ["train", "--data", str(old), "--out", str(out)])
+    assert result.exit_code == 2 and "recorded by simulator unknown (older)" in " ".join(
+        result.output.split()
+    )
+    assert not out.exists()

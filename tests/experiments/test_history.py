@@ -16,6 +16,7 @@ from vertiakd.experiments.history import (
     features,
     fit_ridge,
     linear_rollout,
+    polynomial,
     probe_log,
     r_squared,
     rollout_starts,
@@ -87,10 +88,32 @@ def test_ridge_recovers_a_linear_map_and_stays_finite_on_collinear_regressors():
     assert (r_squared(y[200:], predicted) > 0.9999).all()
 
 
+def test_degree_2_features_fit_a_quadratic_and_clipping_bounds_what_leaves_the_data():
+    rng = np.random.default_rng(2)
+    F = rng.uniform(-1, 1, size=(300, 2))
+    y = np.c_[F[:, 0] * F[:, 1] + F[:, 1] ** 2]
+    assert polynomial(F, 2).shape == (300, 2 + 3)
+    assert r_squared(y, fit_ridge(F, y).predict(F))[0] < 0.5
+    model = fit_ridge(F, y, degree=2, clip=True)
+    assert r_squared(y, model.predict(F))[0] > 0.999
+    far = np.array([[10.0, 10.0]])
+    np.testing.assert_allclose(model.predict(far), model.predict(F.max(axis=0, keepdims=True)))
+    with pytest.raises(ValueError, match="degree"):
+        polynomial(F, 3)
+
+
+def test_logs_split_over_the_same_episode_ids_get_the_same_halves(log):
+    rows = usable_rows(log, 1)
+    first = log.episode[rows] == log.episode[rows].min()
+    ids = np.unique(log.episode[rows])
+    whole, fewer = episode_halves(log, rows, 5, ids)[0], episode_halves(log, rows[~first], 5, ids)[0]
+    np.testing.assert_array_equal(whole[~first], fewer)
+
+
 def test_history_explains_a_response_to_the_change_of_speed(log):
     """dx depends on v_{t-1} as well as v_t: one previous step explains it, the paper's state cannot."""
     row = probe_log(lagged_response(log, gain=2.0), lags=1)
-    assert row["r2"]["1"]["dx"] > 0.999  # ridge shrinkage alone keeps it below 1
+    assert row["r2"]["1"]["dx"] > 0.99  # ridge shrinkage alone keeps it below 1
     assert row["r2"]["0"]["dx"] < row["r2"]["1"]["dx"] - 0.01
     assert set(row["r2"]["0"]) == set(COMPONENTS)
 

@@ -85,7 +85,16 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     expected |= {f"descriptor{i}" for i in range(k)}
     seed1 = f"scratch/seed{SETTINGS.seed + 1}"
     expected |= {"scratch", seed1, "fleet_mean", "own_alpha", "oracle_alpha", "oracle_eqn2", "zero_motion"}
+    expected |= {"nearest_vehicle", "adapt_eqn2", "adapt_eqn2_centred"}
     assert set(vehicle["models"]) == expected
+    # Eqn. 2 on three trajectories, its ridge pulled towards alpha_prior, lies between the two.
+    prior = np.array(vehicle["priors"]["trajectories/c"]["alpha_prior"])
+    plain, centred = (np.array(vehicle["models"][k]["alpha"]) for k in ("adapt_eqn2", "adapt_eqn2_centred"))
+    assert np.linalg.norm(centred - prior) < np.linalg.norm(plain - prior)
+    assert "Nearest training vehicle's descriptors" in vehicle["models"]["nearest_vehicle"]["label"]
+    for a in vehicle["acceptance"].values():
+        assert a["retained_count"] >= 1 and a["retained_mse_spread"] >= 1.0
+        assert 1.0 <= a["retained_effective_number"] <= a["retained_count"] + 1e-9
     for model in vehicle["models"].values():
         assert model["errors"]["windows"] == SETTINGS.heldout_windows
         per_window = model["pose_mse_per_window"]
@@ -113,6 +122,7 @@ def test_outputs_hold_every_model_and_finite_numbers(table, tiny_library):
     assert {k: r["seed"] for k, r in training.items()} == {"scratch": SETTINGS.seed, seed1: SETTINGS.seed + 1}
     assert vehicle["models"]["scratch"]["alpha"] != vehicle["models"][seed1]["alpha"]
     assert "From Scratch, mean of 2 training seeds" in report
+    assert "identification: Spearman(SWD, MSE)" in report
     for rec in refinement.values():
         assert rec["windows"] >= 1 and rec["pose_mse_refined"] <= rec["pose_mse_eqn2"]
 

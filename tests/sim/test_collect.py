@@ -5,6 +5,7 @@ from typer.testing import CliRunner
 from sim.collect import CollectJob, collect, job_seed, record, sample_fleet
 from sim.env import VehicleSim
 from sim.terrain import WorldSpec, generate
+from sim.vehicle import SIMULATOR
 from vertiakd.cli import app
 from vertiakd.config import CONFIG_RANGES, MAX_SPEED_MPS, VehicleConfig, preset
 from vertiakd.dataset import Dataset, content_sha256, read_manifest, write_manifest
@@ -79,6 +80,7 @@ def test_fleet_collection_writes_a_loadable_dataset(tmp_path):
     assert [len(log) for log in ds.logs] == [60, 60]
     assert set(ds.maps) == {"w2-low"}
     assert ds.vehicle("b") == vehicles[1][1]
+    assert manifest.simulator == SIMULATOR and all(log.meta.simulator == SIMULATOR for log in ds.logs)
     # The worker count does not change the data.
     again = collect(
         vehicles[:1],

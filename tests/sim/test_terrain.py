@@ -161,9 +161,25 @@ def test_wheel_surface_rests_a_sphere_on_the_terrain():
     elevation[38:43, 38:43] = 0.1  # a 0.2 m square ledge centred on (x, y) = (0, 0)
     ledge = World(spec, elevation, flat.classes, flat.rgb, flat.origin)
     radius = 0.06
-    far = flat.wheel_surface(radius).query(np.array([[1.0, -1.0]]))
-    np.testing.assert_allclose(far, [[radius, 0.0, 0.0]], atol=1e-9)
-    top, side, away = ledge.wheel_surface(radius).query(np.array([[0.0, 0.0], [0.15, 0.0], [0.5, 0.0]]))
+    far = flat.wheel_surface(radius, 0.05).query(np.array([[1.0, -1.0]]))
+    np.testing.assert_allclose(far[:, :3], [[radius, 0.0, 0.0]], atol=1e-9)
+    top, side, away = ledge.wheel_surface(radius, 0.05).query(np.array([[0.0, 0.0], [0.15, 0.0], [0.5, 0.0]]))
     assert top[0] == pytest.approx(0.1 + radius, abs=1e-3)
     assert radius + 0.01 < side[0] < top[0] - 0.01 and side[1] < -0.5  # off the ledge's +x edge it falls away
-    np.testing.assert_allclose(away, [radius, 0.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(away[:3], [radius, 0.0, 0.0], atol=1e-5)
+
+
+def test_wheel_surface_friction_blends_across_a_class_boundary():
+    spec = WorldSpec(seed=0, difficulty="flat", size_m=4.0)
+    flat = generate(spec)
+    classes = np.full_like(flat.classes, spec.class_index("rock"))
+    classes[:, : spec.cells // 2] = spec.class_index("mud")  # mud for x < 0, rock beyond
+    half = World(spec, flat.elevation, classes, flat.rgb, flat.origin)
+    xs = np.linspace(-0.5, 0.5, 1001)  # 1 mm apart across the boundary at x = 0
+    mu = half.wheel_surface(0.06, 0.05).query(np.stack([xs, np.zeros_like(xs)], axis=1))[:, 3]
+    rock, mud = (spec.classes[spec.class_index(n)].friction for n in ("rock", "mud"))
+    assert mu[0] == pytest.approx(mud, abs=1e-3) and mu[-1] == pytest.approx(rock, abs=1e-3)
+    assert (np.diff(mu) >= -1e-5).all()  # monotone (up to the FFT blur's ringing), no jump
+    assert np.abs(np.diff(mu)).max() < 0.02 * (rock - mud)
+    with pytest.raises(ValueError, match="positive"):
+        half.wheel_surface(0.06, 0.0)

@@ -6,7 +6,7 @@ import pytest
 
 from sim.env import VehicleSim
 from sim.terrain import World, WorldSpec, generate
-from sim.vehicle import WHEELS, build_mjcf, build_model, default_config
+from sim.vehicle import WHEELS, build_mjcf, build_model, default_config, sprung_mass, total_mass
 from vertiakd.config import CONFIG_FIELDS, CONFIG_RANGES, SIM_RANGES, ConfigRangeError, VehicleConfig, preset
 
 PATCH = preset("quick").patch
@@ -23,7 +23,12 @@ def test_builds_for_every_corner_of_the_config_box(corner, rough):
     params = default_config()
     model = mujoco.MjModel.from_xml_string(build_mjcf(vehicle, rough))
     chassis = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "chassis")
-    assert model.body_mass[chassis] == pytest.approx(params.chassis_mass * vehicle.mass_scale)
+    assert model.body_mass[chassis] == pytest.approx(sprung_mass(vehicle, params))
+    # mass_scale scales the whole car as a payload would; the unsprung parts keep their mass.
+    assert model.body_subtreemass[chassis] == pytest.approx(total_mass(vehicle, params))
+    assert total_mass(vehicle, params) == pytest.approx(
+        vehicle.mass_scale * total_mass(VehicleConfig.parse("1,0.75,1"), params)
+    )
     for name in WHEELS:
         joint = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"susp_{name}")
         assert model.jnt_stiffness[joint] == pytest.approx(params.spring_stiffness * vehicle.spring_scale)

@@ -41,6 +41,16 @@ def prediction(
         help="From Scratch bases trained per vehicle (seeds SEED, SEED+1, ...); the acceptance uses their "
         "mean. Each adds one From Scratch training (~4-8 min per vehicle on the quick preset)",
     ),
+    scratch_trajectories: int | None = typer.Option(
+        None,
+        "--scratch-trajectories",
+        min=1,
+        help="From Scratch training trajectories (default: preset eval.scratch_trajectories, the paper's "
+        "400); fewer trace its learning curve",
+    ),
+    scratch_steps: int | None = typer.Option(
+        None, "--scratch-steps", min=1, help="From Scratch gradient steps (default: the fleet basis' steps)"
+    ),
     workers: int = typer.Option(
         2,
         "--workers",
@@ -68,7 +78,12 @@ def prediction(
         specs = [WorldSpec.parse(w) for w in world]
         # Experiment sizes come from this code's preset of the bundle's name; model sizes from the bundle.
         cfg = preset(Bundle.open(bundle).manifest.preset)
-        overrides = {"minutes": minutes} if minutes is not None else {}
+        given = {
+            "minutes": minutes,
+            "scratch_trajectories": scratch_trajectories,
+            "scratch_steps": scratch_steps,
+        }
+        overrides = {k: v for k, v in given.items() if v is not None}
         settings = PredictionSettings.from_preset(
             cfg,
             adapt_minutes=adapt_minutes,

@@ -1,8 +1,10 @@
 """``vertiakd study divergence`` (trajectory divergence under the same commands, :mod:`sim.study`),
 ``vertiakd study identification`` (descriptor identification on the training fleet,
 :mod:`vertiakd.experiments.identification`), ``vertiakd study transfer`` (leave one training vehicle
-out of the library, :mod:`vertiakd.experiments.transfer`) and ``vertiakd study history`` (what the
-paper's state leaves out of a one-step increment, :mod:`vertiakd.experiments.history`)."""
+out of the library, :mod:`vertiakd.experiments.transfer`), ``vertiakd study history`` (what the
+paper's state leaves out of a one-step increment, :mod:`vertiakd.experiments.history`) and ``vertiakd
+study heterogeneity`` (does a model see the vehicle configuration,
+:mod:`vertiakd.experiments.heterogeneity`)."""
 
 from __future__ import annotations
 
@@ -72,85 +74,102 @@ def _metres(value: float) -> str:
 
 @study_app.command("divergence")
 def divergence(
-    world: str = typer.Option("3:high", "--world", help="SEED:DIFFICULTY, e.g. 3:high"),
-    out: Path = typer.Option(Path("runs/study"), "--out", help="folder for divergence.json and .png"),
-    trials: int = typer.Option(6, "--trials", min=1, help="command sequences and start headings"),
+    world: list[str] = typer.Option(
+        ["1:flat", "2:mid", "3:high"], "--world", help="SEED:DIFFICULTY, e.g. 3:high; repeat for several"
+    ),
+    vehicle: str | None = typer.Option(
+        None, "--vehicle", help="nominal mass_scale,tire_friction,spring_scale (default: the box centre)"
+    ),
+    magnitude: list[float] | None = typer.Option(
+        None,
+        "--magnitude",
+        help="perturbation, rad for yaw and relative otherwise; repeat (default 1e-6..1e-3)",
+    ),
+    out: Path = typer.Option(Path("runs/study"), "--out", help="folder for divergence.json, .png, report.md"),
+    trials: int = typer.Option(12, "--trials", min=1, help="command sequences and start headings per world"),
     seed: int = typer.Option(0, "--seed", help="seed of the command sequences"),
-    preset_name: str = typer.Option("quick", "--preset", help="quick or paper"),
 ) -> None:
-    """Distance (m) and Table I's pose MSE between trajectories at 1, 2, 4 and 6.4 s: a 1 um start offset
-    and a 0.1% mass change against mass, tyre friction, springs and surface class; then roll, pitch and
-    suspension statistics per arm."""
+    """How far the 6.4 s end point moves when the start yaw, the start speed or one configuration entry
+    is perturbed by 1e-6 to 1e-3, whether it moves 10x per decade, how often the tyres' contact set
+    changes, and the issue's targets (PASS/FAIL; the exit status stays 0)."""
+    import numpy as np
     from rich.console import Console
     from rich.progress import Progress
     from rich.table import Table
 
-    from sim.study import divergence_study, plot
+    from sim.study import (
+        KINDS,
+        LINEAR_FACTOR,
+        MAGNITUDES,
+        NOMINAL,
+        START_SPEED_MPS,
+        check_inputs,
+        divergence_study,
+        linear_counts,
+    )
     from sim.terrain import WorldSpec, generate
-    from vertiakd.config import preset
+    from vertiakd.config import DT, VehicleConfig, preset
 
     console = Console()
-    try:
-        spec = WorldSpec.parse(world)
-        patch = preset(preset_name).patch
-    except ValueError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from exc
-    built = generate(spec)
+    with _exit_2_on_bad_input(console):
+        specs = [WorldSpec.parse(w) for w in world]
+        ids = [s.world_id for s in specs]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"each --world once, got {', '.join(world)}")
+        nominal = NOMINAL if vehicle is None else VehicleConfig.parse(vehicle)
+        magnitudes = magnitude or MAGNITUDES
+        check_inputs(nominal, magnitudes, KINDS, START_SPEED_MPS)
+    worlds = [generate(spec) for spec in specs]
     with Progress(console=console, transient=True) as progress:
-        task = progress.add_task(f"driving on {spec.world_id}", total=trials)
+        task = progress.add_task("driving", total=trials * len(worlds))
 
-        def advance(kept: bool) -> None:
-            progress.update(task, advance=1 if kept else 0)
+        def advance(world_id: str, kept: bool) -> None:
+            progress.update(task, advance=1 if kept else 0, description=f"driving on {world_id}")
 
-        result = divergence_study(built, patch, trials=trials, seed=seed, on_trial=advance)
-
-    table = Table(
-        title=f"Divergence on {spec.world_id}: planar distance (m), mean (max) of {result.trials} trials"
-    )
-    table.add_column("comparison")
-    for h in result.horizons_s:
-        table.add_column(f"{h:g} s", justify="right")
-    for comparison in result.comparisons:
-        d = result.distances(comparison)
-        table.add_row(
-            comparison.name,
-            *(f"{_metres(d[:, k].mean())} ({_metres(d[:, k].max())})" for k in range(len(result.horizons_s))),
+        # The patch only shapes terrain crops, which the study does not take.
+        result = divergence_study(
+            worlds, preset("quick").patch, nominal, trials, seed, magnitudes=magnitudes, on_trial=advance
         )
-    console.print(table)
 
-    summary = result.to_json()
-    zero = list(summary["zero_motion_pose_mse"].values())
-    pose = Table(
-        title="Pose MSE between the arms over the first steps (Table I's metric, m² and rad²), "
-        "and its share of the zero-motion error"
-    )
-    pose.add_column("comparison")
-    for h in result.horizons_s:
-        pose.add_column(f"{h:g} s", justify="right")
-    pose.add_row("zero motion (nominal)", *(f"{z:.4f}" for z in zero))
-    for name, by_horizon in summary["pose_mse"].items():
-        pose.add_row(
-            name, *(f"{m:.4f} ({100 * m / z:.1f}%)" for m, z in zip(by_horizon.values(), zero, strict=True))
+    horizon = f"{result.steps * DT:g} s"
+    for w in result.worlds:
+        table = Table(
+            title=f"{w.world_id}: distance at {horizon} (m), median (max) of {result.trials} trials; "
+            f"trials growing by the magnitude ratio within x{LINEAR_FACTOR:g}, per decade"
         )
-    console.print(pose)
-
-    stats = Table(title="Per arm, every step of every trial: mean ± std")
-    for column in ("arm", "roll (deg)", "pitch (deg)", "suspension (mm)", "speed (m/s)", "slip (m/s)"):
-        stats.add_column(column, justify="left" if column == "arm" else "right")
-    for label in result.arms():
-        s = result.arm_stats(label)
-        stats.add_row(
-            label,
-            *(
-                f"{s[f'{name}_mean']:.2f} ± {s[f'{name}_std']:.2f}"
-                for name in ("roll_deg", "pitch_deg", "suspension_mm", "speed_mps", "slip_mps")
-            ),
+        table.add_column("kind")
+        for m in result.magnitudes:
+            table.add_column(f"{m:g}", justify="right")
+        table.add_column("linear", justify="right")
+        counts = linear_counts(w.end, result.magnitudes)
+        for k, kind in enumerate(result.kinds):
+            table.add_row(
+                kind,
+                *(f"{_metres(float(np.median(d)))} ({_metres(float(d.max()))})" for d in w.end[k]),
+                " ".join(f"{c}/{result.trials}" for c in counts[k]),
+            )
+        console.print(table)
+        redrawn = f"; {w.redrawn} trials redrawn after leaving the map" if w.redrawn else ""
+        console.print(
+            f"contact-set changes per 1000 physics steps: {w.exploration_contacts.mean():.1f} under the "
+            f"exploration, {w.steady_turn_contacts:.1f} in the steady turn{redrawn}"
         )
-    console.print(stats)
+    targets = Table(title="Targets")
+    for column in ("world", "target", "measured", "threshold", "result"):
+        targets.add_column(column, justify="left" if column in ("world", "target") else "right")
+    for t in result.targets:
+        targets.add_row(
+            t["world"],
+            t["target"],
+            f"{t['measured']:.3g}",
+            f"{t['op']} {t['threshold']:g}",
+            "[green]PASS[/green]" if t["pass"] else "[red]FAIL[/red]",
+        )
+    console.print(targets)
 
-    redrawn = f"; {result.redrawn} trials redrawn after leaving the map" if result.redrawn else ""
-    _write_study(console, out, "divergence", summary, lambda path: plot(result, path), redrawn)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.md").write_text(result.report())
+    _write_study(console, out, "divergence", result.to_json(), result.plot, f" and {out / 'report.md'}")
 
 
 @study_app.command("identification")
@@ -371,3 +390,161 @@ def history(
         {**doc, "summary": summary, "rows": rows},
         lambda path: plot(rows, summary, path),
     )
+
+
+@study_app.command("heterogeneity")
+def heterogeneity(
+    vehicle: list[str] = typer.Option(
+        [], "--vehicle", help="mass_scale,tire_friction,spring_scale of a training vehicle; repeat"
+    ),
+    fleet: str | None = typer.Option(None, "--fleet", help="add a preset's training fleet: quick or paper"),
+    novel: list[str] = typer.Option(
+        [],
+        "--novel",
+        help="a vehicle whose targets are checked, added if not a --vehicle; repeat (default: the paper's "
+        "0.6,0.75,1.2, 1.6,0.8,1.6 and 0.6,0.7,0.8)",
+    ),
+    world: list[str] = typer.Option(["1:flat", "2:mid"], "--world", help="SEED:DIFFICULTY; repeat"),
+    minutes: float = typer.Option(3.0, "--minutes", help="simulated minutes per vehicle and world"),
+    episode_seconds: float = typer.Option(
+        20.0, "--episode-seconds", help="longest episode (s); the fitting and scoring halves are episodes"
+    ),
+    lags: int = typer.Option(1, "--lags", min=0, help="previous steps in the models' features"),
+    seed: int = typer.Option(0, "--seed", help="seed of the commands (the same for every vehicle) and split"),
+    workers: int = typer.Option(2, "--workers", min=1, help="parallel collection processes"),
+    out: Path = typer.Option(
+        Path("runs/heterogeneity"), "--out", help="folder for heterogeneity.json and .png, and report.md"
+    ),
+) -> None:
+    """Does a 10 Hz model see the vehicle configuration? One ridge model per vehicle, every vehicle
+    driving the same commands, scored on every vehicle's held-out episodes: the planar position error
+    after 1 and 16 steps over the data's own model's, with a 0.1% heavier twin of each novel vehicle as
+    the noise floor. Exits 0 whether or not the targets pass."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from sim.collect import sample_fleet
+    from sim.terrain import WorldSpec
+    from vertiakd.config import VehicleConfig, preset
+    from vertiakd.experiments.heterogeneity import (
+        PAPER_NOVEL,
+        heterogeneity_study,
+        plot,
+        report,
+        vehicle_label,
+    )
+
+    console = Console()
+    with _exit_2_on_bad_input(console):
+        configs = [VehicleConfig.parse(v) for v in vehicle]
+        if fleet is not None:
+            try:
+                cfg = preset(fleet)
+            except ValueError as exc:
+                raise ValueError(f"--fleet: {exc}") from None
+            configs += sample_fleet(cfg.collect.fleet_size, cfg.seed)
+        doc = heterogeneity_study(
+            configs,
+            [WorldSpec.parse(w) for w in world],
+            minutes,
+            seed,
+            novel=[VehicleConfig.parse(v) for v in novel] or PAPER_NOVEL,
+            lags=lags,
+            episode_seconds=episode_seconds,
+            workers=workers,
+            show_progress=True,
+        )
+    names = [vehicle_label(v) for v in doc["vehicles"]]
+    steps = str(doc["horizon"])
+    table = Table(title=f"{steps}-step position error of the model (row) on the data of (column) / its own")
+    table.add_column("model \\ data")
+    for name in names:
+        table.add_column(name, justify="right")
+    for name, row in zip(names, doc["ratio"][steps], strict=True):
+        table.add_row(name, *(f"{r:.2f}" for r in row))
+    console.print(table)
+    for t in doc["targets"]:
+        near, twin = t["nearest_ratio"], t["twin_ratio"]
+        console.print(
+            f"{t['config']}: nearest training vehicle {t['nearest']['config']} (distance "
+            f"{t['nearest']['normalized_distance']:.2f}) {near['value']:.2f}, target {near['target']} "
+            f"{'[green]PASS[/green]' if near['pass'] else '[red]FAIL[/red]'}; twin {twin['value']:.2f}, "
+            f"target {twin['target']} {'[green]PASS[/green]' if twin['pass'] else '[red]FAIL[/red]'}"
+        )
+    console.print(f"took {doc['wall_s']['total']:.0f} s (collection {doc['wall_s']['collect']:.0f} s)")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.md").write_text(report(doc))
+    _write_study(
+        console, out, "heterogeneity", doc, lambda path: plot(doc, path), f" and {out / 'report.md'}"
+    )
+
+
+@study_app.command("one-step")
+def one_step(
+    bundle_dir: Path = typer.Option(..., "--bundle", help="the library Table I was run with"),
+    data: Path = typer.Option(
+        ..., "--data", help="a Table I novel-vehicle data folder (vertiakd eval prediction's OUT/novel/<id>)"
+    ),
+    table1: Path | None = typer.Option(
+        None, "--table1", help="that Table I run's results.json: its split settings, and its rows beside ours"
+    ),
+    config: str | None = typer.Option(
+        None, "--config", help="mass_scale,tire_friction,spring_scale (default: what the data record)"
+    ),
+    seed: int = typer.Option(0, "--seed", help="seed of the MLP: initialisation, batches, validation split"),
+    steps: int | None = typer.Option(None, "--steps", min=1, help="most one-step Adam steps (default 8000)"),
+    finetune_steps: int = typer.Option(
+        0, "--finetune-steps", min=0, help="Adam steps on 16-step rollouts after the one-step phase"
+    ),
+    out: Path = typer.Option(..., "--out", help="folder for one_step.json and report.md"),
+) -> None:
+    """Does the function-encoder basis family cap the accuracy? An MLP predicting the one-step increment
+    from the state (with history), the control and the terrain, trained on the vehicle's From Scratch
+    trajectories and scored on Table I's held-out windows with Table I's pose MSE."""
+    from dataclasses import replace
+
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from vertiakd.config import VehicleConfig
+    from vertiakd.experiments.one_step import OneStepSettings, one_step_study, render_report
+
+    console = Console()
+    with _exit_2_on_bad_input(console):
+        settings = replace(OneStepSettings(), seed=seed, finetune_steps=finetune_steps)
+        if steps is not None:
+            settings = replace(settings, steps=steps)
+        vehicle = VehicleConfig.parse(config) if config is not None else None
+        with Progress(console=console, transient=True) as progress:
+            task = progress.add_task("one-step MLP", total=None)
+
+            def advance(step: int, total: int, loss: float) -> None:
+                progress.update(
+                    task, completed=step, total=total, description=f"one-step MLP loss {loss:.4f}"
+                )
+
+            try:
+                doc = one_step_study(bundle_dir, data, vehicle, None, settings, table1, advance)
+            except KeyError as exc:
+                raise ValueError(
+                    f"{table1 or data} lacks {exc} (not a Table I run of this version?)"
+                ) from exc
+    mlp = doc["models"]["mlp"]
+    early = doc["early_horizons"][:1]
+    console.print(
+        f"MLP pose MSE over {doc['horizon']} steps {mlp['errors']['pose']['mse']:.4f}"
+        + "".join(f", first {h} {mlp['pose_mse_first'][str(h)]:.4f}" for h in early)
+        + f" on {doc['split']['heldout_windows']} held-out windows"
+    )
+    if "table1" in doc:
+        same = doc["table1"]["same_windows"]["same"]
+        console.print(
+            "the held-out windows are Table I's"
+            if same
+            else "[red]the held-out windows are NOT Table I's[/red]"
+        )
+        for row in doc["table1"]["rows"].values():
+            console.print(f"  {row['label']}: {row['pose_mse']:.4f}")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.md").write_text(render_report(doc))
+    _write_study(console, out, "one_step", doc, note=f" and {out / 'report.md'}")

@@ -47,7 +47,18 @@ def train(
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--set") from exc
     seconds: dict[str, float] = {}
-    if not (data / MANIFEST).is_file():
+    if (data / MANIFEST).is_file():
+        from sim.vehicle import SIMULATOR
+        from vertiakd.dataset import read_manifest
+
+        recorded = read_manifest(data).simulator
+        if recorded != SIMULATOR:
+            console.print(
+                f"[red]{data} was recorded by simulator {recorded or 'unknown (older)'}, this build "
+                f"simulates {SIMULATOR}: collect it again (remove the folder) rather than mix physics[/red]"
+            )
+            raise typer.Exit(2)
+    else:
         from sim.collect import collect, sample_fleet
         from sim.terrain import WorldSpec
 

@@ -86,6 +86,12 @@ def features(log: Log, rows: np.ndarray, lags: int) -> np.ndarray:
     )
 
 
+def increments(log: Log, rows: np.ndarray) -> np.ndarray:
+    """(len(rows), 6) targets y = x_{t+1} - s0 of the transitions ``rows`` (m, rad; ``COMPONENTS``)."""
+    x, x_next = (torch.from_numpy(a[rows].astype(np.float64)) for a in (log.x, log.x_next))
+    return increment_targets(x, x_next).numpy()
+
+
 def usable_rows(log: Log, lags: int) -> np.ndarray:
     """Rows t whose episode also holds rows t - 1 .. t - ``lags``."""
     slices = list(log.episode_slices())
@@ -93,10 +99,14 @@ def usable_rows(log: Log, lags: int) -> np.ndarray:
     return np.flatnonzero(np.arange(len(log)) - first >= lags)
 
 
-def episode_halves(log: Log, rows: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(fit, score) boolean masks over ``rows``: the episodes in two seeded halves, so no episode is in
-    both. ValueError when the log has fewer than two episodes."""
-    episodes = np.unique(log.episode[rows])
+def episode_halves(
+    log: Log, rows: np.ndarray, seed: int, episodes: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(fit, score) boolean masks over ``rows``: the episode ids ``episodes`` (default those of ``rows``)
+    in two seeded halves, so no episode is in both; logs split over the same ids get the same halves.
+    ValueError when there are fewer than two episodes."""
+    if episodes is None:
+        episodes = np.unique(log.episode[rows])
     if len(episodes) < 2:
         raise ValueError(
             f"log {log.meta.vehicle_id or '?'} in world {log.meta.world_id} has {len(episodes)} usable "
@@ -116,6 +126,16 @@ def r_squared(y: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     return 1.0 - np.square(y - predicted).mean(axis=0) / y.var(axis=0)
 
 
+def polynomial(F: np.ndarray, degree: int) -> np.ndarray:
+    """F (m, K) with, for degree 2, every product of two of its columns appended: (m, K + K (K + 1) / 2)."""
+    if degree == 1:
+        return F
+    if degree != 2:
+        raise ValueError(f"polynomial features of degree 1 or 2, got {degree}")
+    i, j = np.triu_indices(F.shape[1])
+    return np.concatenate([F, F[:, i] * F[:, j]], axis=1)
+
+
 @dataclass(frozen=True)
 class LinearModel:
     """A ridge regression of the 6 increments on one feature set (:func:`fit_ridge`)."""
@@ -124,33 +144,45 @@ class LinearModel:
     std: np.ndarray  # (P,) their standard deviations (1 for a constant regressor)
     y_mean: np.ndarray  # (C,) target means
     coef: np.ndarray  # (C, P) coefficients on the z-scored regressors
+    degree: int = 1  # of the polynomial features of F the regressors are (:func:`polynomial`)
+    bounds: tuple[np.ndarray, np.ndarray] | None = None  # (K,) each: F is clipped to these first
 
     def predict(self, F: np.ndarray) -> np.ndarray:
-        """F (m, P) -> (m, C)."""
-        return ((F - self.mean) / self.std) @ self.coef.T + self.y_mean
+        """F (m, K) -> (m, C)."""
+        if self.bounds is not None:
+            F = np.clip(F, *self.bounds)
+        return ((polynomial(F, self.degree) - self.mean) / self.std) @ self.coef.T + self.y_mean
 
 
-def fit_ridge(F: np.ndarray, y: np.ndarray, lam: float = RIDGE) -> LinearModel:
-    """Ridge regression of y (n, C) on F (n, P).
+def fit_ridge(
+    F: np.ndarray, y: np.ndarray, lam: float = RIDGE, degree: int = 1, clip: bool = False
+) -> LinearModel:
+    """Ridge regression of y (n, C) on the polynomial features of F (n, K) up to ``degree``; with
+    ``clip``, the model clips F to the range it was fitted on, so that a rollout that leaves its data
+    saturates instead of growing without bound.
 
     The regressors are z-scored and the targets centred, then every component is solved by Eqn. 2's
     solver (:func:`vertiakd.function_encoder.ridge_coefficients`) with ``lam`` per row: the controls of
     consecutive steps are nearly collinear, and plain least squares extrapolated them wildly on the
     other episodes."""
+    bounds = (F.min(axis=0), F.max(axis=0)) if clip else None
+    F = polynomial(F, degree)
     mean, std = F.mean(axis=0), F.std(axis=0)
     std[std == 0] = 1.0  # a constant regressor stays at 0
     y_mean = y.mean(axis=0)
     G = torch.from_numpy((F - mean) / std)
     targets = torch.from_numpy(y - y_mean).T  # (C, n)
     coef = ridge_coefficients(G.expand(targets.shape[0], *G.shape), targets, lam * len(F))
-    return LinearModel(mean, std, y_mean, coef.numpy())
+    return LinearModel(mean, std, y_mean, coef.numpy(), degree, bounds)
 
 
-def rollout_starts(log: Log, rows: np.ndarray, horizon: int, lags: int) -> np.ndarray:
-    """Starts of non-overlapping windows of ``horizon`` transitions among ``rows``, each with ``lags``
-    earlier steps in its episode."""
+def rollout_starts(
+    log: Log, rows: np.ndarray, horizon: int, lags: int, stride: int | None = None
+) -> np.ndarray:
+    """Starts of windows of ``horizon`` transitions, ``stride`` apart (default ``horizon``: not
+    overlapping), among ``rows``, each with ``lags`` earlier steps in its episode."""
     usable = np.intersect1d(usable_rows(log, lags), rows)
-    return np.intersect1d(log.window_starts(horizon, horizon), usable).astype(np.int64)
+    return np.intersect1d(log.window_starts(horizon, stride or horizon), usable).astype(np.int64)
 
 
 def linear_rollout(model: LinearModel, log: Log, starts: np.ndarray, horizon: int, lags: int) -> np.ndarray:
@@ -215,8 +247,7 @@ def probe_log(log: Log, lags: int = 2, seed: int = 0, horizon: int = 64, short: 
             f"more than the {n_features} regressors"
         )
     starts = rollout_starts(log, rows[score], horizon, lags)
-    x64, x_next64 = (torch.from_numpy(a.astype(np.float64)) for a in (log.x, log.x_next))
-    y = increment_targets(x64, x_next64).numpy()[rows]
+    y = increments(log, rows)
     r2: dict[str, Any] = {}
     pose: dict[str, Any] = {}
     for history in range(lags + 1):

@@ -67,7 +67,7 @@ from vertiakd.bundle import Bundle
 from vertiakd.config import DT, VehicleConfig
 from vertiakd.experiments import write_report
 from vertiakd.experiments.prediction import OneStep
-from vertiakd.experiments.worlds import trained_on, training_worlds, unseen_world
+from vertiakd.experiments.worlds import require_this_simulator, trained_on, training_worlds, unseen_world
 from vertiakd.function_encoder import ridge_coefficients
 from vertiakd.logs import Log, write_log
 from vertiakd.pipeline import Rows, TrainedModels, log_features, progress_display
@@ -525,6 +525,7 @@ def run_navigation(
             raise ValueError(f"vehicle {config.label()}: the simulator cannot build it: {exc}") from exc
     start = time.perf_counter()
     bundle = Bundle.open(bundle_dir)
+    require_this_simulator(bundle)
     worlds = resolve_worlds(bundle, seen, unseen)
     path = settings.reference()
     plans = trial_plans(path, settings)

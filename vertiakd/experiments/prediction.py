@@ -54,13 +54,14 @@ from vertiakd.bundle import Bundle
 from vertiakd.config import DT, FunctionEncoderConfig, Preset, VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.experiments import write_report
-from vertiakd.experiments.worlds import default_worlds, trained_on
+from vertiakd.experiments.worlds import default_worlds, require_this_simulator, trained_on
 from vertiakd.frames import compose, relative_motion
 from vertiakd.function_encoder import (
     ProgressFn,
     TerrainConditionedBasis,
     TrainResult,
     TrajectorySegments,
+    alpha_prior,
     combine,
     fit_coefficients,
     increment_targets,
@@ -79,7 +80,7 @@ from vertiakd.pipeline import (
     progress_display,
     refine_on_windows,
 )
-from vertiakd.prior import PriorEngine, PriorResult
+from vertiakd.prior import DescriptorScore, PriorEngine, PriorResult
 
 ROLES = ("adaptation", "scratch", "evaluation", "unused")
 PRIOR_SETS = ("trajectories", "minute")  # the adaptation subsets a prior is built from
@@ -521,9 +522,11 @@ def score_vehicle(
     scratch_runs: dict[str, TrainResult],
     settings: PredictionSettings,
     progress: Progress | None = None,
+    nearest_vehicle: str | None = None,
 ) -> VehicleRun:
     """Coefficients and every model's prediction errors for a prepared vehicle whose From Scratch bases
-    (model key -> training result, one per job) are trained."""
+    (model key -> training result, one per job) are trained; with ``nearest_vehicle`` (a training vehicle
+    id), also the library's alpha for that vehicle."""
     missing = sorted({j.key for j in prep.jobs} - set(scratch_runs))
     if missing:
         raise ValueError(f"{prep.vehicle_id}: From Scratch {missing} not trained")
@@ -608,6 +611,30 @@ def score_vehicle(
         "Fleet basis, Eqn. 2 alpha on the held-out windows (not refined)",
         models.basis,
         oracle_eqn2,
+    )
+    # Trivial identifications the SWD weighting must beat: the configuration's nearest training vehicle
+    # (its descriptors weighted by how many of its windows each holds), and Eqn. 2 on the same 3
+    # adaptation trajectories the prior sees, its ridge centred on zero and on alpha_prior.
+    composition = models.descriptors.composition()
+    if nearest_vehicle is not None:
+        counts = np.array([float(d["vehicles"].get(nearest_vehicle, 0)) for d in composition])
+        if counts.sum() > 0:
+            candidates["nearest_vehicle"] = (
+                f"Nearest training vehicle's descriptors ({nearest_vehicle})",
+                models.basis,
+                alpha_prior(counts, models.alphas),
+            )
+    adapt_segments = rows.segments(split.adapt_starts[: sizes["trajectories"]], cfg.encoder.window)
+    prior_c = torch.from_numpy(priors["trajectories/c"].alpha_prior).to(models.fleet_alpha)
+    candidates["adapt_eqn2"] = (
+        "Eqn. 2 on the adaptation trajectories",
+        models.basis,
+        fit_coefficients(models.basis, adapt_segments, lam),
+    )
+    candidates["adapt_eqn2_centred"] = (
+        "Eqn. 2 on the adaptation trajectories, ridge centred on alpha_prior",
+        models.basis,
+        fit_coefficients(models.basis, adapt_segments, lam, centre=prior_c),
     )
     candidates["zero_motion"] = (
         "Zero motion (alpha = 0)",
@@ -809,13 +836,37 @@ def held_out_choice(
 def shorter_horizons(horizon: int) -> tuple[int, ...]:
     """The horizons below ``horizon`` at which the acceptance is also judged: a quarter and a half of it.
 
-    Under the same commands, two vehicles 0.1% apart in chassis mass, which no descriptor can tell apart,
-    part by 2.5-14% of the zero-motion pose error over 64 steps but by at most 0.1% over 20, while the
-    whole mass range parts them by 38-52% and 12-14% (``vertiakd study divergence`` on flat, mid and high
-    worlds, ``reports/divergence_quick``): far ahead, part of any model's error is beyond what the
-    vehicle's configuration decides.
+    Far ahead, part of any model's error comes from how trajectories under the same commands part
+    (``vertiakd study divergence``), which the vehicle's configuration does not decide; the shorter
+    horizons show what it does decide.
     """
     return tuple(h for h in sorted({horizon // 4, horizon // 2}) if 0 < h < horizon)
+
+
+def identification(prior: PriorResult, descriptor_mse: dict[int, float]) -> dict[str, Any]:
+    """How well the SWD identifies the vehicle: the Spearman correlation between a descriptor's SWD and its
+    pose MSE (the paper: smaller SWD, lower error), over the retained and over all descriptors; the
+    spread of the retained ones' MSE (worst over best); and the effective number of retained descriptors,
+    1 / sum w^2 of their renormalised weights."""
+    from scipy.stats import spearmanr
+
+    def rho(scores: list[DescriptorScore]) -> float | None:
+        if len(scores) < 3:
+            return None  # a rank correlation of two points says nothing
+        value = spearmanr([d.swd for d in scores], [descriptor_mse[d.descriptor] for d in scores]).statistic
+        return None if not np.isfinite(value) else float(value)
+
+    retained = [d for d in prior.descriptors if d.retained]
+    errors = [descriptor_mse[d.descriptor] for d in retained]
+    weights = np.array([d.weight for d in retained])
+    weights = weights / weights.sum()
+    return {
+        "swd_mse_spearman_retained": rho(retained),
+        "swd_mse_spearman_all": rho(prior.descriptors),
+        "retained_count": len(retained),
+        "retained_mse_spread": max(errors) / min(errors),
+        "retained_effective_number": float(1.0 / (weights**2).sum()),
+    }
 
 
 def _acceptance(
@@ -855,6 +906,10 @@ def _acceptance(
             "best_retained_held_out_choice": held_out_choice(
                 np.stack([per_window[_model_key(f"descriptor{k}")] for k in retained]), per_window[key], seed
             ),
+            **identification(
+                priors[f"trajectories/{mode}"],
+                {k: mse(_model_key(f"descriptor{k}")) for k in range(len(every))},
+            ),
             "scratch_mse": scratch,
             "scratch_seed_mse": {k: mse(k) for k in seeds},
             "scratch_beats_vertiakd": scratch < ours,
@@ -884,6 +939,7 @@ def run_prediction(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bundle = Bundle.open(bundle_dir)
+    require_this_simulator(bundle)
     engine = PriorEngine.from_bundle(bundle)
     cfg = engine.models.preset
     worlds = list(worlds) if worlds else default_worlds(bundle)
@@ -930,7 +986,8 @@ def run_prediction(
                 if len(trained[prep.vehicle_id]) < len(prep.jobs):
                     continue
                 progress.update(overall, description=f"novel vehicles: evaluating {prep.vehicle_id}")
-                run = score_vehicle(engine, prep, trained[prep.vehicle_id], settings, progress)
+                nearest_id = nearest[prep.vehicle_id].get("vehicle")
+                run = score_vehicle(engine, prep, trained[prep.vehicle_id], settings, progress, nearest_id)
                 run.record["nearest_training_vehicle"] = nearest[prep.vehicle_id]
                 scored[prep.vehicle_id] = run
                 progress.advance(overall)
@@ -1034,6 +1091,10 @@ def _fmt(summary: dict[str, Any], part: str) -> str:
 
 def _interval(d: dict[str, float]) -> str:
     return f"{d['mean']:+.4f} [{d['ci95_low']:+.4f}, {d['ci95_high']:+.4f}]"
+
+
+def _rho(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:+.2f}"
 
 
 def render_report(results: dict[str, Any]) -> str:
@@ -1149,6 +1210,14 @@ def render_report(results: dict[str, Any]) -> str:
                 f"over it ({100 * h['gain_over_hindsight_best']:+.1f}% over the hindsight best of that half; "
                 f"same choice in {100 * h['choice_agreement']:.0f}% of {h['splits']} splits)"
             )
+            if "retained_effective_number" in a:
+                lines.append(
+                    f"  - identification: Spearman(SWD, MSE) {_rho(a['swd_mse_spearman_retained'])} over "
+                    f"the {a['retained_count']} retained descriptors, "
+                    f"{_rho(a['swd_mse_spearman_all'])} over all; "
+                    f"retained MSE worst/best {a['retained_mse_spread']:.2f}, effective number of retained "
+                    f"descriptors {a['retained_effective_number']:.1f}"
+                )
         lines.append(f"- Why, over the full {s['horizon']} steps:")
         for mode in v["acceptance"]:
             d = horizon_diagnosis(v, mode)

@@ -10,10 +10,22 @@ from __future__ import annotations
 import re
 
 from sim.terrain import WorldSpec
+from sim.vehicle import SIMULATOR
 from vertiakd.bundle import Bundle
 
 UNSEEN_DIFFICULTY = "mid"
 _WORLD_ID = re.compile(r"^w(\d+)-(flat|low|mid|high)$")
+
+
+def require_this_simulator(bundle: Bundle) -> None:
+    """Refuse a bundle trained on another simulator's physics than the one that would drive the
+    experiment's vehicles: its figures would measure the change of physics, not the method."""
+    trained = bundle.manifest.provenance.get("simulator")
+    if trained != SIMULATOR:
+        raise ValueError(
+            f"bundle {bundle.version[:12]} was trained on data of simulator {trained or 'unknown (older)'}, "
+            f"this build simulates {SIMULATOR}: retrain it (vertiakd train) on data this simulator collects"
+        )
 
 
 def training_worlds(bundle: Bundle) -> list[WorldSpec]:

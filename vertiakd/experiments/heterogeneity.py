@@ -1,0 +1,413 @@
+"""Does a 10 Hz model see the vehicle configuration? Is a model of vehicle A worse on B's data than B's own?
+
+Every vehicle drives the same start poses and exploration signals on each world
+(:func:`sim.collect.collect` with ``shared_commands``), so its logs differ from the others' by the
+vehicle alone. The episodes are split by id into fitting and scoring halves, the same ids for every
+vehicle (:func:`vertiakd.experiments.history.episode_halves`), so no model has fitted the commands of
+another vehicle's scoring episodes. One ridge model per vehicle, on degree-2 polynomial features of
+history's regressors (x_t, u_t and ``lags`` previous steps, :func:`vertiakd.experiments.history.features`),
+is scored on every vehicle's scoring half: E[i, j], the mean planar position error (m) of model i on
+vehicle j's data one step ahead (every scoring transition) and at the end of 16-step open-loop rollouts
+with j's recorded controls (:func:`vertiakd.experiments.history.linear_rollout`). Each model clips its
+regressors to the range it was fitted on: unclipped, degree-2 rollouts left their data and diverged in
+some windows, even on their own vehicle's, where degree 1 stayed finite with similar errors. The ratio
+R[i, j] = E[i, j] / E[j, j] says how much worse than j's own model i's model is on j's data.
+
+A twin 0.1% heavier than each novel vehicle is the noise floor: its dynamics are the same to the
+model's resolution but its trajectories are not (the simulator diverges within seconds,
+``vertiakd study divergence``), so its ratio is what two fits of one vehicle differ by. The targets:
+for each novel vehicle, the model of the nearest training vehicle (normalised configuration distance,
+:meth:`vertiakd.config.VehicleConfig.distance`) has at least 1.3x the vehicle's own 16-step error, and
+the twin's at most 1.05x.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.colors import LogNorm
+
+from sim.collect import collect
+from sim.terrain import WorldSpec
+from sim.vehicle import SIMULATOR
+from vertiakd.config import DT, VehicleConfig
+from vertiakd.experiments.history import (
+    COMPONENTS,
+    LinearModel,
+    episode_halves,
+    features,
+    fit_ridge,
+    increments,
+    linear_rollout,
+    polynomial,
+    r_squared,
+    rollout_starts,
+    usable_rows,
+)
+from vertiakd.experiments.prediction import nearest_training_vehicle
+from vertiakd.logs import Log, read_log
+
+PAPER_NOVEL = tuple(VehicleConfig.parse(v) for v in ("0.6,0.75,1.2", "1.6,0.8,1.6", "0.6,0.7,0.8"))
+TWIN_MASS = 1.001  # the twin's mass_scale over its vehicle's
+DEGREE = 2  # of the polynomial features
+HORIZON = 16  # steps of the open-loop rollouts
+WINDOW_STRIDE = 4  # steps between rollout starts: overlapping windows average the ratio over more starts
+NEAREST_TARGET = 1.3  # the nearest training vehicle's model at least this times the own 16-step error
+TWIN_TARGET = 1.05  # the twin's model at most this times the own 16-step error
+STEPS = ("1", str(HORIZON))  # keys of the error and ratio matrices
+
+
+@dataclass(frozen=True)
+class StudyVehicle:
+    vehicle_id: str  # names its logs
+    config: VehicleConfig
+    role: str  # "training", "novel" or "twin"
+    twin_of: str | None = None  # the vehicle_id of a twin's vehicle
+
+
+def study_vehicles(
+    vehicles: Sequence[VehicleConfig], novel: Sequence[VehicleConfig] | None = None
+) -> list[StudyVehicle]:
+    """``vehicles``, then the ``novel`` ones not among them, then a twin of each novel vehicle (None:
+    every vehicle is novel). ValueError for no vehicles, a configuration given twice, or novel vehicles
+    with no other vehicle to compare with."""
+    if not vehicles and not novel:
+        raise ValueError("no vehicles to compare: name at least one training vehicle")
+    for name, configs in (("vehicle", vehicles), ("novel vehicle", novel or ())):
+        labels = [c.label() for c in configs]
+        if twice := sorted({v for v in labels if labels.count(v) > 1}):
+            raise ValueError(f"{name} {', '.join(twice)} given twice")
+    marked = list(vehicles) if novel is None else list(novel)
+    configs = list(vehicles) + [c for c in marked if c not in vehicles]
+    if novel is not None and len(configs) == len(marked):
+        raise ValueError(
+            "the novel vehicles need a training vehicle to compare with: name one that is not novel"
+        )
+    if len(configs) < 2:
+        raise ValueError(f"vehicle {configs[0].label()} has none to compare with: name at least two")
+    roster = [
+        StudyVehicle(f"veh-{i}", c, "novel" if c in marked else "training") for i, c in enumerate(configs)
+    ]
+    twins = [
+        StudyVehicle(
+            f"{v.vehicle_id}-twin",
+            v.config.model_copy(update={"mass_scale": v.config.mass_scale * TWIN_MASS}),
+            "twin",
+            v.vehicle_id,
+        )
+        for v in roster
+        if v.role == "novel"
+    ]
+    return roster + twins
+
+
+@dataclass(frozen=True)
+class _Half:
+    """One vehicle's transitions of one half of the episodes, over every world."""
+
+    F: np.ndarray  # (n, K) history's regressors
+    y: np.ndarray  # (n, 6) increments (m, rad)
+    windows: list[tuple[Log, np.ndarray]]  # per world: the log and its rollout starts
+
+
+def _halves(logs: Sequence[Log], episodes: Sequence[np.ndarray], lags: int, seed: int) -> tuple[_Half, _Half]:
+    """The (fitting, scoring) halves of one vehicle's logs (one per world; ``episodes``: the ids split in
+    each world, the same for every vehicle)."""
+    parts: tuple[list[Any], list[Any]] = ([], [])
+    for log, ids in zip(logs, episodes, strict=True):
+        rows = usable_rows(log, lags)
+        for part, mask in zip(parts, episode_halves(log, rows, seed, ids), strict=True):
+            part.append((log, rows[mask]))
+    fit, score = (
+        _Half(
+            np.concatenate([features(log, rows, lags) for log, rows in part]),
+            np.concatenate([increments(log, rows) for log, rows in part]),
+            [(log, rollout_starts(log, rows, HORIZON, lags, WINDOW_STRIDE)) for log, rows in part],
+        )
+        for part in parts
+    )
+    return fit, score
+
+
+def _errors(model: LinearModel, data: _Half, lags: int) -> dict[str, Any]:
+    """Model on one vehicle's scoring half: one-step R^2 per component and MSE, and the mean planar
+    position error (m) after 1 and ``HORIZON`` steps."""
+    predicted = model.predict(data.F)
+    one_step = np.hypot(*(predicted - data.y)[:, :2].T)  # = the rollouts' first step (yaw-only frames)
+    end = np.concatenate(
+        [linear_rollout(model, log, s, HORIZON, lags)[:, -1, :2] for log, s in data.windows if len(s)]
+    )
+    return {
+        "r2": r_squared(data.y, predicted),
+        "mse": float(np.square(predicted - data.y).mean()),
+        STEPS[0]: float(one_step.mean()),
+        STEPS[1]: float(np.hypot(*end.T).mean()),
+    }
+
+
+def _listed(matrix: np.ndarray, digits: int) -> list[list[float]]:
+    return np.round(matrix, digits).tolist()
+
+
+def heterogeneity_study(
+    vehicles: Sequence[VehicleConfig],
+    worlds: Sequence[WorldSpec],
+    minutes: float,
+    seed: int,
+    *,
+    novel: Sequence[VehicleConfig] | None = None,
+    lags: int = 1,
+    episode_seconds: float = 20.0,
+    workers: int = 1,
+    show_progress: bool = False,
+    preset_name: str = "quick",
+) -> dict[str, Any]:
+    """The study's JSON document (:func:`study_vehicles` for ``vehicles`` and ``novel``; ``minutes`` of
+    simulated driving per vehicle and world in episodes of at most ``episode_seconds``). Matrices are
+    [model][data] over ``doc["vehicles"]``. ValueError for inputs the study cannot use, naming them."""
+    start = time.perf_counter()
+    roster = study_vehicles(vehicles, novel)
+    ids = [w.world_id for w in worlds]
+    if twice := sorted({w for w in ids if ids.count(w) > 1}):
+        raise ValueError(f"world {', '.join(twice)} given twice")
+    if lags < 0:
+        raise ValueError(f"lags must be >= 0, got {lags}")
+    if round(episode_seconds / DT) < HORIZON + lags:
+        raise ValueError(
+            f"episodes of {episode_seconds:g} s hold no window of {lags} + {HORIZON} steps of {DT:g} s"
+        )
+    logs = collect_logs(roster, worlds, minutes, seed, episode_seconds, workers, show_progress, preset_name)
+    collected = time.perf_counter()
+    doc: dict[str, Any] = {
+        "simulator": SIMULATOR,
+        "vehicles": [
+            {"id": v.vehicle_id, "config": v.config.label(), "role": v.role, "twin_of": v.twin_of}
+            for v in roster
+        ],
+        "worlds": ids,
+        "minutes": minutes,
+        "episode_seconds": episode_seconds,
+        "seed": seed,
+        **cross_errors(roster, [[logs[v.vehicle_id, w] for w in ids] for v in roster], lags, seed),
+    }
+    doc["all_pass"] = all(t[k]["pass"] for t in doc["targets"] for k in ("nearest_ratio", "twin_ratio"))
+    now = time.perf_counter()
+    doc["wall_s"] = {
+        "collect": round(collected - start, 1),
+        "models": round(now - collected, 1),
+        "total": round(now - start, 1),
+    }
+    return doc
+
+
+def collect_logs(
+    roster: Sequence[StudyVehicle],
+    worlds: Sequence[WorldSpec],
+    minutes: float,
+    seed: int,
+    episode_seconds: float,
+    workers: int = 1,
+    show_progress: bool = False,
+    preset_name: str = "quick",
+) -> dict[tuple[str, str], Log]:
+    """Every vehicle's log in every world by (vehicle_id, world_id), all driven with the same commands
+    (through a temporary dataset)."""
+    with tempfile.TemporaryDirectory(prefix="heterogeneity-") as tmp:
+        manifest = collect(
+            [(v.vehicle_id, v.config) for v in roster],
+            worlds,
+            tmp,
+            preset_name=preset_name,
+            minutes=minutes,
+            seed=seed,
+            workers=workers,
+            show_progress=show_progress,
+            episode_seconds=episode_seconds,
+            shared_commands=True,
+        )
+        return {(e.vehicle_id, e.world_id): read_log(Path(tmp) / e.file) for e in manifest.logs}
+
+
+def cross_errors(
+    roster: Sequence[StudyVehicle], logs: Sequence[Sequence[Log]], lags: int, seed: int
+) -> dict[str, Any]:
+    """The study's matrices and targets for the vehicles of ``roster`` from their logs (``logs[v]``: one
+    per world, the same worlds in the same order for every vehicle, driven with the same commands)."""
+    # Every vehicle splits the ids of the longest episode list in each world: episode k is the k-th draw
+    # of start pose and signal for every vehicle (:func:`sim.collect.record`) whatever its length, unless
+    # an earlier one was dropped for rolling over at once.
+    episodes = [
+        np.arange(max(len(by_world[w].meta.episode_end) for by_world in logs)) for w in range(len(logs[0]))
+    ]
+    halves = {
+        v.vehicle_id: _halves(by_world, episodes, lags, seed)
+        for v, by_world in zip(roster, logs, strict=True)
+    }
+    for vid, (fit, score) in halves.items():
+        windows = sum(len(s) for _, s in score.windows)
+        n_features = polynomial(fit.F[:1], DEGREE).shape[1]
+        if len(fit.F) <= n_features or not windows:
+            raise ValueError(
+                f"{vid}: {len(fit.F)} fitting transitions for {n_features} regressors and {windows} "
+                f"scoring windows of {HORIZON} steps; collect more minutes or shorter episodes"
+            )
+    models = {vid: fit_ridge(fit.F, fit.y, degree=DEGREE, clip=True) for vid, (fit, _) in halves.items()}
+    scores = [[_errors(models[i.vehicle_id], halves[j.vehicle_id][1], lags) for j in roster] for i in roster]
+    error = {k: np.array([[s[k] for s in row] for row in scores]) for k in STEPS}
+    ratio = {k: e / np.diag(e)[None, :] for k, e in error.items()}
+    index = {v.vehicle_id: n for n, v in enumerate(roster)}
+    return {
+        "lags": lags,
+        "degree": DEGREE,
+        "horizon": HORIZON,
+        "window_stride": WINDOW_STRIDE,
+        "transitions": {
+            vid: {"fit": len(fit.F), "score": len(score.F), "windows": sum(len(s) for _, s in score.windows)}
+            for vid, (fit, score) in halves.items()
+        },
+        "error_m": {k: _listed(e, 6) for k, e in error.items()},
+        "ratio": {k: _listed(r, 4) for k, r in ratio.items()},
+        "one_step_mse": _listed(np.array([[s["mse"] for s in row] for row in scores]), 8),
+        "one_step_r2": {
+            c: _listed(np.array([[s["r2"][n] for s in row] for row in scores]), 4)
+            for n, c in enumerate(COMPONENTS)
+        },
+        "targets": _targets(roster, ratio, index),
+    }
+
+
+def _targets(
+    roster: Sequence[StudyVehicle], ratio: dict[str, np.ndarray], index: dict[str, int]
+) -> list[dict[str, Any]]:
+    """Per novel vehicle: the nearest training vehicle (the nearest other vehicle when all are novel)
+    and its model's ratio, and the twin's, each against its target."""
+    others = [v for v in roster if v.role == "training"] or [v for v in roster if v.role == "novel"]
+    rows = []
+    for v in roster:
+        if v.role != "novel":
+            continue
+        twin = next(t for t in roster if t.twin_of == v.vehicle_id)
+        nearest = nearest_training_vehicle(
+            v.config, {o.vehicle_id: o.config for o in others if o.vehicle_id != v.vehicle_id}
+        )
+        j = index[v.vehicle_id]
+        rows.append(
+            {
+                "vehicle": v.vehicle_id,
+                "config": v.config.label(),
+                "nearest": nearest,
+                "twin": twin.vehicle_id,
+                "nearest_ratio": _check(ratio, index[nearest["vehicle"]], j, NEAREST_TARGET, at_least=True),
+                "twin_ratio": _check(ratio, index[twin.vehicle_id], j, TWIN_TARGET, at_least=False),
+            }
+        )
+    return rows
+
+
+def _check(ratio: dict[str, np.ndarray], i: int, j: int, bound: float, at_least: bool) -> dict[str, Any]:
+    """Model i's ratio on vehicle j's data against ``bound``, at ``HORIZON`` steps (and at 1 step for
+    reference)."""
+    value, one_step = (float(ratio[k][i, j]) for k in reversed(STEPS))
+    return {
+        "value": round(value, 4),
+        "value_1_step": round(one_step, 4),
+        "target": f"{'>=' if at_least else '<='} {bound}",
+        "pass": bool(value >= bound if at_least else value <= bound),
+    }
+
+
+def vehicle_label(vehicle: dict[str, Any]) -> str:
+    """``"[m, f, s] role"`` of an entry of ``doc["vehicles"]``."""
+    return f"{vehicle['config']} {vehicle['role']}"
+
+
+def report(doc: dict[str, Any]) -> str:
+    """report.md: the setting, the 16-step ratio matrix, the own models' errors and the targets."""
+    names = [vehicle_label(v) for v in doc["vehicles"]]
+    steps = str(doc["horizon"])
+    lines = [
+        "# Vehicle heterogeneity: is a model of vehicle A worse on B's data than B's own?",
+        "",
+        f"{doc['simulator']}; worlds {', '.join(doc['worlds'])}; {doc['minutes']:g} simulated minute(s) per "
+        f"vehicle and world in episodes of at most {doc['episode_seconds']:g} s, the same commands for "
+        f"every vehicle (seed {doc['seed']}). One ridge model per vehicle on degree-{doc['degree']} "
+        f"features of x_t, u_t and {doc['lags']} previous step(s), fitted on half of the episodes and "
+        "scored on the other half of every vehicle's. Took "
+        f"{doc['wall_s']['total']:.0f} s (collection {doc['wall_s']['collect']:.0f} s).",
+        "",
+        f"## {steps}-step planar position error: model (row) on the data of (column), over the column's "
+        "own model",
+        "",
+        "| model \\ data | " + " | ".join(names) + " |",
+        "|---" * (len(names) + 1) + "|",
+        *(
+            f"| {name} | " + " | ".join(f"{r:.2f}" for r in row) + " |"
+            for name, row in zip(names, doc["ratio"][steps], strict=True)
+        ),
+        "",
+        f"Own models' mean error (m), 1 step / {steps} steps: "
+        + "; ".join(
+            f"{v['config']} {e1[n]:.3f} / {e16[n]:.3f}"
+            for n, (v, e1, e16) in enumerate(
+                zip(doc["vehicles"], doc["error_m"]["1"], doc["error_m"][steps], strict=True)
+            )
+        ),
+        "",
+        f"## Targets ({steps} steps; the 0.1% heavier twin is the noise floor)",
+        "",
+        "| novel vehicle | nearest training vehicle (distance) | nearest's ratio | twin's ratio |",
+        "|---|---|---|---|",
+    ]
+    for t in doc["targets"]:
+        cells = [
+            f"{t[k]['value']:.2f} ({t[k]['target']}) **{'PASS' if t[k]['pass'] else 'FAIL'}**"
+            for k in ("nearest_ratio", "twin_ratio")
+        ]
+        nearest = t["nearest"]
+        lines.append(
+            f"| {t['config']} | {nearest['config']} ({nearest['normalized_distance']:.2f}) | "
+            + " | ".join(cells)
+            + " |"
+        )
+    lines += ["", f"All targets: **{'PASS' if doc['all_pass'] else 'FAIL'}**", ""]
+    return "\n".join(lines)
+
+
+def plot(doc: dict[str, Any], path: Path) -> None:
+    """Heat maps of the 1-step and 16-step ratio matrices, on a log scale centred on 1, annotated."""
+    names = [vehicle_label(v) for v in doc["vehicles"]]
+    matrices = {k: np.array(r) for k, r in doc["ratio"].items()}
+    every = np.concatenate([m.ravel() for m in matrices.values()])
+    bound = max(float(every.max()), 1 / float(every.min()), 1.1)  # symmetric about 1 on the log scale
+    norm = LogNorm(vmin=1 / bound, vmax=bound)
+    n = len(names)
+    fig, axes = plt.subplots(1, 2, figsize=(1.4 * n + 6.0, 0.6 * n + 3.0), layout="constrained")
+    for ax, (steps, m) in zip(axes, matrices.items(), strict=True):
+        image = ax.imshow(m, cmap="RdBu_r", norm=norm)
+        for i in range(n):
+            for j in range(n):
+                dark = abs(np.log(m[i, j])) > 0.6 * np.log(bound)  # white on the saturated colours
+                ax.text(
+                    j, i, f"{m[i, j]:.2f}", ha="center", va="center", fontsize=7, color="w" if dark else "k"
+                )
+        ax.set_xticks(range(n), names, rotation=60, ha="right", fontsize=7)
+        ax.set_yticks(range(n), names, fontsize=7)
+        ax.set_xlabel("data of")
+        ax.set_ylabel("model of")
+        ax.set_title(f"after {steps} step{'s' if steps != '1' else ''}", fontsize=10)
+    ticks = np.geomspace(1 / bound, bound, 5).tolist()
+    bar = fig.colorbar(image, ax=axes, shrink=0.8, label="planar position error / the data's own model's")
+    bar.minorticks_off()
+    bar.set_ticks(ticks, labels=[f"{t:.2f}" for t in ticks])
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
