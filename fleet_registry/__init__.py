@@ -13,11 +13,19 @@ from fleet_registry.records import (
     Published,
     VehicleRecord,
 )
-from fleet_registry.repository import DESCRIPTOR_DOCUMENT, SCOPES, Registry, migrate, open_registry
+from fleet_registry.repository import (
+    DESCRIPTOR_DOCUMENT,
+    MAX_OFFSET,
+    SCOPES,
+    Registry,
+    migrate,
+    open_registry,
+)
 from fleet_registry.store import ArtifactStore
 
 __all__ = [
     "DESCRIPTOR_DOCUMENT",
+    "MAX_OFFSET",
     "SCOPES",
     "ActivationRecord",
     "ApiKeyRecord",

@@ -157,6 +157,16 @@ class ApiKey(Base):
     revoked_at: Mapped[datetime | None]
 
 
+class ApiKeyVehicle(Base):
+    """A vehicle a vehicle key acts for: it requests priors for it and reads its history (admin and
+    operator keys need no binding)."""
+
+    __tablename__ = "api_key_vehicles"
+
+    api_key_id: Mapped[str] = mapped_column(ForeignKey("api_keys.id", ondelete="CASCADE"), primary_key=True)
+    vehicle_id: Mapped[str] = mapped_column(ForeignKey("vehicles.id", ondelete="CASCADE"), primary_key=True)
+
+
 class PriorRequest(Base):
     """One ``alpha_prior`` served. Descriptor lists are aligned: ``swd[i]`` and ``weights[i]`` belong
     to ``descriptor_ids[i]`` (ranked best first); ``retained`` is the subset that formed the prior."""

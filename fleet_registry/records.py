@@ -66,7 +66,8 @@ class ApiKeyRecord:
     revoked_at: datetime | None
 
     def has_scope(self, scope: str) -> bool:
-        return scope in self.scopes
+        """Whether the key holds ``scope``: admin holds every scope (see ``fleet_registry.SCOPES``)."""
+        return scope in self.scopes or "admin" in self.scopes
 
 
 def _finite_floats(name: str, values: Sequence[float]) -> tuple[float, ...]:

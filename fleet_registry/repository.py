@@ -15,28 +15,29 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import json
 import os
 import re
 import secrets
 import shutil
 import tempfile
 import uuid
-from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Collection, Iterable, Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from alembic import command
 from alembic.config import Config as AlembicConfig
-from sqlalchemy import Connection, Engine, create_engine, event, select, text
+from sqlalchemy import Connection, Engine, Select, create_engine, event, or_, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from fleet_registry import defaults
 from fleet_registry import models as m
-from fleet_registry.errors import Conflict, InvalidInput, NotFound
+from fleet_registry.errors import Conflict, CorruptArtifactError, InvalidInput, NotFound
 from fleet_registry.records import (
     ActivationRecord,
     ApiKeyRecord,
@@ -48,15 +49,20 @@ from fleet_registry.records import (
     VehicleRecord,
 )
 from fleet_registry.store import ArtifactStore
-from vertiakd.bundle import MANIFEST, Bundle, BundleManifest
+from vertiakd.bundle import MANIFEST, Bundle, BundleError, BundleManifest, check_file_name
 from vertiakd.config import CONFIG_FIELDS, VehicleConfig
 
 # The bundle document (``descriptors.json``) holding the descriptor table: cluster sizes, centroids in
 # PCA space, the training vehicles and worlds each holds. Publish copies it into the library row.
 DESCRIPTOR_DOCUMENT = "descriptors"
-SCOPES = frozenset({"admin", "vehicle"})  # admin: publish and switch libraries; vehicle: priors
+# admin: publish and switch libraries, and everything the others may; operator: read every vehicle and
+# prior, write nothing; vehicle: register vehicles, request priors for and read the vehicles bound to it.
+SCOPES = frozenset({"admin", "operator", "vehicle"})
 API_KEY_PREFIX = "vak"  # tokens read vak_<12 hex id>_<secret>
 SQLITE_BUSY_TIMEOUT_S = 30.0  # s, how long a SQLite writer waits for the write lock
+# The largest offset of a listing: far more rows than a registry holds, and inside the 64-bit integer
+# that SQLite and PostgreSQL bind (a larger one overflowed there).
+MAX_OFFSET = 2**31 - 1
 
 _MIGRATIONS = Path(__file__).parent / "migrations"
 _PG_MIGRATION_LOCK = 7_261_001  # an arbitrary advisory lock id: one process migrates at a time
@@ -142,18 +148,28 @@ def _hash_token(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
+def _storable(field: str, value: str, max_len: int | None = None) -> str:
+    """``value`` if every backend can store it in a column of ``max_len`` characters and compare it:
+    PostgreSQL refuses any text holding a NUL and any longer than its column, SQLite neither."""
+    if "\x00" in value:
+        raise InvalidInput(field, "must not contain NUL characters")
+    if max_len is not None and len(value) > max_len:
+        raise InvalidInput(field, f"must be at most {max_len} characters, got {len(value)}")
+    return value
+
+
 def _text_field(field: str, value: str) -> str:
     value = value.strip()
     if not value or len(value) > m.NAME_LEN:
         raise InvalidInput(field, f"must be 1 to {m.NAME_LEN} characters, got {len(value)}")
-    return value
+    return _storable(field, value)
 
 
 def _page(limit: int, offset: int) -> None:
     if not 1 <= limit <= 1000:
         raise InvalidInput("limit", f"{limit} must be in [1, 1000]")
-    if offset < 0:
-        raise InvalidInput("offset", f"{offset} must be >= 0")
+    if not 0 <= offset <= MAX_OFFSET:
+        raise InvalidInput("offset", f"{offset} must be in [0, {MAX_OFFSET}]")
 
 
 def _vehicle_record(row: m.Vehicle) -> VehicleRecord:
@@ -216,10 +232,55 @@ def _prior_record(row: m.PriorRequest) -> PriorRecord:
     )
 
 
+def _file_name(artifact: m.LibraryArtifact) -> str:
+    """The artifact's bundle file name. Versions before names were checked stored any name a manifest
+    gave, such as ``/etc/x`` or ``../x``, which exporting would write outside the bundle: refused."""
+    try:
+        return check_file_name(artifact.name)
+    except BundleError as exc:
+        raise CorruptArtifactError(
+            artifact.sha256,
+            f"library {artifact.library_version}: {exc}; stored before file names were checked, never "
+            "exported or served: publish a bundle without it",
+        ) from None
+
+
+def _bound(key_id: str) -> Select[str]:
+    """The ids of the vehicles bound to a key, as a subquery."""
+    return select(m.ApiKeyVehicle.vehicle_id).where(m.ApiKeyVehicle.api_key_id == key_id)
+
+
+def _is_bound(session: Session, key_id: str, vehicle_id: str) -> bool:
+    return session.get(m.ApiKeyVehicle, (key_id, vehicle_id)) is not None
+
+
+def _bind(session: Session, key: m.ApiKey, vehicle_ids: Iterable[str]) -> None:
+    """Bind the vehicles (each must exist) to a key with the vehicle scope, leaving existing bindings."""
+    wanted = set(vehicle_ids)
+    if wanted and "vehicle" not in key.scopes:
+        raise InvalidInput("vehicles", f"key {key.id} has scopes {key.scopes}: only a vehicle key is bound")
+    for vehicle_id in sorted(wanted):
+        if session.get(m.Vehicle, _storable("vehicle_id", vehicle_id)) is None:
+            raise NotFound("vehicle", vehicle_id)
+        if not _is_bound(session, key.id, vehicle_id):
+            session.add(m.ApiKeyVehicle(api_key_id=key.id, vehicle_id=vehicle_id))
+
+
 def _descriptor_table(bundle: Bundle) -> Any | None:
     if f"{DESCRIPTOR_DOCUMENT}.json" not in bundle.manifest.files:
         return None
-    return bundle.document(DESCRIPTOR_DOCUMENT)
+    try:
+        return bundle.document(DESCRIPTOR_DOCUMENT)
+    except RecursionError:  # json.loads recurses once per nesting level
+        raise InvalidInput(f"{DESCRIPTOR_DOCUMENT}.json", "nests its JSON too deeply") from None
+
+
+def _strict_json(field: str, document: Any) -> None:
+    """Refuse NaN and Infinity, which Python's json reads and writes and PostgreSQL's json refuses."""
+    try:
+        json.dumps(document, allow_nan=False)
+    except ValueError as exc:
+        raise InvalidInput(field, f"is not strict JSON: {exc}") from None
 
 
 class Registry:
@@ -252,9 +313,15 @@ class Registry:
     # --- vehicles ---------------------------------------------------------------------------
 
     def create_vehicle(
-        self, vehicle_id: str, name: str, configuration: VehicleConfig | None = None
+        self,
+        vehicle_id: str,
+        name: str,
+        configuration: VehicleConfig | None = None,
+        *,
+        bind_key: str | None = None,
     ) -> VehicleRecord:
-        """Register a vehicle; ``vehicle_id`` is URL-safe: letters, digits, '.', '_', '-' (64 at most)."""
+        """Register a vehicle (bound to the vehicle key ``bind_key`` in the same transaction, when given);
+        ``vehicle_id`` is URL-safe: letters, digits, '.', '_', '-' (64 at most)."""
         if not _VEHICLE_ID.match(vehicle_id):
             raise InvalidInput(
                 "vehicle_id", f"{vehicle_id!r} must be 1-64 of A-Z a-z 0-9 . _ - starting alphanumeric"
@@ -266,19 +333,32 @@ class Registry:
             if session.get(m.Vehicle, vehicle_id) is not None:
                 raise Conflict(duplicate)
             session.add(row)
+            if bind_key is not None:
+                session.flush()  # the vehicle's row before the binding that refers to it
+                key = session.get(m.ApiKey, bind_key)
+                if key is None:
+                    raise NotFound("api key", bind_key)
+                _bind(session, key, [vehicle_id])
         return _vehicle_record(row)
 
-    def get_vehicle(self, vehicle_id: str) -> VehicleRecord:
+    def get_vehicle(self, vehicle_id: str, *, visible_to: str | None = None) -> VehicleRecord:
+        """A vehicle; with ``visible_to`` (a key id), NotFound unless it is bound to that key, as if it
+        did not exist."""
         with self._read() as session:
-            row = session.get(m.Vehicle, vehicle_id)
-            if row is None:
+            row = session.get(m.Vehicle, _storable("vehicle_id", vehicle_id))
+            if row is None or (visible_to is not None and not _is_bound(session, visible_to, vehicle_id)):
                 raise NotFound("vehicle", vehicle_id)
             return _vehicle_record(row)
 
-    def list_vehicles(self, *, limit: int = 100, offset: int = 0) -> list[VehicleRecord]:
-        """Vehicles in order of registration."""
+    def list_vehicles(
+        self, *, limit: int = 100, offset: int = 0, visible_to: str | None = None
+    ) -> list[VehicleRecord]:
+        """Vehicles in order of registration; with ``visible_to`` (a key id), those bound to that key."""
         _page(limit, offset)
-        query = select(m.Vehicle).order_by(m.Vehicle.created_at, m.Vehicle.id).limit(limit).offset(offset)
+        query = select(m.Vehicle)
+        if visible_to is not None:
+            query = query.where(m.Vehicle.id.in_(_bound(visible_to)))
+        query = query.order_by(m.Vehicle.created_at, m.Vehicle.id).limit(limit).offset(offset)
         with self._read() as session:
             return [_vehicle_record(row) for row in session.scalars(query)]
 
@@ -292,15 +372,18 @@ class Registry:
 
         Idempotent: a version already present is left as it is (its first provenance and metrics kept;
         the version hashes the files, so the content is the same) and ``created`` is False; its blobs
-        are re-put, which repairs any that were corrupted. A publish that fails leaves no row; blobs it
-        already stored stay, unreferenced and harmless (content-addressed: a later publish reuses them).
+        are re-put, which repairs any that were corrupted. A publish that fails leaves no row, and removes
+        the blobs it stored unless another publish is under way (which may share them): then
+        :meth:`collect_garbage` does, as it does for a publish that was killed.
         """
         bundle = Bundle.open(bundle_dir)
         manifest = bundle.manifest
+        _storable("manifest.preset", manifest.preset, m.NAME_LEN)
+        _storable("manifest.config_digest", manifest.config_digest, m.NAME_LEN)
         descriptors = _descriptor_table(bundle)
-        for name in manifest.files:
-            self.store.put(bundle.file_bytes(name))
-
+        _strict_json("manifest.metrics", manifest.metrics)
+        _strict_json("manifest.provenance", manifest.provenance)
+        _strict_json(f"{DESCRIPTOR_DOCUMENT}.json", descriptors)
         race = f"library {manifest.version} was published concurrently"
 
         def publish() -> Published:
@@ -333,9 +416,44 @@ class Registry:
                 return Published(library=_library_record(row, self._active_version(session)), created=created)
 
         try:
-            return publish()
-        except Conflict:  # a concurrent publish or switch won a unique-key race; a retry sees its rows
-            return publish()
+            with self.store.locked(exclusive=False):  # the blobs are unreferenced until the commit
+                for name in manifest.files:
+                    self.store.put(bundle.file_bytes(name))
+                try:
+                    return publish()
+                except Conflict:  # a concurrent publish or switch won a unique-key race
+                    return publish()  # a retry sees its rows
+        except BaseException:
+            # Best effort: the publish's own error is the one to raise; collect_garbage removes the rest.
+            with suppress(Exception):
+                self._remove_unreferenced({entry.sha256 for entry in manifest.files.values()}, wait=False)
+            raise
+
+    def collect_garbage(self, *, dry_run: bool = False) -> list[tuple[str, int]]:
+        """Remove (unless ``dry_run``) every blob no library refers to, left by publishes that failed
+        while another was under way or were killed; returns each one's sha256 and size in bytes.
+        Publishes wait meanwhile, so none of the blobs a publish has stored but not committed goes."""
+        return self._remove_unreferenced(None, dry_run=dry_run)
+
+    def _remove_unreferenced(
+        self, candidates: Collection[str] | None, *, wait: bool = True, dry_run: bool = False
+    ) -> list[tuple[str, int]]:
+        """Remove those of ``candidates`` (None: all blobs) that no library refers to, holding the store's
+        lock exclusively; without ``wait``, nothing when a publish holds it."""
+        with self.store.locked(exclusive=True, wait=wait) as held:
+            if not held:
+                return []
+            with self._read() as session:
+                referenced = set(session.scalars(select(m.LibraryArtifact.sha256).distinct()))
+            orphans = [
+                (sha256, size)
+                for sha256, size in self.store.blobs()
+                if sha256 not in referenced and (candidates is None or sha256 in candidates)
+            ]
+            if not dry_run:
+                for sha256, _size in orphans:
+                    self.store.remove(sha256)
+        return orphans
 
     def get_library(self, version: str) -> LibraryRecord:
         """A library by its version or a unique prefix of it (8 hex characters at least)."""
@@ -408,7 +526,9 @@ class Registry:
                 select(m.LibraryArtifact).where(m.LibraryArtifact.library_version == row.version)
             ).all()
             manifest = BundleManifest.model_validate(row.manifest)
-        return BundleFiles(manifest=manifest, files={a.name: self.store.get(a.sha256) for a in artifacts})
+        return BundleFiles(
+            manifest=manifest, files={_file_name(a): self.store.get(a.sha256) for a in artifacts}
+        )
 
     def export_bundle(self, version: str, dest: str | os.PathLike[str]) -> Path:
         """Write a library back as a bundle directory ``dest`` (which must not exist), atomically;
@@ -430,7 +550,7 @@ class Registry:
         return target
 
     def _library_row(self, session: Session, version: str) -> m.Library:
-        row = session.get(m.Library, version)
+        row = session.get(m.Library, _storable("version", version))
         if row is not None:
             return row
         if _MIN_PREFIX <= len(version) < m.SHA256_LEN and _HEX.match(version):
@@ -522,24 +642,47 @@ class Registry:
                 if key is not None and session.get(model, key) is None:
                     raise NotFound(what, key)
 
-    def get_prior(self, request_id: str) -> PriorRecord:
+    def get_prior(self, request_id: str, *, visible_to: str | None = None) -> PriorRecord:
+        """A prior request; with ``visible_to`` (a key id), NotFound unless that key made it or it is
+        for a vehicle bound to that key, as if it did not exist."""
         with self._read() as session:
-            row = session.get(m.PriorRequest, request_id)
-            if row is None:
+            row = session.get(m.PriorRequest, _storable("request_id", request_id))
+            if row is None or not (
+                visible_to is None
+                or row.api_key_id == visible_to
+                or (row.vehicle_id is not None and _is_bound(session, visible_to, row.vehicle_id))
+            ):
                 raise NotFound("prior request", request_id)
             return _prior_record(row)
 
     def list_priors(
-        self, *, vehicle_id: str | None = None, limit: int = 100, offset: int = 0
+        self,
+        *,
+        vehicle_id: str | None = None,
+        limit: int = 100,
+        offset: int = 0,
+        visible_to: str | None = None,
     ) -> list[PriorRecord]:
-        """Prior requests, newest first; with ``vehicle_id``, that vehicle's history (NotFound if unknown)."""
+        """Prior requests, newest first; with ``vehicle_id``, that vehicle's history (NotFound if unknown).
+        With ``visible_to`` (a key id): those that key made or that are for vehicles bound to it, and a
+        ``vehicle_id`` not bound to it is NotFound."""
         _page(limit, offset)
         query = select(m.PriorRequest)
         with self._read() as session:
             if vehicle_id is not None:
-                if session.get(m.Vehicle, vehicle_id) is None:
+                if session.get(m.Vehicle, _storable("vehicle_id", vehicle_id)) is None or (
+                    visible_to is not None and not _is_bound(session, visible_to, vehicle_id)
+                ):
                     raise NotFound("vehicle", vehicle_id)
+                # A bound vehicle's whole history is the key's to read, whoever requested it.
                 query = query.where(m.PriorRequest.vehicle_id == vehicle_id)
+            elif visible_to is not None:
+                query = query.where(
+                    or_(
+                        m.PriorRequest.api_key_id == visible_to,
+                        m.PriorRequest.vehicle_id.in_(_bound(visible_to)),
+                    )
+                )
             query = (
                 query.order_by(m.PriorRequest.created_at.desc(), m.PriorRequest.id)
                 .limit(limit)
@@ -549,9 +692,12 @@ class Registry:
 
     # --- API keys -----------------------------------------------------------------------------
 
-    def create_api_key(self, name: str, scopes: Iterable[str]) -> tuple[str, str]:
-        """A new key with ``scopes`` (from SCOPES): returns ``(key_id, token)``. Only the token's sha256
-        is stored, so the token can be shown this once and never again."""
+    def create_api_key(
+        self, name: str, scopes: Iterable[str], vehicles: Iterable[str] = ()
+    ) -> tuple[str, str]:
+        """A new key with ``scopes`` (from SCOPES), bound to ``vehicles`` (which must exist; vehicle keys
+        only): returns ``(key_id, token)``. Only the token's sha256 is stored, so the token can be shown
+        this once and never again."""
         wanted = sorted(set(scopes))
         unknown = [s for s in wanted if s not in SCOPES]
         if not wanted or unknown:
@@ -563,7 +709,36 @@ class Registry:
         )
         with self._writing("api key id collision; create it again") as session:
             session.add(row)
+            session.flush()  # the key's row before the bindings that refer to it
+            _bind(session, row, vehicles)
         return key_id, token
+
+    def bind_vehicle(self, key_id: str, vehicle_id: str) -> None:
+        """Let the vehicle key ``key_id`` act for ``vehicle_id`` (both must exist); again, a no-op."""
+        with self._writing("bound concurrently; bind again") as session:
+            key = session.get(m.ApiKey, _storable("key_id", key_id))
+            if key is None:
+                raise NotFound("api key", key_id)
+            _bind(session, key, [vehicle_id])
+
+    def unbind_vehicle(self, key_id: str, vehicle_id: str) -> bool:
+        """Stop ``key_id`` acting for ``vehicle_id``; False if it was not bound. Its past priors stay."""
+        with self._write.begin() as session:
+            row = session.get(
+                m.ApiKeyVehicle, (_storable("key_id", key_id), _storable("vehicle_id", vehicle_id))
+            )
+            if row is not None:
+                session.delete(row)
+            return row is not None
+
+    def is_bound(self, key_id: str, vehicle_id: str) -> bool:
+        with self._read() as session:
+            return _is_bound(session, key_id, _storable("vehicle_id", vehicle_id))
+
+    def bound_vehicles(self, key_id: str) -> list[str]:
+        """The ids of the vehicles bound to a key, sorted."""
+        with self._read() as session:
+            return sorted(session.scalars(_bound(_storable("key_id", key_id))))
 
     def authenticate(self, token: str) -> ApiKeyRecord | None:
         """The key a token belongs to, or None if it is malformed, unknown, wrong or revoked."""
@@ -579,7 +754,7 @@ class Registry:
     def revoke_api_key(self, key_id: str) -> ApiKeyRecord:
         """Revoke a key (it authenticates no more); revoking twice keeps the first time."""
         with self._write.begin() as session:
-            row = session.get(m.ApiKey, key_id)
+            row = session.get(m.ApiKey, _storable("key_id", key_id))
             if row is None:
                 raise NotFound("api key", key_id)
             if row.revoked_at is None:

@@ -1,24 +1,27 @@
 """The active library's prior engine, loaded once per version and swapped atomically.
 
 Requests read one immutable :class:`Loaded` (a single attribute read, so a request never mixes two
-libraries). A switch through this process's API installs the new engine at once; a switch made by
-another worker or process is noticed within ``check_s`` seconds by the next request.
+libraries). A switch through this process's API is served by this process from its response on; a
+switch made by another worker or process is noticed within ``check_s`` seconds by the next request.
+During those seconds other workers still serve the library active before the switch, never one that
+was not active at some point. Concurrent switches through one process end with it serving the
+registry's last word (:meth:`ActiveLibrary.install` reads it back).
 """
 
 from __future__ import annotations
 
 import logging
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 from fleet_registry import Registry
+from fleet_registry.scratch import locked_temp_dir
 from vertiakd.bundle import Bundle
 from vertiakd.prior import PriorEngine
 
 log = logging.getLogger("server")
+LOAD_PREFIX = "vertiakd-library-"  # temp folders of library loads (a killed process's: removed on start)
 
 
 @dataclass(frozen=True)
@@ -38,12 +41,21 @@ class ActiveLibrary:
 
     def load(self, version: str) -> PriorEngine:
         """An engine for a published library, from its verified files (BundleError if unusable)."""
-        with tempfile.TemporaryDirectory(prefix="vertiakd-library-") as tmp:
-            path = self._registry.export_bundle(version, Path(tmp) / "bundle")
+        with locked_temp_dir(LOAD_PREFIX) as tmp:
+            path = self._registry.export_bundle(version, tmp / "bundle")
             return PriorEngine.from_bundle(Bundle.open(path))
 
     def install(self, version: str, engine: PriorEngine) -> None:
+        """Serve ``engine`` for ``version``, just made active in the registry by this process, unless a
+        concurrent switch has been committed since: then the next request refreshes. Read back under the
+        lock, so of two switches racing through this process the one committed last is served (without
+        it, the first switch's late install could serve its library until the next check)."""
         with self._lock:
+            active = self._registry.active_library()
+            if active is None or active.version != version:
+                self._checked = float("-inf")
+                log.info("library %s was switched away from before it was installed", version)
+                return
             self._loaded = Loaded(version, engine)
             self._checked = time.monotonic()
             self.error = None

@@ -1,35 +1,49 @@
 """``create_app(settings) -> FastAPI``: the fleet server. ``uvicorn --factory server.app:create_app``
 (what ``vertiakd serve`` runs) builds it from the environment.
 
-The lifespan opens the registry (upgrading its schema) and loads the active library's prior engine
-once; routes under ``/v1`` (OpenAPI at ``/docs``), probes and metrics at the root.
+The lifespan opens the registry (upgrading its schema), removes what killed processes left behind and
+loads the active library's prior engine once; routes under ``/v1`` (OpenAPI at ``/docs``), probes and
+metrics at the root.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import tempfile
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 import torch
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 from starlette.formparsers import MultiPartParser
 
-from fleet_registry import open_registry
-from server.active import ActiveLibrary
+from fleet_registry import Registry, open_registry
+from fleet_registry.scratch import remove_abandoned
+from server.active import LOAD_PREFIX, ActiveLibrary
 from server.errors import install_error_handlers
 from server.limits import BodyLimit, RequestLimits
 from server.metrics import Metrics, MetricsMiddleware
 from server.routes import descriptors, health, libraries, priors, vehicles
+from server.routes.libraries import PUBLISH_PREFIX
 from server.settings import Settings
 from vertiakd import __version__
 from vertiakd.api import API_PREFIX
 from vertiakd.heap import retain_heap
 
 log = logging.getLogger("server")
+
+
+def _remove_what_killed_processes_left(registry: Registry) -> None:
+    """Remove what killed processes left: partial blobs in the artifact store, upload and library-load
+    folders in the temp dir. Their locks tell (fleet_registry.scratch): other live workers keep theirs."""
+    temp = Path(tempfile.gettempdir())
+    folders = [path for prefix in (PUBLISH_PREFIX, LOAD_PREFIX) for path in temp.glob(f"{prefix}*")]
+    for path, size in [*registry.store.remove_abandoned(), *remove_abandoned(folders)]:
+        log.warning("removed %s (%d bytes), left by a process that was killed", path, size)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -47,6 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.retain_heap and not retain_heap():
             log.info("retain_heap: malloc is not glibc's, left as it is")
         registry = await run_in_threadpool(open_registry, settings.registry_url, settings.artifact_dir)
+        await run_in_threadpool(_remove_what_killed_processes_left, registry)
         active = ActiveLibrary(registry, settings.active_check_s)
         await run_in_threadpool(active.refresh)
         app.state.registry = registry

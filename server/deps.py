@@ -1,9 +1,18 @@
 """Dependency aliases for the routes: the settings, the registry, the active library and API keys.
 
 Keys come in the ``X-API-Key`` header; the registry stores only their hashes and compares in constant
-time. Scopes: ``vehicle`` requests priors and registers vehicles, ``admin`` publishes and switches
-libraries (and registers vehicles); any valid key reads. 401 without a key or with a bad or revoked
-one, 403 with a valid key that lacks the scope.
+time. Scopes:
+
+- ``vehicle``: registers vehicles (each one it registers is bound to it) and requests priors, for the
+  vehicles bound to it only (``vertiakd keys create --vehicle``, ``vertiakd keys bind``) or for none;
+  it reads those vehicles and the priors it made or that are for them.
+- ``operator``: reads every vehicle and every prior; writes nothing.
+- ``admin``: publishes and switches libraries, and may do all the others may, for any vehicle.
+
+Libraries, descriptors and bundles are for any valid key, and for none with
+``VERTIAKD_ALLOW_UNAUTHENTICATED_READS``; vehicles and prior history always need a key. 401 without a
+key or with a bad or revoked one, 403 with a valid key that lacks the scope or acts for a vehicle not
+bound to it; a vehicle or prior the key may not read is 404, as if it did not exist.
 """
 
 from __future__ import annotations
@@ -55,6 +64,20 @@ ActiveDep = Annotated[ActiveLibrary, Depends(get_active)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 # The threads priors compute on (Settings.prior_slots of them; see create_app).
 PriorPoolDep = Annotated[ThreadPoolExecutor, Depends(get_prior_pool)]
+
+
+async def refuse_empty_fields(request: Request) -> None:
+    """422 for a form field sent empty: FastAPI reads one as left out, and ``config=`` would silently
+    give an unconditional prior. The form is the one FastAPI already parsed (Starlette caches it)."""
+    for name, value in (await request.form()).multi_items():
+        if value == "":
+            raise ApiProblem(
+                422, "invalid_request", f"{name}: is empty; leave the field out instead", field=name
+            )
+
+
+# After the key's dependency in a route's parameters: a request without the right key learns nothing.
+FilledFormDep = Annotated[None, Depends(refuse_empty_fields)]
 
 
 async def get_engine(active: ActiveDep) -> Loaded:
@@ -120,8 +143,17 @@ def require_scope(*scopes: str) -> Callable[[Registry, str | None], ApiKeyRecord
 
 
 AdminKeyDep = Annotated[ApiKeyRecord, Depends(require_scope("admin"))]
-VehicleKeyDep = Annotated[ApiKeyRecord, Depends(require_scope("vehicle"))]
-RegisterKeyDep = Annotated[ApiKeyRecord, Depends(require_scope("vehicle", "admin"))]
+VehicleKeyDep = Annotated[ApiKeyRecord, Depends(require_scope("vehicle"))]  # admin keys too
+
+
+def viewer(registry: RegistryDep, token: TokenDep) -> str | None:
+    """Whose vehicles and prior history a request may read: None for all (an operator or admin key),
+    else the vehicle key's id. Always needs a key: ``allow_unauthenticated_reads`` does not cover them."""
+    key = authenticate(registry, token)
+    return None if key.has_scope("operator") else key.id
+
+
+ViewerDep = Annotated[str | None, Depends(viewer)]
 
 
 def reader(settings: SettingsDep, registry: RegistryDep, token: TokenDep) -> ApiKeyRecord | None:

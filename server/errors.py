@@ -112,7 +112,11 @@ async def _corrupt_artifact(_request: Request, exc: Exception) -> JSONResponse:
 
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error in %s %s", request.method, request.url.path, exc_info=exc)
-    return problem_response(500, "internal_error", "the server failed; its log says why")
+    # Starlette re-raises the error once this response is sent, and uvicorn then drops the connection:
+    # the header tells the client not to send its next request on it.
+    return problem_response(
+        500, "internal_error", "the server failed; its log says why", headers={"Connection": "close"}
+    )
 
 
 def install_error_handlers(app: FastAPI) -> None:

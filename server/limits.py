@@ -4,19 +4,48 @@ response starts.
 
 An over-limit body raises :class:`ApiProblem` 413 from ``receive``: FastAPI passes HTTP errors raised
 while it parses a body through to the error handlers, so the client gets the usual JSON naming the
-field. A timeout answers 408 while the body is still arriving (a slow client) and 503 after; the work
-itself cannot be interrupted (a thread keeps running), so its late response is dropped.
+field. A timeout answers 408 while the body is still arriving (a slow client) and 503 after. A thread
+cannot be interrupted, so a route with lasting effects asks the request's :class:`Outcome` (in
+``request.state.outcome``) whether it may still commit them: work still queued when the timeout
+answered is skipped, and work that finishes after it records nothing.
 """
 
 from __future__ import annotations
 
 import asyncio
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.errors import ApiProblem, problem_response
+
+
+class Outcome:
+    """Which comes first for one request: the route committing its effects, or the timeout's answer.
+    Decided once, under a lock, so a client that got 503 never finds the effect recorded."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._decided: str | None = None
+
+    def _decide(self, what: str) -> bool:
+        with self._lock:
+            self._decided = self._decided or what
+            return self._decided == what
+
+    def commit(self) -> bool:
+        """For the route, just before its effects: False once the timeout has answered."""
+        return self._decide("committed")
+
+    def abandon(self) -> bool:
+        """For the timeout: False once the route has committed (its response is then due)."""
+        return self._decide("abandoned")
+
+    @property
+    def abandoned(self) -> bool:
+        return self._decided == "abandoned"
 
 
 @dataclass(frozen=True)
@@ -80,11 +109,15 @@ class RequestLimits:
                 started = True
             await send(message)
 
+        outcome = Outcome()
+        scope.setdefault("state", {})["outcome"] = outcome
         task = asyncio.ensure_future(self.app(scope, limited_receive, guarded_send))
         try:
             done, _ = await asyncio.wait({task}, timeout=self.timeout_s)
-            if not done and started:
-                await task  # the response is under way: a long download is not a hung request
+            if not done and (started or not outcome.abandon()):
+                # The response is under way (a long download is not a hung request), or the route has
+                # committed its effects: the client gets the answer that matches them.
+                await task
                 return
         except asyncio.CancelledError:
             task.cancel()

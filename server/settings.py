@@ -27,11 +27,11 @@ class Settings(BaseSettings):
     port: int = Field(default=8000, ge=0, le=65535)
     workers: int = Field(default=1, ge=1)
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
-    # How priors share the cores: at most prior_slots compute at once (further requests wait for a
-    # slot), each on torch_threads threads. Slots x threads should not exceed the cores: with two
-    # 2-thread priors at once on 2 cores, OpenMP's waiting threads made each about 5x slower. By default
-    # a lone request gets up to 4 cores (on 2 cores: POST /v1/priors p50 50 -> 42 ms, bench.server)
-    # and the cores are shared out in slots of that size.
+    # How priors share the cores: at most prior_slots read their log and compute at once (further
+    # requests wait for a slot), each on torch_threads threads. Slots x threads should not exceed the
+    # cores: with two 2-thread priors at once on 2 cores, OpenMP's waiting threads made each about 5x
+    # slower. By default a lone request gets up to 4 cores (on 2 cores: POST /v1/priors p50 50 -> 42 ms,
+    # bench.server) and the cores are shared out in slots of that size.
     torch_threads: int = Field(default_factory=lambda: min(os.cpu_count() or 1, 4), ge=1)
     prior_slots: int = Field(
         default_factory=lambda data: max(1, (os.cpu_count() or 1) // data["torch_threads"]),

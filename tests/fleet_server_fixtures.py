@@ -4,10 +4,17 @@ one API key per role and, unless asked otherwise, an active library. Loaded by t
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -107,7 +114,7 @@ class Fleet:
     url: str
     registry: Any
     settings: Any
-    keys: dict[str, str]  # role -> token: admin, vehicle, both, revoked
+    keys: dict[str, str]  # role -> token: admin, operator, vehicle, both, revoked
     key_ids: dict[str, str]
     bundles: list[Path] = field(default_factory=list)  # the libraries; the first is active by default
 
@@ -153,6 +160,7 @@ def make_fleet(tmp_path: Path, libraries: list[Path]) -> Iterator[Callable[..., 
         keys, ids = {}, {}
         for role, scopes in {
             "admin": ["admin"],
+            "operator": ["operator"],
             "vehicle": ["vehicle"],
             "both": ["admin", "vehicle"],
             "revoked": ["admin", "vehicle"],
@@ -188,6 +196,30 @@ def raw_log_bytes(log: Any, **replace: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def with_members(data: bytes, **members: bytes) -> bytes:
+    """A log file's bytes with npy members (``x=`` for ``x.npy``) replaced or added as given, unchecked."""
+    import io
+    import zipfile
+
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        contents = {info.filename: zf.read(info) for info in zf.infolist()}
+    contents.update({f"{name}.npy": member for name, member in members.items()})
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for name, member in contents.items():
+            zf.writestr(name, member)
+    return buf.getvalue()
+
+
+def npy_header(descr: str, shape: tuple[int, ...]) -> bytes:
+    """An npy file that is its header alone: it declares an array of ``descr`` and ``shape``, holds none."""
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": descr, "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
 def post_prior(client: httpx.Client, log: Any, **fields: str) -> httpx.Response:
     """POST /v1/priors with a Log (or raw bytes) as the ``log`` file and ``fields`` as form fields."""
     from vertiakd.logs import log_bytes
@@ -220,3 +252,51 @@ def assert_error(response: httpx.Response, status: int, error: str, field: str |
     assert (body["error"], body["field"]) == (error, field), body
     assert body["detail"]
     return body
+
+
+def list_in_manifest(bundle_dir: Path, name: str, data: bytes) -> None:
+    """Make the bundle's manifest list ``name`` as a file of ``data`` too (with the version to match),
+    the way a hand-made manifest can name any path."""
+    path = bundle_dir / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["files"][name] = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+    table = "\n".join(f"{n}:{manifest['files'][n]['sha256']}" for n in sorted(manifest["files"]))
+    manifest["version"] = hashlib.sha256(table.encode()).hexdigest()
+    path.write_text(json.dumps(manifest))
+
+
+STALLED_WRITER_BYTES = 700_000  # what the writer of ``stalled_writer`` has written when it stalls
+_STALLED_WRITER = """
+import os, sys, time
+from fleet_registry.scratch import locked_temp_dir
+from fleet_registry.store import ArtifactStore
+
+def stall(_fd):
+    print("written", flush=True)
+    time.sleep(600)
+
+os.fsync = stall  # the blob is written; the rename would come after the fsync
+with locked_temp_dir(sys.argv[2]) as folder:
+    (folder / "bundle.tar").write_bytes(b"part of an upload")
+    ArtifactStore(sys.argv[1]).put(b"partial" * 100_000)
+"""
+
+
+@contextmanager
+def stalled_writer(artifact_dir: Path, temp_dir: Path, folder_prefix: str) -> Iterator[None]:
+    """A process that has a temp folder ``folder_prefix*`` in ``temp_dir`` and has written a blob's temp
+    file in ``artifact_dir``, as a publish does, and stalls before the rename; SIGKILLed as the context
+    exits."""
+    writer = subprocess.Popen(
+        [sys.executable, "-c", _STALLED_WRITER, str(artifact_dir), folder_prefix],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).parents[1],
+        env={**os.environ, "TMPDIR": str(temp_dir)},
+    )
+    try:
+        assert writer.stdout is not None and writer.stdout.readline() == "written\n"
+        yield
+    finally:
+        writer.send_signal(signal.SIGKILL)
+        writer.wait(timeout=30)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Mapping
@@ -31,7 +32,10 @@ from safetensors.torch import save as st_save
 BUNDLE_FORMAT = "vertiakd-bundle"
 BUNDLE_FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
-_NAME_CHARS = set("abcdefghijklmnopqrstuvwxyz0123456789_-")
+# A bundle file's name is what BundleWriter writes: <name>.safetensors or <name>.json, <name> 1-100 of
+# a-z 0-9 _ -. One path component that cannot be absolute, '..', hidden or hold a NUL, so no manifest
+# can name a file outside its bundle's folder and no archive member a path outside where it unpacks.
+_FILE_NAME = re.compile(r"[a-z0-9_-]{1,100}\.(safetensors|json)")
 
 
 class BundleError(ValueError):
@@ -68,9 +72,15 @@ def content_version(files: dict[str, FileEntry]) -> str:
     return sha256_bytes(table.encode())
 
 
-def _check_name(name: str) -> None:
-    if not name or not set(name) <= _NAME_CHARS:
-        raise BundleError(f"bundle entry name {name!r} must be lowercase letters, digits, '_' or '-'")
+def check_file_name(name: str) -> str:
+    """``name`` if it is a bundle file's name (and not the manifest's), else BundleError. Decided on the
+    name alone, before any file is looked at, so the answer tells nothing of what exists on disk."""
+    if name == MANIFEST or not _FILE_NAME.fullmatch(name):
+        raise BundleError(
+            f"{name[:120]!r}: not a bundle file name (plain file names only: <name>.safetensors or "
+            f"<name>.json, <name> 1-100 of a-z 0-9 _ -, not {MANIFEST})"
+        )
+    return name
 
 
 def _to_tensor(value: torch.Tensor | np.ndarray) -> torch.Tensor:
@@ -86,19 +96,19 @@ class BundleWriter:
 
     def add_tensors(self, name: str, tensors: Mapping[str, torch.Tensor | np.ndarray]) -> None:
         """A group of named tensors -> ``<name>.safetensors``."""
-        _check_name(name)
+        file = check_file_name(f"{name}.safetensors")
         if not tensors:
             raise BundleError(f"tensor group {name!r} is empty")
-        self._files[f"{name}.safetensors"] = st_save({k: _to_tensor(v) for k, v in sorted(tensors.items())})
+        self._files[file] = st_save({k: _to_tensor(v) for k, v in sorted(tensors.items())})
 
     def add_document(self, name: str, document: Any) -> None:
         """A JSON-serialisable object -> ``<name>.json`` (canonical: sorted keys)."""
-        _check_name(name)
+        file = check_file_name(f"{name}.json")
         try:
             text = json.dumps(document, sort_keys=True, indent=1, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise BundleError(f"document {name!r} is not JSON-serialisable: {exc}") from exc
-        self._files[f"{name}.json"] = text.encode()
+        self._files[file] = text.encode()
 
     def write(
         self,
@@ -169,6 +179,8 @@ class Bundle:
                 f"{MANIFEST}: unsupported format {manifest.format!r} v{manifest.format_version} "
                 f"(this code reads {BUNDLE_FORMAT!r} v{BUNDLE_FORMAT_VERSION})"
             )
+        for name in manifest.files:
+            check_file_name(name)
         if content_version(manifest.files) != manifest.version:
             raise BundleError(f"{MANIFEST}: version does not match the files table")
         data = {}
@@ -179,6 +191,8 @@ class Bundle:
             blob = file.read_bytes()
             if sha256_bytes(blob) != entry.sha256:
                 raise BundleError(f"{name}: content hash mismatch (corrupted or edited)")
+            if len(blob) != entry.bytes:  # the registry stores the size the manifest gives
+                raise BundleError(f"{name}: {len(blob)} bytes but {MANIFEST} says {entry.bytes}")
             data[name] = blob
         return cls(root, manifest, data)
 

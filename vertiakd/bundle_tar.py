@@ -3,7 +3,8 @@
 
 The archive is flat: ``manifest.json`` and every file the manifest lists, at the root, as regular
 files (``./name`` is read as ``name``, so ``tar -C BUNDLE_DIR -cf - .`` works). Packing is
-deterministic (sorted names, mtime 0): one version always gives the same bytes. Unpacking is strict:
+deterministic (sorted names, mtime 0): one version always gives the same bytes. Packing and unpacking
+take bundle file names only (:func:`~vertiakd.bundle.check_file_name`). Unpacking is strict:
 regular files with plain names only, no links or folders, a bounded total size (gzip-compressed
 archives are read too), nothing the manifest does not list; then :meth:`Bundle.open` verifies every
 hash. Failures raise :class:`~vertiakd.bundle.BundleError` naming the member at fault.
@@ -20,14 +21,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import IO
 
-from vertiakd.bundle import MANIFEST, Bundle, BundleError, BundleManifest
+from vertiakd.bundle import MANIFEST, Bundle, BundleError, BundleManifest, check_file_name
 
 DEFAULT_MAX_UNPACKED = 4 << 30  # bytes; a guard against archives that expand hugely
 
 
 def pack(manifest: BundleManifest, files: Mapping[str, bytes]) -> bytes:
     """The tar bytes of a bundle given its manifest and the bytes of every file it lists."""
-    members = {MANIFEST: manifest.model_dump_json(indent=1).encode(), **files}
+    members = {MANIFEST: manifest.model_dump_json(indent=1).encode()}
+    members.update((check_file_name(name), data) for name, data in files.items())
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w", format=tarfile.PAX_FORMAT) as tar:
         for name in sorted(members):
@@ -51,9 +53,7 @@ def _member_name(info: tarfile.TarInfo) -> str | None:
         return None
     if not info.isfile():
         raise BundleError(f"{info.name}: only regular files belong in a bundle archive")
-    if not name or "/" in name or "\\" in name or name.startswith("."):
-        raise BundleError(f"{info.name}: bundle archive members must be plain file names at the root")
-    return name
+    return name if name == MANIFEST else check_file_name(name)
 
 
 def unpack(

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 # --- State, control and time contract (DESIGN.md "Contracts") ---------------------------------
 DT = 0.1  # s, control and recording period (10 Hz)
@@ -45,6 +44,11 @@ SIM_RANGES: dict[str, tuple[float, float]] = {
 }
 
 
+# The largest entry any configuration may hold: a vehicle of ten times the nominal mass or stiffness, or
+# a friction coefficient of ten, is no vehicle; far larger values overflow the embeddings' float32.
+CONFIG_MAX = 10.0
+
+
 class ConfigRangeError(ValueError):
     """A vehicle configuration entry lies outside the simulator's ranges."""
 
@@ -52,20 +56,15 @@ class ConfigRangeError(ValueError):
 class VehicleConfig(BaseModel):
     """Physical configuration c = [mass_scale, tire_friction, spring_scale] of one vehicle."""
 
-    model_config = ConfigDict(frozen=True)
+    model_config = ConfigDict(frozen=True, allow_inf_nan=False)
 
     mass_scale: float = Field(
-        gt=0, description="vehicle mass / nominal vehicle mass (a payload on the sprung chassis)"
+        gt=0,
+        le=CONFIG_MAX,
+        description="vehicle mass / nominal vehicle mass (a payload on the sprung chassis)",
     )
-    tire_friction: float = Field(gt=0, description="tyre friction coefficient")
-    spring_scale: float = Field(gt=0, description="suspension stiffness / nominal stiffness")
-
-    @field_validator("mass_scale", "tire_friction", "spring_scale")
-    @classmethod
-    def _finite(cls, value: float) -> float:
-        if not math.isfinite(value):
-            raise ValueError("must be finite")
-        return value
+    tire_friction: float = Field(gt=0, le=CONFIG_MAX, description="tyre friction coefficient")
+    spring_scale: float = Field(gt=0, le=CONFIG_MAX, description="suspension stiffness / nominal stiffness")
 
     @classmethod
     def parse(cls, text: str) -> VehicleConfig:

@@ -19,7 +19,9 @@ field          dtype     shape            meaning
 ``metadata``   uint8     (bytes,)         UTF-8 JSON of :class:`LogMeta`
 =============  ========  ===============  ==========================================================
 
-:func:`read_log` validates everything and raises :class:`LogFormatError` naming the field at fault.
+:func:`read_log` validates everything and raises :class:`LogFormatError` naming the field at fault; it
+checks every member's npy header before it decompresses an array, so a file is refused by the dtypes,
+shapes and size it declares without costing that size in memory.
 """
 
 from __future__ import annotations
@@ -28,11 +30,14 @@ import copy
 import io
 import itertools
 import json
+import math
 import os
+import struct
 import tempfile
 import zipfile
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import IO, Any
@@ -44,7 +49,12 @@ from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, VehicleC
 
 LOG_FORMAT = "vertiakd-log"
 LOG_FORMAT_VERSION = 1
-DEFAULT_MAX_UNCOMPRESSED = 4 << 30  # bytes; a guard against compressed archives that expand hugely
+DEFAULT_MAX_UNCOMPRESSED = 4 << 30  # bytes; a guard against archives whose arrays declare huge shapes
+MAX_METADATA_BYTES = 1 << 20  # a log's JSON metadata; a few hundred bytes in practice
+MAX_DIRECTORY_BYTES = 64 << 10  # a log file's zip central directory, which lists its members
+# The zip end record: signature, two disk numbers, two entry counts, directory size and offset, comment
+# length.
+_END_RECORD = struct.Struct("<4s4H2LH")
 _ZERO_STATE_COLUMNS = (0, 1, 2, 5)  # x, y, z and yaw are reset to zero in the body frame
 
 
@@ -172,6 +182,29 @@ def _non_finite(arr: np.ndarray) -> np.ndarray:
     return ~np.isfinite(arr)
 
 
+def _check_layout(layout: Mapping[str, tuple[np.dtype, tuple[int, ...]]], patch_size: int) -> int:
+    """The rows of arrays of these dtypes and shapes (name -> (dtype, shape)) if they make a log of
+    patches of side ``patch_size``; else :class:`LogFormatError`. Decided on dtypes and shapes alone, so
+    a file's npy headers are checked before any array is read."""
+    n = None
+    for name, (kind, stored, trailing) in _ARRAY_SPECS.items():
+        dtype, shape = layout[name]
+        ok_kind = dtype.kind == kind if kind != "u1" else dtype == np.uint8
+        if kind == "i":
+            ok_kind = dtype.kind in "iu"
+        if not ok_kind:
+            raise _fail(name, f"wrong dtype {dtype}, expected {stored}")
+        want = trailing(patch_size)
+        if len(shape) != 1 + len(want) or tuple(shape[1:]) != want:
+            raise _fail(name, f"wrong shape {tuple(shape)}, expected (N, {', '.join(map(str, want))})")
+        if n is None:
+            n = shape[0]
+        elif shape[0] != n:
+            raise _fail(name, f"has {shape[0]} rows but x has {n}")
+    assert n is not None
+    return n
+
+
 def validate(log: Log) -> None:
     """Check dtypes, shapes, finiteness and the body-frame contract; raise :class:`LogFormatError`."""
     meta = log.meta
@@ -182,24 +215,13 @@ def validate(log: Log) -> None:
             "metadata.format_version",
             f"version {meta.format_version} is not supported (this reader reads {LOG_FORMAT_VERSION})",
         )
-    n = None
-    for name, (kind, _, trailing) in _ARRAY_SPECS.items():
-        arr = getattr(log, name)
+    arrays = log.arrays()
+    for name, arr in arrays.items():
         if not isinstance(arr, np.ndarray):
             raise _fail(name, f"must be a numpy array, got {type(arr).__name__}")
-        ok_kind = arr.dtype.kind == kind if kind != "u1" else arr.dtype == np.uint8
-        if kind == "i":
-            ok_kind = arr.dtype.kind in "iu"
-        if not ok_kind:
-            raise _fail(name, f"wrong dtype {arr.dtype}, expected {_ARRAY_SPECS[name][1]}")
-        want = trailing(meta.patch_size)
-        if arr.ndim != 1 + len(want) or tuple(arr.shape[1:]) != want:
-            raise _fail(name, f"wrong shape {tuple(arr.shape)}, expected (N, {', '.join(map(str, want))})")
-        if n is None:
-            n = arr.shape[0]
-        elif arr.shape[0] != n:
-            raise _fail(name, f"has {arr.shape[0]} rows but x has {n}")
-        if kind == _FLOAT and (bad := int(np.count_nonzero(_non_finite(arr)))):
+    _check_layout({name: (arr.dtype, arr.shape) for name, arr in arrays.items()}, meta.patch_size)
+    for name, (kind, _, _) in _ARRAY_SPECS.items():
+        if kind == _FLOAT and (bad := int(np.count_nonzero(_non_finite(arrays[name])))):
             raise _fail(name, f"contains {bad} NaN or Inf values")
     if np.abs(log.u).max(initial=0.0) > 1.0 + 1e-6:
         raise _fail("u", "controls must be normalised to [-1, 1]")
@@ -252,16 +274,43 @@ def log_bytes(log: Log) -> bytes:
     return buf.getvalue()
 
 
+def max_log_bytes(transitions: int, patch_size: int) -> int:
+    """The most bytes :func:`read_log` decompresses for a log of at most ``transitions`` rows of
+    ``patch_size`` patches in the stored dtypes: its arrays and the largest metadata it takes."""
+    row = sum(_nbytes(dtype, trailing(patch_size)) for _, dtype, trailing in _ARRAY_SPECS.values())
+    return transitions * row + MAX_METADATA_BYTES
+
+
 def read_log(
     source: str | os.PathLike[str] | bytes | IO[bytes],
     *,
     max_uncompressed_bytes: int = DEFAULT_MAX_UNCOMPRESSED,
 ) -> Log:
-    """Read and validate a log from a path, bytes or a binary file object.
+    """Read and validate a log from a path, bytes or a binary file object. Every member's npy header
+    (dtype, shape, rows, and their total bytes against ``max_uncompressed_bytes``) is checked before
+    any array but the metadata is decompressed.
 
     Raises:
         LogFormatError: the file is not a valid log; ``.field`` names what is wrong.
     """
+    with _archive(source) as zf:
+        meta, _ = _declared(zf, max_uncompressed_bytes)
+        # zipfile checks a member's CRC-32 once it is read to its end, and _declared made each member
+        # exactly its header and the data that declares: corruption is caught without a second pass.
+        arrays = {name: _read_array(zf, name) for name in _ARRAY_SPECS}
+    return Log(meta=meta, **arrays)
+
+
+def declared_transitions(source: IO[bytes]) -> int:
+    """The transitions a log file's headers declare, checked as :func:`read_log` checks them, without
+    decompressing any array: a log can be refused by its length before it costs its size in memory."""
+    with _archive(source) as zf:
+        return _declared(zf, DEFAULT_MAX_UNCOMPRESSED)[1]
+
+
+@contextmanager
+def _archive(source: str | os.PathLike[str] | bytes | IO[bytes]) -> Iterator[zipfile.ZipFile]:
+    """The log file as a zip archive; whatever makes it unreadable is ``LogFormatError("file", ...)``."""
     if isinstance(source, bytes | bytearray):
         if not source:
             raise _fail("file", "is empty")
@@ -277,50 +326,118 @@ def read_log(
         fh = source
         if fh.seek(0, io.SEEK_END) == 0:
             raise _fail("file", "is empty")
-        fh.seek(0)
+    _check_directory(fh)
+    fh.seek(0)
     try:
         with zipfile.ZipFile(fh) as zf:
-            total = sum(info.file_size for info in zf.infolist())
-            if total > max_uncompressed_bytes:
-                raise _fail("file", f"expands to {total} bytes, over the limit of {max_uncompressed_bytes}")
-        fh.seek(0)
-        # zipfile checks every member's CRC-32 as np.load reads it to the end, so corruption is caught
-        # here without decompressing the archive twice (that doubled the server's parse time).
-        with np.load(fh, allow_pickle=False) as npz:
-            contents = {k: npz[k] for k in npz.files}
+            yield zf
     except LogFormatError:
         raise
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+    # RuntimeError: an encrypted member; NotImplementedError: a compression zipfile lacks; ValueError:
+    # data that ends before its header's shape does.
+    except (
+        zipfile.BadZipFile,
+        zlib.error,
+        EOFError,
+        OSError,
+        RuntimeError,
+        NotImplementedError,
+        ValueError,
+    ) as exc:
         raise _fail("file", f"is not a readable .npz archive (truncated or not a log): {exc}") from exc
-    except ValueError as exc:
-        raise _fail("file", f"holds data that cannot be read without pickle: {exc}") from exc
-    if "metadata" not in contents:
-        raise _fail("metadata", "missing field")
+
+
+def _check_directory(fh: IO[bytes]) -> None:
+    """Refuse a zip whose end record declares a central directory over MAX_DIRECTORY_BYTES, or a zip64
+    one, before zipfile reads it: zipfile builds an object of about 500 bytes per member it lists, some
+    ten times the directory's size. A log's nine members take under 1 kB."""
+    end = fh.seek(0, io.SEEK_END)
+    fh.seek(max(0, end - _END_RECORD.size - 0xFFFF))  # the record, then a comment of up to 64 KiB
+    tail = fh.read()
+    at = tail.rfind(b"PK\x05\x06")
+    if at < 0 or at + _END_RECORD.size > len(tail):
+        return  # no end record: zipfile says so
+    size = _END_RECORD.unpack_from(tail, at)[5]
+    if tail[max(0, at - 20) : at].startswith(b"PK\x06\x07"):  # the zip64 locator, just before it
+        raise _fail("file", "is a zip64 archive; a log is not")
+    if size > MAX_DIRECTORY_BYTES:
+        raise _fail("file", f"lists {size} bytes of members, over the limit of {MAX_DIRECTORY_BYTES}")
+
+
+def _nbytes(dtype: np.dtype, shape: tuple[int, ...]) -> int:
+    return math.prod(shape) * dtype.itemsize
+
+
+_NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+
+
+def _header(zf: zipfile.ZipFile, name: str) -> tuple[np.dtype, tuple[int, ...]]:
+    """The dtype and shape that member ``name``'s npy header declares, read without its data."""
     try:
-        raw = json.loads(contents.pop("metadata").tobytes().decode())
+        info = zf.getinfo(f"{name}.npy")
+    except KeyError:
+        raise _fail(name, "missing field") from None
+    with zf.open(info) as fh:
+        try:
+            version = np.lib.format.read_magic(fh)
+            if version not in _NPY_HEADERS:
+                raise ValueError(f"npy format version {version} is not supported")
+            shape, _, dtype = _NPY_HEADERS[version](fh)
+        except ValueError as exc:
+            raise _fail(name, f"has no readable npy header: {exc}") from exc
+        held = info.file_size - fh.tell()
+    if dtype.hasobject:
+        raise _fail("file", "holds data that cannot be read without pickle")
+    if (declared := _nbytes(dtype, shape)) != held:
+        raise _fail(name, f"declares shape {shape} of {dtype} ({declared} bytes) but holds {held} bytes")
+    return dtype, shape
+
+
+def _declared(zf: zipfile.ZipFile, max_bytes: int) -> tuple[LogMeta, int]:
+    """The metadata and rows of the log in ``zf``, every array's header checked against them and the
+    bytes they declare against ``max_bytes``; no array but the metadata is decompressed."""
+    dtype, shape = _header(zf, "metadata")
+    if dtype != np.uint8 or len(shape) != 1:
+        raise _fail("metadata", f"must be UTF-8 JSON in a 1-D uint8 array, got {dtype} of shape {shape}")
+    if shape[0] > (limit := min(MAX_METADATA_BYTES, max_bytes)):
+        raise _fail("metadata", f"is {shape[0]} bytes, over the limit of {limit}")
+    meta = _parse_meta(_read_array(zf, "metadata").tobytes())
+    headers = {name: _header(zf, name) for name in _ARRAY_SPECS}
+    rows = _check_layout(headers, meta.patch_size)
+    total = shape[0] + sum(_nbytes(*header) for header in headers.values())
+    if total > max_bytes:
+        raise _fail("file", f"expands to {total} bytes, over the limit of {max_bytes}")
+    if rows == 0:
+        raise _fail("x", "the log contains no transitions")
+    return meta, rows
+
+
+def _read_array(zf: zipfile.ZipFile, name: str) -> np.ndarray:
+    with zf.open(f"{name}.npy") as fh:
+        return np.lib.format.read_array(fh, allow_pickle=False)
+
+
+def _parse_meta(raw: bytes) -> LogMeta:
+    try:
+        data = json.loads(raw.decode())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise _fail("metadata", f"is not UTF-8 JSON: {exc}") from exc
-    if not isinstance(raw, dict):
+    except RecursionError:  # json.loads recurses once per nesting level
+        raise _fail("metadata", "nests its JSON too deeply") from None
+    if not isinstance(data, dict):
         raise _fail("metadata", "must be a JSON object")
-    version = raw.get("format_version")
+    version = data.get("format_version")
     if version != LOG_FORMAT_VERSION:
         raise _fail(
             "metadata.format_version",
             f"version {version!r} is not supported (this reader reads {LOG_FORMAT_VERSION})",
         )
     try:
-        meta = LogMeta.model_validate(raw)
+        return LogMeta.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         where = ".".join(str(p) for p in err["loc"])
         raise _fail(f"metadata.{where}", err["msg"]) from exc
-    for name in _ARRAY_SPECS:
-        if name not in contents:
-            raise _fail(name, "missing field")
-    log = Log(meta=meta, **{k: contents[k] for k in _ARRAY_SPECS})
-    if len(log) == 0:
-        raise _fail("x", "the log contains no transitions")
-    return log
 
 
 def summarize(log: Log) -> dict[str, Any]:

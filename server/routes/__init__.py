@@ -4,6 +4,7 @@ from typing import Annotated, Any
 
 from fastapi import Query
 
+from fleet_registry import MAX_OFFSET
 from vertiakd.api import ErrorResponse
 
 # The error statuses a /v1 route may answer, each with the ErrorResponse body (for the OpenAPI page).
@@ -11,8 +12,8 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in {
         401: "no API key, or a bad or revoked one",
-        403: "the key lacks the scope",
-        404: "an id that names nothing",
+        403: "the key lacks the scope, or names a vehicle not bound to it",
+        404: "an id that names nothing, or nothing this key may read",
         409: "conflicts with the registry's state (e.g. no active library)",
         413: "request body over the limit",
         422: "invalid input; `field` names it",
@@ -20,4 +21,4 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 Limit = Annotated[int, Query(ge=1, le=1000, description="at most this many")]
-Offset = Annotated[int, Query(ge=0, description="skip this many")]
+Offset = Annotated[int, Query(ge=0, le=MAX_OFFSET, description="skip this many")]

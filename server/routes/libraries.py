@@ -10,15 +10,14 @@ stores it, in one registry transaction together with the activation when ``activ
 from __future__ import annotations
 
 import logging
-import tempfile
-from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Response, UploadFile, status
 
+from fleet_registry.scratch import locked_temp_dir
 from server.active import ActiveLibrary
 from server.convert import activation_out, library_out
-from server.deps import ActiveDep, AdminKeyDep, ReaderDep, RegistryDep, SettingsDep
+from server.deps import ActiveDep, AdminKeyDep, FilledFormDep, ReaderDep, RegistryDep, SettingsDep
 from server.errors import ApiProblem
 from server.routes import ERROR_RESPONSES, Limit, Offset
 from vertiakd import api, bundle_tar
@@ -30,6 +29,7 @@ router = APIRouter(prefix=f"{API_PREFIX}/libraries", tags=["libraries"])
 log = logging.getLogger("server")
 
 TAR_MEDIA_TYPE = "application/x-tar"
+PUBLISH_PREFIX = "vertiakd-publish-"  # temp folders of uploads (a killed process's: removed on start)
 
 
 def _engine_for(bundle: Bundle) -> PriorEngine:
@@ -60,6 +60,7 @@ def _engine_for_version(active: ActiveLibrary, version: str) -> PriorEngine:
 )
 def publish_library(
     key: AdminKeyDep,
+    _filled: FilledFormDep,
     settings: SettingsDep,
     registry: RegistryDep,
     active: ActiveDep,
@@ -67,10 +68,10 @@ def publish_library(
     bundle: Annotated[UploadFile, File(description="the bundle directory as a tar (gzip allowed)")],
     activate: Annotated[bool, Form(description="make it the active library")] = False,
 ) -> api.Published:
-    with tempfile.TemporaryDirectory(prefix="vertiakd-publish-") as tmp:
+    with locked_temp_dir(PUBLISH_PREFIX) as tmp:
         try:
             opened = bundle_tar.unpack(
-                bundle.file, Path(tmp) / "bundle", max_unpacked_bytes=settings.max_bundle_bytes
+                bundle.file, tmp / "bundle", max_unpacked_bytes=settings.max_bundle_bytes
             )
         except BundleError as exc:
             raise ApiProblem(422, "invalid_bundle", str(exc), field="bundle") from exc
@@ -104,6 +105,10 @@ def get_active(registry: RegistryDep, _key: ReaderDep) -> api.Library:
 def set_active(
     key: AdminKeyDep, registry: RegistryDep, active: ActiveDep, body: api.ActivateRequest
 ) -> api.Activation:
+    """What a client sees during a switch: the worker that answered serves the new library from this
+    response on; other workers (and processes) over the same registry serve the previous one for up to
+    ``VERTIAKD_ACTIVE_CHECK_S`` seconds. Every prior response names the ``library_version`` it used.
+    Of concurrent switches, the one the registry committed last is what every worker ends up serving."""
     version = registry.get_library(body.version).version
     loaded = active.current()
     # Load before switching: a library the engine refuses never becomes active.

@@ -13,27 +13,30 @@ from fleet_registry import NewPrior
 from server.convert import prior_out
 from server.deps import (
     EngineDep,
+    FilledFormDep,
     MetricsDep,
     PriorPoolDep,
-    ReaderDep,
     RegistryDep,
     SettingsDep,
     VehicleKeyDep,
+    ViewerDep,
 )
 from server.errors import ApiProblem
+from server.limits import Outcome
 from server.metrics import ARRIVAL
 from server.routes import ERROR_RESPONSES, Limit, Offset
 from vertiakd import api
 from vertiakd.api import API_PREFIX
 from vertiakd.config import VehicleConfig
-from vertiakd.logs import read_log
+from vertiakd.logs import declared_transitions, max_log_bytes, read_log
 from vertiakd.prior import PriorResult
 
 router = APIRouter(prefix=f"{API_PREFIX}/priors", tags=["priors"])
 
-# Expanded bytes of an upload per compressed byte that a log may reach (patches of flat terrain
-# compress well); beyond it the archive is refused before it is decompressed.
-_MAX_EXPANSION = 32
+
+def _timed_out() -> ApiProblem:
+    """What a request the timeout has answered ends with (its response is dropped; logs see it)."""
+    return ApiProblem(503, "timeout", "the request timeout answered before the prior was recorded")
 
 
 def parse_config(text: str) -> VehicleConfig:
@@ -45,8 +48,12 @@ def parse_config(text: str) -> VehicleConfig:
         if text.startswith("["):
             return VehicleConfig.from_array(json.loads(text))
         return VehicleConfig.parse(text)
-    except (ValueError, TypeError) as exc:  # ValidationError and JSONDecodeError are ValueErrors
-        reason = exc.errors()[0]["msg"] if isinstance(exc, ValidationError) else str(exc)
+    # ValidationError and JSONDecodeError are ValueErrors; json.loads recurses into nested lists.
+    except (ValueError, TypeError, RecursionError) as exc:
+        reason = str(exc)
+        if isinstance(exc, ValidationError):
+            first = exc.errors()[0]
+            reason = ": ".join(filter(None, (".".join(map(str, first["loc"])), first["msg"])))
         raise ApiProblem(
             422,
             "invalid_config",
@@ -67,6 +74,7 @@ def request_prior(
     request: Request,
     response: Response,
     key: VehicleKeyDep,  # first: a request without the right key learns nothing else
+    _filled: FilledFormDep,
     settings: SettingsDep,
     registry: RegistryDep,
     loaded: EngineDep,
@@ -77,15 +85,34 @@ def request_prior(
         str | None,
         Form(description="mass_scale,tire_friction,spring_scale ('a,b,c' or JSON); default: the vehicle's"),
     ] = None,
-    vehicle_id: Annotated[str | None, Form(description="a registered vehicle the prior is for")] = None,
+    vehicle_id: Annotated[
+        str | None,
+        Form(description="a registered vehicle the prior is for: one bound to the key, unless it is admin"),
+    ] = None,
 ) -> api.PriorResponse:
+    """The configuration is ``config`` when given, else the registered vehicle's (``vehicle_id``); with
+    neither, the prior is unconditional (``conditional`` false). A field sent empty (``config=``) is
+    refused with 422, not read as left out.
+
+    Needs the vehicle or admin scope. A vehicle key may name only a vehicle bound to it (403 naming
+    ``vehicle_id`` otherwise, before anything is computed or recorded) or none; admin, any vehicle."""
     # Seconds per phase, for the Server-Timing header and the metrics.
     handled = time.perf_counter()
     phases = {"upload": handled - getattr(request.state, ARRIVAL, handled)}
     configuration = parse_config(config) if config is not None else None
     source: Literal["request", "vehicle"] | None = "request" if configuration is not None else None
     if vehicle_id is not None:
+        # 404 for an unknown id (the client then registers it, which binds it) before 403 for one not
+        # bound: registration's 409 tells any vehicle key which ids exist anyway.
         vehicle = registry.get_vehicle(vehicle_id)
+        if not key.has_scope("admin") and not registry.is_bound(key.id, vehicle_id):
+            raise ApiProblem(
+                403,
+                "forbidden",
+                f"key {key.id} ({key.name}) is not bound to vehicle {vehicle_id!r}: an admin binds it "
+                f"with `vertiakd keys bind {key.id} {vehicle_id}`",
+                field="vehicle_id",
+            )
         if configuration is None and vehicle.configuration is not None:
             configuration, source = vehicle.configuration, "vehicle"
 
@@ -99,31 +126,43 @@ def request_prior(
             422, "config_out_of_range", f"outside the training ranges: {'; '.join(problems)}", field="config"
         )
 
-    # The parsed upload is read in place (in memory up to VERTIAKD_UPLOAD_SPOOL_BYTES): no 3 MB copy.
-    parsed = read_log(log.file, max_uncompressed_bytes=_MAX_EXPANSION * settings.max_upload_bytes)
     low = settings.min_transitions or loaded.engine.window
-    if not low <= len(parsed) <= settings.max_transitions:
-        raise ApiProblem(
-            422,
-            "transitions_out_of_range",
-            f"the log has {len(parsed)} transitions; the server takes {low} to {settings.max_transitions} "
-            f"(at least one embedding window of L={loaded.engine.window})",
-            field="log",
-        )
+    # No log of the accepted length in the stored dtypes decompresses to more (README, "Fleet server").
+    max_bytes = max_log_bytes(settings.max_transitions, loaded.engine.models.preset.patch.size)
 
-    read = time.perf_counter()
-    phases["read"] = read - handled
+    # Reading shares the prior slots with the engine, so at most prior_slots logs are decompressed at
+    # once and a request waiting for a slot holds only its upload (in memory up to
+    # VERTIAKD_UPLOAD_SPOOL_BYTES, read in place: no copy).
+    outcome: Outcome = request.state.outcome
 
-    def compute() -> tuple[PriorResult, float, float]:
+    def compute() -> tuple[PriorResult, int]:
+        if outcome.abandoned:  # queued past the timeout: its client already has its 503
+            raise _timed_out()
         start = time.perf_counter()
+        phases["queue"] = start - handled
+        transitions = declared_transitions(log.file)  # from the headers: nothing decompressed yet
+        if not low <= transitions <= settings.max_transitions:
+            raise ApiProblem(
+                422,
+                "transitions_out_of_range",
+                f"the log has {transitions} transitions; the server takes {low} to "
+                f"{settings.max_transitions} (at least one embedding window of L={loaded.engine.window})",
+                field="log",
+            )
+        parsed = read_log(log.file, max_uncompressed_bytes=max_bytes)
+        read = time.perf_counter()
+        phases["read"] = read - start
         out = loaded.engine.prior(parsed, configuration)
-        return out, start, time.perf_counter() - start
+        phases["engine"] = time.perf_counter() - read
+        return out, transitions
 
-    result, started, latency_s = pool.submit(compute).result()
-    phases["queue"], phases["engine"] = started - read, latency_s
+    result, transitions = pool.submit(compute).result()
+    latency_s = phases["engine"]
     computed = time.perf_counter()
     metrics.prior_seconds.observe(latency_s)
 
+    if not outcome.commit():  # the timeout answered meanwhile: a prior its client never got is not kept
+        raise _timed_out()
     ranked = result.descriptors
     record = registry.record_prior(
         NewPrior(
@@ -149,7 +188,7 @@ def request_prior(
     response.headers["Server-Timing"] = ", ".join(f"{k};dur={v * 1e3:.2f}" for k, v in phases.items())
     return api.PriorResponse(
         **dict(prior_out(record)),
-        transitions=len(parsed),
+        transitions=transitions,
         windows=result.windows,
         ood_score=result.ood_score,
         ood_threshold=result.ood_threshold,
@@ -160,14 +199,20 @@ def request_prior(
 @router.get("", responses=ERROR_RESPONSES, summary="Past prior requests, newest first")
 def list_priors(
     registry: RegistryDep,
-    _key: ReaderDep,
+    viewer: ViewerDep,
     vehicle_id: str | None = None,
     limit: Limit = 100,
     offset: Offset = 0,
 ) -> list[api.Prior]:
-    return [prior_out(r) for r in registry.list_priors(vehicle_id=vehicle_id, limit=limit, offset=offset)]
+    """Every prior for an operator or admin key; for a vehicle key, those it requested and those for
+    vehicles bound to it (a ``vehicle_id`` not bound to it is 404, as an unknown one). Always needs a
+    key."""
+    priors = registry.list_priors(vehicle_id=vehicle_id, limit=limit, offset=offset, visible_to=viewer)
+    return [prior_out(r) for r in priors]
 
 
 @router.get("/{request_id}", responses=ERROR_RESPONSES, summary="One past prior request")
-def get_prior(registry: RegistryDep, _key: ReaderDep, request_id: str) -> api.Prior:
-    return prior_out(registry.get_prior(request_id))
+def get_prior(registry: RegistryDep, viewer: ViewerDep, request_id: str) -> api.Prior:
+    """Any prior for an operator or admin key; for a vehicle key, one it requested or for a vehicle
+    bound to it (404 otherwise, as for an unknown id). Always needs a key."""
+    return prior_out(registry.get_prior(request_id, visible_to=viewer))

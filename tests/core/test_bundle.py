@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.fleet_server_fixtures import list_in_manifest
 from vertiakd.bundle import Bundle, BundleError, BundleWriter
 
 
@@ -41,7 +42,43 @@ def test_corruption_and_bad_names_are_refused(tmp_path):
         Bundle.open(tmp_path / "b")
     with pytest.raises(BundleError, match="manifest.json is missing"):
         Bundle.open(tmp_path)
-    with pytest.raises(BundleError, match="must be lowercase"):
+    with pytest.raises(BundleError, match="'../evil.safetensors': not a bundle file name"):
         BundleWriter().add_tensors("../evil", {"a": torch.zeros(1)})
+    with pytest.raises(BundleError, match="'manifest.json': not a bundle file name"):
+        BundleWriter().add_document("manifest", {})
     with pytest.raises(BundleError, match="not JSON-serialisable"):
         BundleWriter().add_document("d", {"a": float("nan")})
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "{outside}",
+        "../outside.json",
+        "b/../../outside.json",
+        "./config.json",
+        ".hidden.json",
+        "config.json\x00",
+        "Config.json",
+        "config.txt",
+        "manifest.json",
+        "x" * 101 + ".json",
+    ],
+)
+def test_a_manifest_naming_anything_but_a_plain_file_name_is_refused_before_any_file_is_read(tmp_path, name):
+    outside = tmp_path / "outside.json"
+    content = b"a file outside the bundle"
+    name = name.format(outside=outside)
+    refusals = set()
+    # The answer must not tell whether the path exists or what it holds.
+    for data, exists in [(content, True), (b"other bytes", True), (b"other bytes", False)]:
+        if exists:
+            outside.write_bytes(content)
+        else:
+            outside.unlink()
+        _write(tmp_path)
+        list_in_manifest(tmp_path / "b", name, data)
+        with pytest.raises(BundleError, match="not a bundle file name") as info:
+            Bundle.open(tmp_path / "b")
+        refusals.add(str(info.value))
+    assert len(refusals) == 1

@@ -5,8 +5,21 @@ import zipfile
 import numpy as np
 import pytest
 
+from tests.fleet_server_fixtures import npy_header, with_members
+from vertiakd import logs
 from vertiakd.config import VehicleConfig
-from vertiakd.logs import LogFormatError, LogMeta, log_bytes, make_log, read_log, summarize, write_log
+from vertiakd.logs import (
+    MAX_METADATA_BYTES,
+    LogFormatError,
+    LogMeta,
+    declared_transitions,
+    log_bytes,
+    make_log,
+    max_log_bytes,
+    read_log,
+    summarize,
+    write_log,
+)
 
 S = 8
 
@@ -184,6 +197,68 @@ def test_archive_that_expands_too_far_is_refused():
     data = log_bytes(make_log(_meta(), **_arrays()))
     with pytest.raises(LogFormatError, match="over the limit"):
         read_log(data, max_uncompressed_bytes=1000)
+
+
+def test_a_header_claiming_a_huge_array_is_refused_before_anything_is_allocated():
+    data = with_members(log_bytes(make_log(_meta(), **_arrays(n=4))), x=npy_header("<f4", (2**40, 8)))
+    assert len(data) < 6000
+    with pytest.raises(LogFormatError, match=r"x: declares shape \(1099511627776, 8\) of float32") as info:
+        read_log(data)
+    assert info.value.field == "x"
+    with pytest.raises(LogFormatError, match=r"x: declares shape \(1099511627776, 8\)"):
+        declared_transitions(io.BytesIO(data))
+
+
+def test_a_log_is_refused_by_its_declared_size_before_its_arrays_are_read(monkeypatch):
+    log = make_log(_meta(), **_arrays(n=30))
+    arrays = sum(a.nbytes for a in log.arrays().values())
+    assert max_log_bytes(30, S) == arrays + MAX_METADATA_BYTES
+    size = arrays + len(log.meta.model_dump_json().encode())
+    read = []
+    real = logs._read_array
+    monkeypatch.setattr(logs, "_read_array", lambda zf, name: read.append(name) or real(zf, name))
+    assert declared_transitions(io.BytesIO(log_bytes(log))) == 30
+    with pytest.raises(LogFormatError, match=f"file: expands to {size} bytes, over the limit"):
+        read_log(log_bytes(log), max_uncompressed_bytes=size - 1)
+    assert read == ["metadata", "metadata"]
+    assert len(read_log(log_bytes(log), max_uncompressed_bytes=size)) == 30
+
+
+@pytest.mark.parametrize(
+    ("member", "pattern"),
+    [
+        ("t", r"t: declares shape \(30,\) of float32 \(120 bytes\) but holds 124 bytes"),
+        ("metadata", "metadata: declares shape"),
+    ],
+    ids=["array", "metadata"],
+)
+def test_a_member_with_more_data_than_its_header_declares_is_refused(member, pattern):
+    log = make_log(_meta(), **_arrays(n=30))
+    with zipfile.ZipFile(io.BytesIO(log_bytes(log))) as zf:
+        padded = zf.read(f"{member}.npy") + b"\0" * 4
+    with pytest.raises(LogFormatError, match=pattern):
+        read_log(with_members(log_bytes(log), **{member: padded}))
+
+
+def test_an_archive_listing_too_many_members_is_refused_before_zipfile_reads_the_list():
+    log = make_log(_meta(), **_arrays())
+    padding = {f"pad{i}": b"" for i in range(2000)}  # each ~50 bytes of the central directory
+    data = with_members(log_bytes(log), **padding)
+    with pytest.raises(LogFormatError, match=r"file: lists \d+ bytes of members, over the limit of 65536"):
+        read_log(data)
+    assert (
+        len(read_log(with_members(log_bytes(log), **dict(list(padding.items())[:100])))) == 30
+    )  # extra members are ignored
+
+
+def test_metadata_nested_too_deeply_or_too_large_is_refused():
+    log = make_log(_meta(), **_arrays())
+    deep = b'{"extra": {"a": ' + b"[" * 100_000 + b"]" * 100_000 + b"}}"
+    with pytest.raises(LogFormatError, match="metadata: nests its JSON too deeply"):
+        read_log(_raw_file(log.arrays(), deep))
+    huge = json.dumps({**_good_meta_dict(), "extra": {"pad": "x" * MAX_METADATA_BYTES}}).encode()
+    with pytest.raises(LogFormatError, match=f"metadata: is {len(huge)} bytes, over the limit"):
+        read_log(_raw_file(log.arrays(), huge))
 
 
 def test_missing_path_is_named(tmp_path):

@@ -13,9 +13,11 @@ from pathlib import Path
 import pytest
 import torch
 from sqlalchemy import create_engine, text
+from sqlalchemy.orm import Session
 
 from fleet_registry import DESCRIPTOR_DOCUMENT, Registry, open_registry
-from vertiakd.bundle import BundleWriter
+from fleet_registry import models as m
+from vertiakd.bundle import BundleManifest, BundleWriter, FileEntry, content_version
 
 PG_URL = os.environ.get("VERTIAKD_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 
@@ -86,3 +88,35 @@ def make_bundle(tmp_path: Path) -> Callable[..., Path]:
         return path
 
     return make
+
+
+def _store_unchecked(registry: Registry, files: dict[str, bytes]) -> str:
+    entries = {
+        name: FileEntry(sha256=registry.store.put(data), bytes=len(data)) for name, data in files.items()
+    }
+    version = content_version(entries)
+    manifest = BundleManifest(version=version, preset="quick", config_digest="d", files=entries)
+    with Session(registry.engine) as session, session.begin():
+        session.add(
+            m.Library(
+                version=version,
+                preset="quick",
+                config_digest="d",
+                manifest=manifest.model_dump(mode="json"),
+                metrics={},
+            )
+        )
+        session.flush()
+        session.add_all(
+            m.LibraryArtifact(library_version=version, name=name, sha256=entry.sha256, bytes=entry.bytes)
+            for name, entry in entries.items()
+        )
+    return version
+
+
+@pytest.fixture
+def store_unchecked() -> Callable[[Registry, dict[str, bytes]], str]:
+    """``store_unchecked(registry, files)`` stores a library of ``files`` (name -> bytes) the way versions
+    before file names were checked stored whatever a manifest named (blobs put, rows written, the names
+    as given) and returns its version."""
+    return _store_unchecked

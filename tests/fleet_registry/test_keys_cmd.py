@@ -1,4 +1,5 @@
-"""``vertiakd keys`` against a registry found through the environment, as the server finds it."""
+"""``vertiakd keys`` against a registry found through the environment, as the server finds it, and
+``vertiakd registry gc`` on each backend."""
 
 import pytest
 from typer.testing import CliRunner
@@ -41,9 +42,8 @@ def test_keys_create_prints_the_token_once_on_the_last_line_then_list_and_revoke
 def test_keys_errors_are_reported_plainly(env_registry, tmp_path):
     runner = CliRunner()
     bad_scope = runner.invoke(app, ["keys", "create", "--name", "x", "--scope", "root"])
-    assert (
-        bad_scope.exit_code == 2 and "scopes: ['root']: choose from ['admin', 'vehicle']" in bad_scope.output
-    )
+    choices = "choose from ['admin', 'operator', 'vehicle']"
+    assert bad_scope.exit_code == 2 and f"scopes: ['root']: {choices}" in bad_scope.output
     unknown = runner.invoke(app, ["keys", "revoke", "0123456789ab"])
     assert unknown.exit_code == 1 and "api key '0123456789ab' not found" in unknown.output
     bad_url = runner.invoke(app, ["keys", "list", "--registry-url", "mysql://h/db"])
@@ -65,3 +65,34 @@ def test_defaults_follow_the_environment(monkeypatch):
     monkeypatch.setenv(defaults.REGISTRY_URL_ENV, "postgresql+psycopg://u@h/db")
     assert defaults.registry_url() == "postgresql+psycopg://u@h/db"
     assert defaults.registry_url("sqlite:///x.db") == "sqlite:///x.db"
+
+
+def test_registry_gc_lists_then_removes_what_no_library_refers_to(db_url, tmp_path, make_bundle):
+    artifacts = tmp_path / "artifacts"
+    with open_registry(db_url, artifacts) as registry:
+        library = registry.publish_library(make_bundle(0)).library
+        orphan = registry.store.put(b"left by a killed publish")
+    temp = artifacts / orphan[:2] / ".tmp-killed"  # a writer's temp file, no longer locked by anyone
+    temp.write_bytes(b"partial")
+    where = ["--registry-url", db_url, "--artifacts", str(artifacts)]
+    runner = CliRunner()
+
+    listed = runner.invoke(app, ["registry", "gc", "--dry-run", *where])
+    assert listed.exit_code == 0, listed.output
+    lines = listed.output.strip().splitlines()
+    assert lines == [
+        f"would remove {temp} (7 bytes): the temp file of a killed writer",
+        f"would remove blob {orphan} (24 bytes): no library refers to it",
+        "would remove 1 blob(s) and 1 temp file(s): 31 bytes would be freed",
+    ]
+    assert temp.exists()
+
+    removed = runner.invoke(app, ["registry", "gc", *where])
+    assert removed.exit_code == 0, removed.output
+    assert removed.output.strip().splitlines()[-1] == "removed 1 blob(s) and 1 temp file(s): 31 bytes freed"
+    assert runner.invoke(app, ["registry", "gc", *where]).output.strip() == (
+        "removed 0 blob(s) and 0 temp file(s): 0 bytes freed"
+    )
+    with open_registry(db_url, artifacts) as registry:
+        assert not temp.exists() and not registry.store.has(orphan)
+        assert registry.bundle_files(library.version).manifest == library.manifest

@@ -1,7 +1,9 @@
 """The repository API, each test on SQLite and on PostgreSQL (see conftest.py)."""
 
+import json
 import math
 import os
+import re
 import threading
 from datetime import UTC, datetime
 
@@ -15,6 +17,7 @@ from sqlalchemy import Engine, event, func, inspect, select
 from sqlalchemy.orm import Session
 
 from fleet_registry import (
+    MAX_OFFSET,
     Conflict,
     CorruptArtifactError,
     InvalidInput,
@@ -24,6 +27,7 @@ from fleet_registry import (
 )
 from fleet_registry import models as m
 from fleet_registry.repository import alembic_config, create_registry_engine
+from tests.fleet_server_fixtures import list_in_manifest
 from vertiakd.bundle import Bundle, BundleError
 from vertiakd.config import VehicleConfig
 
@@ -204,9 +208,44 @@ def test_a_publish_interrupted_anywhere_leaves_the_registry_as_it_was(
     assert registry.active_library() == before
     assert registry.activation_history() == history
     assert {model: _count(registry.engine, model) for model in counts} == counts
-    # Blobs it stored before failing are unreferenced; the next publish of the bundle reuses them.
+    # The blobs it stored went with it; the one it shares with the first library stays.
+    assert {sha for sha, _ in registry.store.blobs()} == _referenced(before)
     retried = registry.publish_library(path, activate=True)
     assert retried.created and registry.active_library() == retried.library
+
+
+def _referenced(*libraries):
+    return {entry.sha256 for lib in libraries for entry in lib.manifest.files.values()}
+
+
+def test_gc_removes_the_blobs_no_library_refers_to_and_waits_for_publishes(registry, make_bundle):
+    kept = registry.publish_library(make_bundle(0), activate=True).library
+    orphan = registry.store.put(b"left by a publish that was killed")
+    event.listen(m.Library, "before_insert", _raise)
+    try:
+        # While another publish is under way (it may share blobs) a failed one leaves its blobs to gc.
+        with registry.store.locked(exclusive=False), pytest.raises(Injected):
+            registry.publish_library(make_bundle(1))
+    finally:
+        event.remove(m.Library, "before_insert", _raise)
+    stored = {sha: size for sha, size in registry.store.blobs()}
+    garbage = sorted((sha, size) for sha, size in stored.items() if sha not in _referenced(kept))
+    assert orphan in dict(garbage) and len(garbage) > 1
+
+    assert sorted(registry.collect_garbage(dry_run=True)) == garbage
+    assert dict(registry.store.blobs()) == stored, "a dry run removes nothing"
+
+    results = []
+    with registry.store.locked(exclusive=False):  # a publish between its first put and its commit
+        gc = threading.Thread(target=lambda: results.append(registry.collect_garbage()))
+        gc.start()
+        gc.join(0.5)
+        assert gc.is_alive() and not results, "gc waits for publishes under way"
+    gc.join()
+    assert sorted(results[0]) == garbage
+    assert {sha for sha, _ in registry.store.blobs()} == _referenced(kept)
+    assert registry.collect_garbage() == []
+    assert registry.bundle_files(kept.version).manifest == kept.manifest
 
 
 def test_active_switch_history_and_rollback(registry, make_bundle):
@@ -276,6 +315,43 @@ def test_a_corrupted_artifact_is_detected_and_never_served(registry, make_bundle
     assert not (tmp_path / "out").exists()
     assert registry.publish_library(make_bundle(0)).created is False  # re-publishing repairs the blob
     assert Bundle.open(registry.export_bundle(lib.version, tmp_path / "out")).version == lib.version
+
+
+def test_a_manifest_naming_a_path_outside_the_bundle_is_refused_and_stores_nothing(
+    registry, make_bundle, tmp_path
+):
+    secret = tmp_path / "secret.json"
+    content = b'{"token": "a file of the server"}'
+    for name in [str(secret), "../../secret.json"]:  # the bundle is tmp_path/bundles/b0-1
+        refusals = set()
+        for data, exists in [(content, True), (b"{}", True), (b"{}", False)]:
+            if exists:
+                secret.write_bytes(content)
+            else:
+                secret.unlink()
+            path = make_bundle(0)
+            list_in_manifest(path, name, data)
+            with pytest.raises(BundleError, match="not a bundle file name") as info:
+                registry.publish_library(path)
+            refusals.add(str(info.value))
+        assert len(refusals) == 1, "the answer tells nothing of the path"
+    assert registry.list_libraries() == [] and list(registry.store.blobs()) == []
+
+
+def test_a_library_stored_with_a_path_for_a_file_name_is_never_exported_or_served(
+    registry, store_unchecked, tmp_path
+):
+    escape = tmp_path / "escaped.json"
+    for name in [str(escape), "../../escaped.json"]:  # export writes tmp_path/out/.b.XXXX/<name>
+        version = store_unchecked(registry, {"config.json": b"{}", name: b"overwritten"})
+        assert registry.get_library(version).manifest.files.keys() == {"config.json", name}
+        with pytest.raises(
+            CorruptArtifactError, match="not a bundle file name.*before file names were checked"
+        ):
+            registry.bundle_files(version)
+        with pytest.raises(CorruptArtifactError, match=re.escape(repr(name))):
+            registry.export_bundle(version, tmp_path / "out" / "b")
+        assert not escape.exists() and not (tmp_path / "out").exists()
 
 
 # --- prior requests --------------------------------------------------------------------------
@@ -390,7 +466,8 @@ def test_api_keys_create_authenticate_revoke(registry):
     }
     with pytest.raises(NotFound, match="api key 'nope'"):
         registry.revoke_api_key("nope")
-    with pytest.raises(InvalidInput, match=r"scopes: \['root'\]: choose from \['admin', 'vehicle'\]"):
+    choices = r"choose from \['admin', 'operator', 'vehicle'\]"
+    with pytest.raises(InvalidInput, match=rf"scopes: \['root'\]: {choices}"):
         registry.create_api_key("x", ["root", "admin"])
     with pytest.raises(InvalidInput, match="scopes: none given"):
         registry.create_api_key("x", [])
@@ -436,3 +513,45 @@ def test_sqlite_runs_in_wal_mode_with_foreign_keys(tmp_path):
             assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
             assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
             assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+
+
+def test_what_the_database_cannot_hold_and_offsets_past_64_bits_are_refused(registry, make_bundle):
+    registry.create_vehicle("rover", "Rover")
+    refused = [
+        ("vehicle_id", lambda: registry.get_vehicle("ro\0ver")),
+        ("vehicle_id", lambda: registry.list_priors(vehicle_id="ro\0ver")),
+        ("version", lambda: registry.get_library("0123abcd\0")),
+        ("request_id", lambda: registry.get_prior("ab\0cd")),
+        ("key_id", lambda: registry.revoke_api_key("ab\0cd")),
+        ("name", lambda: registry.create_vehicle("nul", "a\0b")),
+        ("name", lambda: registry.create_api_key("a\0b", ["admin"])),
+        ("offset", lambda: registry.list_priors(offset=10**20)),
+        ("offset", lambda: registry.list_libraries(offset=MAX_OFFSET + 1)),
+    ]
+    for field, call in refused:
+        with pytest.raises(InvalidInput, match=f"^{field}: "):
+            call()
+    assert registry.list_vehicles(offset=MAX_OFFSET) == []
+    deep = b"[" * 100_000 + b"]" * 100_000
+    cases = [
+        ("manifest.preset", {"preset": "p" * 201}, None, "must be at most 200 characters, got 201"),
+        ("manifest.config_digest", {"config_digest": "digest\0"}, None, "must not contain NUL"),
+        ("manifest.metrics", {"metrics": {"val_mse": math.nan}}, None, "is not strict JSON"),
+        ("descriptors.json", {}, deep, "nests its JSON too deeply"),
+    ]
+    for seed, (field, changes, descriptors, problem) in enumerate(cases):
+        bundle = make_bundle(seed)
+        if descriptors is not None:
+            (bundle / "descriptors.json").write_bytes(descriptors)
+            list_in_manifest(bundle, "descriptors.json", descriptors)
+        manifest = {**json.loads((bundle / "manifest.json").read_text()), **changes}
+        (bundle / "manifest.json").write_text(json.dumps(manifest))  # NaN too, as Python's json does
+        with pytest.raises(InvalidInput, match=f"^{field}: {problem}"):
+            registry.publish_library(bundle)
+    bundle = make_bundle(len(cases))
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    manifest["files"]["config.json"]["bytes"] = 10**20  # past 64 bits, where the size is stored
+    (bundle / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match=r"config.json: \d+ bytes but manifest.json says 10{20}$"):
+        registry.publish_library(bundle)
+    assert registry.list_libraries() == [] and [v.id for v in registry.list_vehicles()] == ["rover"]

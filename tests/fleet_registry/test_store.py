@@ -1,10 +1,13 @@
 import hashlib
 import os
 import stat
+import tempfile
 
 import pytest
 
 from fleet_registry import ArtifactStore, CorruptArtifactError, InvalidInput
+from fleet_registry.scratch import locked_temp_dir, remove_abandoned
+from tests.fleet_server_fixtures import STALLED_WRITER_BYTES, stalled_writer
 
 
 def test_put_is_content_addressed_idempotent_and_leaves_no_temp_files(tmp_path):
@@ -45,3 +48,32 @@ def test_bad_addresses_are_refused(tmp_path):
     for bad in ["", "../" + "0" * 61, "A" * 64, "0" * 63]:
         with pytest.raises(InvalidInput, match="not 64 lowercase hex"):
             store.get(bad)
+
+
+def test_what_a_writer_killed_mid_put_left_is_removed_once_it_is_dead_never_before(tmp_path):
+    store = ArtifactStore(tmp_path / "a")
+    temp_dir = tmp_path / "tmp"
+    temp_dir.mkdir()
+    with stalled_writer(store.root, temp_dir, "vertiakd-publish-"):
+        [temp] = store.root.glob("??/.tmp-*")
+        [folder] = temp_dir.iterdir()
+        assert temp.stat().st_size == STALLED_WRITER_BYTES
+        assert store.remove_abandoned() == [] and remove_abandoned([folder]) == [], "in use: kept"
+    # SIGKILLed: nothing else ran in it, and its locks went with it.
+    assert store.remove_abandoned(dry_run=True) == [(temp, STALLED_WRITER_BYTES)] and temp.exists()
+    assert store.remove_abandoned() == [(temp, STALLED_WRITER_BYTES)] and not temp.exists()
+    assert remove_abandoned([folder]) == [(folder, len(b"part of an upload"))] and not folder.exists()
+    assert list(store.blobs()) == [] and store.remove_abandoned() == []
+
+
+def test_a_live_folder_is_kept_and_an_unlocked_one_removed_in_one_process_too(tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    link = tmp_path / "vertiakd-publish-link"
+    link.symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    (tmp_path / "elsewhere").mkdir()
+    with locked_temp_dir("vertiakd-publish-") as live:
+        abandoned = tmp_path / "vertiakd-publish-old"
+        (abandoned / "bundle").mkdir(parents=True)
+        removed = remove_abandoned(sorted(tmp_path.glob("vertiakd-publish-*")))
+        assert removed == [(abandoned, 0)] and live.is_dir() and link.is_symlink()
+    assert not live.exists()

@@ -161,7 +161,9 @@ def test_download_the_bundle(fleet, tmp_path):
     assert bundle_tar.unpack(response.content, tmp_path / "copy").version == version
 
 
-@pytest.mark.parametrize(("role", "status"), [(None, 401), ("revoked", 401), ("vehicle", 403)])
+@pytest.mark.parametrize(
+    ("role", "status"), [(None, 401), ("revoked", 401), ("vehicle", 403), ("operator", 403)]
+)
 def test_publishing_and_switching_need_the_admin_scope(fleet, role, status):
     error = "unauthorized" if status == 401 else "forbidden"
     with fleet.client(role) as client:
@@ -182,3 +184,23 @@ def test_reads_without_an_active_library(make_fleet):
         assert admin.get("/v1/libraries").json() == []
         assert_error(admin.get("/v1/libraries/active"), 409, "no_active_library", "library")
         assert_error(admin.post("/v1/libraries/active/rollback"), 409, "conflict", None)
+
+
+def test_a_switch_committed_by_another_worker_before_the_install_is_what_gets_served(make_fleet, monkeypatch):
+    """A publish-and-activate whose switch is overtaken (another worker commits its own switch between
+    this one's commit and its install) must not serve its library against the registry's word."""
+    from server.active import ActiveLibrary
+
+    fleet = make_fleet(active_check_s=3600.0)  # no periodic check to hide a wrong install
+    old, new = (Bundle.open(b).version for b in fleet.bundles)
+    install = ActiveLibrary.install
+
+    def overtaken(self, version, engine):
+        fleet.registry.set_active(old, actor="another-worker")
+        install(self, version, engine)
+
+    monkeypatch.setattr(ActiveLibrary, "install", overtaken)
+    with fleet.client("admin") as admin:
+        assert _publish(admin, fleet.bundles[1], activate=True).status_code == 201
+    assert fleet.active_version == old != new
+    assert _served_version(fleet) == old

@@ -1,5 +1,6 @@
 """POST/GET /v1/priors over real HTTP: the prior, its record, and every kind of bad input."""
 
+import io
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -7,14 +8,18 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
+from server.routes import priors
 from tests.fleet_server_fixtures import (
     WINDOW,
     assert_error,
     chunked_upload,
     make_test_log,
+    npy_header,
     post_prior,
     raw_log_bytes,
+    with_members,
 )
+from vertiakd import logs
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.logs import log_bytes, read_log
@@ -56,7 +61,7 @@ def test_a_prior_says_where_its_time_went_in_server_timing(fleet):
         response = post_prior(client, make_test_log(600, seed=3))
     assert response.status_code == 201, response.text
     phases = dict(part.split(";dur=") for part in response.headers["Server-Timing"].split(", "))
-    assert list(phases) == ["upload", "read", "queue", "engine", "record"]
+    assert list(phases) == ["upload", "queue", "read", "engine", "record"]
     assert all(float(ms) >= 0 for ms in phases.values())
     # The engine's figure is the one the registry keeps for the request, in ms to the header's digits.
     stored = fleet.registry.get_prior(response.json()["request_id"]).latency_ms
@@ -66,8 +71,9 @@ def test_a_prior_says_where_its_time_went_in_server_timing(fleet):
 
 def test_config_forms_and_the_vehicles_own_configuration(fleet):
     log = make_test_log(200)
-    fleet.registry.create_vehicle("rover-7", "Rover 7", VehicleConfig.parse("0.9,0.8,1.5"))
-    fleet.registry.create_vehicle("bare", "No config")
+    key = fleet.key_ids["vehicle"]
+    fleet.registry.create_vehicle("rover-7", "Rover 7", VehicleConfig.parse("0.9,0.8,1.5"), bind_key=key)
+    fleet.registry.create_vehicle("bare", "No config", bind_key=key)
     with fleet.client() as client:
         text = post_prior(client, log, config="0.9, 0.8, 1.5").json()
         as_list = post_prior(client, log, config="[0.9, 0.8, 1.5]").json()
@@ -109,11 +115,36 @@ def test_out_of_range_config_is_refused_when_the_policy_says_so(make_fleet):
 
 
 @pytest.mark.parametrize(
-    "text", ["1,2", "a,b,c", "[1, 2, 3, 4]", '{"mass_scale": 1}', "1,nan,1", "-1,0.7,1", "{oops"]
+    "text",
+    [
+        "1,2",
+        "a,b,c",
+        "[1, 2, 3, 4]",
+        '{"mass_scale": 1}',
+        "1,nan,1",
+        "-1,0.7,1",
+        "{oops",
+        "1e308,1e308,1e308",
+        "[" * 100_000 + "]" * 100_000,
+        '{"mass_scale": ' + "[" * 100_000 + "]" * 100_000 + "}",
+    ],
 )
 def test_bad_config_text_names_config(fleet, text):
     with fleet.client() as client:
         assert_error(post_prior(client, make_test_log(100), config=text), 422, "invalid_config", "config")
+
+
+def test_a_configuration_is_bounded_and_an_empty_field_is_refused(fleet):
+    with fleet.client() as client:
+        huge = assert_error(
+            post_prior(client, make_test_log(100), config="1e308,0.7,1"), 422, "invalid_config", "config"
+        )
+        assert "mass_scale: Input should be less than or equal to 10" in huge["detail"]
+        assert post_prior(client, make_test_log(100), config="10,0.3,3").status_code == 201
+        # FastAPI would read an empty field as one left out: config= gave an unconditional prior.
+        for field in ("config", "vehicle_id"):
+            assert_error(post_prior(client, make_test_log(100), **{field: ""}), 422, "invalid_request", field)
+    assert len(fleet.registry.list_priors()) == 1
 
 
 def _bad_logs():
@@ -132,6 +163,35 @@ def _bad_logs():
         "rows disagree": (raw_log_bytes(log, t=np.zeros(99, np.float32)), "log.t"),
         "patch shape": (raw_log_bytes(log, elev_patch=np.zeros((100, 4, 4), np.float16)), "log.elev_patch"),
     }
+
+
+def _deep_metadata(log) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.frombuffer(b'{"extra": {"a": ' + b"[" * 100_000 + b"]" * 100_000 + b"}}", np.uint8))
+    return with_members(log_bytes(log), metadata=buf.getvalue())
+
+
+def test_a_header_claiming_2_40_rows_is_422_naming_the_member_and_its_shape(fleet):
+    data = with_members(log_bytes(make_test_log(4)), x=npy_header("<f4", (2**40, 8)))
+    assert len(data) < 32 << 10
+    with fleet.client() as client:
+        body = assert_error(post_prior(client, data), 422, "invalid_log", "log.x")
+        assert "(1099511627776, 8)" in body["detail"]
+        assert_error(
+            post_prior(client, _deep_metadata(make_test_log(100))), 422, "invalid_log", "log.metadata"
+        )
+
+
+def test_a_log_over_the_row_limit_is_refused_before_its_arrays_are_decompressed(make_fleet, monkeypatch):
+    fleet = make_fleet(max_transitions=300)
+    read, real = [], logs._read_array
+    monkeypatch.setattr(logs, "_read_array", lambda zf, name: read.append(name) or real(zf, name))
+    with fleet.client() as client:
+        body = assert_error(post_prior(client, make_test_log(301)), 422, "transitions_out_of_range", "log")
+        assert "301 transitions" in body["detail"]
+        assert set(read) == {"metadata"}  # the JSON, read to learn the patch size; no array
+        assert post_prior(client, make_test_log(300)).status_code == 201
+    assert "x" in read
 
 
 @pytest.mark.parametrize("case", sorted(_bad_logs()))
@@ -191,6 +251,19 @@ def test_unknown_vehicle_is_404_naming_vehicle_id(fleet):
         assert_error(client.get("/v1/priors", params={"limit": 0}), 422, "invalid_request", "limit")
 
 
+def test_an_unexpected_error_is_500_closing_the_connection(fleet, monkeypatch):
+    def broken(self, log, config=None):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(PriorEngine, "prior", broken)
+    with fleet.client() as client:
+        response = post_prior(client, make_test_log(100))
+        assert_error(response, 500, "internal_error", None)
+        assert response.headers["connection"] == "close"
+        monkeypatch.undo()
+        assert post_prior(client, make_test_log(100)).status_code == 201  # on a new connection
+
+
 def test_missing_log_field(fleet):
     with fleet.client() as client:
         assert_error(client.post("/v1/priors", data={"config": "1,0.7,1"}), 422, "invalid_request", "log")
@@ -209,7 +282,7 @@ def test_no_active_library_is_409(make_fleet):
         (None, {"X-API-Key": "vak_000000000000_not-a-real-secret"}, 401),
         (None, {"X-API-Key": "garbage"}, 401),
         ("revoked", {}, 401),
-        ("admin", {}, 403),
+        ("operator", {}, 403),
     ],
 )
 def test_prior_auth_failures(fleet, role, headers, status):
@@ -253,24 +326,61 @@ def test_a_request_over_the_timeout_is_503_and_the_server_recovers(make_fleet, m
         assert post_prior(client, make_test_log(100)).status_code == 201
 
 
-@pytest.mark.parametrize("slots", [1, 2])
-def test_prior_slots_bound_how_many_priors_compute_at_once(make_fleet, monkeypatch, slots):
-    fleet = make_fleet(prior_slots=slots)
+def test_a_timed_out_prior_is_not_recorded_and_queued_ones_are_not_computed(make_fleet, monkeypatch):
+    """One prior slot, two requests over the timeout: the running one finishes but records nothing, the
+    queued one never reaches the engine; neither client's 503 hides a recorded prior."""
+    fleet = make_fleet(request_timeout_s=1.0, prior_slots=1)
     fast = PriorEngine.prior
-    lock, running, peak = threading.Lock(), [0], [0]
+    calls, finished = [], threading.Event()
 
-    def counted(self, log, config=None):
-        with lock:
-            running[0] += 1
-            peak[0] = max(peak[0], running[0])
+    def slow(self, log, config=None):
+        calls.append(1)
+        time.sleep(2.0)
         try:
-            time.sleep(0.05)  # long enough for the other requests to arrive meanwhile
             return fast(self, log, config)
         finally:
-            with lock:
-                running[0] -= 1
+            finished.set()
 
-    monkeypatch.setattr(PriorEngine, "prior", counted)
+    monkeypatch.setattr(PriorEngine, "prior", slow)
+
+    def request(_):
+        with fleet.client() as client:
+            return post_prior(client, make_test_log(100))
+
+    with ThreadPoolExecutor(2) as pool:
+        answers = list(pool.map(request, range(2)))
+    for answer in answers:
+        assert_error(answer, 503, "timeout", None)
+    assert finished.wait(5.0)
+    time.sleep(0.5)  # the queued request's turn at the slot, had it not been skipped
+    assert len(calls) == 1 and fleet.registry.list_priors() == []
+    monkeypatch.setattr(PriorEngine, "prior", fast)
+    with fleet.client() as client:
+        assert post_prior(client, make_test_log(100)).status_code == 201
+    assert len(fleet.registry.list_priors()) == 1
+
+
+@pytest.mark.parametrize("slots", [1, 2])
+def test_prior_slots_bound_how_many_logs_are_read_and_priors_computed_at_once(make_fleet, monkeypatch, slots):
+    fleet = make_fleet(prior_slots=slots)
+    lock, running, peak = threading.Lock(), [0], [0]
+
+    def counted(work):
+        def run(*args, **kwargs):
+            with lock:
+                running[0] += 1
+                peak[0] = max(peak[0], running[0])
+            try:
+                time.sleep(0.05)  # long enough for the other requests to arrive meanwhile
+                return work(*args, **kwargs)
+            finally:
+                with lock:
+                    running[0] -= 1
+
+        return run
+
+    monkeypatch.setattr(PriorEngine, "prior", counted(PriorEngine.prior))
+    monkeypatch.setattr(priors, "read_log", counted(priors.read_log))
     data = log_bytes(make_test_log(100))
     with fleet.client() as client, ThreadPoolExecutor(6) as pool:
         codes = [r.status_code for r in pool.map(lambda _: post_prior(client, data), range(6))]

@@ -19,11 +19,16 @@ def test_register_list_and_read_with_history(fleet):
         assert admin.post("/v1/vehicles", json={"id": "bare", "name": "No config"}).status_code == 201
         first = post_prior(vehicle, make_test_log(100), vehicle_id="rover-1").json()
         second = post_prior(vehicle, make_test_log(100, seed=1), vehicle_id="rover-1").json()
-        listed = vehicle.get("/v1/vehicles").json()
-        paged = vehicle.get("/v1/vehicles", params={"limit": 1, "offset": 1}).json()
-        detail = admin.get("/v1/vehicles/rover-1").json()
-        bare = vehicle.get("/v1/vehicles/bare").json()
+        listed = admin.get("/v1/vehicles").json()
+        paged = admin.get("/v1/vehicles", params={"limit": 1, "offset": 1}).json()
+        own = vehicle.get("/v1/vehicles").json()
+        detail = vehicle.get("/v1/vehicles/rover-1").json()
+        bare = admin.get("/v1/vehicles/bare").json()
     assert [v["id"] for v in listed] == ["rover-1", "bare"] and [v["id"] for v in paged] == ["bare"]
+    # The vehicle key registered rover-1, so it is bound to it; the admin key needs no binding.
+    assert [v["id"] for v in own] == ["rover-1"]
+    assert fleet.registry.bound_vehicles(fleet.key_ids["vehicle"]) == ["rover-1"]
+    assert fleet.registry.bound_vehicles(fleet.key_ids["admin"]) == []
     assert bare["configuration"] is None and bare["priors"] == []
     assert [p["request_id"] for p in detail["priors"]] == [second["request_id"], first["request_id"]]
     assert detail["priors"][1]["alpha_prior"] == first["alpha_prior"]
@@ -66,9 +71,12 @@ def test_reads_and_registration_need_a_valid_key(fleet, role, status):
     assert fleet.registry.list_vehicles() == []
 
 
-def test_unauthenticated_reads_when_allowed(make_fleet):
+def test_unauthenticated_reads_when_allowed_leave_vehicles_and_priors_to_keys(make_fleet):
     fleet = make_fleet(allow_unauthenticated_reads=True)
     with fleet.client(None) as anonymous, fleet.client("revoked") as revoked:
-        assert anonymous.get("/v1/vehicles").status_code == 200
+        assert anonymous.get("/v1/libraries").status_code == 200
+        assert anonymous.get("/v1/descriptors").status_code == 200
+        for path in ["/v1/vehicles", "/v1/vehicles/rover-1", "/v1/priors", "/v1/priors/0123abcd"]:
+            assert_error(anonymous.get(path), 401, "unauthorized", "X-API-Key")
         assert_error(anonymous.post("/v1/vehicles", json=ROVER), 401, "unauthorized", "X-API-Key")
-        assert_error(revoked.get("/v1/vehicles"), 401, "unauthorized", "X-API-Key")  # a key sent is checked
+        assert_error(revoked.get("/v1/libraries"), 401, "unauthorized", "X-API-Key")  # a key sent is checked

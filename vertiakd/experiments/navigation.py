@@ -525,7 +525,7 @@ def run_navigation(
             raise ValueError(f"vehicle {config.label()}: the simulator cannot build it: {exc}") from exc
     start = time.perf_counter()
     bundle = Bundle.open(bundle_dir)
-    require_this_simulator(bundle)
+    simulator = require_this_simulator(bundle)
     worlds = resolve_worlds(bundle, seen, unseen)
     path = settings.reference()
     plans = trial_plans(path, settings)
@@ -558,7 +558,12 @@ def run_navigation(
     if settings.study:
         plot_study(runs, out / "study.png")
     results: dict[str, Any] = {
-        "bundle": {"dir": str(bundle_dir), "version": bundle.version, "preset": models.preset.name},
+        "bundle": {
+            "dir": str(bundle_dir),
+            "version": bundle.version,
+            "preset": models.preset.name,
+            "simulator": simulator,
+        },
         "settings": asdict(settings),
         "modes": {name: asdict(mode) | {"label": mode.label} for name, mode in settings.modes().items()},
         "path": {
@@ -610,7 +615,8 @@ def render_report(results: dict[str, Any]) -> str:
     lines = [
         "# Closed-loop navigation on novel vehicles (paper Table III)",
         "",
-        f"Bundle `{results['bundle']['version'][:12]}` ({results['bundle']['preset']} preset). Path "
+        f"Bundle `{results['bundle']['version'][:12]}` ({results['bundle']['preset']} preset), "
+        f"simulator `{results['bundle']['simulator']}`. Path "
         f"`{s['path']}`, {results['path']['length_m']:.1f} m"
         + (", centred on the map" if s["path"] in NAMED_PATHS else "")
         + f". {s['trials']} trials per vehicle, world and mode; MPPI {s['samples']} samples, horizon "

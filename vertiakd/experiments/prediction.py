@@ -939,7 +939,7 @@ def run_prediction(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bundle = Bundle.open(bundle_dir)
-    require_this_simulator(bundle)
+    simulator = require_this_simulator(bundle)
     engine = PriorEngine.from_bundle(bundle)
     cfg = engine.models.preset
     worlds = list(worlds) if worlds else default_worlds(bundle)
@@ -998,7 +998,12 @@ def run_prediction(
     plot_paths(runs, out / "paths.png")
     plot_latent(engine, runs, out / "latent.png")
     results = {
-        "bundle": {"dir": str(bundle_dir), "version": bundle.version, "preset": cfg.name},
+        "bundle": {
+            "dir": str(bundle_dir),
+            "version": bundle.version,
+            "preset": cfg.name,
+            "simulator": simulator,
+        },
         "settings": asdict(settings),
         "worlds": [{"world_id": w.world_id, "in_training": w.world_id in training} for w in worlds],
         "metric": {
@@ -1103,7 +1108,8 @@ def render_report(results: dict[str, Any]) -> str:
     lines = [
         "# Kinodynamic prediction accuracy on novel vehicles (paper Table I)",
         "",
-        f"Bundle `{results['bundle']['version'][:12]}` ({results['bundle']['preset']} preset). Worlds: "
+        f"Bundle `{results['bundle']['version'][:12]}` ({results['bundle']['preset']} preset), "
+        f"simulator `{results['bundle']['simulator']}`. Worlds: "
         + ", ".join(w["world_id"] + ("" if w["in_training"] else " (unseen)") for w in results["worlds"])
         + f". {s['horizon']}-step autoregressive prediction from the true start of every held-out window "
         "with its recorded controls, terrain re-read at predicted poses.",

@@ -17,15 +17,17 @@ UNSEEN_DIFFICULTY = "mid"
 _WORLD_ID = re.compile(r"^w(\d+)-(flat|low|mid|high)$")
 
 
-def require_this_simulator(bundle: Bundle) -> None:
+def require_this_simulator(bundle: Bundle) -> str:
     """Refuse a bundle trained on another simulator's physics than the one that would drive the
-    experiment's vehicles: its figures would measure the change of physics, not the method."""
+    experiment's vehicles: its figures would measure the change of physics, not the method. Returns the
+    simulator's name, for the report."""
     trained = bundle.manifest.provenance.get("simulator")
     if trained != SIMULATOR:
         raise ValueError(
             f"bundle {bundle.version[:12]} was trained on data of simulator {trained or 'unknown (older)'}, "
             f"this build simulates {SIMULATOR}: retrain it (vertiakd train) on data this simulator collects"
         )
+    return SIMULATOR
 
 
 def training_worlds(bundle: Bundle) -> list[WorldSpec]:
