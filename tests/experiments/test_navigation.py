@@ -16,6 +16,7 @@ from vertiakd.config import DT
 from vertiakd.experiments.navigation import (
     Mode,
     NavigationSettings,
+    mcnemar_exact,
     stream_rows,
     trial_plans,
 )
@@ -94,6 +95,7 @@ def test_writes_the_table_for_both_worlds_and_every_mode(table):
     assert "| | Adapted prior | Fixed prior | Cautious (w 300) |" in report
     assert "| Cautious (w 300) | seen |" in report and "| Cautious (w 300) | unseen |" in report
     assert "[0.9, 0.7, 1]" in report and "one-step model error" in report
+    assert "| both worlds |" in report and "McNemar p" in report
 
 
 def test_every_trial_is_logged_in_the_log_format(table):
@@ -244,3 +246,13 @@ def test_settings_name_the_bad_field():
         NavigationSettings(trials=0)
     with pytest.raises(ValueError, match="nominal_speed_mps"):
         NavigationSettings(nominal_speed_mps=0.0)
+
+
+def test_mcnemar_exact_is_the_two_sided_binomial_test_of_the_discordant_pairs():
+    assert mcnemar_exact(0, 0) == 1.0 and mcnemar_exact(3, 3) == 1.0
+    assert mcnemar_exact(5, 0) == pytest.approx(2 / 2**5)  # all 5 discordant pairs one way
+    assert (
+        mcnemar_exact(6, 3)
+        == mcnemar_exact(3, 6)
+        == pytest.approx(2 * sum(math.comb(9, k) for k in range(4)) / 2**9)
+    )

@@ -685,6 +685,8 @@ def render_report(results: dict[str, Any]) -> str:
                 + f". Plot `paths_{v['vehicle_id']}_{role}.png`."
             )
         lines.append("")
+    if {"adapted", "fixed"} <= set(modes):
+        lines += adapted_vs_fixed_section(results)
     if s["study"]:
         lines += [
             "## Beyond the paper: one-step model error with RLS on and off",
@@ -738,6 +740,50 @@ def render_report(results: dict[str, Any]) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p of ``b`` pairs where only the first mode succeeded against ``c`` where
+    only the second did: the binomial test of b in b + c at 1/2 (1 with no discordant pair)."""
+    from scipy.stats import binomtest
+
+    return 1.0 if b + c == 0 else float(binomtest(b, b + c, 0.5).pvalue)
+
+
+def adapted_vs_fixed_section(results: dict[str, Any]) -> list[str]:
+    """Adapted against fixed per world over every vehicle, trial by trial (same vehicle, start and MPPI
+    seed): successes, the discordant pairs and their exact McNemar p, HD over the successful trials and,
+    among the pairs where both succeeded, how often adapting lowered HD."""
+    lines = [
+        "## Adapted against fixed, paired over every vehicle",
+        "",
+        "Pairs are the trials with the same vehicle, world, start and MPPI seed. *Only adapted* / *only "
+        "fixed*: pairs where one mode alone reached the goal; p: two-sided exact McNemar test on them. HD "
+        "is the mean over each mode's successful trials; *lower HD* counts, among the pairs where both "
+        "succeeded, those where the adapted run's HD was lower.",
+        "",
+        "| World | Success adapted / fixed | Only adapted | Only fixed | McNemar p | HD adapted / fixed (m) "
+        "| Lower HD (adapted) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for role in (*ROLES, "both"):
+        pairs = []
+        for v in results["vehicles"]:
+            for r in ROLES if role == "both" else (role,):
+                by = {(t["mode"], t["trial"]): t for t in v["worlds"][r]["trials"]}
+                pairs += [(by["adapted", n], by["fixed", n]) for mode, n in by if mode == "adapted"]
+        only_a = sum(a["success"] and not f["success"] for a, f in pairs)
+        only_f = sum(f["success"] and not a["success"] for a, f in pairs)
+        both = [(a, f) for a, f in pairs if a["success"] and f["success"]]
+        lower = sum(a["hausdorff_m"] < f["hausdorff_m"] for a, f in both)
+        hd = " / ".join(_mean_of([t[i] for t in pairs if t[i]["success"]], "hausdorff_m") for i in (0, 1))
+        where = "both worlds" if role == "both" else f"{role} ({results['worlds'][role]['world_id']})"
+        lines.append(
+            f"| {where} | {sum(a['success'] for a, _ in pairs)}/{len(pairs)} / "
+            f"{sum(f['success'] for _, f in pairs)}/{len(pairs)} | {only_a} | {only_f} | "
+            f"{mcnemar_exact(only_a, only_f):.3f} | {hd} | {lower} of {len(both)} |"
+        )
+    return [*lines, ""]
 
 
 def _mean_of(trials: Sequence[dict[str, Any]], key: str) -> str:
