@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test lint bench bundle clean
+.PHONY: install demo test lint bench bundle clean fuzz
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,16 @@ test: $(STAMP) lint
 
 bench: $(STAMP)
 	$(PY) -m bench
+
+# Schemathesis against the server's OpenAPI with an admin and a vehicle key (issue 29): a live server on
+# loopback over a throwaway registry; writes bench/results/fuzz.json, fails on any 5xx or violation.
+FUZZ_STAMP := $(VENV)/.installed-fuzz
+$(FUZZ_STAMP): $(STAMP) pyproject.toml
+	$(PY) -m pip install -q -e '.[fuzz]'
+	touch $(FUZZ_STAMP)
+
+fuzz: $(FUZZ_STAMP)
+	OMP_NUM_THREADS=1 $(PY) -m bench.fuzz_api
 
 # Rebuild the committed quick library from scratch on this simulator: collection, every training stage.
 # One torch thread: on a shared 2-core machine OpenMP threads stall each other.

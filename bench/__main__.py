@@ -8,16 +8,19 @@ import sys
 
 from bench.common import write
 
-BENCHMARKS = ("sim", "mppi", "server", "zenoh", "terrain", "fe_step", "scratch")
+BENCHMARKS = ("sim", "mppi", "server", "server_load", "zenoh", "terrain", "fe_step", "scratch")
 
 
 def main(names: list[str]) -> None:
     for name in names or BENCHMARKS:
         if name not in BENCHMARKS:
             raise SystemExit(f"unknown benchmark {name!r}; choose from {', '.join(BENCHMARKS)}")
-        figures = importlib.import_module(f"bench.{name}").run()
+        module = importlib.import_module(f"bench.{name}")
+        figures = module.run()
         path = write(name, figures)
         print(json.dumps(figures, indent=2))
+        if hasattr(module, "table"):  # a summary of the figures above
+            module.table(figures)
         print(f"wrote {path}")
 
 

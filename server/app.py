@@ -12,7 +12,6 @@ import logging
 import os
 import tempfile
 from collections.abc import AsyncIterator
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from server.metrics import Metrics, MetricsMiddleware
 from server.routes import descriptors, health, libraries, priors, vehicles
 from server.routes.libraries import PUBLISH_PREFIX
 from server.settings import Settings
+from server.slots import PriorSlots
 from vertiakd import __version__
 from vertiakd.api import API_PREFIX
 from vertiakd.heap import retain_heap
@@ -69,7 +69,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # Priors compute on these threads only. Torch's OpenMP keeps a team of workers per calling
         # thread, and teams fight over the cores: in one process a 2-thread prior took 35 ms on a second
         # thread once the first had computed priors, 18 ms when one thread only ever did.
-        app.state.prior_pool = ThreadPoolExecutor(settings.prior_slots, thread_name_prefix="prior")
+        # Shortest log first (server.slots): a one-minute prior never waits behind queued longer logs.
+        app.state.prior_pool = PriorSlots(settings.prior_slots)
         try:
             yield
         finally:

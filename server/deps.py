@@ -18,7 +18,6 @@ bound to it; a vehicle or prior the key may not read is 404, as if it did not ex
 from __future__ import annotations
 
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from typing import Annotated
 
 from fastapi import Depends, Request, Security
@@ -30,6 +29,7 @@ from server.active import ActiveLibrary, Loaded
 from server.errors import ApiProblem
 from server.metrics import Metrics
 from server.settings import Settings
+from server.slots import PriorSlots
 from vertiakd.api import API_KEY_HEADER
 
 _key_header = APIKeyHeader(
@@ -53,7 +53,7 @@ async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
-async def get_prior_pool(request: Request) -> ThreadPoolExecutor:
+async def get_prior_pool(request: Request) -> PriorSlots:
     return request.app.state.prior_pool
 
 
@@ -63,7 +63,7 @@ RegistryDep = Annotated[Registry, Depends(get_registry)]
 ActiveDep = Annotated[ActiveLibrary, Depends(get_active)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 # The threads priors compute on (Settings.prior_slots of them; see create_app).
-PriorPoolDep = Annotated[ThreadPoolExecutor, Depends(get_prior_pool)]
+PriorPoolDep = Annotated[PriorSlots, Depends(get_prior_pool)]
 
 
 async def refuse_empty_fields(request: Request) -> None:

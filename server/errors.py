@@ -8,13 +8,14 @@ validation (422). Only the server's own faults are 5xx: a corrupted artifact, a 
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from http import HTTPStatus
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
+from starlette.routing import BaseRoute, get_route_path
 
 from fleet_registry import Conflict, CorruptArtifactError, InvalidInput, NotFound
 from vertiakd.api import ErrorResponse
@@ -62,11 +63,36 @@ def _code(status: int) -> str:
     return HTTPStatus(status).phrase.lower().replace(" ", "_").replace("-", "_")
 
 
-async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
+def _leaf_routes(routes: Iterable[BaseRoute]) -> Iterator[BaseRoute]:
+    for route in routes:
+        # FastAPI wraps each included router; its routes carry their full paths (the prefix is the
+        # router's own, server.routes).
+        included = getattr(route, "original_router", None)
+        yield from _leaf_routes(included.routes) if included is not None else (route,)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method the routes of the request's path answer. Starlette's 405 names those of the route
+    that matched the path first only (``Allow: POST`` on ``/v1/priors``, which answers GET too)."""
+    path = get_route_path(request.scope)
+    methods: set[str] = set()
+    for route in _leaf_routes(request.app.router.routes):
+        regex, route_methods = getattr(route, "path_regex", None), getattr(route, "methods", None)
+        if regex is not None and route_methods and regex.match(path):
+            methods.update(route_methods)
+    return sorted(methods)
+
+
+async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, HTTPException)
     if isinstance(exc, ApiProblem):
         return problem_response(exc.status_code, exc.error, str(exc.detail), exc.field, exc.headers)
-    return problem_response(exc.status_code, _code(exc.status_code), str(exc.detail), headers=exc.headers)
+    headers = dict(exc.headers or {})
+    if exc.status_code == 405 and (methods := allowed_methods(request)):
+        headers["Allow"] = ", ".join(methods)
+    # FastAPI's and Starlette's own 400s: a JSON or multipart body that cannot be parsed at all.
+    field = "body" if exc.status_code == 400 else None
+    return problem_response(exc.status_code, _code(exc.status_code), str(exc.detail), field, headers)
 
 
 async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:

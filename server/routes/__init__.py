@@ -19,6 +19,13 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         422: "invalid input; `field` names it",
     }.items()
 }
+# The statuses a route with a request body may answer besides (the request timeout's 408 is the
+# middleware's: the body was still arriving when it ran out).
+BODY_ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **ERROR_RESPONSES,
+    400: {"model": ErrorResponse, "description": "a JSON or multipart body that cannot be parsed at all"},
+    408: {"model": ErrorResponse, "description": "the body was still arriving when the request timed out"},
+}
 
 Limit = Annotated[int, Query(ge=1, le=1000, description="at most this many")]
 Offset = Annotated[int, Query(ge=0, le=MAX_OFFSET, description="skip this many")]

@@ -19,7 +19,7 @@ from server.active import ActiveLibrary
 from server.convert import activation_out, library_out
 from server.deps import ActiveDep, AdminKeyDep, FilledFormDep, ReaderDep, RegistryDep, SettingsDep
 from server.errors import ApiProblem
-from server.routes import ERROR_RESPONSES, Limit, Offset
+from server.routes import BODY_ERROR_RESPONSES, ERROR_RESPONSES, Limit, Offset
 from vertiakd import api, bundle_tar
 from vertiakd.api import API_PREFIX
 from vertiakd.bundle import Bundle, BundleError
@@ -55,7 +55,7 @@ def _engine_for_version(active: ActiveLibrary, version: str) -> PriorEngine:
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
-    responses={200: {"model": api.Published, "description": "already published"}, **ERROR_RESPONSES},
+    responses={200: {"model": api.Published, "description": "already published"}, **BODY_ERROR_RESPONSES},
     summary="Publish a bundle (201; 200 when that version already exists)",
 )
 def publish_library(
@@ -101,7 +101,7 @@ def get_active(registry: RegistryDep, _key: ReaderDep) -> api.Library:
     return library_out(library)
 
 
-@router.put("/active", responses=ERROR_RESPONSES, summary="Switch the active library")
+@router.put("/active", responses=BODY_ERROR_RESPONSES, summary="Switch the active library")
 def set_active(
     key: AdminKeyDep, registry: RegistryDep, active: ActiveDep, body: api.ActivateRequest
 ) -> api.Activation:

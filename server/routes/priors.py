@@ -24,9 +24,9 @@ from server.deps import (
 from server.errors import ApiProblem
 from server.limits import Outcome
 from server.metrics import ARRIVAL
-from server.routes import ERROR_RESPONSES, Limit, Offset
+from server.routes import BODY_ERROR_RESPONSES, ERROR_RESPONSES, Limit, Offset
 from vertiakd import api
-from vertiakd.api import API_PREFIX
+from vertiakd.api import API_PREFIX, ErrorResponse
 from vertiakd.config import VehicleConfig
 from vertiakd.logs import declared_transitions, max_log_bytes, read_log
 from vertiakd.prior import PriorResult
@@ -65,7 +65,14 @@ def parse_config(text: str) -> VehicleConfig:
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
-    responses=ERROR_RESPONSES,
+    responses={
+        **BODY_ERROR_RESPONSES,
+        503: {
+            "model": ErrorResponse,
+            "description": "the active library failed to load, or the request timed out before the "
+            "prior was recorded (nothing is recorded then)",
+        },
+    },
     summary="Compute alpha_prior for a new vehicle's one-minute log",
 )
 # A plain ``def``: FastAPI runs it in its threadpool, so parsing, the engine's CPU work and the
@@ -130,33 +137,37 @@ def request_prior(
     # No log of the accepted length in the stored dtypes decompresses to more (README, "Fleet server").
     max_bytes = max_log_bytes(settings.max_transitions, loaded.engine.models.preset.patch.size)
 
+    # The headers (and the metadata, at most 1 MiB) are read here, nothing else decompressed: the log is
+    # refused by its length before it waits, and queued by it (server.slots: shortest first).
+    headers = time.perf_counter()
+    transitions = declared_transitions(log.file)
+    if not low <= transitions <= settings.max_transitions:
+        raise ApiProblem(
+            422,
+            "transitions_out_of_range",
+            f"the log has {transitions} transitions; the server takes {low} to "
+            f"{settings.max_transitions} (at least one embedding window of L={loaded.engine.window})",
+            field="log",
+        )
+    queued = time.perf_counter()
     # Reading shares the prior slots with the engine, so at most prior_slots logs are decompressed at
     # once and a request waiting for a slot holds only its upload (in memory up to
     # VERTIAKD_UPLOAD_SPOOL_BYTES, read in place: no copy).
     outcome: Outcome = request.state.outcome
 
-    def compute() -> tuple[PriorResult, int]:
+    def compute() -> PriorResult:
         if outcome.abandoned:  # queued past the timeout: its client already has its 503
             raise _timed_out()
         start = time.perf_counter()
-        phases["queue"] = start - handled
-        transitions = declared_transitions(log.file)  # from the headers: nothing decompressed yet
-        if not low <= transitions <= settings.max_transitions:
-            raise ApiProblem(
-                422,
-                "transitions_out_of_range",
-                f"the log has {transitions} transitions; the server takes {low} to "
-                f"{settings.max_transitions} (at least one embedding window of L={loaded.engine.window})",
-                field="log",
-            )
+        phases["queue"] = start - queued
         parsed = read_log(log.file, max_uncompressed_bytes=max_bytes)
         read = time.perf_counter()
-        phases["read"] = read - start
+        phases["read"] = read - start + queued - headers  # the headers, then the arrays
         out = loaded.engine.prior(parsed, configuration)
         phases["engine"] = time.perf_counter() - read
-        return out, transitions
+        return out
 
-    result, transitions = pool.submit(compute).result()
+    result = pool.submit(compute, size=transitions).result()
     latency_s = phases["engine"]
     computed = time.perf_counter()
     metrics.prior_seconds.observe(latency_s)

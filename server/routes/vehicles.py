@@ -7,14 +7,16 @@ from fastapi import APIRouter, status
 
 from server.convert import prior_out, vehicle_out
 from server.deps import RegistryDep, VehicleKeyDep, ViewerDep
-from server.routes import ERROR_RESPONSES, Limit, Offset
+from server.routes import BODY_ERROR_RESPONSES, ERROR_RESPONSES, Limit, Offset
 from vertiakd import api
 from vertiakd.api import API_PREFIX
 
 router = APIRouter(prefix=f"{API_PREFIX}/vehicles", tags=["vehicles"])
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, responses=ERROR_RESPONSES, summary="Register a vehicle")
+@router.post(
+    "", status_code=status.HTTP_201_CREATED, responses=BODY_ERROR_RESPONSES, summary="Register a vehicle"
+)
 def create_vehicle(registry: RegistryDep, key: VehicleKeyDep, body: api.VehicleCreate) -> api.Vehicle:
     """Needs the vehicle or admin scope. A vehicle key is bound to the vehicle it registers: it may then
     request priors for it and read it."""

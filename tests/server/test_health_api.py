@@ -1,8 +1,10 @@
 """Probes, metrics and the OpenAPI page over real HTTP, without keys."""
 
+import re
+
 from prometheus_client.parser import text_string_to_metric_families
 
-from tests.fleet_server_fixtures import make_test_log, post_prior
+from tests.fleet_server_fixtures import assert_error, make_test_log, post_prior
 from vertiakd import __version__
 
 
@@ -80,3 +82,42 @@ def test_openapi_lists_every_endpoint(fleet):
         "PriorResponse"
     )
     assert prior["security"] == [{"APIKeyHeader": []}]
+
+
+def test_a_405_allows_every_method_of_its_path(fleet):
+    """OPTIONS (and any other method a path does not answer) is 405 with an ``Allow`` that lists every
+    documented method of the path: Starlette's named only those of the first route that matched
+    (``Allow: POST`` on /v1/priors, which answers GET too). What make fuzz checks on every 405."""
+    with fleet.client("admin") as client:
+        paths = client.get("/openapi.json").json()["paths"]
+        for path, operations in paths.items():
+            concrete = re.sub(r"\{[a-z_]+\}", "x", path)
+            for method in ("OPTIONS", "DELETE"):
+                response = client.request(method, concrete)
+                assert_error(response, 405, "method_not_allowed", None)
+                assert set(response.headers["allow"].split(", ")) == {m.upper() for m in operations}, path
+
+
+def test_an_unparseable_body_is_a_documented_400(fleet):
+    """A JSON body that is not even text, or a broken multipart body: 400 naming ``body``, in the OpenAPI
+    of every route that takes a body."""
+    with fleet.client("admin") as client:
+        paths = client.get("/openapi.json").json()["paths"]
+        bad_json = client.put(
+            "/v1/libraries/active", content=b"\x1fJ\xe7", headers={"Content-Type": "application/json"}
+        )
+        boundary = "b0undary"
+        bad_form = client.post(
+            "/v1/priors",
+            content=f"--{boundary}\r\n-668--{boundary}--\r\n".encode(),
+            headers={"Content-Type": f"multipart/form-data; boundary={boundary}"},
+        )
+    assert_error(bad_json, 400, "bad_request", "body")
+    assert_error(bad_form, 400, "bad_request", "body")
+    for path, method in [
+        ("/v1/libraries/active", "put"),
+        ("/v1/libraries", "post"),
+        ("/v1/priors", "post"),
+        ("/v1/vehicles", "post"),
+    ]:
+        assert "400" in paths[path][method]["responses"], (path, method)

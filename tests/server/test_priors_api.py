@@ -386,3 +386,41 @@ def test_prior_slots_bound_how_many_logs_are_read_and_priors_computed_at_once(ma
         codes = [r.status_code for r in pool.map(lambda _: post_prior(client, data), range(6))]
     assert codes == [201] * 6
     assert peak[0] == slots
+
+
+def test_a_one_minute_prior_does_not_wait_behind_longer_logs_queued_before_it(make_fleet, monkeypatch):
+    """One prior slot, busy; a long log queued, then a short one: the short one computes first (the
+    slots take the fewest declared transitions first), so a one-minute prior never queues behind
+    hour-long logs (bench.server_load: first come, first served, valid priors waited 20+ s)."""
+    from server.slots import PriorSlots
+
+    fleet = make_fleet(prior_slots=1)
+    fast, submit = PriorEngine.prior, PriorSlots.submit
+    order, submitted, gate = [], threading.Semaphore(0), threading.Event()
+
+    def gated(self, log, config=None):
+        order.append(len(log))
+        assert gate.wait(10.0)
+        return fast(self, log, config)
+
+    def counted(self, fn, *, size):
+        try:
+            return submit(self, fn, size=size)
+        finally:
+            submitted.release()
+
+    monkeypatch.setattr(PriorEngine, "prior", gated)
+    monkeypatch.setattr(PriorSlots, "submit", counted)
+
+    def request(n):
+        with fleet.client() as client:
+            return post_prior(client, make_test_log(n, seed=n)).status_code
+
+    with ThreadPoolExecutor(3) as pool:
+        answers = []
+        for n in (WINDOW + 1, 3000, WINDOW + 2):  # the slot's, then a long one, then a short one
+            answers.append(pool.submit(request, n))
+            assert submitted.acquire(timeout=10.0)
+        gate.set()
+        assert [a.result() for a in answers] == [201] * 3
+    assert order == [WINDOW + 1, WINDOW + 2, 3000]
