@@ -221,6 +221,20 @@ def _is_number(text: str) -> bool:
     return True
 
 
+class ControlRateCost:
+    """A penalty on how fast the controls change, for MPPI's ``control_cost``: ``(controls (K, T, m),
+    previous (m,)) -> (K,)``, the sum over the horizon of ``weight_j (u_t,j - u_(t-1),j)^2`` with
+    ``u_(-1) = previous``, so that a plan's first control does not jump from the one applied either."""
+
+    def __init__(self, weight: tuple[float, ...]):
+        self.weight = torch.tensor(weight)
+
+    def __call__(self, controls: Tensor, previous: Tensor) -> Tensor:
+        k, _, m = controls.shape
+        du = torch.diff(controls, dim=1, prepend=previous.expand(k, 1, m))
+        return (du.square() * self.weight.to(controls.dtype)).sum((1, 2))
+
+
 class NavigationCostConfig(BaseModel):
     """Weights and limits of the navigation cost; costs are unitless, the units below are the inputs'."""
 
@@ -246,6 +260,11 @@ class NavigationCostConfig(BaseModel):
     pitch_hard: float = Field(default=0.6, gt=0, description="rad, |pitch| beyond this counts as rollover")
     rollover_cost: float = Field(default=1e4, ge=0, description="per step spent beyond a hard limit")
     effort_weight: float = Field(default=0.01, ge=0, description="per squared normalised control, per step")
+    rate_weight: tuple[float, float] = Field(
+        default=(0.0, 0.0),
+        description="[steer, speed] per squared change of the normalised control from one period to the "
+        "next, per step (client.costs.ControlRateCost; 0 leaves it out)",
+    )
     # With client.dynamics.planar_variance the term is var(dx) + var(dy) in m^2 per step: about 0.004 m^2
     # at the prior's P_0 and a typical speed on the quick bundle (a novel vehicle's one-minute log), so
     # 30 makes it cost about what 0.25 m off the path does (2 * 0.25^2) until RLS shrinks P.

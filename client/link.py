@@ -63,6 +63,9 @@ class Link(Protocol):
 
     vehicle_id: str
     stale_s: float  # s of wall time without a state after which the stream counts as stopped
+    # Whether the vehicle's clock runs while the client computes (a vehicle on Zenoh), so that a slow
+    # plan costs control periods, or waits for it (a lockstep simulation).
+    realtime: bool
 
     def wait_for_vehicle(self, timeout: float = 20.0) -> StateMsg: ...
 
@@ -96,6 +99,7 @@ class VehicleLink:
         self.vehicle_id = check_vehicle_id(vehicle_id)
         self.endpoint = endpoint
         self.stale_s = stale_s
+        self.realtime = True
         self._config = session_config(endpoint)
         self._cond = threading.Condition()
         self._states: deque[StateMsg] = deque(maxlen=_QUEUED)

@@ -7,16 +7,22 @@ size m (m = 2 for the vehicle, ``u = [steer, speed]`` normalised to [-1, 1]):
 * ``dynamics(state (K, n), u (K, m), t) -> state (K, n)`` advances every sample by one control period,
 * ``running_cost(state (K, n), u (K, m), t) -> (K,)`` scores the state reached by applying ``u`` at step t
   (with ``time_invariant_cost``, once per rollout on all K T steps: ``(K T, n), (K T, m), -1 -> (K T,)``),
-* ``terminal_cost(state (K, n)) -> (K,)`` (optional) scores the state at the end of the horizon.
+* ``terminal_cost(state (K, n)) -> (K,)`` (optional) scores the state at the end of the horizon,
+* ``control_cost(controls (K, T, m), previous (m,)) -> (K,)`` (optional) scores whole control sequences,
+  ``previous`` being the control applied in the period before the plan's first (e.g.
+  :class:`client.costs.ControlRateCost`, a penalty on the change of the controls).
 
 The state is whatever the dynamics carries (the vehicle client packs ``[world pose (6), x_t (8)]``; a
 model may append columns, e.g. a per-sample predictive variance that the cost turns into caution).
 Callables must not modify their inputs in place: the initial state is shared across samples.
 
-Each :meth:`MPPI.command` samples K control sequences around the warm-started nominal plan (sample 0 is
+Each :meth:`MPPI.plan` samples K control sequences around the warm-started nominal plan (sample 0 is
 the nominal itself), clamps them to the bounds, rolls all samples out together (one batched call per
-step, no loop over samples), weights them by ``softmax(-(cost - min) / lambda)``, replaces the nominal
-by the weighted mean of the sampled sequences, returns its first control and shifts the plan by one step.
+step, no loop over samples), weights them by ``softmax(-(cost - min) / lambda)`` and replaces the nominal
+by the weighted mean of the sampled sequences. :meth:`MPPI.command` plans, returns the plan's first
+control and shifts the plan by one step; a caller whose plans take longer than a control period shifts
+by the periods that passed instead (:meth:`MPPI.shift`), and may plan with fewer samples than K to meet
+a deadline (``plan(state, samples=k)``).
 
 With ``workers > 1`` the samples are split into that many contiguous chunks, each rolled out on its own
 thread (torch releases the GIL inside its ops, and a traced model runs without it). The rollouts of a
@@ -40,6 +46,7 @@ from torch import Tensor
 Dynamics = Callable[[Tensor, Tensor, int], Tensor]  # (state (K, n), u (K, m), t) -> next state (K, n)
 RunningCost = Callable[[Tensor, Tensor, int], Tensor]  # (state (K, n) after step t, u (K, m), t) -> (K,)
 TerminalCost = Callable[[Tensor], Tensor]  # state at the horizon end (K, n) -> (K,)
+ControlCost = Callable[[Tensor, Tensor], Tensor]  # (controls (K, T, m), previous control (m,)) -> (K,)
 
 
 class MPPIConfig(BaseModel):
@@ -110,7 +117,7 @@ class MPPIStep(NamedTuple):
     controls: Tensor  # (K, T, m) sampled control sequences, clamped to the bounds
     costs: Tensor  # (K,) total cost of every sample (+inf where it was not finite)
     weights: Tensor  # (K,) softmax weights, summing to 1
-    nominal: Tensor  # (T, m) the updated plan before the shift; nominal[0] is the returned control
+    nominal: Tensor  # (T, m) the updated plan (before command's shift; nominal[0] is its control)
 
 
 class MPPI:
@@ -126,22 +133,19 @@ class MPPI:
         running_cost: RunningCost,
         terminal_cost: TerminalCost | None = None,
         config: MPPIConfig | None = None,
+        control_cost: ControlCost | None = None,
     ) -> None:
         self.config = config or MPPIConfig()
         self.dynamics = dynamics
         self.running_cost = running_cost
         self.terminal_cost = terminal_cost
+        self.control_cost = control_cost
         self._sigma = torch.tensor(self.config.noise_sigma)
         self._u_min = torch.tensor(self.config.u_min)
         self._u_max = torch.tensor(self.config.u_max)
         self._filter = _ar1_filter(self.config.horizon, self.config.noise_smoothing)
         self._generator = torch.Generator()
         self._pool: ThreadPoolExecutor | None = None
-        # Contiguous sample chunks, one per worker.
-        self._chunks = [
-            slice(int(b[0]), int(b[-1]) + 1)
-            for b in torch.arange(self.config.samples).tensor_split(self.config.workers)
-        ]
         if self.config.workers > 1:
             self._pool = ThreadPoolExecutor(self.config.workers, thread_name_prefix="mppi-rollout")
             weakref.finalize(self, self._pool.shutdown, wait=False)
@@ -153,6 +157,7 @@ class MPPI:
         self._generator.manual_seed(self.config.seed)
         rest = torch.zeros(self.config.control_dim).clamp(self._u_min, self._u_max)
         self._nominal = rest.expand(self.config.horizon, -1).clone()
+        self._previous = rest  # the control applied before the nominal's first
         self.last = None
 
     @property
@@ -160,9 +165,30 @@ class MPPI:
         """The warm start of the next command (T, m): the last plan shifted by one step."""
         return self._nominal.clone()
 
-    @torch.inference_mode()
+    def shift(self, steps: int) -> None:
+        """Advance the nominal by ``steps`` control periods; the last control repeats rather than zero,
+        which would plan a stop."""
+        steps = min(steps, self.config.horizon - 1)
+        if steps > 0:
+            self._previous = self._nominal[steps - 1]
+            self._nominal = torch.cat([self._nominal[steps:], self._nominal[-1:].expand(steps, -1)])
+
     def command(self, state: Tensor) -> Tensor:
         """One control step from the current state (n,) -> the control to apply now (m,), within bounds."""
+        u = self.plan(state)[0].clone()
+        self.shift(1)
+        return u
+
+    @torch.inference_mode()
+    def plan(self, state: Tensor, samples: int | None = None, committed: int = 0) -> Tensor:
+        """Update the plan from the state (n,) with ``samples`` (default K, at least 2) rollouts; returns it
+        (T, m), ``plan[i]`` for i control periods after the state, and keeps it as the nominal.
+
+        The first ``committed`` controls stay the nominal's: those the vehicle executes anyway while a
+        plan slower than the control period is computed."""
+        k = self.config.samples if samples is None else samples
+        if not 2 <= k <= self.config.samples:
+            raise ValueError(f"samples must be in [2, {self.config.samples}], got {k}")
         state = torch.as_tensor(state)
         if state.ndim != 1 or state.shape[0] == 0:
             raise ValueError(f"state must have shape (n,), got {tuple(state.shape)}")
@@ -170,7 +196,7 @@ class MPPI:
             state = state.float()
         if not bool(torch.isfinite(state).all()):
             raise ValueError(f"state must be finite, got {state.tolist()}")
-        k, horizon, m = self.config.samples, self.config.horizon, self.config.control_dim
+        horizon, m = self.config.horizon, self.config.control_dim
         dtype = state.dtype
         nominal = self._nominal.to(dtype)
         u_min, u_max = self._u_min.to(dtype), self._u_max.to(dtype)
@@ -180,6 +206,7 @@ class MPPI:
             noise = torch.einsum("ts,ksm->ktm", self._filter.to(dtype), noise)
         noise = noise * self._sigma.to(dtype)
         noise[0] = 0.0  # the current plan always competes, so an update never discards it for worse
+        noise[:, :committed] = 0.0
         controls = (nominal + noise).clamp(u_min, u_max)
 
         states = state.new_empty(k, horizon, state.shape[0])
@@ -187,14 +214,23 @@ class MPPI:
         if self._pool is None:
             self._rollout(state, controls, states, costs)
         else:
-            # Chunks write disjoint rows of states and costs; result() re-raises a chunk's error here.
+            # Contiguous chunks, one per worker, write disjoint rows of states and costs; result()
+            # re-raises a chunk's error here.
+            chunks = [
+                slice(int(b[0]), int(b[-1]) + 1)
+                for b in torch.arange(k).tensor_split(min(self.config.workers, k))
+            ]
             futures = [
-                self._pool.submit(self._rollout, state, controls[c], states[c], costs[c])
-                for c in self._chunks
+                self._pool.submit(self._rollout, state, controls[c], states[c], costs[c]) for c in chunks
             ]
             for f in futures:
                 f.result()
 
+        if self.control_cost is not None:
+            c = self.control_cost(controls, self._previous.to(dtype))
+            if c.shape != (k,):
+                raise ValueError(f"control_cost must return ({k},), got {tuple(c.shape)}")
+            costs += c
         costs = torch.nan_to_num(costs, nan=torch.inf, posinf=torch.inf)
         if not bool(torch.isfinite(costs).any()):
             raise ValueError("every sampled rollout has a non-finite cost: check the dynamics and costs")
@@ -204,10 +240,8 @@ class MPPI:
         plan = torch.einsum("k,ktm->tm", weights, controls).clamp(u_min, u_max)
 
         self.last = MPPIStep(states, controls, costs, weights, plan)
-        u = plan[0].clone()
-        # Shift: the last step repeats the final control rather than zero, which would plan a stop.
-        self._nominal = torch.cat([plan[1:], plan[-1:]])
-        return u
+        self._nominal = plan
+        return plan.clone()
 
     @torch.inference_mode()
     def _rollout(self, state: Tensor, controls: Tensor, states: Tensor, costs: Tensor) -> None:

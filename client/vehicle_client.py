@@ -9,13 +9,15 @@
    kept in a :class:`PriorCache`; when the server cannot be reached (or fails, 5xx) the client uses the
    cached prior of the vehicle for that library, or else the bundle's fleet mean, and says which.
 3. :class:`Navigator`: MPPI (:mod:`client.mppi`) over the function encoder (:mod:`client.dynamics`) and
-   the navigation cost (:mod:`client.costs`), one control step per state received, RLS refining alpha
+   the navigation cost (:mod:`client.costs`), one command per state received, taken from the newest
+   plan while the next is planned (:mod:`client.planner`, within a time budget), RLS refining alpha
    from the streamed transitions (:mod:`client.adapt`). When the stream stops it stops commanding (the
    vehicle's watchdog brakes), and resumes with a fresh plan when the stream returns.
 4. The run is recorded as a log of the usual format and summarised as JSON.
 
-Everything runs on the caller's thread, over a :class:`~client.link.Link`: :class:`~client.link.VehicleLink`
-queues what Zenoh delivers, :class:`sim.inprocess.InProcessLink` steps a simulated vehicle in lockstep.
+Everything but planning runs on the caller's thread, over a :class:`~client.link.Link`:
+:class:`~client.link.VehicleLink` queues what Zenoh delivers, :class:`sim.inprocess.InProcessLink` steps
+a simulated vehicle in lockstep.
 Times in results are the vehicle's (``StateMsg.t``), so they do not depend on the simulator's rate.
 """
 
@@ -25,6 +27,7 @@ import json
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -36,10 +39,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from rich.console import Console
 
 from client.adapt import OnlineAdaptation, TransitionRecorder, state_input
-from client.costs import NavigationCost, NavigationCostConfig, ReferencePath
+from client.costs import ControlRateCost, NavigationCost, NavigationCostConfig, ReferencePath
 from client.dynamics import FunctionEncoderDynamics, planar_variance
 from client.link import Link, VehicleLink
 from client.mppi import MPPI, MPPIConfig
+from client.planner import Planner, PlanRequest, SampleBudget
 from client.sdk import ApiError, FleetClient
 from vertiakd import api
 from vertiakd.bundle import Bundle
@@ -55,6 +59,10 @@ EXPLORE_MARGIN_M = 2.0  # the guard steers back this close to that square's edge
 WAIT_S = 20.0  # s to wait for the vehicle (liveliness and a first state), and for a reset's first state
 BRAKE = np.zeros(2, dtype=np.float32)  # [steer, speed]: centred, stop
 PriorSource = Literal["server", "cache", "fleet_mean"]
+
+
+class ServerUnreachable(RuntimeError):
+    """The fleet server cannot serve a prior and nothing cached can stand in."""
 
 
 class NavigationConfig(BaseModel):
@@ -82,6 +90,19 @@ class NavigationConfig(BaseModel):
     stuck_distance_m: float = Field(default=0.2, ge=0, description="moved less than this")
     stuck_command_mps: float = Field(default=0.5, ge=0, description="while commanded at least this speed")
     lost_after_s: float = Field(default=30.0, gt=0, description="wall s without a state before giving up")
+    plan_deadline_s: float | None = Field(
+        default=DT - 0.02,
+        gt=0,
+        description="s a plan may take on a real-time link: K adapts to it (client.planner); None plans "
+        "with mppi.samples always, as on a lockstep link",
+    )
+    min_samples: int = Field(default=16, ge=2, description="the floor of K under the deadline")
+    plan_stale_s: float = Field(
+        default=1.0,
+        gt=0,
+        description="s of vehicle time after its state that a plan is followed; past it the client brakes "
+        "until a fresh plan arrives",
+    )
 
 
 # --- 1. Exploration ----------------------------------------------------------------------------------
@@ -285,7 +306,7 @@ def acquire_prior(
         alpha = models.fleet_alpha.double().numpy()
         choice = PriorChoice(alpha, "fleet_mean", bundle_dir, library, None, note)
     else:
-        raise RuntimeError(
+        raise ServerUnreachable(
             f"{reason}, and no library to fall back on: nothing cached under {cache.root} for "
             f"{vehicle_id!r}; give --bundle DIR"
         )
@@ -370,11 +391,16 @@ class Navigator:
         (x m, y m, yaw rad; default :func:`path_start`), else from wherever the vehicle is."""
         cfg, link = self.config, self.link
         cost = NavigationCost(path, cfg.cost, uncertainty=planar_variance if cfg.cautious else None)
+        progress = NavigationCost(path, cfg.cost)  # the loop's own, for the end of the run
         # The navigation cost is the same at every step of the horizon: one call scores a whole rollout.
         mppi = cfg.mppi.model_copy(update={"time_invariant_cost": True})
-        controller = MPPI(self.dynamics, cost.running, cost.terminal, mppi)
+        rate = ControlRateCost(cfg.cost.rate_weight) if any(cfg.cost.rate_weight) else None
+        controller = MPPI(self.dynamics, cost.running, cost.terminal, mppi, rate)
+        budget = None
+        if link.realtime and cfg.plan_deadline_s is not None:
+            budget = SampleBudget(mppi.samples, cfg.min_samples, cfg.plan_deadline_s)
         recorder = TransitionRecorder(self.models.preset.patch)
-        self._warm_up(controller)
+        self._warm_up(controller, budget.levels if budget is not None else [mppi.samples])
         episode = None
         if reset:
             reply = link.reset(start or path_start(path))
@@ -384,57 +410,78 @@ class Navigator:
         first = self._first_state(episode)
         recorder.push(first, link.local_map)
         received = [first]
-        step_ms: list[float] = []
+        commands: list[np.ndarray] = []
+        braked = 0  # commands that braked for want of a fresh plan
         gaps: list[float] = []
         history: deque[tuple[float, float, float, float]] = deque()  # (t, x, y, commanded speed m/s)
         lost_since: float | None = None
         end = ""
         self.steps = 0
         self.console.print(f"navigating {path.length:.1f} m (adapt={self.adaptation.enabled})")
-        while not end:
-            states = link.states(timeout=link.stale_s)
-            if not states:
-                if lost_since is None:
-                    lost_since = time.monotonic() - link.stream_age
-                    self.console.print("[yellow]vehicle stream stopped: holding commands[/yellow]")
-                if time.monotonic() - lost_since > cfg.lost_after_s:
-                    end = "vehicle_lost"
-                continue
-            if lost_since is not None:
-                gaps.append(time.monotonic() - lost_since)
-                self.console.print(f"vehicle stream back after {gaps[-1]:.1f} s: resuming with a fresh plan")
-                controller.reset()
-                lost_since = None
-            started = time.perf_counter()
-            for state in states:
-                if state.episode != first.episode:
-                    end = "vehicle_reset"
-                    break
-                received.append(state)
-                transition = recorder.push(state, link.local_map)
-                if transition is not None and self.adaptation.observe(transition):
-                    self._sync_model()
-            newest = received[-1]
-            x_in = state_input(received, self.models.basis.history)
-            packed = self.dynamics.pack(torch.tensor(newest.pose), torch.from_numpy(x_in))
-            cost.anchor(packed)
-            end = end or self._end(newest, first, cost, history)
-            local_map = link.local_map
-            if end or local_map is None:
-                continue
-            field = self.dynamics.field
-            if field is None or float((packed[:2] - field.centre).norm()) > cfg.field_refresh_m:
-                self.dynamics.set_map(local_map.grid_map(), packed[:6])
-            u = controller.command(packed).numpy()
-            link.command(u, newest.seq)
-            history.append(
-                (newest.t, float(newest.pose[0]), float(newest.pose[1]), float(u[1]) * MAX_SPEED_MPS)
-            )
-            step_ms.append((time.perf_counter() - started) * 1e3)
-            self.steps += 1
+        planner = Planner(
+            controller,
+            self.dynamics,
+            cost,
+            field_refresh_m=cfg.field_refresh_m,
+            budget=budget,
+            realtime=link.realtime,
+        )
+        try:
+            while not end:
+                states = link.states(timeout=link.stale_s)
+                if not states:
+                    if lost_since is None:
+                        lost_since = time.monotonic() - link.stream_age
+                        self.console.print("[yellow]vehicle stream stopped: holding commands[/yellow]")
+                    if time.monotonic() - lost_since > cfg.lost_after_s:
+                        end = "vehicle_lost"
+                    continue
+                if lost_since is not None:
+                    gaps.append(time.monotonic() - lost_since)
+                    self.console.print(
+                        f"vehicle stream back after {gaps[-1]:.1f} s: resuming with a fresh plan"
+                    )
+                    planner.reset()
+                    lost_since = None
+                for state in states:
+                    if state.episode != first.episode:
+                        end = "vehicle_reset"
+                        break
+                    received.append(state)
+                    transition = recorder.push(state, link.local_map)
+                    if transition is not None:
+                        self.adaptation.observe(transition)
+                newest = received[-1]
+                x_in = state_input(received, self.models.basis.history)
+                packed = self.dynamics.pack(torch.tensor(newest.pose), torch.from_numpy(x_in))
+                progress.anchor(packed)
+                end = end or self._end(newest, first, progress, history)
+                local_map = link.local_map
+                if end or local_map is None:
+                    continue
+                if planner.idle:
+                    alpha, covariance = self.adaptation.alpha.copy(), self.adaptation.covariance.copy()
+                    planner.submit(
+                        PlanRequest(
+                            packed, newest.t, torch.from_numpy(alpha), torch.from_numpy(covariance), local_map
+                        )
+                    )
+                plan = planner.latest
+                u = plan.at(newest.t) if plan is not None and newest.t - plan.t <= cfg.plan_stale_s else None
+                if u is None:
+                    u, braked = BRAKE, braked + 1
+                link.command(u, newest.seq)
+                commands.append(u)
+                history.append(
+                    (newest.t, float(newest.pose[0]), float(newest.pose[1]), float(u[1]) * MAX_SPEED_MPS)
+                )
+                self.steps += 1
+        finally:
+            planner.close()
         link.command(BRAKE, None)
         poses = np.stack([s.pose for s in received])
-        summary = self._summary(end, path, received, step_ms, gaps)
+        summary = self._summary(end, path, received, gaps)
+        summary["control"] |= self._control(planner, commands, braked, budget)
         meta = LogMeta(
             world_id=world_id,
             patch_size=self.models.preset.patch.size,
@@ -457,16 +504,17 @@ class Navigator:
         self.dynamics.alpha = torch.from_numpy(self.adaptation.alpha)
         self.dynamics.covariance = torch.from_numpy(self.adaptation.covariance)
 
-    def _warm_up(self, controller: MPPI) -> None:
-        """One command on the current state, not sent, so that the first real one is not the one that
-        traces the dynamics (seconds on a busy CPU)."""
+    def _warm_up(self, controller: MPPI, samples: list[int]) -> None:
+        """One plan on the current state with each K of ``samples``, not sent, so that no real one is the
+        one that traces the dynamics for its batch size (seconds on a busy CPU)."""
         state, local_map = self._first_state(None), self.link.local_map
         if local_map is None:
             return
         x_in = state_input([state], self.models.basis.history)
         packed = self.dynamics.pack(torch.tensor(state.pose), torch.from_numpy(x_in))
         self.dynamics.set_map(local_map.grid_map(), packed[:6])
-        controller.command(packed)
+        for k in samples:
+            controller.plan(packed, k)
         controller.reset()
 
     def _first_state(self, episode: int | None) -> StateMsg:
@@ -509,7 +557,7 @@ class Navigator:
         return ""
 
     def _summary(
-        self, end: str, path: ReferencePath, states: list[StateMsg], step_ms: list[float], gaps: list[float]
+        self, end: str, path: ReferencePath, states: list[StateMsg], gaps: list[float]
     ) -> dict[str, Any]:
         poses = np.stack([s.pose for s in states])
         xy = poses[:, :2]
@@ -519,15 +567,6 @@ class Navigator:
         def angles(a: np.ndarray) -> dict[str, float]:
             deg = np.degrees(np.abs(a))
             return {"mean_abs": round(float(deg.mean()), 3), "max_abs": round(float(deg.max()), 3)}
-
-        def percentiles(values: list[float], scale: float = 1.0) -> dict[str, float] | None:
-            if not values:
-                return None
-            a = np.asarray(values) * scale
-            return {
-                "p50": round(float(np.percentile(a, 50)), 2),
-                "p99": round(float(np.percentile(a, 99)), 2),
-            }
 
         return {
             "success": end == "goal",
@@ -545,15 +584,43 @@ class Navigator:
             "rls": self.adaptation.summary(),
             "stream": {"gaps": len(gaps), "gap_s": [round(g, 2) for g in gaps]},
             "control": {
-                "steps": len(step_ms),
-                "step_ms": percentiles(step_ms),
-                # Plans that took longer than a control period: in real time their command is late.
-                "steps_over_dt": sum(ms > DT * 1e3 for ms in step_ms),
-                "command_latency_ms": percentiles(latency, 1e3),
+                "command_latency_ms": _percentiles(latency, 1e3),
                 "samples": self.config.mppi.samples,
                 "horizon": self.config.mppi.horizon,
             },
         }
+
+    def _control(
+        self, planner: Planner, commands: list[np.ndarray], braked: int, budget: SampleBudget | None
+    ) -> dict[str, Any]:
+        """The summary's figures of the commands and of the plans they came from."""
+        k = planner.samples
+        # Normalised units per second, [steer, speed]: how fast the commands sent changed.
+        rate = np.abs(np.diff(np.stack(commands), axis=0)) / DT if len(commands) > 1 else None
+        return {
+            "steps": len(commands),
+            "braked_steps": braked,  # no fresh plan to follow (the first steps wait for the first plan)
+            "plans": len(planner.plan_s),
+            "step_ms": _percentiles(planner.plan_s, 1e3),  # plan time
+            # Plans that took longer than a control period: their first controls were applied late.
+            "steps_over_dt": sum(s > DT for s in planner.plan_s),
+            "plan_deadline_ms": None if budget is None else round(budget.deadline_s * 1e3, 1),
+            "samples_achieved": {"min": min(k), "p50": float(np.median(k))} if k else None,
+            "command_rate_per_s": None
+            if rate is None
+            else {
+                "mean": [round(float(r), 3) for r in rate.mean(0)],
+                "p99": [round(float(r), 3) for r in np.percentile(rate, 99, axis=0)],
+            },
+        }
+
+
+def _percentiles(values: list[float], scale: float = 1.0) -> dict[str, float] | None:
+    """p50 and p99 of ``values`` times ``scale``; None without values."""
+    if not values:
+        return None
+    a = np.asarray(values) * scale
+    return {f"p{q}": round(float(np.percentile(a, q)), 2) for q in (50, 99)}
 
 
 # --- 4. The whole run ----------------------------------------------------------------------------------
@@ -576,10 +643,11 @@ def drive(
     explore_s: float = EXPLORE_S,
     navigation: NavigationConfig | None = None,
     console: Console | None = None,
+    on_prior: Callable[[PriorChoice], None] | None = None,
 ) -> dict[str, Any]:
     """``vertiakd drive``: find the vehicle, get a prior (exploring ``explore_s`` unless ``log`` is
-    given), drive ``path``; writes ``out/explore.npz`` (when explored), ``out/run.npz`` and
-    ``out/summary.json``, and returns the summary.
+    given; ``on_prior`` is called with it before the run), drive ``path``; writes ``out/explore.npz``
+    (when explored), ``out/run.npz`` and ``out/summary.json``, and returns the summary.
 
     The exploration log's patches follow the given bundle's preset, else the preset ``preset_name``
     (they must match the server's library, which refuses other patch sizes).
@@ -612,6 +680,8 @@ def drive(
         if models is None or models.version != choice.library_version:
             models = TrainedModels.from_bundle(Bundle.open(choice.bundle_dir))
         console.print(f"prior: {choice.source} (library {choice.library_version[:12]})")
+        if on_prior is not None:
+            on_prior(choice)
         navigator = Navigator(link, models, choice.alpha, adapt=adapt, config=navigation, console=console)
         result = navigator.run(path)
     if result.log is not None:

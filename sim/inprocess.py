@@ -36,6 +36,7 @@ class InProcessLink:
         self.node = node
         self.vehicle_id = node.vehicle_id
         self.stale_s = STALE_S
+        self.realtime = False  # the vehicle waits for the client's plan (module docstring)
         self.sent = 0  # commands received (also the next command's seq)
         self._u: np.ndarray | None = None  # newest command
         self._since_command = 0  # steps since it came

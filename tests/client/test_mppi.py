@@ -6,6 +6,7 @@ import pytest
 import torch
 from pydantic import ValidationError
 
+from client.costs import ControlRateCost
 from client.mppi import MPPI, MPPIConfig
 
 DT = 0.1  # s
@@ -284,3 +285,41 @@ def test_a_time_invariant_cost_is_scored_once_per_rollout_with_the_same_plan() -
     controller = MPPI(double_integrator, per_sample, config=toy_config(time_invariant_cost=True))
     with pytest.raises(ValueError, match=r"running_cost must return \(1920,\) over the whole horizon"):
         controller.command(torch.zeros(2))
+
+
+def test_control_rate_cost_by_hand() -> None:
+    rate = ControlRateCost((1.0, 4.0))
+    controls = torch.tensor([[[0.0, 0.0], [0.5, 0.0], [0.5, 0.5]], [[0.2, 0.1], [0.2, 0.1], [0.2, 0.1]]])
+    # Sample 0: 0.5 of steer after the first step, 0.5 of speed after the second; sample 1 only its jump
+    # from the previous control at the start.
+    expected = torch.tensor([0.25 + 4 * 0.25, 0.04 + 4 * 0.01])
+    assert torch.allclose(rate(controls, torch.zeros(2)), expected)
+    assert torch.allclose(rate(controls[1:], torch.tensor([0.2, 0.1])), torch.zeros(1))
+
+
+def command_rate(weight: float, seed: int = 0) -> tuple[float, torch.Tensor, torch.Tensor]:
+    """Mean |delta u| per step over a closed loop on the double integrator, its commands and end state."""
+    controller = MPPI(double_integrator, reach_cost, config=toy_config(seed=seed, noise_smoothing=0.0))
+    controller.control_cost = ControlRateCost((weight,)) if weight else None
+    commands, _, final = drive(controller, torch.zeros(2), 60)
+    return float(commands.diff(dim=0).abs().mean()), commands, final
+
+
+def test_a_higher_control_rate_weight_lowers_the_command_rate_and_the_same_seed_repeats() -> None:
+    free = command_rate(0.0)[0]
+    smooth, commands, final = command_rate(1.0)
+    assert smooth < 0.7 * free, (smooth, free)  # measured 0.069 against 0.122
+    assert abs(float(final[0]) - TARGET) < 0.4  # and it still gets there
+    assert torch.equal(command_rate(1.0)[1], commands)
+    assert not torch.equal(command_rate(1.0, seed=1)[1], commands)
+
+
+def test_a_slow_plan_keeps_its_committed_prefix_and_shifts_by_the_periods_passed() -> None:
+    controller = MPPI(double_integrator, reach_cost, config=toy_config())
+    first = controller.plan(torch.zeros(2))
+    controller.shift(3)
+    assert torch.equal(controller.nominal[:-3], first[3:])
+    assert torch.equal(controller.nominal[-3:], first[-1:].expand(3, -1))
+    second = controller.plan(torch.zeros(2), samples=16, committed=2)
+    assert torch.equal(second[:2], first[3:5])
+    assert controller.last is not None and controller.last.controls.shape[0] == 16

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from client.outcome import ExitCode
 from vertiakd.bundle import Bundle
 from vertiakd.experiments.demo import DemoSettings
 from vertiakd.experiments.processes import VERTIAKD
@@ -60,11 +61,13 @@ def test_demo_runs_the_whole_system_and_stops_every_process(
     text = done.stdout
     pids = started_pids(text)
     assert survivors(pids) == [], "processes outlived the demo"
-    assert done.returncode == 0, f"demo exited {done.returncode}:\n{text}\n{done.stderr}"
     assert len(pids) == 2, text  # the fleet server and the vehicle process
 
     summary = json.loads((out / "summary.json").read_text())
     client, version = summary["client"], Bundle.open(bundle).version
+    assert done.returncode == ExitCode.for_end(client["end"]), f"demo exited {done.returncode}:\n{text}"
+    # The server's log holds its info lines: the prior request among them.
+    assert "POST /v1/priors" in (out / "server.log").read_text()
     prior = client["prior"]
     assert prior["source"] == "server" and prior["conditional"], prior
     assert prior["library_version"] == summary["library_version"] == version

@@ -23,6 +23,7 @@ import torch
 from client.costs import ReferencePath
 from client.link import VehicleLink
 from client.mppi import MPPIConfig
+from client.outcome import ExitCode
 from client.vehicle_client import NavigationConfig, NavigationResult, Navigator, PriorCache, acquire_prior
 from vertiakd.bundle import Bundle
 from vertiakd.config import MAX_SPEED_MPS
@@ -65,14 +66,20 @@ def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
         print(f"--- vehicle process output ---\n{log.read_text()}")
 
 
+def drive_process(args: list[str], api_key: str, timeout: float = 150) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "VERTIAKD_API_KEY": api_key, "COLUMNS": "200"}
+    command = [VERTIAKD, "drive", *args]
+    return subprocess.run(command, capture_output=True, text=True, env=env, timeout=timeout)
+
+
 def run_drive(args: list[str], api_key: str, timeout: float = 150) -> tuple[dict[str, Any], str]:
-    """`vertiakd drive ARGS` to the end (killed at ``timeout``): its JSON summary and its stderr."""
-    env = {**os.environ, "VERTIAKD_API_KEY": api_key}
-    done = subprocess.run(
-        [VERTIAKD, "drive", *args], capture_output=True, text=True, env=env, timeout=timeout
-    )
-    assert done.returncode == 0, f"drive exited {done.returncode}:\n{done.stderr}"
-    return json.loads(done.stdout.strip().splitlines()[-1]), done.stderr
+    """`vertiakd drive ARGS` to the end of a run (killed at ``timeout``): its JSON summary and its stderr;
+    the exit code is the run's end's."""
+    done = drive_process(args, api_key, timeout)
+    assert done.stdout.strip(), f"drive exited {done.returncode} without a summary:\n{done.stderr}"
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert done.returncode == ExitCode.for_end(summary["end"]), (done.returncode, summary["end"])
+    return summary, done.stderr
 
 
 @pytest.mark.system
@@ -86,6 +93,9 @@ def test_explores_gets_a_prior_and_drives_a_path_to_its_end(
     summary, stderr = run_drive([*args, "--out", str(out), "--cache", str(cache)], fleet.keys["vehicle"])
 
     assert summary["success"] and summary["end"] == "goal", stderr
+    # The prior as `vertiakd prior` prints it, on stderr.
+    for shown in ("OOD score", "descriptors", "SWD", "weight", "alpha_prior"):
+        assert shown in stderr, shown
     assert summary["path"]["final_distance_to_goal_m"] <= 1.0
     # The shipped library keeps this unseen vehicle on the path (0.08 m mean, 0.24 m max error measured
     # on an idle machine); the bounds leave room for a late command on a busy one. The tiny library is
@@ -152,6 +162,56 @@ def test_a_stream_lost_for_a_second_stops_the_commands_which_then_resume(
     assert results[0].log is not None and results[0].log.meta.episode_end == {"0": end}
 
 
+class SlowDynamics:
+    """The client's dynamics, 0.25 s slower per plan (at the first step of every rollout)."""
+
+    def __init__(self, inner: Any):
+        object.__setattr__(self, "inner", inner)
+
+    def __call__(self, state: torch.Tensor, u: torch.Tensor, t: int) -> torch.Tensor:
+        if t == 0:
+            time.sleep(0.25)
+        return self.inner(state, u, t)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self.inner, name, value)
+
+
+@pytest.mark.system
+def test_slow_plans_never_trip_the_watchdog_and_the_vehicle_reaches_the_goal(sim: SimProcess) -> None:
+    models = TrainedModels.from_bundle(Bundle.open(COMMITTED_BUNDLE))
+    config = NavigationConfig(mppi=MPPIConfig(samples=64, horizon=15))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with VehicleLink(VEHICLE, sim.endpoint) as link:
+            link.wait_for_vehicle(timeout=20)
+            navigator = Navigator(link, models, models.fleet_alpha, config=config)
+            navigator.dynamics = SlowDynamics(navigator.dynamics)  # type: ignore[assignment]
+            logged = len(sim.log.read_bytes())
+            result = navigator.run(ReferencePath.named("straight", PATH_M))
+            text = sim.log.read_bytes()[logged:].decode()
+    finally:
+        torch.set_num_threads(threads)
+    control = result.summary["control"]
+    assert result.end == "goal", result.summary
+    # Every plan took over 0.25 s, so the client commanded from older plans at every state in between.
+    assert control["step_ms"]["p50"] >= 250 and control["steps"] >= 2 * control["plans"], control
+    # The budget probed fewer samples down to its floor, found them no faster (the time is the sleep's)
+    # and planned with the full K again.
+    assert control["samples_achieved"]["min"] == config.min_samples and control["plan_deadline_ms"] == 80
+    assert control["samples_achieved"]["p50"] == config.mppi.samples, control
+    # The vehicle process logs each watchdog stop; the run's start is the first "commands flowing" and
+    # the one stop allowed is the last line, after the client's final brake.
+    events = [line for line in text.splitlines() if "watchdog:" in line or "commands flowing" in line]
+    assert events and any("commands flowing" in e for e in events), text
+    during = events[next(i for i, e in enumerate(events) if "commands flowing" in e) :]
+    assert not any("watchdog:" in e for e in during[:-1]), text
+
+
 @pytest.mark.system
 def test_a_dead_server_falls_back_to_the_cached_prior(
     sim: SimProcess, fleet: Any, tiny_library: tuple[Path, Path], tmp_path: Path
@@ -191,3 +251,12 @@ def wait(condition: Callable[[], bool], timeout: float) -> None:
     while not condition():
         assert time.monotonic() < deadline, "timed out"
         time.sleep(0.05)
+
+
+@pytest.mark.system
+def test_no_server_and_nothing_cached_exits_server_unreachable(sim: SimProcess, tmp_path: Path) -> None:
+    args = ["--server", f"http://127.0.0.1:{free_port()}", "--vehicle-id", VEHICLE, "--zenoh", sim.endpoint]
+    args += ["--path", "straight", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")]
+    done = drive_process(args, "unused", timeout=60)
+    assert done.returncode == ExitCode.SERVER_UNREACHABLE, done.stderr
+    assert "no library to fall back on" in done.stderr and not done.stdout

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import typer
 
+from client.outcome import ExitCode
 from vertiakd.cli import app, use_cores
 
 
-@app.command()
+@app.command(epilog=ExitCode.help())
 def demo(
     out: Path = typer.Option(Path("runs/demo"), "--out", help="run folder: registry, logs, plot, summary"),
     bundle: Path | None = typer.Option(None, "--bundle", help="fleet bundle (default: bundles/quick)"),
@@ -26,15 +27,15 @@ def demo(
     samples: int = typer.Option(
         128,
         "--samples",
-        help="MPPI samples K (128 plans within the 0.1 s period on 2 cores that do ~280 GFLOP/s of matmul, "
-        "in ~110 ms at ~160; fewer on a slower machine)",
+        help="MPPI samples K at most: fewer when plans miss the 80 ms deadline (a busy or slow machine)",
     ),
     horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
 ) -> None:
     """Fleet server + a simulated new vehicle over Zenoh + the vehicle client: prior, then MPPI with RLS.
 
     The defaults (a minute of exploration, then 12 m at 10 Hz) take about a minute and a half on 2 CPU
-    cores. Every process it starts is stopped when it ends, also on Ctrl-C (or SIGTERM) and on errors."""
+    cores. Every process it starts is stopped when it ends, also on Ctrl-C (or SIGTERM) and on errors.
+    It exits 0 only when the vehicle reached the goal (the exit codes are below)."""
     import signal
 
     import httpx
@@ -43,6 +44,7 @@ def demo(
 
     from client.link import VehicleNotFound
     from client.sdk import ApiError
+    from client.vehicle_client import ServerUnreachable
     from vertiakd.bundle import BundleError
     from vertiakd.experiments.demo import COMMITTED_BUNDLE, DemoSettings, run_demo
 
@@ -75,16 +77,23 @@ def demo(
     # job control starts background jobs with SIGINT ignored: Ctrl-C and SIGTERM both interrupt the demo.
     previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        run_demo(settings, console)
+        result = run_demo(settings, console)
     except KeyboardInterrupt as exc:
         console.print("[yellow]interrupted: every process the demo started is stopped[/yellow]")
-        raise typer.Exit(130) from exc
+        raise typer.Exit(ExitCode.INTERRUPTED) from exc
     except ApiError as exc:
         console.print(f"error: the fleet server refused: {exc}{logs()}", markup=False)
-        raise typer.Exit(1) from exc
-    except (VehicleNotFound, TimeoutError, RuntimeError, BundleError, httpx.HTTPError, zenoh.ZError) as exc:
+        raise typer.Exit(ExitCode.ERROR) from exc
+    except (ServerUnreachable, httpx.TransportError) as exc:
         console.print(f"error: {exc}{logs()}", markup=False)
-        raise typer.Exit(1) from exc
+        raise typer.Exit(ExitCode.SERVER_UNREACHABLE) from exc
+    except (VehicleNotFound, TimeoutError, zenoh.ZError) as exc:
+        console.print(f"error: {exc}{logs()}", markup=False)
+        raise typer.Exit(ExitCode.LINK_LOST) from exc
+    except (RuntimeError, BundleError, httpx.HTTPError) as exc:
+        console.print(f"error: {exc}{logs()}", markup=False)
+        raise typer.Exit(ExitCode.ERROR) from exc
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    raise typer.Exit(ExitCode.for_end(result["client"]["end"]))

@@ -6,11 +6,19 @@ from pathlib import Path
 
 import typer
 
+from client.outcome import ExitCode
 from vertiakd.cli import MPPI_WORKERS, app, use_cores
-from vertiakd.cli.server_cmd import _SERVER_HELP, API_KEY_ENV, DEFAULT_SERVER, SERVER_ENV, _api_key
+from vertiakd.cli.server_cmd import (
+    _SERVER_HELP,
+    API_KEY_ENV,
+    DEFAULT_SERVER,
+    SERVER_ENV,
+    _api_key,
+    _print_prior,
+)
 
 
-@app.command()
+@app.command(epilog=ExitCode.help())
 def drive(
     vehicle_id: str = typer.Option(..., "--vehicle-id", help="the vehicle's id on Zenoh (and on the server)"),
     path: str = typer.Option(
@@ -32,7 +40,9 @@ def drive(
     cache: Path = typer.Option(Path("runs/client/cache"), "--cache", help="downloaded bundles and priors"),
     path_length: float = typer.Option(10.0, "--path-length", help="m, length of a named path"),
     explore_s: float = typer.Option(60.0, "--explore-s", help="s of exploration for the prior"),
-    samples: int = typer.Option(256, "--samples", help="MPPI samples K"),
+    samples: int = typer.Option(
+        256, "--samples", help="MPPI samples K at most (fewer when plans miss the 80 ms deadline)"
+    ),
     horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
     workers: int = MPPI_WORKERS,
     time_limit: float = typer.Option(60.0, "--time-limit", help="s of vehicle time to reach the goal"),
@@ -42,8 +52,9 @@ def drive(
 ) -> None:
     """Explore for a minute, get a prior from the fleet server, then follow a path with MPPI and RLS.
 
-    Progress goes to stderr; the run's JSON summary is the one line on stdout (and summary.json). The
-    API key comes from $VERTIAKD_API_KEY."""
+    Progress and the prior go to stderr; the run's JSON summary is the one line on stdout (and
+    summary.json). The API key comes from $VERTIAKD_API_KEY. It exits 0 only when the vehicle reached
+    the goal (the exit codes are below)."""
     import json
 
     import httpx
@@ -54,7 +65,7 @@ def drive(
     from client.link import VehicleNotFound
     from client.mppi import MPPIConfig
     from client.sdk import ApiError
-    from client.vehicle_client import NavigationConfig, PriorCache
+    from client.vehicle_client import NavigationConfig, PriorCache, PriorChoice, ServerUnreachable
     from client.vehicle_client import drive as run_drive
     from vertiakd.bundle import BundleError
     from vertiakd.config import VehicleConfig
@@ -74,6 +85,11 @@ def drive(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     use_cores(threads)
+
+    def show_prior(choice: PriorChoice) -> None:
+        if choice.response is not None:
+            _print_prior(choice.response, console)
+
     try:
         summary = run_drive(
             server,
@@ -91,13 +107,20 @@ def drive(
             explore_s=explore_s,
             navigation=navigation,
             console=console,
+            on_prior=show_prior,
         )
     except ApiError as exc:
         console.print(f"error: the fleet server refused: {exc} (key from ${API_KEY_ENV})", markup=False)
-        raise typer.Exit(1) from exc
-    except (VehicleNotFound, TimeoutError, RuntimeError, BundleError, httpx.HTTPError, zenoh.ZError) as exc:
+        raise typer.Exit(ExitCode.ERROR) from exc
+    except (ServerUnreachable, httpx.TransportError) as exc:
         console.print(f"error: {exc}", markup=False)
-        raise typer.Exit(2) from exc
+        raise typer.Exit(ExitCode.SERVER_UNREACHABLE) from exc
+    except (VehicleNotFound, TimeoutError, zenoh.ZError) as exc:
+        console.print(f"error: {exc}", markup=False)
+        raise typer.Exit(ExitCode.LINK_LOST) from exc
+    except (RuntimeError, BundleError, httpx.HTTPError) as exc:
+        console.print(f"error: {exc}", markup=False)
+        raise typer.Exit(ExitCode.ERROR) from exc
     path_figures = summary["path"]
     console.print(
         f"{'reached the goal' if summary['success'] else 'did not reach the goal'} ({summary['end']}) in "
@@ -106,3 +129,4 @@ def drive(
         f"{summary['rls']['updates']}"
     )
     print(json.dumps(summary))  # the only stdout line: machine-readable
+    raise typer.Exit(ExitCode.for_end(summary["end"]))

@@ -18,6 +18,8 @@ import typer
 from vertiakd.cli import app
 
 if TYPE_CHECKING:
+    from rich.console import Console
+
     from client.sdk import FleetClient
     from vertiakd.api import PriorResponse
 
@@ -161,11 +163,12 @@ def prior(
     _print_prior(response)
 
 
-def _print_prior(response: PriorResponse) -> None:
+def _print_prior(response: PriorResponse, console: Console | None = None) -> None:
+    """The prior for people (``vertiakd prior``, and ``vertiakd drive`` on its stderr console)."""
     from rich.console import Console
     from rich.table import Table
 
-    console = Console()
+    console = console or Console()
     if response.conditional:
         assert response.configuration is not None  # a conditional prior used one
         embeddings = f"conditional on {response.configuration.label()} (from the {response.config_source})"

@@ -123,7 +123,7 @@ def fleet_server(out: Path, console: Console) -> Iterator[tuple[str, dict[str, s
         registry.close()
     port, log = free_port(), out / "server.log"
     command = [*VERTIAKD, "serve", "--port", str(port), "--registry-url", url]
-    command += ["--artifacts", str(artifacts), "--log-level", "warning"]
+    command += ["--artifacts", str(artifacts), "--log-level", "info"]
     with child_process(command, log) as proc:
         wait_listening(proc, port, log, SERVER_START_TIMEOUT_S)  # uvicorn listens once the app started
         base = f"http://127.0.0.1:{port}"
