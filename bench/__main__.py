@@ -8,7 +8,7 @@ import sys
 
 from bench.common import write
 
-BENCHMARKS = ("sim", "mppi", "server", "server_load", "zenoh", "terrain", "fe_step", "scratch")
+BENCHMARKS = ("sim", "mppi", "server", "server_load", "zenoh", "terrain", "fe_step", "scratch", "drive_load")
 
 
 def main(names: list[str]) -> None:

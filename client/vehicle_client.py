@@ -425,6 +425,7 @@ class Navigator:
             field_refresh_m=cfg.field_refresh_m,
             budget=budget,
             realtime=link.realtime,
+            wait_s=budget.deadline_s if budget is not None else None,
         )
         try:
             while not end:
@@ -466,6 +467,7 @@ class Navigator:
                             packed, newest.t, torch.from_numpy(alpha), torch.from_numpy(covariance), local_map
                         )
                     )
+                    planner.wait()
                 plan = planner.latest
                 u = plan.at(newest.t) if plan is not None and newest.t - plan.t <= cfg.plan_stale_s else None
                 if u is None:

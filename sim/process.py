@@ -30,6 +30,7 @@ since a live Python-callback subscriber can hang the interpreter at exit.
 from __future__ import annotations
 
 import math
+import re
 import signal
 import sys
 import threading
@@ -170,11 +171,14 @@ class _Vehicle:
         u, age = self.inbox.newest()
         braking = u is None or age * self.rate > WATCHDOG_S
         if braking != self.node.braking:
+            # The vehicle time and episode (StateMsg.t, .episode) place each event in a client's run.
+            when = f"(t={self.node.sim.time:.2f} s, episode {self.node.episode})"
             if braking:
                 self.watchdog_stops += 1
-                self.console.print(f"[yellow]watchdog: no command for {WATCHDOG_S} s, braking[/yellow]")
+                stop = f"watchdog: no command for {WATCHDOG_S} s, braking"
+                self.console.print(f"[yellow]{stop}[/yellow] {when}")
             else:
-                self.console.print("commands flowing")
+                self.console.print(f"commands flowing {when}")
         self.node.step(None if braking else u)
         self.publish()
 
@@ -305,6 +309,19 @@ def run_vehicle_process(
         overruns=overruns,
         command_latency=tuple(inbox.latencies),
     )
+
+
+_EVENT = re.compile(r"(watchdog|commands flowing)\S* .*\(t=([0-9.]+) s, episode (\d+)\)")
+
+
+def watchdog_events(text: str) -> list[tuple[str, float, int]]:
+    """The watchdog's events in a vehicle process's output: ``(kind, t, episode)`` per line, ``kind``
+    "stop" (it started braking) or "flowing" (commands came again), ``t`` the vehicle time (s)."""
+    events = []
+    for match in _EVENT.finditer(text):
+        kind = "stop" if match[1] == "watchdog" else "flowing"
+        events.append((kind, float(match[2]), int(match[3])))
+    return events
 
 
 def _ms(seconds: float | None) -> str:

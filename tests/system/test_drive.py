@@ -25,6 +25,7 @@ from client.link import VehicleLink
 from client.mppi import MPPIConfig
 from client.outcome import ExitCode
 from client.vehicle_client import NavigationConfig, NavigationResult, Navigator, PriorCache, acquire_prior
+from sim.process import watchdog_events
 from vertiakd.bundle import Bundle
 from vertiakd.config import MAX_SPEED_MPS
 from vertiakd.experiments.demo import COMMITTED_BUNDLE
@@ -204,12 +205,14 @@ def test_slow_plans_never_trip_the_watchdog_and_the_vehicle_reaches_the_goal(sim
     # and planned with the full K again.
     assert control["samples_achieved"]["min"] == config.min_samples and control["plan_deadline_ms"] == 80
     assert control["samples_achieved"]["p50"] == config.mppi.samples, control
-    # The vehicle process logs each watchdog stop; the run's start is the first "commands flowing" and
-    # the one stop allowed is the last line, after the client's final brake.
-    events = [line for line in text.splitlines() if "watchdog:" in line or "commands flowing" in line]
-    assert events and any("commands flowing" in e for e in events), text
-    during = events[next(i for i, e in enumerate(events) if "commands flowing" in e) :]
-    assert not any("watchdog:" in e for e in during[:-1]), text
+    # The vehicle process logs each watchdog event with its vehicle time: none in the run's episode
+    # before its last state (the one after the client's final brake may come later).
+    events = watchdog_events(text)
+    episode = max(e for _, _, e in events)
+    assert result.log is not None
+    assert ("flowing", episode) in {(kind, e) for kind, _, e in events}, text
+    end = float(result.log.t[-1])
+    assert [t for kind, t, e in events if kind == "stop" and e == episode and t <= end] == [], text
 
 
 @pytest.mark.system
