@@ -48,7 +48,7 @@ START_RADIUS_M = 4.0  # start poses are drawn within this radius of the map cent
 STUCK_WINDOW_S = 3.0  # an episode is stuck when, over this window,
 STUCK_DISTANCE_M = 0.2  # the vehicle moved less than this
 STUCK_MIN_COMMAND_MPS = 0.5  # while commanded at least this speed on average
-MIN_EPISODE_STEPS = 2  # an episode shorter than this (a start that rolled at once) is discarded
+MIN_EPISODE_STEPS = 2  # a shorter episode (a start that rolled at once) is discarded, unless it is the last
 
 
 @dataclass(frozen=True)
@@ -141,7 +141,9 @@ def record(
                     reason = "stuck"
                     break
         n = len(ep_rows["x"])
-        if n >= MIN_EPISODE_STEPS:
+        # The last episode is kept however short: dropping it would leave the same few rows to collect,
+        # and every later episode would stop at that count and be dropped too (a loop without end).
+        if n >= MIN_EPISODE_STEPS or reason == "collection_complete":
             ep_rows["episode"] = [episode] * n
             for key in rows:
                 rows[key].extend(ep_rows[key])

@@ -126,3 +126,25 @@ def test_a_vehicle_the_simulator_cannot_build_is_refused_before_anything_is_writ
     with pytest.raises(ValueError, match=expected):
         collect([("x", VehicleConfig.parse("5,0.7,1"))], [WorldSpec.parse("1:low")], tmp_path / "d")
     assert not (tmp_path / "d").exists()
+
+
+def test_a_last_episode_shorter_than_the_minimum_ends_the_recording():
+    """Episodes of 10 steps leave one row of 21 for the last: kept, not dropped (dropping it left the same
+    row to collect forever)."""
+    import signal
+
+    def too_long(*_):
+        raise TimeoutError("record did not finish: the one-row last episode was dropped again and again")
+
+    world = generate(WorldSpec.parse("1:flat"))
+    job = CollectJob(VEHICLE, "v", world.spec, minutes=2.1 / 60, seed=3, episode_seconds=1.0)
+    previous = signal.signal(signal.SIGALRM, too_long)
+    signal.alarm(60)
+    try:
+        log = record(VehicleSim(VEHICLE, world, PATCH), job, PATCH)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    assert len(log) == 21
+    assert log.meta.episode_end == {"0": "time_limit", "1": "time_limit", "2": "collection_complete"}
+    assert np.bincount(log.episode).tolist() == [10, 10, 1]
