@@ -1,4 +1,6 @@
-"""Fixed-step one-step ODE integrators (torchdiffeq-style names), for autonomous dynamics ``dy/dt = f(y)``.
+"""Fixed-step one-step ODE integrators, chosen by name from a registry as in torchdiffeq, for autonomous
+dynamics ``dy/dt = f(y)``. The names are this module's own: ``rk4`` here is the classical 1/6-1/3-1/3-1/6
+Runge-Kutta, which torchdiffeq's ``rk4`` is not (that one is the 3/8 rule).
 
 The function encoder holds controls and terrain constant over one control period (zero-order hold),
 so its vector field within a step depends on the ODE state only and no time argument is needed.
