@@ -159,6 +159,15 @@ def navigation_table(summary: dict[str, Any]) -> Table:
         "control steps": f"{control['steps']} (MPPI K={control['samples']}, T={control['horizon']}); "
         f"plan {_ms(control['step_ms'])}, {control['steps_over_dt']} over 0.1 s",
     }
+    if (k := control.get("samples_achieved")) is not None:
+        # Under the planning deadline K adapts (client.planner); a lockstep run plans with K always.
+        rows["plans"] = (
+            f"{control['plans']}, K achieved p50 {k['p50']:.0f} (min {k['min']}) under the "
+            f"{control['plan_deadline_ms']:.0f} ms deadline; braked for want of a plan "
+            f"{control['braked_steps']}"
+            if control.get("plan_deadline_ms") is not None
+            else f"{control['plans']} with K={control['samples']}"
+        )
     rls = summary["rls"]
     # Every RLS counter, as the client reports it (updates, rejected transitions, ...).
     rows["RLS"] = ", ".join(f"{k} {v}" for k, v in rls.items() if isinstance(v, int | bool))
