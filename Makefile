@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test lint bench bundle clean fuzz
+.PHONY: install demo test test-fast lint bench bundle clean fuzz
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,11 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+# The fast tier for the edit-test loop: no multi-process (system) and no slow test (each over about a
+# second here, or a module whose fixtures train or collect). `make test` stays the one full command.
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow and not system"
 
 bench: $(STAMP)
 	$(PY) -m bench

@@ -269,6 +269,7 @@ def kinematic_bicycle(state: torch.Tensor, u: torch.Tensor, t: int) -> torch.Ten
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["s-curve", "loop"])
 def test_mppi_with_the_navigation_cost_follows_the_path_to_the_goal(name: str) -> None:
     path = ReferencePath.named(name, length=12.0)

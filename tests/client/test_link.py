@@ -133,6 +133,7 @@ def test_finds_the_vehicle_and_reads_every_state_in_order(vehicle: tuple[FakeVeh
         assert link.local_map is not None and link.local_map.origin == (1.0, 2.0)
 
 
+@pytest.mark.slow
 def test_a_missing_vehicle_is_named_with_those_alive(vehicle: tuple[FakeVehicle, str]) -> None:
     _, endpoint = vehicle
     with VehicleLink("nobody-here", endpoint) as link:
@@ -140,6 +141,7 @@ def test_a_missing_vehicle_is_named_with_those_alive(vehicle: tuple[FakeVehicle,
             link.wait_for_vehicle(timeout=1.0)
 
 
+@pytest.mark.slow
 def test_a_stopped_stream_is_detected_and_resumes(vehicle: tuple[FakeVehicle, str]) -> None:
     fake, endpoint = vehicle
     with VehicleLink(VEHICLE, endpoint, stale_s=0.2) as link:

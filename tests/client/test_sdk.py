@@ -16,6 +16,9 @@ from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.logs import log_bytes, write_log
 
+# The module's fixtures train or collect: out of the fast tier (make test-fast).
+pytestmark = pytest.mark.slow
+
 
 def test_every_method_returns_the_typed_models(fleet, tmp_path):
     new = Bundle.open(fleet.bundles[1]).version

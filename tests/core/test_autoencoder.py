@@ -66,6 +66,7 @@ def test_bad_sizes_and_inputs_are_refused():
         train_autoencoder(np.zeros((4, 16, 16)), "elevation", cfg, preset("quick").patch, seed=0)
 
 
+@pytest.mark.slow
 def test_training_reduces_the_reconstruction_loss_and_is_deterministic():
     p = preset("quick")
     cfg = p.autoencoder.model_copy(update={"steps": 50, "batch": 16, "lr": 3e-3})

@@ -151,6 +151,7 @@ def test_round_trip_through_plain_arrays_and_json():
         Descriptors.from_arrays(arrays, {**meta, "format_version": 99})
 
 
+@pytest.mark.slow
 def test_ood_score_separates_fleet_like_sets_from_far_ones():
     desc, _, _, _, centres = _fit()
     rng = np.random.default_rng(4)
@@ -167,6 +168,7 @@ def test_ood_score_separates_fleet_like_sets_from_far_ones():
         no_heldout.ood(centres[1][None], conditional=True)
 
 
+@pytest.mark.slow
 def test_fast_path_answers_a_prior_request_quickly():
     # 600 query windows against descriptors holding 5000 windows in 8 PCA dimensions.
     rng = np.random.default_rng(0)

@@ -352,6 +352,7 @@ def _world_terrain(world_ids: Sequence[str], poses: torch.Tensor):
 
 
 @pytest.mark.usefixtures("one_thread")
+@pytest.mark.slow
 def test_training_lowers_the_rollout_loss_and_coefficients_tell_descriptors_apart():
     torch.manual_seed(0)
     groups = {"slow": _car_segments(0.6, 1.0, 16, 16, 0), "fast": _car_segments(1.0, 0.7, 16, 16, 1)}
@@ -436,6 +437,7 @@ def _rolled_segments(
 
 
 @pytest.mark.usefixtures("one_thread")
+@pytest.mark.slow
 def test_refinement_on_rollouts_recovers_the_generating_coefficients_with_the_basis_frozen():
     basis = _basis()
     alpha = torch.tensor([0.7, -0.2, 1.1, 0.4], dtype=torch.float64)

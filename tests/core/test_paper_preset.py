@@ -14,6 +14,9 @@ from vertiakd.dataset import Dataset
 from vertiakd.pipeline import train
 from vertiakd.prior import PriorEngine
 
+# The module's fixtures train or collect: out of the fast tier (make test-fast).
+pytestmark = pytest.mark.slow
+
 
 def test_every_stage_of_the_paper_preset_runs_at_the_papers_sizes(tmp_path):
     paper = preset("paper")

@@ -24,6 +24,9 @@ from vertiakd.pipeline import (
 from vertiakd.prior import PriorEngine, TracedEncoder
 from vertiakd.triplets import WindowDataset, encode_windows
 
+# The module's fixtures train or collect: out of the fast tier (make test-fast).
+pytestmark = pytest.mark.slow
+
 
 def test_chunks_tile_each_window():
     assert chunk_starts(np.array([0, 100]), 64, 16).tolist() == [0, 16, 32, 48, 100, 116, 132, 148]

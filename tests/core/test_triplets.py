@@ -177,6 +177,7 @@ def test_graded_margins_scale_other_vehicle_negatives_by_configuration_distance(
         triplet_margins(trip, data.config, 2.0, 0.0, rows)
 
 
+@pytest.mark.slow
 def test_graded_margins_leave_vehicles_with_one_configuration_together():
     # Vehicles 0 and 1 drive differently but share a configuration; vehicle 2 has its own. The paper's
     # fixed margin pushes all three apart; graded by configuration, 0 and 1 stay nearer each other

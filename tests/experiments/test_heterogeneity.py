@@ -12,6 +12,9 @@ from vertiakd.dataset import Dataset
 from vertiakd.experiments.heterogeneity import heterogeneity_study, study_vehicles
 from vertiakd.experiments.history import episode_halves, usable_rows
 
+# The module's fixtures train or collect: out of the fast tier (make test-fast).
+pytestmark = pytest.mark.slow
+
 TINY_WORLD = WorldSpec(seed=0, difficulty="flat", size_m=16.0)
 LIGHT = VehicleConfig.parse("0.5,0.75,1.2")
 HEAVY = VehicleConfig.parse("2.0,0.75,1.2")

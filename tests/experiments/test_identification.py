@@ -47,6 +47,7 @@ def test_sampled_trajectories_are_distinct_and_each_inside_one_episode(tiny_libr
         sample_trajectories(logs, 10_000, 64, np.random.default_rng(0))
 
 
+@pytest.mark.slow
 def test_each_training_vehicle_gets_a_row_per_subset_and_mode_with_consistent_figures(tiny_library):
     data, bundle_dir = tiny_library
     engine = PriorEngine.from_bundle(Bundle.open(bundle_dir))
@@ -80,6 +81,7 @@ def test_logs_of_no_training_vehicle_are_refused(tiny_library):
         self_identification(engine, [renamed])
 
 
+@pytest.mark.slow
 def test_the_command_writes_the_rows_and_says_it_studied_the_training_data(tiny_library, tmp_path):
     data, bundle_dir = tiny_library
     args = ["study", "identification", "--bundle", str(bundle_dir), "--data", str(data)]

@@ -24,6 +24,9 @@ from vertiakd.logs import read_log
 from vertiakd.pipeline import TrainedModels
 from vertiakd.rls import RLS
 
+# The module's fixtures train or collect: out of the fast tier (make test-fast).
+pytestmark = pytest.mark.slow
+
 pytest.importorskip("mujoco")
 
 VEHICLE = "0.9,0.7,1.0"  # not one of the tiny library's vehicles

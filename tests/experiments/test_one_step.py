@@ -26,6 +26,9 @@ from vertiakd.experiments.prediction import PredictionSettings, prepare_vehicle,
 from vertiakd.function_encoder import combine, increment_targets, prediction_errors
 from vertiakd.prior import PriorEngine
 
+# The module's fixtures train or collect: out of the fast tier (make test-fast).
+pytestmark = pytest.mark.slow
+
 NOVEL = VehicleConfig.parse("2.4,0.7,1.0")
 SETTINGS = PredictionSettings.from_preset(
     tiny_preset(),

@@ -48,6 +48,9 @@ SETTINGS = PredictionSettings.from_preset(
     path_windows=2,
 )
 
+# The module's fixtures train or collect: out of the fast tier (make test-fast).
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def table(tiny_library, tmp_path_factory):

@@ -25,6 +25,9 @@ from vertiakd.experiments.transfer import (
 from vertiakd.function_encoder import alpha_prior
 from vertiakd.prior import PriorEngine
 
+# The module's fixtures train or collect: out of the fast tier (make test-fast).
+pytestmark = pytest.mark.slow
+
 
 def test_gain_is_positive_when_the_model_is_better():
     assert gain(0.8, 1.0) == pytest.approx(20.0)

@@ -165,6 +165,7 @@ def _ids(response):
     return {item.get("request_id", item.get("id")) for item in body}
 
 
+@pytest.mark.slow
 def test_a_vehicle_key_cannot_request_a_prior_for_another_keys_vehicle(db_url, make_fleet):
     fleet = make_fleet(registry_url=db_url)
     b_token, priors = _two_vehicles(fleet)
@@ -177,6 +178,7 @@ def test_a_vehicle_key_cannot_request_a_prior_for_another_keys_vehicle(db_url, m
     assert len(fleet.registry.list_priors()) == len(priors)  # nothing recorded
 
 
+@pytest.mark.slow
 def test_a_vehicle_key_reads_only_its_own_priors_and_the_vehicles_bound_to_it(db_url, make_fleet):
     fleet = make_fleet(registry_url=db_url)
     b_token, priors = _two_vehicles(fleet)
@@ -201,6 +203,7 @@ def test_a_vehicle_key_reads_only_its_own_priors_and_the_vehicles_bound_to_it(db
         assert _ids(a.get("/v1/priors")) == {priors["a-va"], priors["a-none"], history[0]["request_id"]}
 
 
+@pytest.mark.slow
 def test_an_operator_reads_everything_and_writes_nothing(db_url, make_fleet):
     fleet = make_fleet(registry_url=db_url)
     _b_token, priors = _two_vehicles(fleet)
@@ -220,6 +223,7 @@ def test_an_operator_reads_everything_and_writes_nothing(db_url, make_fleet):
     assert len(fleet.registry.list_priors()) == len(priors) and len(fleet.registry.list_vehicles()) == 2
 
 
+@pytest.mark.slow
 def test_an_admin_acts_for_any_vehicle_and_its_vehicle_sees_the_prior(db_url, make_fleet):
     fleet = make_fleet(registry_url=db_url)
     _b_token, priors = _two_vehicles(fleet)
@@ -236,6 +240,7 @@ def test_an_admin_acts_for_any_vehicle_and_its_vehicle_sees_the_prior(db_url, ma
         assert _ids(a.get("/v1/priors", params={"vehicle_id": "va"})) == {record.id, priors["a-va"]}
 
 
+@pytest.mark.slow
 def test_bindings_made_over_http_survive_a_restart(db_url, make_fleet):
     first = make_fleet(registry_url=db_url)
     with first.client("vehicle") as a:

@@ -7,6 +7,8 @@ import shutil
 import tarfile
 import tempfile
 
+import pytest
+
 from fleet_registry.scratch import locked_temp_dir
 from tests.fleet_server_fixtures import (
     assert_error,
@@ -19,6 +21,7 @@ from vertiakd import bundle_tar
 from vertiakd.bundle import Bundle
 
 
+@pytest.mark.slow
 def test_publish_switch_register_and_serve_priors(db_url, make_fleet):  # the server stops first
     fleet = make_fleet(registry_url=db_url)
     first, second = (Bundle.open(b).version for b in fleet.bundles)
@@ -96,6 +99,7 @@ def test_a_library_stored_with_a_path_for_a_file_name_is_never_written_or_served
     assert not escape.exists() and not (tmp_path / "tmp" / "escaped.json").exists()
 
 
+@pytest.mark.slow
 def test_a_restart_removes_what_a_killed_publish_left_and_keeps_what_live_ones_use(
     db_url, make_fleet, tmp_path, monkeypatch
 ):

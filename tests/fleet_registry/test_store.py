@@ -50,6 +50,7 @@ def test_bad_addresses_are_refused(tmp_path):
             store.get(bad)
 
 
+@pytest.mark.slow
 def test_what_a_writer_killed_mid_put_left_is_removed_once_it_is_dead_never_before(tmp_path):
     store = ArtifactStore(tmp_path / "a")
     temp_dir = tmp_path / "tmp"

@@ -292,6 +292,7 @@ def test_prior_auth_failures(fleet, role, headers, status):
     assert fleet.registry.list_priors() == []
 
 
+@pytest.mark.slow
 def test_32_concurrent_requests_all_succeed(fleet):
     data = log_bytes(make_test_log(128, seed=5))
     with fleet.client() as client, ThreadPoolExecutor(32) as pool:
@@ -303,6 +304,7 @@ def test_32_concurrent_requests_all_succeed(fleet):
     assert len(fleet.registry.list_priors()) == 32
 
 
+@pytest.mark.slow
 def test_a_request_over_the_timeout_is_503_and_the_server_recovers(make_fleet, monkeypatch):
     # 1 s of margin on both sides: under the full suite a 100-row upload once took over 0.3 s to arrive.
     fleet = make_fleet(request_timeout_s=1.0)
@@ -326,6 +328,7 @@ def test_a_request_over_the_timeout_is_503_and_the_server_recovers(make_fleet, m
         assert post_prior(client, make_test_log(100)).status_code == 201
 
 
+@pytest.mark.slow
 def test_a_timed_out_prior_is_not_recorded_and_queued_ones_are_not_computed(make_fleet, monkeypatch):
     """One prior slot, two requests over the timeout: the running one finishes but records nothing, the
     queued one never reaches the engine; neither client's 503 hides a recorded prior."""
@@ -361,6 +364,7 @@ def test_a_timed_out_prior_is_not_recorded_and_queued_ones_are_not_computed(make
 
 
 @pytest.mark.parametrize("slots", [1, 2])
+@pytest.mark.slow
 def test_prior_slots_bound_how_many_logs_are_read_and_priors_computed_at_once(make_fleet, monkeypatch, slots):
     fleet = make_fleet(prior_slots=slots)
     lock, running, peak = threading.Lock(), [0], [0]

@@ -63,6 +63,7 @@ def test_publish_then_prior(make_fleet, tmp_path):
     assert fleet.registry.get_prior(body.request_id).requested_by == "test-vehicle"
 
 
+@pytest.mark.slow
 def test_cli_errors_are_one_line_and_an_exit_status(fleet, tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a log")
@@ -80,6 +81,7 @@ def test_cli_errors_are_one_line_and_an_exit_status(fleet, tmp_path):
     assert unreachable.exit_code == 2 and "cannot reach the fleet server" in unreachable.output
 
 
+@pytest.mark.slow
 def test_serve_runs_the_server(tmp_path):
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

@@ -48,6 +48,7 @@ def test_fleet_sampling_covers_the_ranges():
     assert sample_fleet(5, seed=3) == fleet != sample_fleet(5, seed=4)
 
 
+@pytest.mark.slow
 def test_recording_is_valid_and_deterministic():
     world = generate(WorldSpec.parse("5:mid"))
     job = CollectJob(VEHICLE, "v", world.spec, minutes=0.25, seed=11, episode_seconds=8.0)
@@ -70,6 +71,7 @@ def test_recording_is_valid_and_deterministic():
     assert 0.8 < float(np.median(a.x[:, 7])) < 4.2
 
 
+@pytest.mark.slow
 def test_fleet_collection_writes_a_loadable_dataset(tmp_path):
     vehicles = [("a", VEHICLE), ("b", VehicleConfig.parse("1.8,0.6,0.7"))]
     manifest = collect(
@@ -95,6 +97,7 @@ def test_fleet_collection_writes_a_loadable_dataset(tmp_path):
     np.testing.assert_array_equal(read_log(tmp_path / "one" / again.logs[0].file).x, ds.logs[0].x)
 
 
+@pytest.mark.slow
 def test_the_content_key_follows_the_data_not_the_collection_run(tmp_path):
     runs = [
         collect([("a", VEHICLE)], [WorldSpec.parse("2:low")], tmp_path / r, minutes=0.05, show_progress=False)
@@ -111,6 +114,7 @@ def test_the_content_key_follows_the_data_not_the_collection_run(tmp_path):
     assert content_sha256(tmp_path / "first") != content_sha256(tmp_path / "second")
 
 
+@pytest.mark.slow
 def test_a_vehicle_outside_the_training_ranges_is_collected_with_a_warning(tmp_path):
     out = tmp_path / "novel"
     args = ["collect", "--vehicle", "3,0.7,1", "--id", "heavy", "--world", "1:low", "--minutes", "0.05"]

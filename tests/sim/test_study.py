@@ -52,6 +52,7 @@ def test_a_zero_perturbation_retraces_the_nominal_path_exactly(flat):
     np.testing.assert_array_equal(fresh[0], paths[0])
 
 
+@pytest.mark.slow
 def test_distances_grow_with_the_magnitude_on_flat(study):
     (w,) = study.worlds
     assert study.magnitudes == (1e-6, 1e-5, 1e-3)  # sorted
@@ -62,6 +63,7 @@ def test_distances_grow_with_the_magnitude_on_flat(study):
     assert w.exploration_contacts.shape == (2,) and w.steady_turn_contacts >= 0
 
 
+@pytest.mark.slow
 def test_the_same_seed_gives_identical_json_and_another_seed_other_draws(flat, study):
     again = divergence_study([flat], PATCH, trials=2, seed=0, **SMALL)
     assert json.dumps(again.to_json()) == json.dumps(study.to_json())
@@ -136,6 +138,7 @@ def test_the_cli_refuses_a_bad_magnitude_or_world_with_exit_2(flat, tmp_path):
         divergence_study([flat, flat], PATCH, trials=1)
 
 
+@pytest.mark.slow
 def test_json_report_and_plot(study, tmp_path):
     doc = json.loads(json.dumps(study.to_json(), allow_nan=False))
     assert doc["simulator"] == SIMULATOR and doc["vehicle"] == NOMINAL.model_dump()

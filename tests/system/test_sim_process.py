@@ -259,6 +259,7 @@ def test_local_map_is_a_snapped_world_aligned_window() -> None:
     np.testing.assert_allclose(edge[4, -1], 1.0 + 10 * 0.0, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_faster_than_real_time_and_stop_event() -> None:
     port = free_port()
     stop = threading.Event()
