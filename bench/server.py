@@ -32,6 +32,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -94,40 +95,62 @@ def _wait_for(url: str, probe: str, process: subprocess.Popen[bytes], timeout_s:
     raise RuntimeError(f"the server did not answer {probe} with 200 within {timeout_s:g} s")
 
 
+@dataclass
+class Served:
+    url: str
+    keys: dict[str, str]  # name -> the key created under it
+    process: subprocess.Popen[bytes]
+
+
+BENCH_KEYS = {"bench": ("admin", "vehicle")}
+
+
 @contextmanager
-def _served(bundle_path: Path, tree: Path | None, tmp: Path) -> Iterator[tuple[str, str]]:
+def served(
+    bundle_path: Path,
+    tmp: Path,
+    tree: Path | None = None,
+    keys: dict[str, tuple[str, ...]] = BENCH_KEYS,
+    env: dict[str, str] | None = None,
+) -> Iterator[Served]:
     """A fleet server deployed as a user would (`vertiakd keys create`, `vertiakd serve`, a publish over
     the API) from ``tree``'s code (None: this checkout), on a free loopback port over its own SQLite
-    registry under ``tmp``, with ``bundle_path`` active: yields (url, key)."""
+    registry under ``tmp``, with ``bundle_path`` active. ``keys``: name -> scopes of each key to create
+    (the first with the admin scope publishes); ``env``: variables added to the server's environment."""
     if tree is None:
-        command, env = [str(Path(sys.executable).parent / "vertiakd")], dict(os.environ)
+        command, base = [str(Path(sys.executable).parent / "vertiakd")], dict(os.environ)
     else:  # -P: the current folder must not shadow the other tree's packages
         command = [sys.executable, "-P", "-c", "from vertiakd.cli import main; main()"]
-        env = {**os.environ, "PYTHONPATH": str(tree.resolve())}
+        base = {**os.environ, "PYTHONPATH": str(tree.resolve())}
+    environment = {**base, **(env or {})}
     registry = ["--registry-url", f"sqlite:///{tmp}/registry.db", "--artifacts", f"{tmp}/artifacts"]
-    created = subprocess.run(
-        [*command, "keys", "create", "--name", "bench", "--scope", "admin", "--scope", "vehicle", *registry],
-        env=env,
-        cwd=tmp,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    key = created.stdout.strip().splitlines()[-1]  # printed once, on its last line
+
+    def create(name: str, scopes: tuple[str, ...]) -> str:
+        flags = [arg for scope in scopes for arg in ("--scope", scope)]
+        created = subprocess.run(
+            [*command, "keys", "create", "--name", name, *flags, *registry],
+            env=environment, cwd=tmp, capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        return created.stdout.strip().splitlines()[-1]  # printed once, on its last line
+
+    made = {name: create(name, scopes) for name, scopes in keys.items()}
+    admin = made[next(name for name, scopes in keys.items() if "admin" in scopes)]
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     server = subprocess.Popen(
-        [*command, "serve", "--port", str(port), *registry, "--log-level", "warning"], env=env, cwd=tmp
+        [*command, "serve", "--port", str(port), *registry, "--log-level", "warning"],
+        env=environment,
+        cwd=tmp,
     )
     try:
         _wait_for(url, "/healthz", server)
-        with FleetClient(url, key, timeout=120) as fleet:
+        with FleetClient(url, admin, timeout=120) as fleet:
             fleet.publish(bundle_path, activate=True)
         _wait_for(url, "/readyz", server)
-        yield url, key
+        yield Served(url, made, server)
     finally:
         server.terminate()
-        server.wait(timeout=30)
+        server.wait(timeout=60)
 
 
 def _percentiles(ms: list[float]) -> dict[str, float]:
@@ -223,7 +246,8 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         urls = {}
         for name, tree in trees.items():
             tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="vertiakd-bench-")))
-            urls[name] = stack.enter_context(_served(bundle_path, tree, tmp))
+            srv = stack.enter_context(served(bundle_path, tmp, tree))
+            urls[name] = (srv.url, srv.keys["bench"])
         clients = {
             name: stack.enter_context(FleetClient(url, key, timeout=120)) for name, (url, key) in urls.items()
         }

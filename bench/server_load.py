@@ -40,15 +40,11 @@ from __future__ import annotations
 import argparse
 import os
 import secrets
-import subprocess
-import sys
 import tempfile
 import threading
 import time
 import zipfile
 from collections import Counter
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,15 +53,13 @@ import httpx
 import numpy as np
 
 from bench.common import commit
-from bench.server import DEFAULT_BUNDLE, _percentiles, _wait_for
-from client.sdk import FleetClient
+from bench.server import DEFAULT_BUNDLE, Served, _percentiles, served
 from server.settings import Settings
 from sim.collect import CollectJob, record
 from sim.env import VehicleSim
 from sim.terrain import WorldSpec, generate
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig, preset
-from vertiakd.experiments.processes import free_port
 from vertiakd.logs import Log, log_bytes, max_log_bytes
 
 VALID_CLIENTS, VALID_PRIORS, BAD_CLIENTS = 16, 200, 3
@@ -155,43 +149,10 @@ def worst_case_uploads(logs: list[Log], settings: Settings, patch: int) -> dict[
     return {"hour": data, "hour_refused_late": refused, "_real_rows": str(real).encode()}
 
 
-@dataclass
-class Served:
-    url: str
-    admin_key: str
-    vehicle_key: str
-    process: subprocess.Popen[bytes]
-
-
-@contextmanager
-def served(bundle_path: Path, tmp: Path) -> Iterator[Served]:
-    """A fleet server deployed as a user would, settings as shipped, OMP_NUM_THREADS=1."""
-    command = [str(Path(sys.executable).parent / "vertiakd")]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    registry = ["--registry-url", f"sqlite:///{tmp}/registry.db", "--artifacts", f"{tmp}/artifacts"]
-
-    def key(name: str, scope: str) -> str:
-        created = subprocess.run(
-            [*command, "keys", "create", "--name", name, "--scope", scope, *registry],
-            env=env, cwd=tmp, capture_output=True, text=True, check=True,
-        )  # fmt: skip
-        return created.stdout.strip().splitlines()[-1]  # printed once, on its last line
-
-    admin, vehicle = key("load-admin", "admin"), key("load-vehicles", "vehicle")
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen(
-        [*command, "serve", "--port", str(port), *registry, "--log-level", "warning"], env=env, cwd=tmp
-    )
-    try:
-        _wait_for(url, "/healthz", server)
-        with FleetClient(url, admin, timeout=120) as fleet:
-            fleet.publish(bundle_path, activate=True)
-        _wait_for(url, "/readyz", server)
-        yield Served(url, admin, vehicle, server)
-    finally:
-        server.terminate()
-        server.wait(timeout=60)
+# A vehicle key sends the priors (an admin one publishes); the server with torch on one thread, as
+# shipped for a 2-core machine.
+LOAD_KEYS = {"load-admin": ("admin",), "load-vehicles": ("vehicle",)}
+SERVER_ENV = {"OMP_NUM_THREADS": "1"}
 
 
 def _status_kib(pid: int) -> dict[str, int]:
@@ -269,7 +230,7 @@ def run_phase(
 ) -> dict[str, Any]:
     """One phase on a warmed-up server: VALID_PRIORS valid priors from VALID_CLIENTS clients, with
     BAD_CLIENTS clients sending ``bad`` (form -> body) back to back meanwhile if given."""
-    with _client(server.url, server.vehicle_key) as http:
+    with _client(server.url, server.keys["load-vehicles"]) as http:
         for body in valid:
             for _ in range(WARMUP_EACH):
                 assert (
@@ -287,7 +248,7 @@ def run_phase(
     stop_bad = threading.Event()
 
     def valid_client() -> None:
-        with _client(server.url, server.vehicle_key) as http:
+        with _client(server.url, server.keys["load-vehicles"]) as http:
             while True:
                 with jobs_lock:
                     job = next(jobs, None)
@@ -298,7 +259,7 @@ def run_phase(
     def bad_client(i: int) -> None:
         assert bad is not None
         forms = list(bad)
-        with _client(server.url, server.vehicle_key) as http:
+        with _client(server.url, server.keys["load-vehicles"]) as http:
             n = i
             while n == i or not stop_bad.is_set():  # at least one each
                 form = forms[n % len(forms)]
@@ -363,7 +324,7 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     for phase in PHASES:
         with (
             tempfile.TemporaryDirectory(prefix="vertiakd-load-") as tmp,
-            served(bundle_path, Path(tmp)) as srv,
+            served(bundle_path, Path(tmp), keys=LOAD_KEYS, env=SERVER_ENV) as srv,
         ):
             phases[phase] = run_phase(srv, valid, bad if phase == "with_worst_case" else None)
 
@@ -378,7 +339,7 @@ def run(bundle_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
             "max_upload_bytes": settings.max_upload_bytes,
             "upload_spool_bytes": settings.upload_spool_bytes,
             "request_timeout_s": settings.request_timeout_s,
-            "server_env": {"OMP_NUM_THREADS": "1"},
+            "server_env": SERVER_ENV,
         },
         "clients": {"valid": VALID_CLIENTS, "valid_priors": VALID_PRIORS, "worst_case": BAD_CLIENTS},
         "valid_log": {

@@ -1,6 +1,6 @@
 """How a drive ends, as the exit code of ``vertiakd drive`` and ``vertiakd demo``.
 
-Kept free of heavy imports: the CLI lists the codes in its help without loading torch.
+Kept free of heavy imports at module level: the CLI lists the codes in its help without loading torch.
 """
 
 from __future__ import annotations
@@ -25,6 +25,28 @@ class ExitCode(IntEnum):
     def for_end(cls, end: str) -> ExitCode:
         """The code of a navigation run's ``end`` (:class:`client.vehicle_client.NavigationResult`)."""
         return _ENDS[end]
+
+    @classmethod
+    def for_error(cls, exc: BaseException) -> ExitCode | None:
+        """The code of a drive or demo that failed with ``exc`` before its run ended; None for an
+        exception none of the codes explains (a bug: let it propagate)."""
+        import httpx
+        import zenoh
+
+        from client.link import VehicleNotFound
+        from client.sdk import ApiError
+        from client.vehicle_client import ServerUnreachable
+        from vertiakd.bundle import BundleError
+
+        if isinstance(exc, ApiError):  # the server answered and refused: the key, the log
+            return cls.ERROR
+        if isinstance(exc, ServerUnreachable | httpx.TransportError):
+            return cls.SERVER_UNREACHABLE
+        if isinstance(exc, VehicleNotFound | TimeoutError | zenoh.ZError):
+            return cls.LINK_LOST
+        if isinstance(exc, RuntimeError | BundleError | httpx.HTTPError):
+            return cls.ERROR
+        return None
 
     @classmethod
     def help(cls) -> str:

@@ -19,3 +19,17 @@ def test_the_help_lists_the_codes() -> None:
     for command in ("drive", "demo"):
         text = " ".join(CliRunner().invoke(app, [command, "--help"], env={"COLUMNS": "200"}).output.split())
         assert "0 goal" in text and "7 server unreachable" in text and "6 link lost" in text, text
+
+
+def test_a_failure_before_the_run_ends_maps_to_its_code() -> None:
+    import httpx
+
+    from client.link import VehicleNotFound
+    from client.vehicle_client import ServerUnreachable
+    from vertiakd.bundle import BundleError
+
+    assert ExitCode.for_error(ServerUnreachable("no server")) == ExitCode.SERVER_UNREACHABLE
+    assert ExitCode.for_error(httpx.ConnectError("refused")) == ExitCode.SERVER_UNREACHABLE
+    assert ExitCode.for_error(VehicleNotFound("no vehicle")) == ExitCode.LINK_LOST
+    assert ExitCode.for_error(BundleError("bad bundle")) == ExitCode.ERROR
+    assert ExitCode.for_error(KeyError("a bug")) is None

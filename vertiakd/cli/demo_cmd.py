@@ -38,14 +38,9 @@ def demo(
     It exits 0 only when the vehicle reached the goal (the exit codes are below)."""
     import signal
 
-    import httpx
-    import zenoh
     from rich.console import Console
 
-    from client.link import VehicleNotFound
     from client.sdk import ApiError
-    from client.vehicle_client import ServerUnreachable
-    from vertiakd.bundle import BundleError
     from vertiakd.experiments.demo import COMMITTED_BUNDLE, DemoSettings, run_demo
 
     console = Console()
@@ -81,18 +76,12 @@ def demo(
     except KeyboardInterrupt as exc:
         console.print("[yellow]interrupted: every process the demo started is stopped[/yellow]")
         raise typer.Exit(ExitCode.INTERRUPTED) from exc
-    except ApiError as exc:
-        console.print(f"error: the fleet server refused: {exc}{logs()}", markup=False)
-        raise typer.Exit(ExitCode.ERROR) from exc
-    except (ServerUnreachable, httpx.TransportError) as exc:
-        console.print(f"error: {exc}{logs()}", markup=False)
-        raise typer.Exit(ExitCode.SERVER_UNREACHABLE) from exc
-    except (VehicleNotFound, TimeoutError, zenoh.ZError) as exc:
-        console.print(f"error: {exc}{logs()}", markup=False)
-        raise typer.Exit(ExitCode.LINK_LOST) from exc
-    except (RuntimeError, BundleError, httpx.HTTPError) as exc:
-        console.print(f"error: {exc}{logs()}", markup=False)
-        raise typer.Exit(ExitCode.ERROR) from exc
+    except Exception as exc:
+        if (code := ExitCode.for_error(exc)) is None:
+            raise
+        refused = "the fleet server refused: " if isinstance(exc, ApiError) else ""
+        console.print(f"error: {refused}{exc}{logs()}", markup=False)
+        raise typer.Exit(code) from exc
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

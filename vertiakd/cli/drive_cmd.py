@@ -57,17 +57,13 @@ def drive(
     the goal (the exit codes are below)."""
     import json
 
-    import httpx
-    import zenoh
     from rich.console import Console
 
     from client.costs import ReferencePath
-    from client.link import VehicleNotFound
     from client.mppi import MPPIConfig
     from client.sdk import ApiError
-    from client.vehicle_client import NavigationConfig, PriorCache, PriorChoice, ServerUnreachable
+    from client.vehicle_client import NavigationConfig, PriorCache, PriorChoice
     from client.vehicle_client import drive as run_drive
-    from vertiakd.bundle import BundleError
     from vertiakd.config import VehicleConfig
     from vertiakd.wire import DEFAULT_ENDPOINT, check_vehicle_id
 
@@ -109,18 +105,13 @@ def drive(
             console=console,
             on_prior=show_prior,
         )
-    except ApiError as exc:
-        console.print(f"error: the fleet server refused: {exc} (key from ${API_KEY_ENV})", markup=False)
-        raise typer.Exit(ExitCode.ERROR) from exc
-    except (ServerUnreachable, httpx.TransportError) as exc:
-        console.print(f"error: {exc}", markup=False)
-        raise typer.Exit(ExitCode.SERVER_UNREACHABLE) from exc
-    except (VehicleNotFound, TimeoutError, zenoh.ZError) as exc:
-        console.print(f"error: {exc}", markup=False)
-        raise typer.Exit(ExitCode.LINK_LOST) from exc
-    except (RuntimeError, BundleError, httpx.HTTPError) as exc:
-        console.print(f"error: {exc}", markup=False)
-        raise typer.Exit(ExitCode.ERROR) from exc
+    except Exception as exc:
+        if (code := ExitCode.for_error(exc)) is None:
+            raise
+        refused = isinstance(exc, ApiError)
+        text = f"the fleet server refused: {exc} (key from ${API_KEY_ENV})" if refused else str(exc)
+        console.print(f"error: {text}", markup=False)
+        raise typer.Exit(code) from exc
     path_figures = summary["path"]
     console.print(
         f"{'reached the goal' if summary['success'] else 'did not reach the goal'} ({summary['end']}) in "
