@@ -5,11 +5,12 @@ import pytest
 from typer.testing import CliRunner
 
 from sim.collect import collect
-from sim.terrain import WorldSpec
+from sim.terrain import WorldSpec, generate
+from sim.vehicle import default_config
 from vertiakd.cli import app
 from vertiakd.config import VehicleConfig
 from vertiakd.dataset import Dataset
-from vertiakd.experiments.heterogeneity import heterogeneity_study, study_vehicles
+from vertiakd.experiments.heterogeneity import heterogeneity_study, study_vehicles, terrain_regressors
 from vertiakd.experiments.history import episode_halves, usable_rows
 
 # The module's fixtures train or collect: out of the fast tier (make test-fast).
@@ -20,7 +21,7 @@ LIGHT = VehicleConfig.parse("0.5,0.75,1.2")
 HEAVY = VehicleConfig.parse("2.0,0.75,1.2")
 CLI_ARGS = [
     *("study", "heterogeneity", "--vehicle", "2.0,0.75,1.2", "--novel", "0.5,0.75,1.2"),
-    *("--world", "0:flat", "--minutes", "0.5", "--episode-seconds", "5", "--lags", "0", "--workers", "1"),
+    *("--world", "0:flat", "--minutes", "1.2", "--episode-seconds", "5", "--lags", "1", "--workers", "1"),
 ]
 
 
@@ -122,3 +123,26 @@ def test_the_cli_writes_the_same_json_for_the_same_seed_and_a_report(tmp_path):
     report = (out / "report.md").read_text()
     assert "[0.5, 0.75, 1.2]" in report and ("PASS" in report or "FAIL" in report)
     assert (out / "heterogeneity.png").stat().st_size > 0
+
+
+def test_the_twin_s_trajectories_part_far_less_than_a_heavier_vehicle_s(doc):
+    (target,) = doc["targets"]
+    apart = target["separation"]
+    assert apart["nearest"]["yaw_rate"] > 10 * apart["twin"]["yaw_rate"]
+    assert apart["nearest"]["speed"] > 10 * apart["twin"]["speed"]
+    matrix = np.array(doc["separation"]["yaw_rate"])
+    np.testing.assert_array_equal(matrix, matrix.T)
+    assert np.diag(matrix).tolist() == [0.0] * 3 and (np.array(doc["separation"]["episodes"]) >= 0).all()
+
+
+def test_terrain_regressors_turn_with_the_vehicle():
+    world = generate(WorldSpec(seed=3, difficulty="mid", size_m=16.0))
+    params = default_config()
+    regressors = terrain_regressors(world.wheel_surface(params.wheel_radius, params.friction_blur_m), params)
+    pose = np.array([[1.0, -2.0, 0.0, 0.0, 0.0, 0.3], [1.0, -2.0, 0.0, 0.0, 0.0, 0.3 + np.pi]])
+    forward, backward = regressors(pose)
+    friction = [c.friction for c in world.spec.classes]
+    assert min(friction) - 1e-9 <= forward[:4].min() and forward[:4].max() <= max(friction) + 1e-9
+    # Turned around on the spot: front-left is where rear-right was, and the differences change sign.
+    np.testing.assert_allclose(backward[:4], forward[[3, 2, 1, 0]], atol=1e-12)
+    np.testing.assert_allclose(backward[5:], -forward[5:], atol=1e-12)

@@ -23,7 +23,7 @@ from vertiakd.experiments.history import (
     summarize,
     usable_rows,
 )
-from vertiakd.frames import compose
+from vertiakd.frames import compose, relative_motion
 from vertiakd.function_encoder import pose_errors
 from vertiakd.logs import Log
 
@@ -58,9 +58,19 @@ def test_usable_rows_have_their_history_in_their_episode(log):
 def test_features_grow_by_speed_yaw_rate_and_control_per_previous_step(log):
     rows = usable_rows(log, 2)
     base, two = features(log, rows, 0), features(log, rows, 2)
-    assert two.shape == (len(rows), base.shape[1] + 2 * 4)
+    assert two.shape == (len(rows), base.shape[1] + 2 * 5)
     np.testing.assert_array_equal(two[:, : base.shape[1]], base)
     np.testing.assert_array_equal(two[:, base.shape[1]], log.x[rows - 1, SPEED])
+    # The lateral speed over the step t-1 -> t: its y displacement in the frame of t-1 over dt.
+    lateral = relative_motion(log.pose[rows - 1], log.pose[rows])[:, 1] / DT
+    np.testing.assert_allclose(two[:, base.shape[1] + 1], lateral, atol=1e-5)
+
+
+def test_terrain_regressors_are_appended_from_the_start_pose(log):
+    rows = usable_rows(log, 1)
+    F = features(log, rows, 1, terrain=lambda pose: pose[:, :2] * 2.0)
+    np.testing.assert_array_equal(F[:, :-2], features(log, rows, 1))
+    np.testing.assert_allclose(F[:, -2:], 2.0 * log.pose[rows, :2])
 
 
 def test_the_fitting_and_scoring_halves_share_no_episode(log):
@@ -159,7 +169,7 @@ def test_a_linear_rollout_steps_like_a_function_encoder(log):
     x, u = log.x.astype(np.float64), log.u.astype(np.float64)
     v, w = step1[:, 0] / DT, step1[:, 5] / DT
     F2 = np.c_[step1[:, 3], step1[:, 4], w, v, u[starts + 1], v * w, v[:, None] * u[starts + 1]]
-    F2 = np.c_[F2, x[starts, 7], x[starts, 6], u[starts]]
+    F2 = np.c_[F2, x[starts, 7], step1[:, 1] / DT, x[starts, 6], u[starts]]
     step2 = model.predict(F2)
     step2[:, 3] += step1[:, 3]
     step2[:, 4] += step1[:, 4]

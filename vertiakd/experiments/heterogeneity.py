@@ -5,13 +5,21 @@ Every vehicle drives the same start poses and exploration signals on each world
 vehicle alone. The episodes are split by id into fitting and scoring halves, the same ids for every
 vehicle (:func:`vertiakd.experiments.history.episode_halves`), so no model has fitted the commands of
 another vehicle's scoring episodes. One ridge model per vehicle, on degree-2 polynomial features of
-history's regressors (x_t, u_t and ``lags`` previous steps, :func:`vertiakd.experiments.history.features`),
-is scored on every vehicle's scoring half: E[i, j], the mean planar position error (m) of model i on
+history's regressors (x_t, u_t and ``lags`` previous steps, :func:`vertiakd.experiments.history.features`)
+and of the terrain under the vehicle (:func:`terrain_regressors`), is scored on every vehicle's scoring
+half: E[i, j], the mean planar position error (m) of model i on
 vehicle j's data one step ahead (every scoring transition) and at the end of 16-step open-loop rollouts
 with j's recorded controls (:func:`vertiakd.experiments.history.linear_rollout`). Each model clips its
 regressors to the range it was fitted on: unclipped, degree-2 rollouts left their data and diverged in
 some windows, even on their own vehicle's, where degree 1 stayed finite with similar errors. The ratio
 R[i, j] = E[i, j] / E[j, j] says how much worse than j's own model i's model is on j's data.
+
+The terrain regressors are what a function encoder reads from its terrain patch. Without them a model
+cannot tell a mud patch or a bump from the vehicle: on simulator 2 its own 16-step error was about twice
+as large and the ratios lay within 1.0-1.2 even where the trajectories themselves differ forty times
+more than a twin's. That trajectory difference is measured without any model, too (:func:`separation`):
+under the same commands, the mean absolute difference of yaw rate and speed over the first
+``SEPARATION_STEPS`` of every episode, the simulator's answer to whether the vehicles differ at all.
 
 A twin 0.1% heavier than each novel vehicle is the noise floor: its dynamics are the same to the
 model's resolution but its trajectories are not (the simulator diverges within seconds,
@@ -38,12 +46,13 @@ import numpy as np
 from matplotlib.colors import LogNorm
 
 from sim.collect import collect
-from sim.terrain import WorldSpec
-from sim.vehicle import SIMULATOR
+from sim.terrain import WheelSurface, WorldSpec, generate
+from sim.vehicle import SIMULATOR, VehicleParams, default_config
 from vertiakd.config import DT, VehicleConfig
 from vertiakd.experiments.history import (
     COMPONENTS,
     LinearModel,
+    PoseRegressors,
     episode_halves,
     features,
     fit_ridge,
@@ -65,6 +74,34 @@ WINDOW_STRIDE = 4  # steps between rollout starts: overlapping windows average t
 NEAREST_TARGET = 1.3  # the nearest training vehicle's model at least this times the own 16-step error
 TWIN_TARGET = 1.05  # the twin's model at most this times the own 16-step error
 STEPS = ("1", str(HORIZON))  # keys of the error and ratio matrices
+AHEAD_M = 0.45  # m ahead of the vehicle centre where the relief regressor looks (a step at 4.5 m/s)
+SEPARATION_STEPS = 20  # first steps of every episode compared under the same commands (2 s)
+
+
+def terrain_regressors(surface: WheelSurface, params: VehicleParams | None = None) -> PoseRegressors:
+    """The terrain at a pose as 7 regressors: the surface friction multiplier under each wheel, blurred
+    as the simulator blurs it, and the relief: the resting height ``AHEAD_M`` ahead of the centre over
+    the wheels' mean, the front-minus-rear and the left-minus-right differences of the wheels' (m).
+    ``surface``: the world's :class:`sim.terrain.WheelSurface` for the vehicle's wheels."""
+    p = params or default_config()
+    half_l, half_w = p.wheelbase / 2, p.track / 2
+    # Vehicle-frame (x, y) of the wheels (sim.vehicle.WHEELS order) and of the point ahead.
+    points = np.array(
+        [(half_l, half_w), (half_l, -half_w), (-half_l, half_w), (-half_l, -half_w), (AHEAD_M, 0)]
+    )
+
+    def regressors(pose: np.ndarray) -> np.ndarray:
+        c, s = np.cos(pose[:, 5:6]), np.sin(pose[:, 5:6])
+        x = pose[:, :1] + c * points[:, 0] - s * points[:, 1]
+        y = pose[:, 1:2] + s * points[:, 0] + c * points[:, 1]
+        q = surface.query(np.stack([x.ravel(), y.ravel()], axis=1)).reshape(len(pose), len(points), 4)
+        z, friction = q[:, :, 0], q[:, :4, 3]
+        wheels = z[:, :4].mean(axis=1)
+        front_rear = (z[:, 0] + z[:, 1] - z[:, 2] - z[:, 3]) / 2
+        left_right = (z[:, 0] + z[:, 2] - z[:, 1] - z[:, 3]) / 2
+        return np.column_stack([friction, z[:, 4] - wheels, front_rear, left_right])
+
+    return regressors
 
 
 @dataclass(frozen=True)
@@ -117,22 +154,31 @@ class _Half:
 
     F: np.ndarray  # (n, K) history's regressors
     y: np.ndarray  # (n, 6) increments (m, rad)
-    windows: list[tuple[Log, np.ndarray]]  # per world: the log and its rollout starts
+    windows: list[tuple[Log, np.ndarray, PoseRegressors]]  # per world: the log, rollout starts, terrain
 
 
-def _halves(logs: Sequence[Log], episodes: Sequence[np.ndarray], lags: int, seed: int) -> tuple[_Half, _Half]:
+def _halves(
+    logs: Sequence[Log],
+    episodes: Sequence[np.ndarray],
+    terrains: Sequence[PoseRegressors],
+    lags: int,
+    seed: int,
+) -> tuple[_Half, _Half]:
     """The (fitting, scoring) halves of one vehicle's logs (one per world; ``episodes``: the ids split in
-    each world, the same for every vehicle)."""
+    each world, the same for every vehicle; ``terrains``: each world's :func:`terrain_regressors`)."""
     parts: tuple[list[Any], list[Any]] = ([], [])
-    for log, ids in zip(logs, episodes, strict=True):
+    for log, ids, terrain in zip(logs, episodes, terrains, strict=True):
         rows = usable_rows(log, lags)
         for part, mask in zip(parts, episode_halves(log, rows, seed, ids), strict=True):
-            part.append((log, rows[mask]))
+            part.append((log, rows[mask], terrain))
     fit, score = (
         _Half(
-            np.concatenate([features(log, rows, lags) for log, rows in part]),
-            np.concatenate([increments(log, rows) for log, rows in part]),
-            [(log, rollout_starts(log, rows, HORIZON, lags, WINDOW_STRIDE)) for log, rows in part],
+            np.concatenate([features(log, rows, lags, terrain) for log, rows, terrain in part]),
+            np.concatenate([increments(log, rows) for log, rows, _ in part]),
+            [
+                (log, rollout_starts(log, rows, HORIZON, lags, WINDOW_STRIDE), terrain)
+                for log, rows, terrain in part
+            ],
         )
         for part in parts
     )
@@ -145,7 +191,11 @@ def _errors(model: LinearModel, data: _Half, lags: int) -> dict[str, Any]:
     predicted = model.predict(data.F)
     one_step = np.hypot(*(predicted - data.y)[:, :2].T)  # = the rollouts' first step (yaw-only frames)
     end = np.concatenate(
-        [linear_rollout(model, log, s, HORIZON, lags)[:, -1, :2] for log, s in data.windows if len(s)]
+        [
+            linear_rollout(model, log, s, HORIZON, lags, terrain)[:, -1, :2]
+            for log, s, terrain in data.windows
+            if len(s)
+        ]
     )
     return {
         "r2": r_squared(data.y, predicted),
@@ -153,6 +203,35 @@ def _errors(model: LinearModel, data: _Half, lags: int) -> dict[str, Any]:
         STEPS[0]: float(one_step.mean()),
         STEPS[1]: float(np.hypot(*end.T).mean()),
     }
+
+
+def separation(a: Sequence[Log], b: Sequence[Log], steps: int = SEPARATION_STEPS) -> dict[str, float]:
+    """Without a model: the mean absolute difference of yaw rate (rad/s) and speed (m/s) between two
+    vehicles' logs (one per world, in the same order, driven with the same commands) over the first
+    ``steps`` of every pair of k-th episodes whose commands agree there (the edge guard, or an episode
+    dropped for rolling over at once, can part them); NaN when no pair agrees."""
+    differences = []
+    for log_a, log_b in zip(a, b, strict=True):
+        for ea, eb in zip(log_a.episode_slices(), log_b.episode_slices(), strict=False):
+            n = min(steps, ea.stop - ea.start, eb.stop - eb.start)
+            ra, rb = slice(ea.start, ea.start + n), slice(eb.start, eb.start + n)
+            if np.array_equal(log_a.u[ra], log_b.u[rb]):
+                differences.append(np.abs(log_a.x[ra, 6:8].astype(np.float64) - log_b.x[rb, 6:8]))
+    if not differences:
+        return {"yaw_rate": float("nan"), "speed": float("nan"), "episodes": 0}
+    mean = np.concatenate(differences).mean(axis=0)
+    return {"yaw_rate": float(mean[0]), "speed": float(mean[1]), "episodes": len(differences)}
+
+
+def _separations(logs: Sequence[Sequence[Log]]) -> dict[str, np.ndarray]:
+    """:func:`separation` of every pair of vehicles, as symmetric matrices (zero diagonal)."""
+    n = len(logs)
+    out = {k: np.zeros((n, n)) for k in ("yaw_rate", "speed", "episodes")}
+    for i in range(n):
+        for j in range(i + 1, n):
+            for k, value in separation(logs[i], logs[j]).items():
+                out[k][i, j] = out[k][j, i] = value
+    return out
 
 
 def _listed(matrix: np.ndarray, digits: int) -> list[list[float]]:
@@ -188,6 +267,7 @@ def heterogeneity_study(
         )
     logs = collect_logs(roster, worlds, minutes, seed, episode_seconds, workers, show_progress, preset_name)
     collected = time.perf_counter()
+    params = default_config()
     doc: dict[str, Any] = {
         "simulator": SIMULATOR,
         "vehicles": [
@@ -198,7 +278,18 @@ def heterogeneity_study(
         "minutes": minutes,
         "episode_seconds": episode_seconds,
         "seed": seed,
-        **cross_errors(roster, [[logs[v.vehicle_id, w] for w in ids] for v in roster], lags, seed),
+        **cross_errors(
+            roster,
+            [[logs[v.vehicle_id, w] for w in ids] for v in roster],
+            [
+                terrain_regressors(
+                    generate(w).wheel_surface(params.wheel_radius, params.friction_blur_m), params
+                )
+                for w in worlds
+            ],
+            lags,
+            seed,
+        ),
     }
     doc["all_pass"] = all(t[k]["pass"] for t in doc["targets"] for k in ("nearest_ratio", "twin_ratio"))
     now = time.perf_counter()
@@ -239,10 +330,15 @@ def collect_logs(
 
 
 def cross_errors(
-    roster: Sequence[StudyVehicle], logs: Sequence[Sequence[Log]], lags: int, seed: int
+    roster: Sequence[StudyVehicle],
+    logs: Sequence[Sequence[Log]],
+    terrains: Sequence[PoseRegressors],
+    lags: int,
+    seed: int,
 ) -> dict[str, Any]:
     """The study's matrices and targets for the vehicles of ``roster`` from their logs (``logs[v]``: one
-    per world, the same worlds in the same order for every vehicle, driven with the same commands)."""
+    per world, the same worlds in the same order for every vehicle, driven with the same commands;
+    ``terrains``: each world's :func:`terrain_regressors`)."""
     # Every vehicle splits the ids of the longest episode list in each world: episode k is the k-th draw
     # of start pose and signal for every vehicle (:func:`sim.collect.record`) whatever its length, unless
     # an earlier one was dropped for rolling over at once.
@@ -250,11 +346,11 @@ def cross_errors(
         np.arange(max(len(by_world[w].meta.episode_end) for by_world in logs)) for w in range(len(logs[0]))
     ]
     halves = {
-        v.vehicle_id: _halves(by_world, episodes, lags, seed)
+        v.vehicle_id: _halves(by_world, episodes, terrains, lags, seed)
         for v, by_world in zip(roster, logs, strict=True)
     }
     for vid, (fit, score) in halves.items():
-        windows = sum(len(s) for _, s in score.windows)
+        windows = sum(len(s) for _, s, _ in score.windows)
         n_features = polynomial(fit.F[:1], DEGREE).shape[1]
         if len(fit.F) <= n_features or not windows:
             raise ValueError(
@@ -266,13 +362,18 @@ def cross_errors(
     error = {k: np.array([[s[k] for s in row] for row in scores]) for k in STEPS}
     ratio = {k: e / np.diag(e)[None, :] for k, e in error.items()}
     index = {v.vehicle_id: n for n, v in enumerate(roster)}
+    apart = _separations(logs)
     return {
         "lags": lags,
         "degree": DEGREE,
         "horizon": HORIZON,
         "window_stride": WINDOW_STRIDE,
         "transitions": {
-            vid: {"fit": len(fit.F), "score": len(score.F), "windows": sum(len(s) for _, s in score.windows)}
+            vid: {
+                "fit": len(fit.F),
+                "score": len(score.F),
+                "windows": sum(len(s) for _, s, _ in score.windows),
+            }
             for vid, (fit, score) in halves.items()
         },
         "error_m": {k: _listed(e, 6) for k, e in error.items()},
@@ -282,15 +383,25 @@ def cross_errors(
             c: _listed(np.array([[s["r2"][n] for s in row] for row in scores]), 4)
             for n, c in enumerate(COMPONENTS)
         },
-        "targets": _targets(roster, ratio, index),
+        "separation": {
+            "steps": SEPARATION_STEPS,
+            "yaw_rate": _listed(apart["yaw_rate"], 5),
+            "speed": _listed(apart["speed"], 5),
+            "episodes": apart["episodes"].astype(int).tolist(),
+        },
+        "targets": _targets(roster, ratio, index, apart),
     }
 
 
 def _targets(
-    roster: Sequence[StudyVehicle], ratio: dict[str, np.ndarray], index: dict[str, int]
+    roster: Sequence[StudyVehicle],
+    ratio: dict[str, np.ndarray],
+    index: dict[str, int],
+    apart: dict[str, np.ndarray],
 ) -> list[dict[str, Any]]:
     """Per novel vehicle: the nearest training vehicle (the nearest other vehicle when all are novel)
-    and its model's ratio, and the twin's, each against its target."""
+    and its model's ratio, and the twin's, each against its target, with the separation of their
+    trajectories from the vehicle's."""
     others = [v for v in roster if v.role == "training"] or [v for v in roster if v.role == "novel"]
     rows = []
     for v in roster:
@@ -309,6 +420,10 @@ def _targets(
                 "twin": twin.vehicle_id,
                 "nearest_ratio": _check(ratio, index[nearest["vehicle"]], j, NEAREST_TARGET, at_least=True),
                 "twin_ratio": _check(ratio, index[twin.vehicle_id], j, TWIN_TARGET, at_least=False),
+                "separation": {
+                    name: {k: round(float(apart[k][index[other], j]), 5) for k in ("yaw_rate", "speed")}
+                    for name, other in (("nearest", nearest["vehicle"]), ("twin", twin.vehicle_id))
+                },
             }
         )
     return rows
@@ -341,8 +456,8 @@ def report(doc: dict[str, Any]) -> str:
         f"{doc['simulator']}; worlds {', '.join(doc['worlds'])}; {doc['minutes']:g} simulated minute(s) per "
         f"vehicle and world in episodes of at most {doc['episode_seconds']:g} s, the same commands for "
         f"every vehicle (seed {doc['seed']}). One ridge model per vehicle on degree-{doc['degree']} "
-        f"features of x_t, u_t and {doc['lags']} previous step(s), fitted on half of the episodes and "
-        "scored on the other half of every vehicle's. Took "
+        f"features of x_t, u_t, {doc['lags']} previous step(s) and the terrain under the vehicle, fitted "
+        "on half of the episodes and scored on the other half of every vehicle's. Took "
         f"{doc['wall_s']['total']:.0f} s (collection {doc['wall_s']['collect']:.0f} s).",
         "",
         f"## {steps}-step planar position error: model (row) on the data of (column), over the column's "
@@ -365,19 +480,23 @@ def report(doc: dict[str, Any]) -> str:
         "",
         f"## Targets ({steps} steps; the 0.1% heavier twin is the noise floor)",
         "",
-        "| novel vehicle | nearest training vehicle (distance) | nearest's ratio | twin's ratio |",
-        "|---|---|---|---|",
+        "Separation: the mean absolute yaw-rate difference (rad/s) from the novel vehicle under the same "
+        f"commands over the first {doc['separation']['steps']} steps of every episode, without a model.",
+        "",
+        "| novel vehicle | nearest training vehicle (distance) | nearest's ratio | twin's ratio | "
+        "separation nearest / twin |",
+        "|---|---|---|---|---|",
     ]
     for t in doc["targets"]:
         cells = [
             f"{t[k]['value']:.2f} ({t[k]['target']}) **{'PASS' if t[k]['pass'] else 'FAIL'}**"
             for k in ("nearest_ratio", "twin_ratio")
         ]
-        nearest = t["nearest"]
+        nearest, apart = t["nearest"], t["separation"]
         lines.append(
             f"| {t['config']} | {nearest['config']} ({nearest['normalized_distance']:.2f}) | "
             + " | ".join(cells)
-            + " |"
+            + f" | {apart['nearest']['yaw_rate']:.4f} / {apart['twin']['yaw_rate']:.4f} |"
         )
     lines += ["", f"All targets: **{'PASS' if doc['all_pass'] else 'FAIL'}**", ""]
     return "\n".join(lines)

@@ -10,15 +10,15 @@ remove, and 64-step rollouts integrate it.
 This probe measures that floor without any trained model. For every log it fits, by ridge regression
 on half of the episodes, each increment ``y = x_{t+1} - s0``
 (:func:`vertiakd.function_encoder.increment_targets`) on features of the paper's state and control,
-and again with the speed, yaw rate and control of the previous 1 .. ``lags`` steps added, and scores
-R^2 on the other half. Every feature set is scored on the same transitions (those with ``lags``
-earlier steps in their episode). A linear model bounds from below what a feature set explains, so a
-rise with history is a lower bound on what the state leaves out.
+and again with the speed, lateral speed, yaw rate and control of the previous 1 .. ``lags`` steps
+added, and scores R^2 on the other half. Every feature set is scored on the same transitions (those
+with ``lags`` earlier steps in their episode). A linear model bounds from below what a feature set
+explains, so a rise with history is a lower bound on what the state leaves out.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,7 +42,11 @@ RIDGE = 1e-3  # lambda per fitting transition, on z-scored regressors
 ZERO_MOTION = "zero motion"  # the rollout rows' reference: the pose held at the start of the window
 
 
-History = list[tuple[np.ndarray, np.ndarray, np.ndarray]]  # per lag k: speed, yaw rate (W,), u (W, 2)
+History = list[
+    tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+]  # per lag: v, v_lat, yaw rate (W,), u (W, 2)
+# Extra regressors of a transition from its start pose: (n, 6) world poses -> (n, E).
+PoseRegressors = Callable[[np.ndarray], np.ndarray]
 
 
 def _columns(
@@ -53,12 +57,12 @@ def _columns(
     u: np.ndarray,
     history: History,
 ) -> np.ndarray:
-    """(W, 9 + 4 * len(history)) regressors: roll, pitch, yaw rate, speed, u (W, 2), the products of the
-    speed with the yaw rate and with each control, then the speed, yaw rate and control of each
-    earlier step."""
+    """(W, 9 + 5 * len(history)) regressors: roll, pitch, yaw rate, speed, u (W, 2), the products of the
+    speed with the yaw rate and with each control, then the speed, lateral speed, yaw rate and control of
+    each earlier step."""
     columns = [roll, pitch, yaw_rate, speed, *u.T, speed * yaw_rate, *(speed[:, None] * u).T]
-    for v, w, c in history:
-        columns += [v, w, *c.T]
+    for v, lateral, w, c in history:
+        columns += [v, lateral, w, *c.T]
     return np.stack(columns, axis=1)
 
 
@@ -66,24 +70,33 @@ def _float64(log: Log) -> tuple[np.ndarray, np.ndarray]:
     return log.x.astype(np.float64), log.u.astype(np.float64)
 
 
-def _history(x: np.ndarray, u: np.ndarray, rows: np.ndarray, lags: int) -> History:
-    """Speed, yaw rate and control of steps t - 1 .. t - ``lags`` of the rows t (x (N, 8), u (N, 2))."""
-    return [(x[rows - k, _SPEED], x[rows - k, _YAW_RATE], u[rows - k]) for k in range(1, lags + 1)]
-
-
-def features(log: Log, rows: np.ndarray, lags: int) -> np.ndarray:
-    """(len(rows), 9 + 4 * lags) regressors of the transitions ``rows`` (:func:`_columns` of x_t, u_t and
-    steps t - 1 .. t - ``lags``). Every row needs ``lags`` earlier rows in its episode
-    (:func:`usable_rows`)."""
+def _history(log: Log, rows: np.ndarray, lags: int) -> History:
+    """Per lag k = 1 .. ``lags`` of the rows t: speed, yaw rate and control of step t - k, and the lateral
+    speed over the step from t - k to t - k + 1. The paper's state holds no lateral speed, and the
+    sideways slip of the step just taken is what tells a car sliding out of a turn from one gripping."""
     x, u = _float64(log)
-    return _columns(
+    return [
+        (x[rows - k, _SPEED], increments(log, rows - k)[:, 1] / DT, x[rows - k, _YAW_RATE], u[rows - k])
+        for k in range(1, lags + 1)
+    ]
+
+
+def features(log: Log, rows: np.ndarray, lags: int, terrain: PoseRegressors | None = None) -> np.ndarray:
+    """(len(rows), 9 + 5 * lags [+ E]) regressors of the transitions ``rows`` (:func:`_columns` of x_t,
+    u_t and steps t - 1 .. t - ``lags``, then ``terrain`` of the start poses). Every row needs ``lags``
+    earlier rows in its episode (:func:`usable_rows`)."""
+    x, u = _float64(log)
+    F = _columns(
         x[rows, _ROLL],
         x[rows, _PITCH],
         x[rows, _YAW_RATE],
         x[rows, _SPEED],
         u[rows],
-        _history(x, u, rows, lags),
+        _history(log, rows, lags),
     )
+    if terrain is None:
+        return F
+    return np.concatenate([F, terrain(log.pose[rows].astype(np.float64))], axis=1)
 
 
 def increments(log: Log, rows: np.ndarray) -> np.ndarray:
@@ -185,25 +198,38 @@ def rollout_starts(
     return np.intersect1d(log.window_starts(horizon, stride or horizon), usable).astype(np.int64)
 
 
-def linear_rollout(model: LinearModel, log: Log, starts: np.ndarray, horizon: int, lags: int) -> np.ndarray:
+def linear_rollout(
+    model: LinearModel,
+    log: Log,
+    starts: np.ndarray,
+    horizon: int,
+    lags: int,
+    terrain: PoseRegressors | None = None,
+) -> np.ndarray:
     """Table I's pose errors (W, horizon, 6) of ``model`` rolled out from the true state (and ``lags``
     earlier steps) at each start with the recorded controls: each predicted increment gives the next
     state as a function encoder's rollout does (:func:`vertiakd.function_encoder.next_state`: roll and
-    pitch absolute, yaw rate dyaw / dt, speed dx / dt), and the pose is composed step by step."""
+    pitch absolute, yaw rate dyaw / dt, speed dx / dt), and the pose is composed step by step. A model
+    fitted with ``terrain`` regressors gets them at each predicted pose, as a function encoder gets the
+    terrain patch under it."""
     x, u = _float64(log)
     roll, pitch, w, v = (x[starts, c] for c in (_ROLL, _PITCH, _YAW_RATE, _SPEED))
-    history = _history(x, u, starts, lags)
-    pose = torch.from_numpy(log.pose[starts])
+    history = _history(log, starts, lags)
+    pose = torch.from_numpy(log.pose[starts].astype(np.float64))
     predicted = []
     with np.errstate(over="ignore", invalid="ignore"):  # a diverging rollout may overflow: _window_mse
         for t in range(horizon):
             ut = u[starts + t]
-            step = model.predict(_columns(roll, pitch, w, v, ut, history))
+            F = _columns(roll, pitch, w, v, ut, history)
+            if terrain is not None:
+                F = np.concatenate([F, terrain(pose.numpy())], axis=1)
+            step = model.predict(F)
+            lateral = step[:, 1] / DT
             step[:, 3] += roll
             step[:, 4] += pitch
             pose = compose(pose, torch.from_numpy(step))
             predicted.append(pose)
-            history = [(v, w, ut), *history[:-1]] if lags else []
+            history = [(v, lateral, w, ut), *history[:-1]] if lags else []
             roll, pitch, w, v = step[:, 3], step[:, 4], step[:, 5] / DT, step[:, 0] / DT
     return pose_errors(*_true_path(log, starts, horizon), torch.stack(predicted, 1)).numpy()
 
