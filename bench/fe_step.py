@@ -42,10 +42,10 @@ def _worker(bundle: str, data: str, steps: int) -> list[float]:
     from vertiakd.experiments.prediction import scratch_groups
     from vertiakd.function_encoder import train_function_encoder
     from vertiakd.heap import retain_heap
+    from vertiakd.library import TrainedModels
     from vertiakd.pipeline import (
         MapTerrain,
         Rows,
-        TrainedModels,
         chunk_starts,
         descriptor_groups,
         log_features,

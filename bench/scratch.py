@@ -35,10 +35,10 @@ def _jobs(bundle: Path, data: Path) -> list[Any]:
     from vertiakd.bundle import Bundle
     from vertiakd.dataset import Dataset
     from vertiakd.experiments.prediction import ScratchJob, scratch_groups
+    from vertiakd.library import TrainedModels
     from vertiakd.pipeline import (
         MapTerrain,
         Rows,
-        TrainedModels,
         chunk_starts,
         log_features,
         training_windows,

@@ -33,8 +33,9 @@ from vertiakd.bundle import Bundle
 from vertiakd.dataset import Dataset
 from vertiakd.frames import compose
 from vertiakd.function_encoder import rollout, with_history
+from vertiakd.library import TrainedModels
 from vertiakd.patches import GridMap
-from vertiakd.pipeline import MapTerrain, TrainedModels
+from vertiakd.pipeline import MapTerrain
 
 DATA_ENV = "VERTIAKD_BENCH_DATA"
 DEFAULT_DATA = Path("runs/quick/data")

@@ -44,7 +44,7 @@ from client.mppi import MPPIConfig
 from client.vehicle_client import NavigationConfig, Navigator
 from vertiakd.bundle import Bundle
 from vertiakd.experiments.processes import free_port
-from vertiakd.pipeline import TrainedModels
+from vertiakd.library import TrainedModels
 from vertiakd.rls import RLS
 from vertiakd.wire import CommandMsg, StateMsg, cmd_key, session_config, state_key
 

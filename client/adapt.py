@@ -30,9 +30,9 @@ from vertiakd.autoencoder import TerrainEncoder
 from vertiakd.config import DT, PatchConfig
 from vertiakd.frames import relative_motion
 from vertiakd.function_encoder import TerrainConditionedBasis, combine, increment_targets, with_history
+from vertiakd.library import TrainedModels
 from vertiakd.logs import Log, LogMeta, make_log
 from vertiakd.patches import GridMap, crop_patches
-from vertiakd.pipeline import TrainedModels
 from vertiakd.rls import RLS
 from vertiakd.wire import LocalMapMsg, StateMsg
 

@@ -49,8 +49,8 @@ from vertiakd import api
 from vertiakd.bundle import Bundle
 from vertiakd.config import DT, MAX_SPEED_MPS, PatchConfig, VehicleConfig, preset
 from vertiakd.exploration import SinusoidalExploration, steer_home
+from vertiakd.library import TrainedModels
 from vertiakd.logs import Log, LogMeta, read_log, write_log
-from vertiakd.pipeline import TrainedModels
 from vertiakd.wire import DEFAULT_ENDPOINT, StateMsg
 
 EXPLORE_S = 60.0  # s of vehicle time driven for the prior (the paper's one minute)

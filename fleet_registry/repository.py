@@ -49,12 +49,16 @@ from fleet_registry.records import (
     VehicleRecord,
 )
 from fleet_registry.store import ArtifactStore
-from vertiakd.bundle import MANIFEST, Bundle, BundleError, BundleManifest, check_file_name
+from vertiakd.bundle import (
+    DESCRIPTOR_DOCUMENT,
+    MANIFEST,
+    Bundle,
+    BundleError,
+    BundleManifest,
+    check_file_name,
+)
 from vertiakd.config import CONFIG_FIELDS, VehicleConfig
 
-# The bundle document (``descriptors.json``) holding the descriptor table: cluster sizes, centroids in
-# PCA space, the training vehicles and worlds each holds. Publish copies it into the library row.
-DESCRIPTOR_DOCUMENT = "descriptors"
 # admin: publish and switch libraries, and everything the others may; operator: read every vehicle and
 # prior, write nothing; vehicle: register vehicles, request priors for and read the vehicles bound to it.
 SCOPES = frozenset({"admin", "operator", "vehicle"})

@@ -33,7 +33,7 @@ PATCH = tiny_preset().patch.size  # px, patch side of the test library
 def variant_library(bundle_dir: Path, dest: Path) -> Path:
     """The library at ``bundle_dir`` with negated coefficients: another real version to switch to."""
     from vertiakd.bundle import Bundle
-    from vertiakd.pipeline import TrainedModels
+    from vertiakd.library import TrainedModels
 
     models = TrainedModels.from_bundle(Bundle.open(bundle_dir))
     models.alphas = -models.alphas

@@ -32,6 +32,10 @@ from safetensors.torch import save as st_save
 BUNDLE_FORMAT = "vertiakd-bundle"
 BUNDLE_FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+# The bundle document (``descriptors.json``) holding the descriptor table: cluster sizes, centroids in
+# PCA space, the member vehicles and worlds, alpha*_k (:func:`vertiakd.library.descriptor_table`); the
+# registry copies it into the library row on publish.
+DESCRIPTOR_DOCUMENT = "descriptors"
 # A bundle file's name is what BundleWriter writes: <name>.safetensors or <name>.json, <name> 1-100 of
 # a-z 0-9 _ -. One path component that cannot be absolute, '..', hidden or hold a NUL, so no manifest
 # can name a file outside its bundle's folder and no archive member a path outside where it unpacks.

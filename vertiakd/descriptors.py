@@ -28,15 +28,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import ot
 from rich.progress import Progress
-from sklearn.cluster import KMeans
-from sklearn.decomposition import PCA
-from sklearn.metrics import silhouette_score
 
 from vertiakd.config import DescriptorConfig
 from vertiakd.mobility import MobilityEncoder
-from vertiakd.triplets import WindowDataset, encode_windows
+from vertiakd.windows import WindowDataset, encode_windows
 
 DESCRIPTORS_FORMAT_VERSION = 1
 _SWD_FLOOR = 1e-12  # an SWD of exactly zero (identical sets) gets a finite, dominant weight
@@ -44,11 +40,15 @@ _SWD_FLOOR = 1e-12  # an SWD of exactly zero (identical sets) gets a finite, dom
 
 def swd_reference(x: np.ndarray, y: np.ndarray, n_projections: int, seed: int) -> float:
     """Sliced Wasserstein distance (p = 2) between point sets x (n, p) and y (m, p) by POT."""
+    import ot  # POT loads only where it is used: serving matches with swd_sorted
+
     return float(ot.sliced_wasserstein_distance(x, y, n_projections=n_projections, seed=seed))
 
 
 def swd_projections(dim: int, n_projections: int, seed: int) -> np.ndarray:
     """(dim, n_projections) unit directions, the ones POT draws for the same seed."""
+    import ot
+
     return np.asarray(ot.sliced.get_random_projections(dim, n_projections, seed=seed), dtype=np.float64)
 
 
@@ -208,6 +208,11 @@ class Descriptors:
                 group's windows (e.g. an episode) in time order; they calibrate :meth:`ood`.
             progress: optional rich progress display; one task advances per K tried.
         """
+        # scikit-learn loads only where descriptors are fitted: serving and the client never fit.
+        from sklearn.cluster import KMeans
+        from sklearn.decomposition import PCA
+        from sklearn.metrics import silhouette_score
+
         z_c, z_u = np.asarray(z_c, dtype=np.float64), np.asarray(z_u, dtype=np.float64)
         if z_c.ndim != 2 or z_c.shape != z_u.shape:
             raise ValueError(f"z_c and z_u must both be (M, d), got {z_c.shape} and {z_u.shape}")

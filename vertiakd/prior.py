@@ -20,11 +20,11 @@ import torch
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.function_encoder import alpha_prior
+from vertiakd.library import TrainedModels
 from vertiakd.logs import Log
 from vertiakd.mobility import MobilityEncoder
-from vertiakd.pipeline import TrainedModels
 from vertiakd.tracing import trace
-from vertiakd.triplets import WindowDataset, encode_windows
+from vertiakd.windows import WindowDataset, encode_windows
 
 
 class PriorInputError(ValueError):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from vertiakd.triplets import WindowDataset
+from vertiakd.windows import WindowDataset
 
 
 def synthetic_windows(

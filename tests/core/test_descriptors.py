@@ -20,7 +20,7 @@ from vertiakd.descriptors import (
     swd_weights,
 )
 from vertiakd.mobility import MobilityEncoder
-from vertiakd.triplets import encode_windows
+from vertiakd.windows import encode_windows
 
 pytestmark = pytest.mark.usefixtures("torch_single_thread")
 

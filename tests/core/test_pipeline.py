@@ -11,18 +11,18 @@ from vertiakd.bundle import Bundle
 from vertiakd.config import with_overrides
 from vertiakd.dataset import Dataset
 from vertiakd.function_encoder import refine_coefficients, with_history
+from vertiakd.library import TrainedModels
 from vertiakd.patches import GridMap
 from vertiakd.pipeline import (
     MapTerrain,
     Rows,
-    TrainedModels,
     chunk_starts,
     log_features,
     refine_on_windows,
     train,
 )
 from vertiakd.prior import PriorEngine, TracedEncoder
-from vertiakd.triplets import WindowDataset, encode_windows
+from vertiakd.windows import WindowDataset, encode_windows
 
 # The module's fixtures train or collect: out of the fast tier (make test-fast).
 pytestmark = pytest.mark.slow

@@ -10,10 +10,8 @@ from vertiakd.config import VehicleConfig, preset
 from vertiakd.logs import LogMeta, make_log
 from vertiakd.triplets import (
     TripletSampler,
-    WindowDataset,
     config_span,
     embedding_separation,
-    encode_windows,
     mobility_loss,
     symmetric_kl,
     terrain_signature,
@@ -22,6 +20,7 @@ from vertiakd.triplets import (
     triplet_margins,
     variance_loss,
 )
+from vertiakd.windows import WindowDataset, encode_windows
 
 pytestmark = pytest.mark.usefixtures("torch_single_thread")
 

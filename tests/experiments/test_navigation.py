@@ -20,8 +20,8 @@ from vertiakd.experiments.navigation import (
     stream_rows,
     trial_plans,
 )
+from vertiakd.library import TrainedModels
 from vertiakd.logs import read_log
-from vertiakd.pipeline import TrainedModels
 from vertiakd.rls import RLS
 
 # The module's fixtures train or collect: out of the fast tier (make test-fast).

@@ -30,8 +30,8 @@ from vertiakd.bundle import Bundle
 from vertiakd.config import MAX_SPEED_MPS
 from vertiakd.experiments.demo import COMMITTED_BUNDLE
 from vertiakd.experiments.processes import free_port, wait_listening
+from vertiakd.library import TrainedModels
 from vertiakd.logs import read_log
-from vertiakd.pipeline import TrainedModels
 
 pytest.importorskip("zenoh")
 pytest.importorskip("mujoco")

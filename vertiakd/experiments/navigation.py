@@ -69,8 +69,9 @@ from vertiakd.experiments import write_report
 from vertiakd.experiments.prediction import OneStep
 from vertiakd.experiments.worlds import require_this_simulator, trained_on, training_worlds, unseen_world
 from vertiakd.function_encoder import ridge_coefficients
+from vertiakd.library import TrainedModels
 from vertiakd.logs import Log, write_log
-from vertiakd.pipeline import Rows, TrainedModels, log_features, progress_display
+from vertiakd.pipeline import Rows, log_features, progress_display
 from vertiakd.prior import PriorEngine
 
 

@@ -70,11 +70,11 @@ from vertiakd.function_encoder import (
     train_function_encoder,
 )
 from vertiakd.heap import retain_heap
+from vertiakd.library import TrainedModels
 from vertiakd.logs import Log
 from vertiakd.pipeline import (
     MapTerrain,
     Rows,
-    TrainedModels,
     chunk_starts,
     log_features,
     progress_display,
