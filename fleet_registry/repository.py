@@ -57,7 +57,7 @@ from vertiakd.bundle import (
     BundleManifest,
     check_file_name,
 )
-from vertiakd.config import CONFIG_FIELDS, VehicleConfig
+from vertiakd.config import CONFIG_FIELDS, VehicleConfig, is_vehicle_id
 
 # admin: publish and switch libraries, and everything the others may; operator: read every vehicle and
 # prior, write nothing; vehicle: register vehicles, request priors for and read the vehicles bound to it.
@@ -70,7 +70,6 @@ MAX_OFFSET = 2**31 - 1
 
 _MIGRATIONS = Path(__file__).parent / "migrations"
 _PG_MIGRATION_LOCK = 7_261_001  # an arbitrary advisory lock id: one process migrates at a time
-_VEHICLE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 _KEY_ID = re.compile(r"^[0-9a-f]{12}$")
 _HEX = re.compile(r"^[0-9a-f]+$")
 _MIN_PREFIX = 8  # hex characters that may stand for a library version
@@ -326,7 +325,7 @@ class Registry:
     ) -> VehicleRecord:
         """Register a vehicle (bound to the vehicle key ``bind_key`` in the same transaction, when given);
         ``vehicle_id`` is URL-safe: letters, digits, '.', '_', '-' (64 at most)."""
-        if not _VEHICLE_ID.match(vehicle_id):
+        if not is_vehicle_id(vehicle_id):
             raise InvalidInput(
                 "vehicle_id", f"{vehicle_id!r} must be 1-64 of A-Z a-z 0-9 . _ - starting alphanumeric"
             )

@@ -18,11 +18,10 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from vertiakd.bundle import FileEntry
-from vertiakd.config import VehicleConfig
+from vertiakd.config import VEHICLE_ID_PATTERN, VehicleConfig
 
 API_PREFIX = "/v1"
 API_KEY_HEADER = "X-API-Key"
-VEHICLE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 
 
 class _Model(BaseModel):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections.abc import Sequence
 from typing import Literal
 
@@ -42,6 +43,19 @@ SIM_RANGES: dict[str, tuple[float, float]] = {
     "tire_friction": (0.2, 1.5),
     "spring_scale": (0.3, 3.6),
 }
+
+
+# A vehicle id, the one rule of the HTTP API, the Zenoh key expressions and the registry: 1-64 letters,
+# digits, '.', '_' or '-', starting with a letter or digit (so never "." or ".."), with no "/", "*", "$",
+# "?", "#" or "@": safe in a URL path, as one key-expression chunk and as a file name.
+VEHICLE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"  # for OpenAPI; use is_vehicle_id in code
+_VEHICLE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+
+def is_vehicle_id(value: object) -> bool:
+    """Whether ``value`` is a vehicle id (:data:`VEHICLE_ID_PATTERN`, the whole string: a trailing
+    newline, which ``$`` lets through, is refused)."""
+    return isinstance(value, str) and _VEHICLE_ID.fullmatch(value) is not None
 
 
 # The largest entry any configuration may hold: a vehicle of ten times the nominal mass or stiffness, or

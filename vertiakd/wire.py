@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import numpy as np
 
-from vertiakd.config import CONTROL_DIM, STATE_DIM
+from vertiakd.config import CONTROL_DIM, STATE_DIM, is_vehicle_id
 from vertiakd.patches import GridMap
 
 if TYPE_CHECKING:
@@ -54,9 +54,6 @@ POSE_DIM = 6  # [x, y, z, roll, pitch, yaw] (m, rad)
 
 _MAGIC = b"VKD"
 _PREFIX = struct.Struct("<3sBBI")  # magic, version, kind, header length
-# Starts with a letter or digit (so never "." or ".."), no "/", "*", "$", "?", "#" or "@": safe as one
-# key-expression chunk and as a file name.
-_VEHICLE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _LEAVES = ("state", "map", "cmd", "reset", "alive")
 
 
@@ -73,8 +70,8 @@ class WireError(ValueError):
 
 
 def check_vehicle_id(vehicle_id: str) -> str:
-    """Return ``vehicle_id`` if it is 1-64 characters of ``[A-Za-z0-9_.-]`` starting alphanumeric."""
-    if not isinstance(vehicle_id, str) or not _VEHICLE_ID.fullmatch(vehicle_id):
+    """Return ``vehicle_id`` if it is one (:func:`vertiakd.config.is_vehicle_id`), else ValueError."""
+    if not is_vehicle_id(vehicle_id):
         raise ValueError(
             f"vehicle id {vehicle_id!r} is invalid: use 1-64 characters of letters, digits, '_', '.', '-', "
             "starting with a letter or digit"

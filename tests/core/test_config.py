@@ -1,7 +1,14 @@
 import numpy as np
 import pytest
 
-from vertiakd.config import CONFIG_RANGES, ConfigRangeError, VehicleConfig, preset, with_overrides
+from vertiakd.config import (
+    CONFIG_RANGES,
+    ConfigRangeError,
+    VehicleConfig,
+    is_vehicle_id,
+    preset,
+    with_overrides,
+)
 
 
 def test_parse_normalise_and_range_check():
@@ -61,3 +68,15 @@ def test_overrides_set_nested_values_and_name_the_bad_assignment():
         with_overrides(quick, ["function_encoder.history=-1"])
     with pytest.raises(ValueError, match="function_encoder.steps: Input should be a valid integer"):
         with_overrides(quick, ["function_encoder.steps=many"])
+
+
+@pytest.mark.parametrize("vehicle_id", ["a", "veh-1", "V.2_x", "9" * 64])
+def test_vehicle_ids_of_the_one_rule_pass(vehicle_id):
+    assert is_vehicle_id(vehicle_id)
+
+
+@pytest.mark.parametrize(
+    "vehicle_id", ["", ".", "..", "-a", "a/b", "a*", "a$", "a b", "veh\n", "9" * 65, 7, None]
+)
+def test_anything_else_is_no_vehicle_id(vehicle_id):
+    assert not is_vehicle_id(vehicle_id)

@@ -252,3 +252,9 @@ def test_bindings_made_over_http_survive_a_restart(db_url, make_fleet):
         assert _ids(a.get("/v1/vehicles")) == {"va"}
     with restarted.client("vehicle") as other:  # the restarted fleet's own vehicle key
         assert_error(post_prior(other, make_test_log(100), vehicle_id="va"), 403, "forbidden", "vehicle_id")
+
+
+def test_a_vehicle_id_with_a_trailing_newline_is_refused(registry):
+    with pytest.raises(InvalidInput, match="vehicle_id"):
+        registry.create_vehicle("veh\n", "newline")
+    assert registry.list_vehicles() == []
