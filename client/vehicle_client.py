@@ -47,7 +47,7 @@ from client.planner import Planner, PlanRequest, SampleBudget
 from client.sdk import ApiError, FleetClient
 from vertiakd import api
 from vertiakd.bundle import Bundle
-from vertiakd.config import DT, MAX_SPEED_MPS, PatchConfig, VehicleConfig, preset
+from vertiakd.config import DT, MAX_SPEED_MPS, PatchConfig, StuckRule, VehicleConfig, preset
 from vertiakd.exploration import SinusoidalExploration, steer_home
 from vertiakd.library import TrainedModels
 from vertiakd.logs import Log, LogMeta, read_log, write_log
@@ -86,9 +86,7 @@ class NavigationConfig(BaseModel):
     )
     time_limit_s: float = Field(default=60.0, gt=0, description="s from the start to reach the goal")
     goal_tolerance_m: float = Field(default=1.0, gt=0, description="m from the goal that counts as there")
-    stuck_window_s: float = Field(default=3.0, gt=0, description="stuck: over this window,")
-    stuck_distance_m: float = Field(default=0.2, ge=0, description="moved less than this")
-    stuck_command_mps: float = Field(default=0.5, ge=0, description="while commanded at least this speed")
+    stuck: StuckRule = Field(default_factory=StuckRule, description="when the run ends stuck")
     lost_after_s: float = Field(default=30.0, gt=0, description="wall s without a state before giving up")
     plan_deadline_s: float | None = Field(
         default=DT - 0.02,
@@ -549,12 +547,11 @@ class Navigator:
             return "rollover"
         if state.t - first.t > cfg.time_limit_s:
             return "time_limit"
-        while len(history) > 1 and history[1][0] <= state.t - cfg.stuck_window_s:
+        while len(history) > 1 and history[1][0] <= state.t - cfg.stuck.window_s:
             history.popleft()
-        if history and state.t - history[0][0] >= cfg.stuck_window_s:
+        if history and state.t - history[0][0] >= cfg.stuck.window_s:
             moved = math.hypot(state.pose[0] - history[0][1], state.pose[1] - history[0][2])
-            speed = sum(h[3] for h in history) / len(history)
-            if moved < cfg.stuck_distance_m and speed >= cfg.stuck_command_mps:
+            if cfg.stuck.is_stuck(moved, sum(h[3] for h in history) / len(history)):
                 return "stuck"
         return ""
 

@@ -28,6 +28,7 @@ from vertiakd.config import (
     DT,
     MAX_SPEED_MPS,
     PatchConfig,
+    StuckRule,
     VehicleConfig,
     preset,
 )
@@ -45,9 +46,7 @@ from vertiakd.logs import Log, LogMeta, make_log, write_log
 
 EDGE_MARGIN_M = 3.0  # the exploration guard steers home this close to the map edge
 START_RADIUS_M = 4.0  # start poses are drawn within this radius of the map centre
-STUCK_WINDOW_S = 3.0  # an episode is stuck when, over this window,
-STUCK_DISTANCE_M = 0.2  # the vehicle moved less than this
-STUCK_MIN_COMMAND_MPS = 0.5  # while commanded at least this speed on average
+STUCK = StuckRule()  # an episode that gets stuck ends
 MIN_EPISODE_STEPS = 2  # a shorter episode (a start that rolled at once) is discarded, unless it is the last
 
 
@@ -98,7 +97,7 @@ def record(
     world = sim.world
     half = world.spec.size_m / 2
     target = round(job.minutes * 60 / DT)
-    stuck_steps = round(STUCK_WINDOW_S / DT)
+    stuck_steps = round(STUCK.window_s / DT)
     rows: dict[str, list[Any]] = {k: [] for k in ("x", "u", "x_next", "pose", "elev", "rgb", "episode", "t")}
     ends: dict[str, str] = {}
     episode = 0
@@ -137,7 +136,7 @@ def record(
                 break
             if len(planar) > stuck_steps:
                 moved = float(np.linalg.norm(planar[-1] - planar[-1 - stuck_steps]))
-                if moved < STUCK_DISTANCE_M and np.mean(commanded[-stuck_steps:]) > STUCK_MIN_COMMAND_MPS:
+                if STUCK.is_stuck(moved, float(np.mean(commanded[-stuck_steps:]))):
                     reason = "stuck"
                     break
         n = len(ep_rows["x"])

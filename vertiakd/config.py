@@ -67,6 +67,23 @@ class ConfigRangeError(ValueError):
     """A vehicle configuration entry lies outside the simulator's ranges."""
 
 
+class StuckRule(BaseModel):
+    """When a vehicle is stuck: over the last ``window_s`` it moved less than ``distance_m`` while
+    commanded at least ``command_mps`` on average. Data collection ends such an episode
+    (:func:`sim.collect.record`) and the vehicle client such a run."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    window_s: float = Field(default=3.0, gt=0)  # s
+    distance_m: float = Field(default=0.2, ge=0)  # m, planar
+    command_mps: float = Field(default=0.5, ge=0)  # m/s, mean commanded speed over the window
+
+    def is_stuck(self, moved_m: float, mean_command_mps: float) -> bool:
+        """Whether ``moved_m`` m of planar motion over ``window_s`` at a mean commanded
+        ``mean_command_mps`` m/s means stuck."""
+        return moved_m < self.distance_m and mean_command_mps >= self.command_mps
+
+
 class VehicleConfig(BaseModel):
     """Physical configuration c = [mass_scale, tire_friction, spring_scale] of one vehicle."""
 

@@ -4,6 +4,7 @@ import pytest
 from vertiakd.config import (
     CONFIG_RANGES,
     ConfigRangeError,
+    StuckRule,
     VehicleConfig,
     is_vehicle_id,
     preset,
@@ -80,3 +81,11 @@ def test_vehicle_ids_of_the_one_rule_pass(vehicle_id):
 )
 def test_anything_else_is_no_vehicle_id(vehicle_id):
     assert not is_vehicle_id(vehicle_id)
+
+
+def test_the_stuck_rule_needs_both_too_little_motion_and_a_command_to_move():
+    rule = StuckRule()
+    assert rule.is_stuck(0.1, 1.0)
+    assert not rule.is_stuck(0.3, 1.0)  # moved enough
+    assert not rule.is_stuck(0.1, 0.2)  # told to stand still
+    assert rule.is_stuck(0.0, rule.command_mps) and not rule.is_stuck(rule.distance_m, 5.0)

@@ -197,8 +197,8 @@ def success_definition(path: ReferencePath, settings: NavigationSettings) -> str
         f"a nominal {settings.nominal_speed_mps:g} m/s), without rolling over (the simulator's rollover "
         f"flag, or |roll| > {math.degrees(cost.roll_hard):.0f}° or |pitch| > "
         f"{math.degrees(cost.pitch_hard):.0f}°) and without getting stuck (moving less than "
-        f"{nav.stuck_distance_m:g} m over {nav.stuck_window_s:g} s while commanded at least "
-        f"{nav.stuck_command_mps:g} m/s on average)"
+        f"{nav.stuck.distance_m:g} m over {nav.stuck.window_s:g} s while commanded at least "
+        f"{nav.stuck.command_mps:g} m/s on average)"
     )
 
 
