@@ -66,9 +66,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await run_in_threadpool(active.refresh)
         app.state.registry = registry
         app.state.active = active
-        # Priors compute on these threads only. Torch's OpenMP keeps a team of workers per calling
-        # thread, and teams fight over the cores: in one process a 2-thread prior took 35 ms on a second
-        # thread once the first had computed priors, 18 ms when one thread only ever did.
+        # Priors compute on these threads only: torch's OpenMP keeps a team of workers per calling
+        # thread, and the teams of several threads fight over the cores (bundles/README.md).
         # Shortest log first (server.slots): a one-minute prior never waits behind queued longer logs.
         app.state.prior_pool = PriorSlots(settings.prior_slots)
         try:

@@ -277,10 +277,8 @@ class CoefficientsConfig(_Section):
 
 class RLSConfig(_Section):
     # lambda of P_0 = lambda^-1 I in Algorithm 1 (the paper leaves it open): how much the prior is trusted.
-    # Replayed on the training fleet's own streams (73 episodes, first 20 s each), P_0 = 10^3 I (the ridge
-    # lambda of Eqn. 2) made the first 2 s' one-step error 17% worse than the fixed prior, since the first
-    # update all but replaces the prior by a fit to 10 transitions; lambda = 10 leaves +3% and still adapts,
-    # and from ~100 on RLS no longer moves.
+    # A small lambda lets the first update of 10 transitions all but replace the prior; a large one stops
+    # RLS from moving (bundles/README.md).
     prior_lambda: float = Field(default=10.0, gt=0)
     buffer: int = 10  # B, transitions per update
     forgetting: float = 0.98  # gamma in (0, 1]
@@ -328,19 +326,12 @@ def _quick() -> Preset:
     return Preset(
         name="quick",
         patch=PatchConfig(size=32, resolution=0.1, local_map_size=128),
-        # The served prior encodes the 2 x 600 patches of a one-minute log per request, at the machine's
-        # peak FLOP rate already (2 cores): 4 hidden channels instead of 8 took the engine from 17.2 to
-        # 14.3 ms (paired median ratio 0.836), for reconstruction MSE 1.4e-4 / 0.015 (elevation / RGB)
-        # against 7.8e-5 / 0.010; trained from scratch, its library predicts better than 8 channels' at
-        # both of Table I's horizons (reports/README.md). With ~100x fewer steps than the paper, Adam
-        # runs at 1e-3, not 1e-4.
+        # Every served prior encodes all patches of its log, so the autoencoders are as narrow as keeps
+        # Table I's accuracy; with ~100x fewer steps than the paper, Adam runs at 1e-3, not 1e-4
+        # (the measurements behind these values: bundles/README.md).
         autoencoder=AutoencoderConfig(feature_shape=(4, 8, 8), hidden=4, steps=2000, lr=1e-3),
-        # Two blocks of a narrower FFN halve an iteration (~0.14 s at batch 64 on the 2 cores, the final
-        # block computing the CLS output alone); at the paper's lr 1e-4 a few hundred iterations left the
-        # held-out separation negative (-0.11), at 2e-3 it reached 0.28 in 1200 iterations, still rising,
-        # with descriptors that follow the vehicles.
-        # Table I then found the SWD weights too flat (7 of 8 descriptors retained, top weight 0.24-0.31)
-        # although the top-weighted descriptor was the best one: 2400 iterations separate further.
+        # Two blocks of a narrower FFN halve an iteration; the paper's lr 1e-4 does not separate the
+        # vehicles in a few hundred iterations, and 2400 iterations make the SWD weights less flat.
         encoder=EncoderConfig(
             blocks=2,
             ffn=64,
@@ -351,21 +342,18 @@ def _quick() -> Preset:
             eval_every=50,
             eval_windows=512,
         ),
-        # K up to 8 stopped the silhouette while it still rose (0.35 at 8, peak 0.40 at 14 on the same
-        # embeddings, where clusters are 84% one vehicle in one world against 55% at 8): the range must
-        # hold the peak for the rule to choose K.
+        # The K range must hold the silhouette's peak for the rule to choose K.
         descriptors=DescriptorConfig(pca_dims=8, k_max=20, swd_projections=64, window_stride=16),
-        # ~0.14 s per step on the 2 cores (each rollout step re-crops and encodes all its patches in one
-        # call): 3000 steps are ~7 min. At 1500 every seed of a 3-seed study predicted worse at both of
-        # Table I's horizons.
+        # Each rollout step re-crops and encodes its patches, so steps are dear; half as many predicted
+        # worse at both of Table I's horizons.
         function_encoder=FunctionEncoderConfig(hidden=64, steps=3000, lr=3e-3),
         rls=RLSConfig(),
         collect=CollectConfig(
             worlds=("1:low", "2:mid", "3:high"), minutes=3.0, episode_seconds=60.0, novel_minutes=80.0
         ),
-        # The paper's 400 From Scratch trajectories and 200 held-out windows, which with the 10
-        # adaptation trajectories need ~66 simulated minutes per novel vehicle; episodes that end early
-        # (rollover, stuck) cost the rest: 72 minutes gave 379 and 187.
+        # The paper's 400 From Scratch trajectories and 200 held-out windows, with the 10 adaptation
+        # trajectories, need about 66 simulated minutes per novel vehicle; 80 leave room for episodes
+        # that end early (rollover, stuck).
         eval=EvalConfig(scratch_trajectories=400, heldout_windows=200),
     )
 
