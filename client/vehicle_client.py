@@ -373,8 +373,9 @@ class Navigator:
             yaw_bins=self.config.yaw_bins,
         )
         # P_0 of Algorithm 1 from the first step: a cautious plan before RLS's first update weighs the
-        # prior's uncertainty, not none at all.
-        self._sync_model()
+        # prior's uncertainty, not none at all. Later plans get RLS's alpha and covariance with their
+        # PlanRequest.
+        self.dynamics.covariance = torch.from_numpy(self.adaptation.covariance)
         self.steps = 0  # control steps of the current run, readable from another thread
 
     def run(
@@ -498,11 +499,6 @@ class Navigator:
         )
         log = recorder.log(meta) if len(recorder) else None
         return NavigationResult(end == "goal", end, summary, log, poses)
-
-    def _sync_model(self) -> None:
-        """MPPI's dynamics take RLS's current alpha and covariance."""
-        self.dynamics.alpha = torch.from_numpy(self.adaptation.alpha)
-        self.dynamics.covariance = torch.from_numpy(self.adaptation.covariance)
 
     def _warm_up(self, controller: MPPI, samples: list[int]) -> None:
         """One plan on the current state with each K of ``samples``, not sent, so that no real one is the

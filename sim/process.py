@@ -4,7 +4,7 @@ Every step (DT = 0.1 s simulated, DT / rate of wall time) the process
 
 1. serves pending reset queries (polled here, between steps, so a reset never races a step);
 2. applies the newest :class:`~vertiakd.wire.CommandMsg`, or brakes (``u = [0, 0]``: steering centred,
-   commanded speed 0, so the vehicle's speed controller stops it) while none has arrived for
+   zero throttle, at which the ESC brakes the wheels) while none has arrived for
    ``WATCHDOG_S`` of process time (wall seconds x rate), and resumes as soon as commands return;
 3. steps the simulator and publishes a :class:`~vertiakd.wire.StateMsg`, and every ``map_every`` steps
    (default: every step, 10 Hz) a :class:`~vertiakd.wire.LocalMapMsg`.

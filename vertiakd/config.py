@@ -16,7 +16,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-# --- State, control and time contract (DESIGN.md "Contracts") ---------------------------------
+# --- State, control and time contract (docs/design.md, section 3) ---------------------------------
 DT = 0.1  # s, control and recording period (10 Hz)
 STATE_DIM = 8  # x_t = [0, 0, 0, roll, pitch, 0, yaw_rate, v]
 NEXT_STATE_DIM = 6  # x_{t+1} = [dx, dy, dz, roll', pitch', dyaw] in the gravity-aligned body frame of t
@@ -27,7 +27,7 @@ TOKEN_DIM = STATE_DIM + CONTROL_DIM + NEXT_STATE_DIM
 
 # Physical limits behind the normalised controls (also documented in sim/vehicle.py).
 MAX_STEER_RAD = 0.45  # rad, front wheel angle at steer = +-1 (positive steers left)
-MAX_SPEED_MPS = 5.0  # m/s, commanded longitudinal speed at speed = +-1 (negative drives backwards)
+MAX_SPEED_MPS = 5.0  # m/s, the speed scale of the throttle u[1] = +-1 (sim/vehicle.py: no speed loop)
 
 CONFIG_FIELDS = ("mass_scale", "tire_friction", "spring_scale")
 # Training ranges of c = [mass_scale, tire_friction, spring_scale] (paper, Sec. IV-A).

@@ -31,8 +31,6 @@ import numpy as np
 from rich.progress import Progress
 
 from vertiakd.config import DescriptorConfig
-from vertiakd.mobility import MobilityEncoder
-from vertiakd.windows import WindowDataset, encode_windows
 
 DESCRIPTORS_FORMAT_VERSION = 1
 _SWD_FLOOR = 1e-12  # an SWD of exactly zero (identical sets) gets a finite, dominant weight
@@ -112,13 +110,6 @@ class DescriptorMatch:
     swd: np.ndarray  # (K,)
     weights: np.ndarray  # (K,), sum 1
     retained: np.ndarray  # (R,) descriptor indices, best first
-
-    @property
-    def retained_weights(self) -> np.ndarray:
-        """(R,) the retained descriptors' weights renormalised to sum 1 (for alpha_prior: without it the
-        prior would shrink towards zero by the dropped weight, up to 1 - retain_weight)."""
-        w = self.weights[self.retained]
-        return w / w.sum()
 
 
 @dataclass(frozen=True)
@@ -398,13 +389,3 @@ _REQUIRED = (
     "world",
     "projections",
 )
-
-
-def identify(
-    descriptors: Descriptors, model: MobilityEncoder, data: WindowDataset
-) -> tuple[DescriptorMatch, np.ndarray]:
-    """Encode a new vehicle's windows and match them: conditional embeddings when the windows carry its
-    configuration, unconditional when not (paper, Sec. III-C). Returns the match and the embeddings (n, d)."""
-    conditional = data.config is not None
-    z = encode_windows(model, data, conditional).numpy()
-    return descriptors.match(z, conditional), z

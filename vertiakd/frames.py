@@ -1,4 +1,4 @@
-"""Gravity-aligned body frame: the state contract of DESIGN.md, in one place.
+"""Gravity-aligned body frame: the state contract (docs/design.md, section 3), in one place.
 
 A world pose is ``[x, y, z, roll, pitch, yaw]`` (m, rad; z up, ZYX Euler angles). The paper resets
 global position and yaw at every step and keeps roll and pitch, so

@@ -6,8 +6,9 @@ A map stacks channels ``[elevation_m, r, g, b]`` (elevation in metres, colour in
 
 Patch convention: ``patch[..., a, b]`` is the terrain at body-frame (yaw-only) offset
 ``(forward, left) = ((a - (S - 1) / 2) * r, (b - (S - 1) / 2) * r)``, i.e. rows run forward and columns
-run to the left, centred on the vehicle. The same code crops patches while recording in the simulator,
-during the function encoder's rollouts at predicted poses, and inside MPPI.
+run to the left, centred on the vehicle. The same code crops patches while recording in the simulator
+and on the vehicle client, and during the function encoder's rollouts at predicted poses (MPPI reads
+its terrain from :class:`client.dynamics.TerrainField` in the same convention).
 
 Stored patches are *raw*: elevation in metres relative to the terrain under the vehicle centre
 (float16) and RGB in uint8. :func:`normalize_elevation` and :func:`normalize_rgb` turn them into model

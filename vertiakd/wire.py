@@ -7,7 +7,7 @@ Key expressions (one vehicle id per process; ``{id}`` passes :func:`check_vehicl
 key                                      kind                payload
 =======================================  ==================  =============================================
 ``vertiakd/@v1/vehicle/{id}/state``      put, vehicle        :class:`StateMsg`, every step (10 Hz)
-``vertiakd/@v1/vehicle/{id}/map``        put, vehicle        :class:`LocalMapMsg`, every few steps
+``vertiakd/@v1/vehicle/{id}/map``        put, vehicle        :class:`LocalMapMsg`, every map_every steps
 ``vertiakd/@v1/vehicle/{id}/cmd``        put, client         :class:`CommandMsg`
 ``vertiakd/@v1/vehicle/{id}/reset``      queryable, vehicle  query :class:`ResetRequest`, reply
                                                              :class:`ResetReply`

@@ -1,17 +1,13 @@
 import json
 import time
-from dataclasses import replace
 
 import numpy as np
 import pytest
-import torch
-from mobility_synthetic import synthetic_windows
 from sklearn.metrics import adjusted_rand_score
 
 from vertiakd.config import preset
 from vertiakd.descriptors import (
     Descriptors,
-    identify,
     retain_top,
     sorted_projections,
     swd_projections,
@@ -19,8 +15,6 @@ from vertiakd.descriptors import (
     swd_sorted,
     swd_weights,
 )
-from vertiakd.mobility import MobilityEncoder
-from vertiakd.windows import encode_windows
 
 pytestmark = pytest.mark.usefixtures("torch_single_thread")
 
@@ -118,7 +112,6 @@ def test_match_weights_the_nearest_descriptor_in_either_mode():
     assert match.swd.shape == match.weights.shape == (4,)
     assert match.weights.sum() == pytest.approx(1.0)
     assert match.retained[0] == cluster and match.weights[cluster] > 0.9
-    assert match.retained_weights.sum() == pytest.approx(1.0)
     # The unconditional query is compared with the members' unconditional embeddings.
     query_u = query + (z_u - z_c)[label == 2][0]
     match_u = desc.match(query_u, conditional=False)
@@ -183,20 +176,3 @@ def test_fast_path_answers_a_prior_request_quickly():
         desc.match(query, True)
     per_call = (time.perf_counter() - start) / 5
     assert per_call < 0.1  # ~10 ms on an idle core; a loose bound for a shared machine
-
-
-def test_identify_uses_conditional_embeddings_only_with_a_configuration():
-    data = synthetic_windows(vehicles=2, worlds=2, episodes=2)
-    torch.manual_seed(0)
-    model = MobilityEncoder(preset("quick").encoder, data.terrain_dim).eval()
-    z_c = encode_windows(model, data, conditional=True).numpy()
-    z_u = encode_windows(model, data, conditional=False).numpy()
-    desc = Descriptors.fit(z_c, z_u, data.vehicle, data.world, preset("quick").descriptors, seed=0)
-    with_config, emb = identify(desc, model, data.subset(np.arange(10)))
-    assert with_config.conditional
-    np.testing.assert_allclose(emb, z_c[:10], rtol=1e-5, atol=1e-6)
-    blind = data.subset(np.arange(10))
-    blind = replace(blind, config=None)
-    without, emb_u = identify(desc, model, blind)
-    assert not without.conditional
-    np.testing.assert_allclose(emb_u, z_u[:10], rtol=1e-5, atol=1e-6)
