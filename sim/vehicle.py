@@ -15,7 +15,7 @@ MAX_SPEED_MPS`` (1.15 x 5 m/s at full throttle). There is no speed loop: the spe
 where motor torque meets rolling resistance, slope and drag, so it depends on the car (negative drives
 backwards; near zero throttle the ESC brakes).
 
-Drivetrain (:data:`SIM_VERSION` 2). Each wheel's motor, reduced to the wheel, gives the torque
+Drivetrain (since :data:`SIM_VERSION` 2). Each wheel's motor, reduced to the wheel, gives the torque
 ``stall * (duty - omega / omega_0)`` (back-EMF: the torque falls linearly to zero at the no-load
 speed ``omega_0``), capped at the stall torque (the ESC's current limit); MuJoCo applies it as an
 affine actuator, so it is exact at every physics step. Rolling resistance (``rolling_resistance *
@@ -58,8 +58,9 @@ from sim.terrain import World
 from vertiakd.config import MAX_SPEED_MPS, MAX_STEER_RAD, VehicleConfig
 
 # The simulator's physics version: logs, world specs and bundles carry it, so data from another
-# physics is named and refused instead of mixed (2: DC-motor drive, compliant tyres, smooth friction).
-SIM_VERSION = 2
+# physics is named and refused instead of mixed (2: DC-motor drive, compliant tyres, smooth friction;
+# 3: tyre and stop contacts whose force starts from zero at touchdown).
+SIM_VERSION = 3
 SIMULATOR = f"vertiakd-mujoco-four-wheeler/{SIM_VERSION}"
 GRAVITY = 9.81  # m/s^2
 STEER_RANGE_MARGIN = 1.2  # steering hinge range / servo range
@@ -109,10 +110,14 @@ class VehicleParams(BaseModel):
     contact_timeconst: float = Field(default=0.01, gt=0)  # s, belly contacts (solref)
     # Suspension stops are rubber: soft and engaging progressively (impedance rising over 5 mm). A stop
     # that bites at once applies its damping force in whichever physics step it is first reached.
+    # Tyres and stops start from an impedance of 0.001, so a contact's force grows from zero as it
+    # closes: starting from 0.1 (simulator 2), a touchdown applied a tenth of the contact's damping force
+    # in its first physics step, a kick whose timing parted runs 1e-5 rad apart in start yaw by
+    # centimetres on the mid world (linear in 9 and 8 of 12 trials for yaw and speed; 12 and 12 now).
     stop_timeconst: float = Field(default=0.01, gt=0)  # s (solref)
-    stop_solimp: tuple[float, float, float] = (0.1, 0.95, 0.005)
+    stop_solimp: tuple[float, float, float] = (0.001, 0.95, 0.005)
     tyre_timeconst: float = Field(default=0.03, gt=0)  # s, compliant tyre contact (solref)
-    tyre_solimp: tuple[float, float, float] = (0.1, 0.95, 0.005)  # impedance rising over 5 mm of deflection
+    tyre_solimp: tuple[float, float, float] = (0.001, 0.95, 0.005)  # impedance rising over 5 mm of deflection
     friction_blur_m: float = Field(default=0.05, gt=0)  # m, the tyre patch that averages surface friction
     timestep: float = Field(default=0.004, gt=0)  # s, physics step
     solver_iterations: int = Field(default=20, ge=1)
