@@ -43,7 +43,7 @@ def _worker(bundle: str, data: str, steps: int) -> list[float]:
     from vertiakd.function_encoder import train_function_encoder
     from vertiakd.heap import retain_heap
     from vertiakd.library import TrainedModels
-    from vertiakd.pipeline import (
+    from vertiakd.training_data import (
         MapTerrain,
         Rows,
         chunk_starts,

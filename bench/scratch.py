@@ -36,13 +36,7 @@ def _jobs(bundle: Path, data: Path) -> list[Any]:
     from vertiakd.dataset import Dataset
     from vertiakd.experiments.prediction import ScratchJob, scratch_groups
     from vertiakd.library import TrainedModels
-    from vertiakd.pipeline import (
-        MapTerrain,
-        Rows,
-        chunk_starts,
-        log_features,
-        training_windows,
-    )
+    from vertiakd.training_data import MapTerrain, Rows, chunk_starts, log_features, training_windows
 
     models = TrainedModels.from_bundle(Bundle.open(bundle))
     cfg = models.preset

@@ -2,7 +2,7 @@
 
 MPPI reads terrain tokens from a :class:`client.dynamics.TerrainField`: the local map the vehicle
 publishes, encoded once in ``yaw_bins`` orientations. Training re-crops a patch from the world map at
-every predicted pose and re-encodes it (:class:`vertiakd.pipeline.MapTerrain`). For W windows of T = 20
+every predicted pose and re-encodes it (:class:`vertiakd.training_data.MapTerrain`). For W windows of T = 20
 steps (the MPPI horizon) drawn from the dataset's logs, both roll the function encoder out from the true
 start with the recorded controls (the library's fleet-mean alpha); the field is built from the local map
 the vehicle process would publish at the window's start (:class:`sim.node.LocalMapper`).
@@ -35,7 +35,7 @@ from vertiakd.frames import compose
 from vertiakd.function_encoder import rollout, with_history
 from vertiakd.library import TrainedModels
 from vertiakd.patches import GridMap
-from vertiakd.pipeline import MapTerrain
+from vertiakd.training_data import MapTerrain
 
 DATA_ENV = "VERTIAKD_BENCH_DATA"
 DEFAULT_DATA = Path("runs/quick/data")

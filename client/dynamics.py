@@ -10,7 +10,7 @@ change of its rates over ``history`` earlier steps (:func:`vertiakd.function_enc
 Terrain conditioning
 --------------------
 Training re-crops a vehicle-aligned patch at every predicted pose and encodes it with the terrain
-autoencoders (:class:`vertiakd.pipeline.MapTerrain`); for K x T samples per control step that is far too
+autoencoders (:class:`vertiakd.training_data.MapTerrain`); for K x T samples per control step that is far too
 slow (K = 256, T = 20: 5120 patches, ~30 GFLOP). The encoders are convolutional, so a :class:`TerrainField`
 encodes the whole local map once per control step instead, in ``yaw_bins`` orientations: for bin k of
 heading ``2 pi k / yaw_bins`` the map is resampled onto a lattice whose rows run along that heading and

@@ -23,9 +23,9 @@ import json
 import os
 import subprocess
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,224 +35,28 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from safetensors.torch import load_file, save_file
 
-from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder, normalize_patches, train_autoencoder
+from vertiakd.autoencoder import ConvAutoencoder, TerrainEncoder, train_autoencoder
 from vertiakd.bundle import Bundle, BundleManifest
-from vertiakd.config import CoefficientsConfig, Preset
+from vertiakd.config import Preset
 from vertiakd.dataset import Dataset, content_sha256
 from vertiakd.descriptors import Descriptors
 from vertiakd.function_encoder import (
     TerrainConditionedBasis,
-    TerrainMaps,
-    TrajectorySegments,
-    WorldTerrainFn,
     fit_coefficients,
-    refine_coefficients,
     train_function_encoder,
-    with_history,
 )
 from vertiakd.library import TrainedModels
-from vertiakd.logs import Log
 from vertiakd.mobility import MobilityEncoder
-from vertiakd.patches import GridMap, GridStack
+from vertiakd.training_data import (
+    MapTerrain,
+    Rows,
+    descriptor_coefficients,
+    descriptor_groups,
+    log_features,
+    training_windows,
+)
 from vertiakd.triplets import train_mobility_encoder
 from vertiakd.windows import WindowDataset, encode_windows
-
-MAX_SEGMENTS_PER_DESCRIPTOR = 2000  # caps the function encoder's in-memory terrain features per group
-
-
-# --- Terrain features -----------------------------------------------------------------------------
-
-
-def log_features(encoder: TerrainEncoder, logs: Sequence[Log]) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Per log, the (elev, sem) feature maps (N_i, C, H, W) of its recorded patches."""
-    out = []
-    for log in logs:
-        f = encoder.embed_raw(log.elev_patch, log.rgb_patch)
-        out.append((f.elev, f.sem))
-    return out
-
-
-class MapTerrain:
-    """``terrain_fn(world_ids, poses)``: re-crop patches at (predicted) poses from the world maps and
-    encode them with the terrain autoencoders, as the paper does during rollouts (Sec. IV-C)."""
-
-    def __init__(self, encoder: TerrainEncoder, maps: dict[str, GridMap], patch_size: int, resolution: float):
-        self.encoder = encoder
-        self.maps = maps
-        self.patch_size = patch_size
-        self.resolution = resolution
-        self._index = {name: i for i, name in enumerate(maps)}
-        self._stack = GridStack(list(maps.values()))  # refuses an empty set of maps
-
-    @torch.no_grad()
-    def __call__(self, world_ids: Sequence[str], poses: torch.Tensor) -> TerrainMaps:
-        """world_ids (N,), poses (N, 6) -> (elev, sem) features (N, C, H, W)."""
-        if len(world_ids) != poses.shape[0]:
-            raise ValueError(f"{len(world_ids)} world ids for {poses.shape[0]} poses")
-        unknown = sorted(set(world_ids) - set(self._index))
-        if unknown:
-            raise KeyError(f"no terrain map for world {unknown[0]!r}")
-        world = torch.tensor([self._index[w] for w in world_ids], dtype=torch.long)
-        e, rgb = self._stack.crop(world, poses.detach(), self.patch_size, self.resolution)
-        # One encoder call for every world's patches: on the CPU a rollout step's few dozen patches cost
-        # per call, not per patch.
-        scale = self.encoder.elevation_scale
-        f = self.encoder(normalize_patches(e, "elevation", scale), normalize_patches(rgb, "rgb", scale))
-        return f.elev, f.sem
-
-
-# --- Segments for the function encoder ------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Rows:
-    """All logs' transitions concatenated in WindowDataset row order."""
-
-    x: torch.Tensor  # (N, 8 + 2H) the basis' state inputs (function_encoder.with_history)
-    u: torch.Tensor  # (N, 2)
-    x_next: torch.Tensor  # (N, 6)
-    pose: torch.Tensor  # (N, 6)
-    elev: torch.Tensor  # (N, C, H, W)
-    sem: torch.Tensor  # (N, C, H, W)
-    world: tuple[str, ...]  # (N,) world id of each row
-
-    @classmethod
-    def build(
-        cls, logs: Sequence[Log], feats: Sequence[tuple[torch.Tensor, torch.Tensor]], history: int
-    ) -> Rows:
-        """Rows of ``logs`` with their terrain features, each x_t with the change of its rates over
-        ``history`` earlier steps of its own log episode (function_encoder.with_history)."""
-
-        def cat(name: str) -> torch.Tensor:
-            return torch.from_numpy(np.concatenate([getattr(log, name) for log in logs])).float()
-
-        world = tuple(w for log in logs for w in [log.meta.world_id] * len(log))
-        x = [
-            with_history(torch.from_numpy(log.x).float(), torch.from_numpy(log.episode), history)
-            for log in logs
-        ]
-        return cls(
-            x=torch.cat(x),
-            u=cat("u"),
-            x_next=cat("x_next"),
-            pose=torch.from_numpy(np.concatenate([log.pose for log in logs])).float(),
-            elev=torch.cat([f[0] for f in feats]),
-            sem=torch.cat([f[1] for f in feats]),
-            world=world,
-        )
-
-    def segments(self, starts: np.ndarray, length: int) -> TrajectorySegments:
-        """Segments of ``length`` rows from each start (M,)."""
-        idx = torch.from_numpy(starts[:, None] + np.arange(length))
-        return TrajectorySegments(
-            x=self.x[idx],
-            u=self.u[idx],
-            x_next=self.x_next[idx],
-            poses=self.pose[idx],
-            world_ids=tuple(self.world[int(s)] for s in starts),
-            elev=self.elev[idx],
-            sem=self.sem[idx],
-        )
-
-
-def chunk_starts(window_starts: np.ndarray, window: int, length: int) -> np.ndarray:
-    """Non-overlapping segment starts of ``length`` inside each window of ``window`` rows."""
-    offsets = np.arange(0, window - length + 1, length)
-    return (window_starts[:, None] + offsets).reshape(-1)
-
-
-def descriptor_groups(
-    rows: Rows, starts: np.ndarray, labels: np.ndarray, window: int, length: int, seed: int
-) -> dict[str, TrajectorySegments]:
-    """Each descriptor's training segments: its windows cut into segments of ``length`` (capped)."""
-    rng = np.random.default_rng(seed)
-    groups = {}
-    for k in np.unique(labels):
-        seg = chunk_starts(starts[labels == k], window, length)
-        if len(seg) > MAX_SEGMENTS_PER_DESCRIPTOR:
-            seg = np.sort(rng.choice(seg, MAX_SEGMENTS_PER_DESCRIPTOR, replace=False))
-        groups[str(int(k))] = rows.segments(seg, length)
-    return groups
-
-
-def refine_on_windows(
-    basis: TerrainConditionedBasis,
-    alpha0: torch.Tensor,
-    rows: Rows,
-    starts: np.ndarray,
-    length: int,
-    terrain_fn: WorldTerrainFn,
-    cfg: CoefficientsConfig,
-    rng: np.random.Generator,
-) -> tuple[torch.Tensor, dict[str, Any]]:
-    """alpha0 (K_b,) refined (:func:`vertiakd.function_encoder.refine_coefficients`) on rollouts of
-    ``cfg.refine_horizon`` steps: up to ``cfg.refine_trajectories`` of the windows of ``length`` rows at
-    ``starts`` (N,), drawn by ``rng``, each cut into non-overlapping segments of that many steps.
-
-    Returns the refined alpha (K_b,) and the windows and segments used with the rollout pose MSE before
-    and after (m^2, rad^2).
-    """
-    if len(starts) == 0:
-        raise ValueError("refining coefficients needs at least one window")
-    if not 1 <= cfg.refine_horizon <= length:
-        raise ValueError(
-            f"coefficients.refine_horizon must be in [1, {length}] (the window), got {cfg.refine_horizon}"
-        )
-    if len(starts) > cfg.refine_trajectories:
-        starts = np.sort(rng.choice(starts, cfg.refine_trajectories, replace=False))
-    segments = chunk_starts(starts, length, cfg.refine_horizon)
-    alpha, losses = refine_coefficients(
-        basis,
-        alpha0,
-        rows.segments(segments, cfg.refine_horizon),
-        terrain_fn,
-        cfg.refine_steps,
-        cfg.refine_lr,
-        cfg.refine_terrain_every,
-    )
-    return alpha, {
-        "windows": len(starts),
-        "segments": len(segments),
-        "pose_mse_eqn2": losses[0],
-        "pose_mse_refined": min(losses),
-    }
-
-
-def descriptor_coefficients(
-    basis: TerrainConditionedBasis,
-    alphas: torch.Tensor,
-    rows: Rows,
-    starts: np.ndarray,
-    labels: np.ndarray,
-    window: int,
-    terrain_fn: WorldTerrainFn,
-    cfg: CoefficientsConfig,
-    seed: int,
-    on_done: Callable[[int], None] | None = None,
-) -> tuple[torch.Tensor, dict[str, Any]]:
-    """The coefficient library: every descriptor's Eqn. 2 alpha*_k (K, K_b) refined on its own windows of
-    ``window`` rows (starts (N,) with descriptor labels (N,)) by :func:`refine_on_windows`.
-
-    Returns the refined alphas (K, K_b) and, per descriptor, what :func:`refine_on_windows` reports.
-    """
-    if alphas.ndim != 2 or starts.shape != labels.shape:
-        raise ValueError(
-            f"need alphas (K, K_b) and starts, labels (N,); got {tuple(alphas.shape)}, "
-            f"{starts.shape} and {labels.shape}"
-        )
-    rng = np.random.default_rng(seed)
-    refined, meta = [], {}
-    for k in range(alphas.shape[0]):
-        if not (labels == k).any():
-            raise ValueError(f"descriptor {k} holds no window to refine its coefficients on")
-        alpha, meta[str(k)] = refine_on_windows(
-            basis, alphas[k], rows, starts[labels == k], window, terrain_fn, cfg, rng
-        )
-        refined.append(alpha)
-        if on_done is not None:
-            on_done(k + 1)
-    return torch.stack(refined), meta
-
 
 # --- Stage checkpoints -----------------------------------------------------------------------------
 
@@ -341,14 +145,6 @@ def _timed(seconds: dict[str, float], stage: str) -> Iterator[None]:
     seconds[stage] = round(time.perf_counter() - start, 2)
 
 
-def training_windows(
-    logs: Sequence[Log], feats: Sequence[tuple[torch.Tensor, torch.Tensor]], cfg: Preset
-) -> WindowDataset:
-    """The fleet's windows of L transitions with their terrain embeddings e_t (stride from the preset)."""
-    vectors = [torch.cat([e.flatten(1), s.flatten(1)], dim=1) for e, s in feats]
-    return WindowDataset.from_logs(logs, vectors, cfg.encoder.window, cfg.descriptors.window_stride)
-
-
 def _autoencoder_tensors(elev_ae: ConvAutoencoder, rgb_ae: ConvAutoencoder) -> dict[str, torch.Tensor]:
     """The autoencoders stage's checkpoint tensors."""
     return _prefixed("elev", elev_ae.state_dict()) | _prefixed("rgb", rgb_ae.state_dict())
@@ -398,6 +194,307 @@ def seed_stages(
         ckpt.save(stage, keys[stage], tensors, {**meta, "seeded_from": bundle.version})
 
 
+@dataclass
+class _Run:
+    """One training run: its inputs, and what each stage hands to the next."""
+
+    cfg: Preset
+    dataset: Dataset
+    progress: Progress
+    prog: Progress | None  # the display when there is a console (stages add tasks to it)
+    seconds: dict[str, float] = field(default_factory=dict)
+    meta: dict[str, dict[str, Any]] = field(default_factory=dict)  # each stage's checkpoint metadata
+    # autoencoders
+    elev_ae: ConvAutoencoder | None = None
+    rgb_ae: ConvAutoencoder | None = None
+    terrain: TerrainEncoder | None = None
+    feats: list[tuple[torch.Tensor, torch.Tensor]] | None = None
+    windows: WindowDataset | None = None
+    # encoder
+    encoder: MobilityEncoder | None = None
+    train_w: WindowDataset | None = None
+    val_w: WindowDataset | None = None
+    # descriptors
+    descriptors: Descriptors | None = None
+    # function encoder and coefficients
+    rows: Rows | None = None
+    groups: dict[str, Any] | None = None
+    map_terrain: MapTerrain | None = None
+    basis: TerrainConditionedBasis | None = None
+    alphas: torch.Tensor | None = None
+
+
+Checkpoint = tuple[dict[str, torch.Tensor], dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One resumable step of :func:`train`.
+
+    ``key(cfg, previous, data_key)`` hashes what the stage reads (the previous stage's key chains them);
+    ``prepare`` builds what both paths need, ``compute`` trains and returns the checkpoint, ``restore``
+    loads one, ``finish`` hands the result on. Only ``compute`` or ``restore`` (with the checkpoint
+    lookup) counts in the stage's wall time."""
+
+    name: str
+    key: Callable[[Preset, str, str], str]
+    compute: Callable[[_Run], Checkpoint]
+    restore: Callable[[_Run, dict[str, torch.Tensor], dict[str, Any]], None]
+    prepare: Callable[[_Run], None] = lambda run: None
+    finish: Callable[[_Run], None] = lambda run: None
+
+
+def _need(value: Any, what: str) -> Any:
+    if value is None:  # a stage ran out of order: a bug, not bad input
+        raise RuntimeError(f"training stage input {what} is missing")
+    return value
+
+
+# 1. terrain autoencoders
+def _ae_prepare(run: _Run) -> None:
+    run.elev_ae = ConvAutoencoder("elevation", run.cfg.patch.size, run.cfg.autoencoder)
+    run.rgb_ae = ConvAutoencoder("rgb", run.cfg.patch.size, run.cfg.autoencoder)
+
+
+def _ae_compute(run: _Run) -> Checkpoint:
+    cfg, logs = run.cfg, run.dataset.logs
+    elev_patches = np.concatenate([log.elev_patch for log in logs])
+    rgb_patches = np.concatenate([log.rgb_patch for log in logs])
+    run.elev_ae, elev_hist = train_autoencoder(
+        elev_patches, "elevation", cfg.autoencoder, cfg.patch, seed=cfg.seed, progress=run.prog
+    )
+    run.rgb_ae, rgb_hist = train_autoencoder(
+        rgb_patches, "rgb", cfg.autoencoder, cfg.patch, seed=cfg.seed + 1, progress=run.prog
+    )
+    meta = {"elevation_mse": elev_hist[-1], "rgb_mse": rgb_hist[-1]}
+    return _autoencoder_tensors(run.elev_ae, run.rgb_ae), meta
+
+
+def _ae_restore(run: _Run, tensors: dict[str, torch.Tensor], _meta: dict[str, Any]) -> None:
+    _need(run.elev_ae, "elevation autoencoder").load_state_dict(_unprefixed("elev", tensors))
+    _need(run.rgb_ae, "RGB autoencoder").load_state_dict(_unprefixed("rgb", tensors))
+
+
+def _ae_finish(run: _Run) -> None:
+    elev_ae, rgb_ae = _need(run.elev_ae, "elevation autoencoder"), _need(run.rgb_ae, "RGB autoencoder")
+    elev_ae.eval()
+    rgb_ae.eval()
+    run.terrain = TerrainEncoder(elev_ae, rgb_ae, run.cfg.patch.elevation_scale)
+    with _timed(run.seconds, "terrain_features"):
+        run.feats = log_features(run.terrain, run.dataset.logs)
+    run.windows = training_windows(run.dataset.logs, run.feats, run.cfg)
+
+
+# 2. mobility encoder
+def _encoder_prepare(run: _Run) -> None:
+    windows = _need(run.windows, "training windows")
+    run.encoder = MobilityEncoder(run.cfg.encoder, windows.terrain_dim)
+    run.train_w, run.val_w = windows.split(run.cfg.encoder.val_fraction, run.cfg.seed)
+
+
+def _encoder_compute(run: _Run) -> Checkpoint:
+    result = train_mobility_encoder(
+        _need(run.train_w, "training windows"),
+        run.cfg.encoder,
+        seed=run.cfg.seed,
+        val=run.val_w,
+        progress=run.prog,
+    )
+    run.encoder = result.model
+    meta = {
+        "best_iteration": result.best_iteration,
+        "stopped_early": result.stopped_early,
+        "iterations": len(result.history),
+        "separation": [list(e) for e in result.evaluations],
+        "final_loss": result.history[-1]["loss"] if result.history else None,
+    }
+    return run.encoder.state_dict(), meta
+
+
+def _encoder_restore(run: _Run, tensors: dict[str, torch.Tensor], _meta: dict[str, Any]) -> None:
+    _need(run.encoder, "mobility encoder").load_state_dict(tensors)
+
+
+def _encoder_finish(run: _Run) -> None:
+    _need(run.encoder, "mobility encoder").eval()
+
+
+# 3. descriptors
+def _descriptors_compute(run: _Run) -> Checkpoint:
+    encoder, train_w, val_w = (
+        run.encoder,
+        _need(run.train_w, "training windows"),
+        _need(run.val_w, "held-out windows"),
+    )
+    windows = _need(run.windows, "training windows")
+    encoder = _need(encoder, "mobility encoder")
+    z_c = encode_windows(encoder, train_w, conditional=True).numpy()
+    z_u = encode_windows(encoder, train_w, conditional=False).numpy()
+    held = (
+        encode_windows(encoder, val_w, conditional=True).numpy(),
+        encode_windows(encoder, val_w, conditional=False).numpy(),
+        val_w.window_episode,
+    )
+    run.descriptors = Descriptors.fit(
+        z_c,
+        z_u,
+        train_w.vehicle,
+        train_w.world,
+        run.cfg.descriptors,
+        seed=run.cfg.seed,
+        vehicle_names=windows.vehicle_names,
+        world_names=windows.world_names,
+        heldout=held,
+        progress=run.prog,
+    )
+    return _descriptor_checkpoint(run.descriptors)
+
+
+def _descriptors_restore(run: _Run, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    run.descriptors = Descriptors.from_arrays({k: v.numpy() for k, v in tensors.items()}, meta["meta"])
+
+
+# 4. function encoder and each descriptor's Eqn. 2 alpha*_k
+def _fe_prepare(run: _Run) -> None:
+    cfg, descriptors = run.cfg, _need(run.descriptors, "descriptors")
+    terrain = _need(run.terrain, "terrain encoder")
+    run.rows = Rows.build(
+        run.dataset.logs, _need(run.feats, "terrain features"), cfg.function_encoder.history
+    )
+    run.groups = descriptor_groups(
+        run.rows,
+        _need(run.train_w, "training windows").starts,
+        descriptors.arrays["labels"],
+        cfg.encoder.window,
+        cfg.function_encoder.rollout_steps,
+        cfg.seed,
+    )
+    run.map_terrain = MapTerrain(terrain, run.dataset.maps, cfg.patch.size, cfg.patch.resolution)
+    run.basis = TerrainConditionedBasis.from_config(cfg.function_encoder, terrain.feature_shape)
+
+
+def _fe_compute(run: _Run) -> Checkpoint:
+    cfg, groups, progress = run.cfg.function_encoder, _need(run.groups, "descriptor groups"), run.progress
+    task = progress.add_task("function encoder", total=cfg.steps) if run.prog else None
+
+    def on_step(done: int, total: int, loss: float) -> None:
+        if task is not None:
+            progress.update(task, completed=done, description=f"function encoder loss {loss:.4f}")
+
+    # A descriptor with fewer segments than one training draw still gets its alpha*_k below.
+    trainable = {k: g for k, g in groups.items() if len(g) >= cfg.traj_per_descriptor}
+    if not trainable:
+        raise ValueError(
+            f"no descriptor holds {cfg.traj_per_descriptor} segments of {cfg.rollout_steps} steps: "
+            "collect more data"
+        )
+    trained = train_function_encoder(
+        trainable, _need(run.map_terrain, "map terrain"), cfg, run.cfg.seed + cfg.seed_offset, on_step
+    )
+    run.basis = trained.basis
+    meta = {
+        "final_loss": trained.losses[-1],
+        "first_loss": trained.losses[0],
+        "trained_descriptors": sorted(trainable),
+    }
+    k = _need(run.descriptors, "descriptors").k
+    run.alphas = torch.stack(
+        [fit_coefficients(run.basis, groups[str(j)], cfg.ridge_lambda) for j in range(k)]
+    )
+    return _prefixed("basis", run.basis.state_dict()) | {"alphas": run.alphas}, meta
+
+
+def _fe_restore(run: _Run, tensors: dict[str, torch.Tensor], _meta: dict[str, Any]) -> None:
+    _need(run.basis, "basis").load_state_dict(_unprefixed("basis", tensors))
+    run.alphas = tensors["alphas"]
+
+
+def _fe_finish(run: _Run) -> None:
+    _need(run.basis, "basis").eval()
+
+
+# 5. the coefficient library: each alpha*_k refined on rollouts of its descriptor's windows
+def _coefficients_compute(run: _Run) -> Checkpoint:
+    descriptors, progress = _need(run.descriptors, "descriptors"), run.progress
+    task = progress.add_task("coefficients", total=descriptors.k) if run.prog else None
+    run.alphas, meta = descriptor_coefficients(
+        _need(run.basis, "basis"),
+        _need(run.alphas, "Eqn. 2 coefficients"),
+        _need(run.rows, "rows"),
+        _need(run.train_w, "training windows").starts,
+        descriptors.arrays["labels"],
+        run.cfg.encoder.window,
+        _need(run.map_terrain, "map terrain"),
+        run.cfg.coefficients,
+        run.cfg.seed,
+        None if task is None else lambda done: progress.update(task, completed=done),
+    )
+    return {"alphas": run.alphas}, meta
+
+
+def _coefficients_restore(run: _Run, tensors: dict[str, torch.Tensor], _meta: dict[str, Any]) -> None:
+    run.alphas = tensors["alphas"]
+
+
+STAGES = (
+    Stage(
+        "autoencoders",
+        lambda cfg, _previous, data_key: _key(
+            "autoencoders",
+            cfg.patch.model_dump_json(),
+            cfg.autoencoder.model_dump_json(),
+            str(cfg.seed),
+            data_key,
+        ),
+        _ae_compute,
+        _ae_restore,
+        _ae_prepare,
+        _ae_finish,
+    ),
+    # The encoder reads only the window stride of the descriptor settings (training_windows): another K
+    # range or SWD setting refits the descriptors on the same encoder.
+    Stage(
+        "encoder",
+        lambda cfg, previous, _: _key(
+            "encoder", previous, cfg.encoder.model_dump_json(), str(cfg.descriptors.window_stride)
+        ),
+        _encoder_compute,
+        _encoder_restore,
+        _encoder_prepare,
+        _encoder_finish,
+    ),
+    Stage(
+        "descriptors",
+        lambda cfg, previous, _: _key("descriptors", previous, cfg.descriptors.model_dump_json()),
+        _descriptors_compute,
+        _descriptors_restore,
+    ),
+    Stage(
+        "function_encoder",
+        lambda cfg, previous, _: _key("function_encoder", previous, cfg.function_encoder.model_dump_json()),
+        _fe_compute,
+        _fe_restore,
+        _fe_prepare,
+        _fe_finish,
+    ),
+    Stage(
+        "coefficients",
+        lambda cfg, previous, _: _key("coefficients", previous, cfg.coefficients.model_dump_json()),
+        _coefficients_compute,
+        _coefficients_restore,
+    ),
+)
+
+
+def stage_keys(cfg: Preset, data_key: str) -> dict[str, str]:
+    """Every stage's checkpoint key, chained: a change to a stage's inputs reruns it and all after it."""
+    keys: dict[str, str] = {}
+    previous = ""
+    for stage in STAGES:
+        previous = keys[stage.name] = stage.key(cfg, previous, data_key)
+    return keys
+
+
 def train(
     data_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
@@ -407,7 +504,7 @@ def train(
     extra_provenance: dict[str, Any] | None = None,
     reuse: Bundle | None = None,
 ) -> TrainReport:
-    """Run every stage on the dataset at ``data_dir`` and write ``<out_dir>/bundle``.
+    """Run every stage of :data:`STAGES` on the dataset at ``data_dir`` and write ``<out_dir>/bundle``.
 
     ``reuse``: an earlier bundle whose autoencoders, mobility encoder and descriptors stand in for those
     stages (:func:`seed_stages`); the function encoder and the coefficients are trained."""
@@ -420,221 +517,42 @@ def train(
     out = Path(out_dir)
     ckpt = Checkpoints(out / "stages")
     data_key = content_sha256(data_dir)
-    seconds: dict[str, float] = {}
-    reused: list[str] = []
-    logs = dataset.logs
-    seed = cfg.seed
-    progress_cm = progress_display(console)
-    stage_keys = {
-        "autoencoders": _key(
-            "autoencoders",
-            cfg.patch.model_dump_json(),
-            cfg.autoencoder.model_dump_json(),
-            str(seed),
-            data_key,
-        )
-    }
-    # The encoder reads only the window stride of the descriptor settings (training_windows): another K
-    # range or SWD setting refits the descriptors on the same encoder.
-    stage_keys["encoder"] = _key(
-        "encoder",
-        stage_keys["autoencoders"],
-        cfg.encoder.model_dump_json(),
-        str(cfg.descriptors.window_stride),
-    )
-    stage_keys["descriptors"] = _key("descriptors", stage_keys["encoder"], cfg.descriptors.model_dump_json())
+    keys = stage_keys(cfg, data_key)
     if reuse is not None:
-        seed_stages(ckpt, stage_keys, reuse, cfg, data_key)
+        seed_stages(ckpt, keys, reuse, cfg, data_key)
+    reused: list[str] = []
+    progress_cm = progress_display(console)
     with progress_cm as progress:
-        prog = progress if console is not None else None
+        run = _Run(cfg, dataset, progress, progress if console is not None else None)
+        for stage in STAGES:
+            stage.prepare(run)
+            with _timed(run.seconds, stage.name):
+                hit = ckpt.load(stage.name, keys[stage.name])
+                if hit is None:
+                    tensors, meta = stage.compute(run)
+                    ckpt.save(stage.name, keys[stage.name], tensors, meta)
+                else:
+                    tensors, meta = hit
+                    stage.restore(run, tensors, meta)
+                    reused.append(stage.name)
+            run.meta[stage.name] = meta
+            stage.finish(run)
 
-        # 1. terrain autoencoders
-        key = stage_keys["autoencoders"]
-        elev_ae = ConvAutoencoder("elevation", cfg.patch.size, cfg.autoencoder)
-        rgb_ae = ConvAutoencoder("rgb", cfg.patch.size, cfg.autoencoder)
-        with _timed(seconds, "autoencoders"):
-            hit = ckpt.load("autoencoders", key)
-            if hit is None:
-                elev_patches = np.concatenate([log.elev_patch for log in logs])
-                rgb_patches = np.concatenate([log.rgb_patch for log in logs])
-                elev_ae, elev_hist = train_autoencoder(
-                    elev_patches, "elevation", cfg.autoencoder, cfg.patch, seed=seed, progress=prog
-                )
-                rgb_ae, rgb_hist = train_autoencoder(
-                    rgb_patches, "rgb", cfg.autoencoder, cfg.patch, seed=seed + 1, progress=prog
-                )
-                ae_meta = {"elevation_mse": elev_hist[-1], "rgb_mse": rgb_hist[-1]}
-                ckpt.save("autoencoders", key, _autoencoder_tensors(elev_ae, rgb_ae), ae_meta)
-            else:
-                tensors, ae_meta = hit
-                elev_ae.load_state_dict(_unprefixed("elev", tensors))
-                rgb_ae.load_state_dict(_unprefixed("rgb", tensors))
-                reused.append("autoencoders")
-        elev_ae.eval()
-        rgb_ae.eval()
-        terrain = TerrainEncoder(elev_ae, rgb_ae, cfg.patch.elevation_scale)
-        with _timed(seconds, "terrain_features"):
-            feats = log_features(terrain, logs)
-        windows = training_windows(logs, feats, cfg)
-
-        # 2. mobility encoder
-        key = stage_keys["encoder"]
-        encoder = MobilityEncoder(cfg.encoder, windows.terrain_dim)
-        train_w, val_w = windows.split(cfg.encoder.val_fraction, seed)
-        with _timed(seconds, "encoder"):
-            hit = ckpt.load("encoder", key)
-            if hit is None:
-                result = train_mobility_encoder(train_w, cfg.encoder, seed=seed, val=val_w, progress=prog)
-                encoder = result.model
-                enc_meta = {
-                    "best_iteration": result.best_iteration,
-                    "stopped_early": result.stopped_early,
-                    "iterations": len(result.history),
-                    "separation": [list(e) for e in result.evaluations],
-                    "final_loss": result.history[-1]["loss"] if result.history else None,
-                }
-                ckpt.save("encoder", key, encoder.state_dict(), enc_meta)
-            else:
-                tensors, enc_meta = hit
-                encoder.load_state_dict(tensors)
-                reused.append("encoder")
-        encoder.eval()
-
-        # 3. descriptors
-        key = stage_keys["descriptors"]
-        with _timed(seconds, "descriptors"):
-            hit = ckpt.load("descriptors", key)
-            if hit is None:
-                z_c = encode_windows(encoder, train_w, conditional=True).numpy()
-                z_u = encode_windows(encoder, train_w, conditional=False).numpy()
-                held = (
-                    encode_windows(encoder, val_w, conditional=True).numpy(),
-                    encode_windows(encoder, val_w, conditional=False).numpy(),
-                    val_w.window_episode,
-                )
-                descriptors = Descriptors.fit(
-                    z_c,
-                    z_u,
-                    train_w.vehicle,
-                    train_w.world,
-                    cfg.descriptors,
-                    seed=seed,
-                    vehicle_names=windows.vehicle_names,
-                    world_names=windows.world_names,
-                    heldout=held,
-                    progress=prog,
-                )
-                ckpt.save("descriptors", key, *_descriptor_checkpoint(descriptors))
-            else:
-                tensors, saved = hit
-                descriptors = Descriptors.from_arrays(
-                    {k: v.numpy() for k, v in tensors.items()}, saved["meta"]
-                )
-                reused.append("descriptors")
-
-        # 4. function encoder and the coefficient library
-        key = _key("function_encoder", key, cfg.function_encoder.model_dump_json())
-        rows = Rows.build(logs, feats, cfg.function_encoder.history)
-        groups = descriptor_groups(
-            rows,
-            train_w.starts,
-            descriptors.arrays["labels"],
-            cfg.encoder.window,
-            cfg.function_encoder.rollout_steps,
-            seed,
-        )
-        map_terrain = MapTerrain(terrain, dataset.maps, cfg.patch.size, cfg.patch.resolution)
-        basis = TerrainConditionedBasis.from_config(cfg.function_encoder, terrain.feature_shape)
-        with _timed(seconds, "function_encoder"):
-            hit = ckpt.load("function_encoder", key)
-            if hit is None:
-                task = (
-                    progress.add_task("function encoder", total=cfg.function_encoder.steps) if prog else None
-                )
-
-                def on_step(done: int, total: int, loss: float) -> None:
-                    if task is not None:
-                        progress.update(task, completed=done, description=f"function encoder loss {loss:.4f}")
-
-                # A descriptor with fewer segments than one training draw still gets its alpha*_k below.
-                trainable = {
-                    k: g for k, g in groups.items() if len(g) >= cfg.function_encoder.traj_per_descriptor
-                }
-                if not trainable:
-                    raise ValueError(
-                        f"no descriptor holds {cfg.function_encoder.traj_per_descriptor} segments of "
-                        f"{cfg.function_encoder.rollout_steps} steps: collect more data"
-                    )
-                trained = train_function_encoder(
-                    trainable,
-                    map_terrain,
-                    cfg.function_encoder,
-                    seed + cfg.function_encoder.seed_offset,
-                    on_step,
-                )
-                basis = trained.basis
-                fe_meta = {
-                    "final_loss": trained.losses[-1],
-                    "first_loss": trained.losses[0],
-                    "trained_descriptors": sorted(trainable),
-                }
-                alphas = torch.stack(
-                    [
-                        fit_coefficients(basis, groups[str(k)], cfg.function_encoder.ridge_lambda)
-                        for k in range(descriptors.k)
-                    ]
-                )
-                ckpt.save(
-                    "function_encoder",
-                    key,
-                    _prefixed("basis", basis.state_dict()) | {"alphas": alphas},
-                    fe_meta,
-                )
-            else:
-                tensors, fe_meta = hit
-                basis.load_state_dict(_unprefixed("basis", tensors))
-                alphas = tensors["alphas"]
-                reused.append("function_encoder")
-        basis.eval()
-
-        # 5. the coefficient library
-        key = _key("coefficients", key, cfg.coefficients.model_dump_json())
-        with _timed(seconds, "coefficients"):
-            hit = ckpt.load("coefficients", key)
-            if hit is None:
-                task = progress.add_task("coefficients", total=descriptors.k) if prog else None
-                alphas, coef_meta = descriptor_coefficients(
-                    basis,
-                    alphas,
-                    rows,
-                    train_w.starts,
-                    descriptors.arrays["labels"],
-                    cfg.encoder.window,
-                    map_terrain,
-                    cfg.coefficients,
-                    seed,
-                    None if task is None else lambda done: progress.update(task, completed=done),
-                )
-                ckpt.save("coefficients", key, {"alphas": alphas}, coef_meta)
-            else:
-                tensors, coef_meta = hit
-                alphas = tensors["alphas"]
-                reused.append("coefficients")
-
+    descriptors, alphas = _need(run.descriptors, "descriptors"), _need(run.alphas, "coefficients")
     sizes = torch.from_numpy(descriptors.sizes).to(alphas)
     models = TrainedModels(
         preset=cfg,
-        terrain=terrain,
-        autoencoders=(elev_ae, rgb_ae),
-        encoder=encoder,
+        terrain=_need(run.terrain, "terrain encoder"),
+        autoencoders=(_need(run.elev_ae, "elevation autoencoder"), _need(run.rgb_ae, "RGB autoencoder")),
+        encoder=_need(run.encoder, "mobility encoder"),
         descriptors=descriptors,
-        basis=basis,
+        basis=_need(run.basis, "basis"),
         alphas=alphas,
         fleet_alpha=(sizes[:, None] * alphas).sum(0) / sizes.sum(),
     )
     provenance = {
         "commit": git_commit(),
-        "seed": seed,
+        "seed": cfg.seed,
         "config_digest": cfg.digest,
         "dataset_sha256": data_key,
         "simulator": dataset.manifest.simulator,
@@ -644,13 +562,13 @@ def train(
         **(extra_provenance or {}),
     }
     metrics = {
-        "stage_seconds": seconds,
-        "autoencoders": ae_meta,
-        "encoder": enc_meta,
-        "function_encoder": fe_meta,
-        "coefficients": coef_meta,
+        "stage_seconds": run.seconds,
+        **{name: run.meta[name] for name in ("autoencoders", "encoder", "function_encoder", "coefficients")},
         "descriptors": {"k": descriptors.k, "sizes": descriptors.sizes.tolist()},
-        "windows": {"train": len(train_w), "heldout": len(val_w)},
+        "windows": {
+            "train": len(_need(run.train_w, "training windows")),
+            "heldout": len(_need(run.val_w, "held-out windows")),
+        },
     }
     manifest = models.write(out / "bundle", provenance, metrics)
-    return TrainReport(out / "bundle", manifest, seconds, reused)
+    return TrainReport(out / "bundle", manifest, run.seconds, reused)

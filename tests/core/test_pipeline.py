@@ -13,15 +13,9 @@ from vertiakd.dataset import Dataset
 from vertiakd.function_encoder import refine_coefficients, with_history
 from vertiakd.library import TrainedModels
 from vertiakd.patches import GridMap
-from vertiakd.pipeline import (
-    MapTerrain,
-    Rows,
-    chunk_starts,
-    log_features,
-    refine_on_windows,
-    train,
-)
+from vertiakd.pipeline import train
 from vertiakd.prior import PriorEngine, TracedEncoder
+from vertiakd.training_data import MapTerrain, Rows, chunk_starts, log_features, refine_on_windows
 from vertiakd.windows import WindowDataset, encode_windows
 
 # The module's fixtures train or collect: out of the fast tier (make test-fast).

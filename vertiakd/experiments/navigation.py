@@ -71,8 +71,9 @@ from vertiakd.experiments.worlds import require_this_simulator, trained_on, trai
 from vertiakd.function_encoder import ridge_coefficients
 from vertiakd.library import TrainedModels
 from vertiakd.logs import Log, write_log
-from vertiakd.pipeline import Rows, log_features, progress_display
+from vertiakd.pipeline import progress_display
 from vertiakd.prior import PriorEngine
+from vertiakd.training_data import Rows, log_features
 
 
 @dataclass(frozen=True)

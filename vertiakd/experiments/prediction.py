@@ -13,7 +13,7 @@ training set and held-out evaluation windows; then score ``horizon``-step autore
 * **Descriptor k**: each descriptor's ``alpha*_k`` transferred directly, with its SWD to the new vehicle;
 * **From Scratch**: a function encoder trained on that vehicle's ``scratch_trajectories`` only (its own
   basis, and its own alpha by Eqn. 2 over all of them, refined on their rollouts as the fleet's
-  coefficient library is: :func:`vertiakd.pipeline.refine_on_windows`). Its training groups are the
+  coefficient library is: :func:`vertiakd.training_data.refine_on_windows`). Its training groups are the
   worlds it drove, its own vehicle-terrain conditions, the way the fleet's are its descriptors; trained
   as one group, each step saw half the trajectories a fleet step sees. With ``scratch_seeds`` > 1 it is
   trained once per seed and the acceptance takes their mean;
@@ -72,15 +72,9 @@ from vertiakd.function_encoder import (
 from vertiakd.heap import retain_heap
 from vertiakd.library import TrainedModels
 from vertiakd.logs import Log
-from vertiakd.pipeline import (
-    MapTerrain,
-    Rows,
-    chunk_starts,
-    log_features,
-    progress_display,
-    refine_on_windows,
-)
+from vertiakd.pipeline import progress_display
 from vertiakd.prior import DescriptorScore, PriorEngine, PriorResult
+from vertiakd.training_data import MapTerrain, Rows, chunk_starts, log_features, refine_on_windows
 
 ROLES = ("adaptation", "scratch", "evaluation", "unused")
 PRIOR_SETS = ("trajectories", "minute")  # the adaptation subsets a prior is built from
@@ -176,7 +170,7 @@ class EpisodeRef:
 @dataclass(frozen=True)
 class Split:
     """A novel vehicle's data by role. Starts are global rows: rows of the logs concatenated in order (as
-    :meth:`vertiakd.pipeline.Rows.build` stacks them)."""
+    :meth:`vertiakd.training_data.Rows.build` stacks them)."""
 
     adapt_starts: np.ndarray  # (n,) adaptation trajectories of L rows, one per episode; any prefix is a set
     scratch_starts: np.ndarray  # (S,) From Scratch trajectories of `horizon` rows

@@ -50,9 +50,9 @@ from vertiakd.function_encoder import (
     ridge_coefficients,
 )
 from vertiakd.logs import Log
-from vertiakd.pipeline import MapTerrain, Rows, log_features
 from vertiakd.prior import PriorEngine
 from vertiakd.rls import RLS
+from vertiakd.training_data import MapTerrain, Rows, log_features
 
 SHORT_HORIZON = 16  # steps: the function encoder's training rollout, where the simulator is still predictable
 SHARPER_POWERS = (4.0, 8.0)  # SWD^-p weights tried beside the paper's p = 2
