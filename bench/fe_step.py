@@ -40,7 +40,7 @@ def _worker(bundle: str, data: str, steps: int) -> list[float]:
     from vertiakd.bundle import Bundle
     from vertiakd.dataset import Dataset
     from vertiakd.experiments.prediction import scratch_groups
-    from vertiakd.function_encoder import train_function_encoder
+    from vertiakd.fe_training import train_function_encoder
     from vertiakd.heap import retain_heap
     from vertiakd.library import TrainedModels
     from vertiakd.training_data import (

@@ -1,5 +1,5 @@
-"""The terrain-conditioned function encoder (paper Secs. III-D and IV-C): basis, least squares, prior,
-prediction, training and evaluation.
+"""The terrain-conditioned function encoder (paper Secs. III-D and IV-C): basis, least squares, prior
+and prediction (its training and evaluation: :mod:`vertiakd.fe_training`).
 
 ODE state and basis outputs
 ---------------------------
@@ -41,9 +41,7 @@ against D = 16 it moves several times less memory, which is what a batched MPPI 
 from __future__ import annotations
 
 import math
-import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -52,7 +50,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, FunctionEncoderConfig
-from vertiakd.frames import compose, relative_motion, state_vector, wrap_angle
+from vertiakd.frames import compose, state_vector
 from vertiakd.integrators import get_step, integrate
 
 TerrainMaps = tuple[Tensor, Tensor]  # (elevation (N, C, H, W), semantic (N, C, H, W)) feature maps
@@ -60,11 +58,11 @@ TerrainFn = Callable[[Tensor], TerrainMaps]  # world poses (N, 6) -> features of
 WorldTerrainFn = Callable[[Sequence[str], Tensor], TerrainMaps]  # (world ids (N,), poses (N, 6))
 ProgressFn = Callable[[int, int, float], None]  # (steps done, total steps, last loss)
 
-_ROLL, _PITCH, _DYAW = 3, 4, 5  # columns of s and x_{t+1}; roll and pitch are also columns 3, 4 of x_t
+_ROLL, _PITCH, DYAW = 3, 4, 5  # columns of s and x_{t+1}; roll and pitch are also columns 3, 4 of x_t
 _YAW_RATE, _SPEED = 6, 7  # columns of x_t
 
 
-def _check_shape(t: Tensor, shape: tuple[int | None, ...], name: str) -> None:
+def check_shape(t: Tensor, shape: tuple[int | None, ...], name: str) -> None:
     """Raise a ValueError naming ``name`` unless ``t`` has ``shape`` (None matches any size)."""
     if t.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape, strict=True)):
         dims = ", ".join("*" if s is None else str(s) for s in shape)
@@ -103,8 +101,8 @@ def with_history(x: Tensor, episode: Tensor, history: int) -> Tensor:
     the states of its own episode; before an episode's first state nothing is known of its
     acceleration, so the rates are taken as constant there (a zero change).
     """
-    _check_shape(x, (None, STATE_DIM), "x")
-    _check_shape(episode, (x.shape[0],), "episode")
+    check_shape(x, (None, STATE_DIM), "x")
+    check_shape(episode, (x.shape[0],), "episode")
     input_dim(history)
     t = torch.arange(x.shape[0])
     first = torch.ones_like(episode, dtype=torch.bool)
@@ -130,7 +128,7 @@ def next_state(x_next: Tensor, dt: float = DT) -> Tensor:
     Roll and pitch are the predicted absolute angles; the yaw rate is dyaw / dt (rad/s) and the speed is
     the forward displacement dx / dt (m/s), i.e. rates averaged over the step just predicted.
     """
-    return state_vector(x_next[..., _ROLL], x_next[..., _PITCH], x_next[..., _DYAW] / dt, x_next[..., 0] / dt)
+    return state_vector(x_next[..., _ROLL], x_next[..., _PITCH], x_next[..., DYAW] / dt, x_next[..., 0] / dt)
 
 
 # --- The basis ------------------------------------------------------------------------------------
@@ -264,8 +262,8 @@ class TerrainConditionedBasis(nn.Module):
         every component starts at a comparable scale; a component that never moves in the data (RMS 0)
         gets a negligible output scale. Constant inputs (the zero columns of x_t) keep unit scale.
         """
-        _check_shape(x, (None, self.state_dim), "x")
-        _check_shape(x_next, (x.shape[0], NEXT_STATE_DIM), "x_next")
+        check_shape(x, (None, self.state_dim), "x")
+        check_shape(x_next, (x.shape[0], NEXT_STATE_DIM), "x_next")
         if x.shape[0] < 2:
             raise ValueError(f"fit_normalization needs at least 2 transitions, got {x.shape[0]}")
 
@@ -279,14 +277,14 @@ class TerrainConditionedBasis(nn.Module):
         rms = y.square().mean(0).sqrt()
         self.rate_scale.copy_(rms.clamp_min(1e-6) / self.dt)
         self.ode_mean.copy_(torch.stack([x[:, _ROLL].mean(), x[:, _PITCH].mean(), x.new_zeros(())]))
-        self.ode_std.copy_(safe(torch.stack([x[:, _ROLL].std(), x[:, _PITCH].std(), rms[_DYAW]])))
+        self.ode_std.copy_(safe(torch.stack([x[:, _ROLL].std(), x[:, _PITCH].std(), rms[DYAW]])))
         for feats, mean, std, name in (
             (elev, self.elev_mean, self.elev_std, "elev"),
             (sem, self.sem_mean, self.sem_std, "sem"),
         ):
             if feats is None:
                 continue
-            _check_shape(feats, (None, *self.feature_shape), name)
+            check_shape(feats, (None, *self.feature_shape), name)
             flat = feats.to(mean).transpose(0, 1).reshape(self.feature_shape[0], -1)
             mean.copy_(flat.mean(1))
             std.copy_(safe(flat.std(1)))
@@ -299,12 +297,12 @@ class TerrainConditionedBasis(nn.Module):
         x (N, 8 + 2H), u (N, 2), terrain feature maps elev and sem (N, C, H, W) (see the module docstring
         for how the attention runs on their raw channels).
         """
-        _check_shape(x, (None, self.state_dim), "x")
+        check_shape(x, (None, self.state_dim), "x")
         n = x.shape[0]
-        _check_shape(u, (n, CONTROL_DIM), "u")
+        check_shape(u, (n, CONTROL_DIM), "u")
         c, hh, ww = self.feature_shape
-        _check_shape(elev, (n, c, hh, ww), "elevation features")
-        _check_shape(sem, (n, c, hh, ww), "semantic features")
+        check_shape(elev, (n, c, hh, ww), "elevation features")
+        check_shape(sem, (n, c, hh, ww), "semantic features")
         d = self.feature_dim
         hx = torch.tanh(self.state_enc((x.to(self.x_mean) - self.x_mean) / self.x_std))
         hu = torch.tanh(self.control_enc(u.to(self.x_mean)))
@@ -339,7 +337,7 @@ class TerrainConditionedBasis(nn.Module):
         w_ode = self.w_in_s / self.ode_std[:, None]  # (K, 3, H)
         b_trunk = self.b_in - ((self.ode_mean / self.ode_std) @ self.w_in_s).unsqueeze(1)
         w_s = torch.cat([w_ode.new_zeros(k, 3, hid), w_ode], 1)
-        motion = [0, 1, 2, _DYAW]
+        motion = [0, 1, 2, DYAW]
         attitude = [_ROLL, _PITCH]
         w_out = self.w_motion.new_zeros(k, hid, NEXT_STATE_DIM)
         w_out[:, :half, motion] = self.w_motion * self.rate_scale[motion]
@@ -355,7 +353,7 @@ class TerrainConditionedBasis(nn.Module):
         ``folded``: :meth:`folded_weights` computed once beforehand, for callers that run a fixed model
         many times (MPPI); by default they are computed from the current parameters.
         """
-        _check_shape(h, (x.shape[0], 3 * self.feature_dim), "h")
+        check_shape(h, (x.shape[0], 3 * self.feature_dim), "h")
         k = self.n_basis
         w_s, b_trunk, w_out, b_out = self.folded_weights() if folded is None else folded
         # The h-part of the trunk is constant over the step: computed once, not at every RK4 stage.
@@ -434,7 +432,7 @@ def alpha_prior(weights: Tensor | np.ndarray, alphas: Tensor | np.ndarray) -> Te
 
 def combine(G: Tensor, alpha: Tensor) -> Tensor:
     """sum_i alpha_i G_i: G (N, 6, K_b) with alpha (K_b,) shared or (N, K_b) per sample -> (N, 6)."""
-    _check_shape(G, (None, NEXT_STATE_DIM, None), "G")
+    check_shape(G, (None, NEXT_STATE_DIM, None), "G")
     n, _, k = G.shape
     alpha = alpha.to(G)
     if alpha.shape == (k,):
@@ -482,10 +480,10 @@ def rollout(
     :func:`vertiakd.frames.compose`, and forms the next state input with :func:`advance`. Poses reach
     ``terrain_fn`` detached: the map lookup is an observation.
     """
-    _check_shape(x0, (None, basis.state_dim), "x0")
+    check_shape(x0, (None, basis.state_dim), "x0")
     n = x0.shape[0]
-    _check_shape(pose0, (n, 6), "pose0")
-    _check_shape(u_seq, (n, None, CONTROL_DIM), "u_seq")
+    check_shape(pose0, (n, 6), "pose0")
+    check_shape(u_seq, (n, None, CONTROL_DIM), "u_seq")
     if u_seq.shape[1] < 1:
         raise ValueError("u_seq must hold at least one step")
     x, pose = x0, pose0
@@ -499,422 +497,3 @@ def rollout(
         preds.append(x_next)
         poses.append(pose)
     return Rollout(torch.stack(preds, 1), torch.stack(poses, 1))
-
-
-# --- Training data --------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TrajectorySegments:
-    """M segments of T consecutive transitions (one descriptor's data, or evaluation windows).
-
-    Terrain features are those of the patches recorded at the true poses.
-    """
-
-    x: Tensor  # (M, T, 8 + 2H) the basis' state input at t (:func:`with_history`)
-    u: Tensor  # (M, T, 2) u_t, normalised
-    x_next: Tensor  # (M, T, 6) x_{t+1} (m, rad)
-    poses: Tensor  # (M, T, 6) world pose at t (m, rad)
-    world_ids: tuple[str, ...]  # (M,) world each segment was driven in
-    elev: Tensor  # (M, T, C, H, W) elevation features at the true poses
-    sem: Tensor  # (M, T, C, H, W) semantic features at the true poses
-
-    def __post_init__(self) -> None:
-        _check_shape(self.x, (None, None, None), "segments.x")
-        m, t, width = self.x.shape
-        if width < STATE_DIM or (width - STATE_DIM) % 2:
-            raise ValueError(f"segments.x must be (M, T, 8 + 2H) state inputs, got {tuple(self.x.shape)}")
-        _check_shape(self.u, (m, t, CONTROL_DIM), "segments.u")
-        _check_shape(self.x_next, (m, t, NEXT_STATE_DIM), "segments.x_next")
-        _check_shape(self.poses, (m, t, 6), "segments.poses")
-        _check_shape(self.elev, (m, t, None, None, None), "segments.elev")
-        _check_shape(self.sem, tuple(self.elev.shape), "segments.sem")
-        if len(self.world_ids) != m:
-            raise ValueError(f"segments.world_ids must have {m} entries, got {len(self.world_ids)}")
-        if t < 1:
-            raise ValueError("segments must hold at least one transition each")
-
-    def __len__(self) -> int:
-        return int(self.x.shape[0])
-
-    @property
-    def horizon(self) -> int:
-        """T, transitions per segment."""
-        return int(self.x.shape[1])
-
-    @property
-    def feature_shape(self) -> tuple[int, int, int]:
-        c, h, w = self.elev.shape[2:]
-        return int(c), int(h), int(w)
-
-    def select(self, rows: Tensor | slice) -> TrajectorySegments:
-        idx = torch.arange(len(self))[rows]
-        ids = tuple(self.world_ids[i] for i in idx.reshape(-1).tolist())
-        return TrajectorySegments(
-            self.x[idx], self.u[idx], self.x_next[idx], self.poses[idx], ids, self.elev[idx], self.sem[idx]
-        )
-
-
-def _concat(parts: Sequence[TrajectorySegments]) -> TrajectorySegments:
-    """Segments of several sets in order (equal T and feature shapes)."""
-    fields = ("x", "u", "x_next", "poses")
-    x, u, x_next, poses = (torch.cat([getattr(p, f) for p in parts]) for f in fields)
-    ids = tuple(w for p in parts for w in p.world_ids)
-    return TrajectorySegments(
-        x, u, x_next, poses, ids, torch.cat([p.elev for p in parts]), torch.cat([p.sem for p in parts])
-    )
-
-
-def _one_step_outputs(
-    basis: TerrainConditionedBasis, seg: TrajectorySegments, batch: int
-) -> tuple[Tensor, Tensor]:
-    """Basis outputs (M*T, 6, K_b) on the true transitions of ``seg`` and their targets y (M*T, 6)."""
-    x, u = seg.x.flatten(0, 1), seg.u.reshape(-1, CONTROL_DIM)
-    elev, sem = seg.elev.flatten(0, 1), seg.sem.flatten(0, 1)
-    G = torch.cat(
-        [
-            basis(x[i : i + batch], u[i : i + batch], elev[i : i + batch], sem[i : i + batch])
-            for i in range(0, x.shape[0], batch)
-        ]
-    )
-    return G, increment_targets(x.to(G), seg.x_next.reshape(-1, NEXT_STATE_DIM).to(G))
-
-
-def fit_coefficients(
-    basis: TerrainConditionedBasis,
-    segments: TrajectorySegments,
-    lam: float,
-    batch: int = 4096,
-    centre: Tensor | None = None,
-) -> Tensor:
-    """alpha*_k (K_b,) of one descriptor: one-step basis outputs over all its transitions, then Eqn. 2
-    (its ridge centred on ``centre`` (K_b,) when given)."""
-    with torch.no_grad():
-        G, y = _one_step_outputs(basis, segments, batch)
-    return ridge_coefficients(G.reshape(-1, basis.n_basis), y.reshape(-1), lam, centre)
-
-
-@dataclass
-class TrainResult:
-    basis: TerrainConditionedBasis
-    losses: list[float]  # rollout loss of every step (dimensionless, per-component normalised MSE)
-    seconds: float  # wall time of the training loop, s
-
-
-def _bind_worlds(terrain_fn: WorldTerrainFn, world_ids: tuple[str, ...]) -> TerrainFn:
-    """The poses-only terrain function of a batch whose samples live in ``world_ids`` (no gradients)."""
-
-    def fn(poses: Tensor) -> TerrainMaps:
-        with torch.no_grad():
-            return terrain_fn(world_ids, poses)
-
-    return fn
-
-
-def _normalization_sample(
-    groups: Mapping[str, TrajectorySegments], limit: int, gen: torch.Generator
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Up to ``limit`` random transitions of all groups: x (n, 8 + 2H), x_next (n, 6), elev and sem
-    (n, C, H, W)."""
-    per_group = max(1, limit // len(groups))
-    parts: list[list[Tensor]] = [[], [], [], []]
-    for seg in groups.values():
-        rows = torch.randperm(len(seg) * seg.horizon, generator=gen)[:per_group]
-        for part, t in zip(parts, (seg.x, seg.x_next, seg.elev, seg.sem), strict=True):
-            part.append(t.flatten(0, 1)[rows])
-    x, x_next, elev, sem = (torch.cat(p) for p in parts)
-    return x, x_next, elev, sem
-
-
-def train_function_encoder(
-    groups: Mapping[str, TrajectorySegments],
-    terrain_fn: WorldTerrainFn,
-    cfg: FunctionEncoderConfig,
-    seed: int,
-    progress: ProgressFn | None = None,
-    basis: TerrainConditionedBasis | None = None,
-) -> TrainResult:
-    """Train the basis as in the paper (Sec. IV-C).
-
-    Every step samples ``cfg.descriptors_per_step`` descriptors (all, if fewer exist) and
-    ``cfg.traj_per_descriptor`` segments from each; the first ``cfg.example_traj`` give alpha by Eqn. 2
-    on their one-step basis outputs, the rest are rolled out for ``cfg.rollout_steps`` steps with the
-    terrain re-cropped and re-encoded at the predicted poses by ``terrain_fn(world_ids, poses)`` (called
-    without gradients). The loss is the MSE of the predicted x_{t+1} over the rollout, each component
-    divided by its standard deviation in the data. Adam from ``cfg.lr`` for ``cfg.steps`` steps, with cosine
-    decay to ``cfg.lr / 10``.
-    ``basis`` continues training a given model; otherwise one is built and its normalisation fitted.
-    """
-    if not groups:
-        raise ValueError("train_function_encoder needs at least one descriptor group")
-    for name, seg in groups.items():
-        if seg.x.shape[-1] != input_dim(cfg.history):
-            raise ValueError(
-                f"descriptor {name!r} segments hold state inputs of width {seg.x.shape[-1]}, the basis "
-                f"with history={cfg.history} reads {input_dim(cfg.history)}"
-            )
-        if len(seg) < cfg.traj_per_descriptor:
-            raise ValueError(
-                f"descriptor {name!r} has {len(seg)} segments, fewer than traj_per_descriptor="
-                f"{cfg.traj_per_descriptor}"
-            )
-        if seg.horizon < cfg.rollout_steps:
-            raise ValueError(
-                f"descriptor {name!r} segments hold {seg.horizon} steps < rollout_steps={cfg.rollout_steps}"
-            )
-    if cfg.example_traj >= cfg.traj_per_descriptor:
-        raise ValueError(f"example_traj={cfg.example_traj} leaves no trajectory for the rollout loss")
-    shapes = {seg.feature_shape for seg in groups.values()}
-    if len(shapes) != 1:
-        raise ValueError(f"descriptor groups disagree on the terrain feature shape: {sorted(shapes)}")
-
-    (feature_shape,) = shapes
-    names = sorted(groups)
-    gen = torch.Generator().manual_seed(seed)
-    if basis is None:
-        with torch.random.fork_rng():
-            torch.manual_seed(seed)
-            basis = TerrainConditionedBasis.from_config(cfg, feature_shape)
-        basis.fit_normalization(*_normalization_sample(groups, 20000, gen))
-    elif basis.feature_shape != feature_shape:
-        raise ValueError(
-            f"basis expects terrain features {basis.feature_shape}, the data hold {feature_shape}"
-        )
-    all_next = torch.cat([seg.x_next.flatten(0, 1) for seg in groups.values()])
-    loss_scale = all_next.std(0).clamp_min(1e-4).to(basis.x_mean)  # m, rad per x_{t+1} component
-    optimizer = torch.optim.Adam(basis.parameters(), lr=cfg.lr)
-    # Cosine decay to lr / 10: a fixed, short budget (quick preset) ends on small steps instead of noise.
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
-        optimizer, T_max=max(1, cfg.steps), eta_min=cfg.lr / 10
-    )
-    n_desc = min(cfg.descriptors_per_step, len(names))
-    n_ex, n_q, steps = cfg.example_traj, cfg.traj_per_descriptor - cfg.example_traj, cfg.rollout_steps
-
-    losses: list[float] = []
-    basis.train()
-    start = time.perf_counter()
-    for step in range(cfg.steps):
-        chosen = [names[i] for i in torch.randperm(len(names), generator=gen)[:n_desc].tolist()]
-        batches = [
-            groups[c].select(torch.randperm(len(groups[c]), generator=gen)[: cfg.traj_per_descriptor])
-            for c in chosen
-        ]
-        # Example sets of all chosen descriptors in one basis call, then Eqn. 2 batched per descriptor.
-        examples = [seg.select(slice(0, n_ex)) for seg in batches]
-        G, y = _one_step_outputs(basis, _concat(examples), batch=1 << 30)
-        alphas = ridge_coefficients(
-            G.reshape(n_desc, -1, basis.n_basis), y.reshape(n_desc, -1), cfg.ridge_lambda
-        )  # (n_desc, K_b)
-        q = _concat([seg.select(slice(n_ex, None)) for seg in batches])
-        pred = rollout(
-            basis,
-            alphas.repeat_interleave(n_q, 0),
-            q.x[:, 0],
-            q.poses[:, 0],
-            q.u[:, :steps],
-            _bind_worlds(terrain_fn, q.world_ids),
-            (q.elev[:, 0], q.sem[:, 0]),
-        ).x_next
-        loss = ((pred - q.x_next[:, :steps].to(pred)) / loss_scale).square().mean()
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        schedule.step()
-        losses.append(float(loss.detach()))
-        if progress is not None:
-            progress(step + 1, cfg.steps, losses[-1])
-    basis.eval()
-    return TrainResult(basis, losses, time.perf_counter() - start)
-
-
-# --- Evaluation -----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class PredictionErrors:
-    """Squared errors of an autoregressive prediction over W windows of T steps.
-
-    ``step_sq`` (W, T, 6): the predicted x_{t+1} = [dx, dy, dz (m^2), roll', pitch', dyaw (rad^2)] of
-    each step against the truth. ``pose_sq`` (W, T, 6): the predicted pose after each step relative to
-    the window's start pose, [x, y, z (m^2) in the start frame, roll, pitch, yaw (rad^2)]. ``travel``
-    (W, 2): the forward travel over the T steps (sum of dx, m), predicted and true.
-    """
-
-    step_sq: np.ndarray
-    pose_sq: np.ndarray
-    travel: np.ndarray
-
-    def summary(self) -> dict[str, Any]:
-        """JSON-able MSE +- std over windows: overall, per component (6,), per horizon step (T, 6)."""
-
-        def stats(sq: np.ndarray) -> dict[str, Any]:
-            per_window = sq.mean(axis=(1, 2))
-            per_comp = sq.mean(axis=1)  # (W, 6)
-            return {
-                "mse": float(per_window.mean()),
-                "std": float(per_window.std()),
-                # The worst tenth of the windows holds about a third of the mean: the median says how a
-                # model does on a typical window.
-                "median": float(np.median(per_window)),
-                "component_mse": per_comp.mean(0).tolist(),
-                "component_std": per_comp.std(0).tolist(),
-                "step_mse": sq.mean(0).tolist(),
-                "step_std": sq.std(0).tolist(),
-            }
-
-        true = float(self.travel[:, 1].sum())
-        return {
-            "windows": int(self.step_sq.shape[0]),
-            "step": stats(self.step_sq),
-            "pose": stats(self.pose_sq),
-            # Below 1, the model predicts the vehicle covers less ground than it does: a shrunk prediction
-            # scores a lower far-horizon pose MSE when the heading is uncertain, but misleads a planner.
-            "forward_travel_ratio": float(self.travel[:, 0].sum()) / true if true else float("nan"),
-        }
-
-
-def _rollout_errors(
-    basis: TerrainConditionedBasis,
-    alpha: Tensor,
-    w: TrajectorySegments,
-    terrain_fn: WorldTerrainFn,
-    horizon: int,
-) -> tuple[Tensor, Tensor]:
-    """Errors (N, horizon, 6) of a rollout from the true start of each segment with its recorded controls:
-    x_{t+1} against the truth, and the pose after each step relative to the start pose (angles wrapped)."""
-    out = rollout(
-        basis,
-        alpha,
-        w.x[:, 0],
-        w.poses[:, 0],
-        w.u[:, :horizon],
-        _bind_worlds(terrain_fn, w.world_ids),
-        (w.elev[:, 0], w.sem[:, 0]),
-    )
-    truth = w.x_next[:, :horizon].to(out.x_next)
-    step_err = out.x_next - truth
-    step_err = torch.cat([step_err[..., :_DYAW], wrap_angle(step_err[..., _DYAW:])], -1)
-    return step_err, pose_errors(w.poses[:, :horizon].to(out.poses), truth, out.poses[:, 1:])
-
-
-def pose_errors(poses: Tensor, x_next: Tensor, predicted: Tensor) -> Tensor:
-    """Table I's pose errors (N, T, 6): the predicted pose after each step against the true one, both
-    relative to the start pose, [x, y, z (m) in the start frame, roll, pitch, yaw (rad, wrapped)].
-
-    poses (N, T, 6) the true world pose at each step (poses[:, 0] is the start), x_next (N, T, 6) the true
-    x_{t+1} of each step, predicted (N, T, 6) the predicted world pose after each step."""
-    _check_shape(poses, (None, None, 6), "poses")
-    _check_shape(x_next, tuple(poses.shape), "x_next")
-    _check_shape(predicted, tuple(poses.shape), "predicted")
-    true_pose = compose(poses, x_next)  # (N, T, 6) pose at t+1
-    start = poses[:, :1].expand_as(true_pose)
-    err = relative_motion(start, predicted) - relative_motion(start, true_pose)
-    return torch.cat([err[..., :5], wrap_angle(err[..., 5:])], -1)
-
-
-class _TerrainReplay:
-    """A terrain function that records the maps an exact rollout reads and replays them, call by call,
-    in the rollouts that follow until the next recording."""
-
-    def __init__(self, terrain_fn: WorldTerrainFn):
-        self.terrain_fn, self.maps, self.calls, self.recording = terrain_fn, list[TerrainMaps](), 0, True
-
-    def start(self, record: bool) -> None:
-        self.recording, self.calls = record, 0
-        if record:
-            self.maps = []
-
-    def __call__(self, world_ids: Sequence[str], poses: Tensor) -> TerrainMaps:
-        if self.recording:
-            self.maps.append(self.terrain_fn(world_ids, poses))
-            return self.maps[-1]
-        self.calls += 1
-        return self.maps[self.calls - 1]
-
-
-def refine_coefficients(
-    basis: TerrainConditionedBasis,
-    alpha0: Tensor,
-    segments: TrajectorySegments,
-    terrain_fn: WorldTerrainFn,
-    steps: int,
-    lr: float,
-    terrain_every: int = 1,
-) -> tuple[Tensor, list[float]]:
-    """alpha*_k refined on the multi-step pose error of its own trajectories, the basis frozen.
-
-    Eqn. 2 fits alpha to one-step increments; the planner uses T-step rollouts, where small one-step
-    biases compound (the least-squares alpha of a vehicle's own data predicted 64-step poses worse than
-    other descriptors' alphas did). Starting from ``alpha0`` (K_b,), Adam with step ``lr`` takes ``steps``
-    steps on the pose MSE of rollouts over all ``segments`` (M, T), so only the K_b coefficients move.
-    Terrain is re-read at the predicted poses, as in evaluation, every ``terrain_every`` steps and at the
-    end; the steps between reuse those maps (the re-encoding is most of a step's cost, and a few steps
-    move the poses little). Returns the alpha of the lowest exact loss (K_b,) and the exact losses (m^2
-    and rad^2, mean over components and steps), the first that of ``alpha0``.
-    """
-    _check_shape(alpha0, (basis.n_basis,), "alpha0")
-    if steps < 0 or not lr > 0 or terrain_every < 1:
-        raise ValueError(
-            f"refine_coefficients needs steps >= 0, lr > 0 and terrain_every >= 1, got {steps}, {lr} "
-            f"and {terrain_every}"
-        )
-    alpha = alpha0.detach().to(basis.x_mean).clone().requires_grad_(True)
-    optimizer = torch.optim.Adam([alpha], lr=lr)
-    was_training, grads = basis.training, [p.requires_grad for p in basis.parameters()]
-    basis.eval().requires_grad_(False)
-    terrain = _TerrainReplay(terrain_fn)
-    best, losses = alpha.detach().clone(), list[float]()
-    try:
-        for step in range(steps + 1):
-            exact = step % terrain_every == 0 or step == steps
-            terrain.start(record=exact)
-            with torch.set_grad_enabled(step < steps):
-                pose_err = _rollout_errors(basis, alpha, segments, terrain, segments.horizon)[1]
-                loss = pose_err.square().mean()
-            if exact:
-                losses.append(float(loss.detach()))
-                if losses[-1] <= min(losses):
-                    best = alpha.detach().clone()
-            if step < steps:
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-    finally:
-        for p, g in zip(basis.parameters(), grads, strict=True):
-            p.requires_grad_(g)
-        basis.train(was_training)
-    return best.to(alpha0.dtype), losses
-
-
-def prediction_errors(
-    basis: TerrainConditionedBasis,
-    alpha: Tensor,
-    windows: TrajectorySegments,
-    terrain_fn: WorldTerrainFn,
-    horizon: int | None = None,
-    batch: int = 256,
-) -> PredictionErrors:
-    """Roll out ``horizon`` steps (default: the windows' length; preset ``eval.horizon``) from the true
-    start of every window with its recorded controls, re-reading terrain at predicted poses.
-
-    alpha (K_b,) for all windows or (W, K_b) per window.
-    """
-    horizon = windows.horizon if horizon is None else horizon
-    if not 1 <= horizon <= windows.horizon:
-        raise ValueError(f"horizon must be in [1, {windows.horizon}] (the window length), got {horizon}")
-    per_window = alpha.ndim == 2
-    if per_window and alpha.shape[0] != len(windows):
-        raise ValueError(f"alpha (W, K_b) must have W={len(windows)} rows, got {tuple(alpha.shape)}")
-    step_sq, pose_sq, travel = [], [], []
-    with torch.no_grad():
-        for i in range(0, len(windows), batch):
-            w = windows.select(slice(i, i + batch))
-            a = alpha[i : i + batch] if per_window else alpha
-            step_err, pose_err = _rollout_errors(basis, a, w, terrain_fn, horizon)
-            step_sq.append(step_err.square().cpu().numpy())
-            pose_sq.append(pose_err.square().cpu().numpy())
-            true_dx = w.x_next[:, :horizon, 0].to(step_err)  # dx is never wrapped: pred = err + truth
-            travel.append(
-                torch.stack([(step_err[..., 0] + true_dx).sum(1), true_dx.sum(1)], -1).cpu().numpy()
-            )
-    return PredictionErrors(*(np.concatenate(a).astype(np.float64) for a in (step_sq, pose_sq, travel)))

@@ -40,11 +40,8 @@ from vertiakd.bundle import Bundle, BundleManifest
 from vertiakd.config import Preset
 from vertiakd.dataset import Dataset, content_sha256
 from vertiakd.descriptors import Descriptors
-from vertiakd.function_encoder import (
-    TerrainConditionedBasis,
-    fit_coefficients,
-    train_function_encoder,
-)
+from vertiakd.fe_training import fit_coefficients, train_function_encoder
+from vertiakd.function_encoder import TerrainConditionedBasis
 from vertiakd.library import TrainedModels
 from vertiakd.mobility import MobilityEncoder
 from vertiakd.training_data import (

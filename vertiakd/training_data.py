@@ -17,14 +17,8 @@ import torch
 
 from vertiakd.autoencoder import TerrainEncoder, normalize_patches
 from vertiakd.config import CoefficientsConfig, Preset
-from vertiakd.function_encoder import (
-    TerrainConditionedBasis,
-    TerrainMaps,
-    TrajectorySegments,
-    WorldTerrainFn,
-    refine_coefficients,
-    with_history,
-)
+from vertiakd.fe_training import TrajectorySegments, refine_coefficients
+from vertiakd.function_encoder import TerrainConditionedBasis, TerrainMaps, WorldTerrainFn, with_history
 from vertiakd.logs import Log
 from vertiakd.patches import GridMap, GridStack
 from vertiakd.windows import WindowDataset
@@ -157,7 +151,7 @@ def refine_on_windows(
     cfg: CoefficientsConfig,
     rng: np.random.Generator,
 ) -> tuple[torch.Tensor, dict[str, Any]]:
-    """alpha0 (K_b,) refined (:func:`vertiakd.function_encoder.refine_coefficients`) on rollouts of
+    """alpha0 (K_b,) refined (:func:`vertiakd.fe_training.refine_coefficients`) on rollouts of
     ``cfg.refine_horizon`` steps: up to ``cfg.refine_trajectories`` of the windows of ``length`` rows at
     ``starts`` (N,), drawn by ``rng``, each cut into non-overlapping segments of that many steps.
 

@@ -7,23 +7,25 @@ import pytest
 import torch
 
 from vertiakd.config import DT, MAX_SPEED_MPS, MAX_STEER_RAD, preset
+from vertiakd.fe_training import (
+    TrajectorySegments,
+    fit_coefficients,
+    prediction_errors,
+    refine_coefficients,
+    train_function_encoder,
+)
 from vertiakd.frames import compose
 from vertiakd.function_encoder import (
     TerrainConditionedBasis,
-    TrajectorySegments,
     advance,
     alpha_prior,
     combine,
-    fit_coefficients,
     increment_targets,
     initial_state,
     next_state,
     predict,
-    prediction_errors,
-    refine_coefficients,
     ridge_coefficients,
     rollout,
-    train_function_encoder,
     with_history,
 )
 from vertiakd.integrators import rk4_step

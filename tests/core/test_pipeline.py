@@ -10,7 +10,8 @@ from tests.tiny import TINY_VEHICLES, tiny_preset
 from vertiakd.bundle import Bundle
 from vertiakd.config import with_overrides
 from vertiakd.dataset import Dataset
-from vertiakd.function_encoder import refine_coefficients, with_history
+from vertiakd.fe_training import refine_coefficients
+from vertiakd.function_encoder import with_history
 from vertiakd.library import TrainedModels
 from vertiakd.patches import GridMap
 from vertiakd.pipeline import train

@@ -23,8 +23,8 @@ from vertiakd.experiments.history import (
     summarize,
     usable_rows,
 )
+from vertiakd.fe_training import pose_errors
 from vertiakd.frames import compose, relative_motion
-from vertiakd.function_encoder import pose_errors
 from vertiakd.logs import Log
 
 SPEED = 7

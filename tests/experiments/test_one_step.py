@@ -23,7 +23,8 @@ from vertiakd.experiments.one_step import (
     zero_increment,
 )
 from vertiakd.experiments.prediction import PredictionSettings, prepare_vehicle, run_prediction
-from vertiakd.function_encoder import combine, increment_targets, prediction_errors
+from vertiakd.fe_training import prediction_errors
+from vertiakd.function_encoder import combine, increment_targets
 from vertiakd.prior import PriorEngine
 
 # The module's fixtures train or collect: out of the fast tier (make test-fast).

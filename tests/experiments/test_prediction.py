@@ -30,7 +30,7 @@ from vertiakd.experiments.prediction import (
     split_episodes,
     training_vehicles,
 )
-from vertiakd.function_encoder import TrajectorySegments
+from vertiakd.fe_training import TrajectorySegments
 from vertiakd.prior import PriorEngine
 
 # Heavier than any training vehicle: Table I takes configurations outside the training ranges too.

@@ -32,8 +32,9 @@ import torch
 
 from vertiakd.config import DT
 from vertiakd.experiments.prediction import paired_difference
+from vertiakd.fe_training import pose_errors
 from vertiakd.frames import compose
-from vertiakd.function_encoder import increment_targets, pose_errors, ridge_coefficients
+from vertiakd.function_encoder import increment_targets, ridge_coefficients
 from vertiakd.logs import Log
 
 COMPONENTS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw")  # increment_targets' columns (m, rad)

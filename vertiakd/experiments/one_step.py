@@ -21,7 +21,7 @@ encoder and scored on the very held-out windows, with the same metric:
   re-read at the predicted poses.
 * **Scoring** (:func:`window_errors`): ``horizon``-step autoregressive rollouts (:func:`rollout_model`)
   from the true start of every held-out window with its recorded controls, terrain re-read at the
-  predicted poses, in a :class:`vertiakd.function_encoder.PredictionErrors`; pose MSE over the horizon
+  predicted poses, in a :class:`vertiakd.fe_training.PredictionErrors`; pose MSE over the horizon
   and over its first quarter, per-component teacher-forced one-step R^2 on the held-out transitions.
 
 With a Table I ``results.json`` of the same bundle, the numbers are set beside that vehicle's VertiAKD
@@ -58,18 +58,16 @@ from vertiakd.experiments.prediction import (
     shorter_horizons,
 )
 from vertiakd.experiments.worlds import require_this_simulator
+from vertiakd.fe_training import PredictionErrors, TrajectorySegments, pose_errors
 from vertiakd.frames import compose, wrap_angle
 from vertiakd.function_encoder import (
-    PredictionErrors,
     Rollout,
     TerrainFn,
-    TrajectorySegments,
     WorldTerrainFn,
     advance,
     increment_targets,
     initial_state,
     input_dim,
-    pose_errors,
 )
 from vertiakd.prior import PriorEngine
 
@@ -258,9 +256,9 @@ def window_errors(
     batch: int = 256,
     dt: float = DT,
 ) -> PredictionErrors:
-    """Table I's errors of an increment model, as :func:`vertiakd.function_encoder.prediction_errors`
+    """Table I's errors of an increment model, as :func:`vertiakd.fe_training.prediction_errors`
     forms them for a basis: x_{t+1} against the truth (dyaw wrapped), the pose after each step relative
-    to the start pose (:func:`vertiakd.function_encoder.pose_errors`), and the forward travel. ``dt``:
+    to the start pose (:func:`vertiakd.fe_training.pose_errors`), and the forward travel. ``dt``:
     the step the next state's rates are formed with (the basis' ``dt``)."""
     horizon = windows.horizon if horizon is None else horizon
     if not 1 <= horizon <= windows.horizon:

@@ -19,7 +19,7 @@ training set and held-out evaluation windows; then score ``horizon``-step autore
   trained once per seed and the acceptance takes their mean;
 * references: the fleet's size-weighted mean alpha, and alpha = 0 (zero motion, roll and pitch held).
 
-Metric (:class:`vertiakd.function_encoder.PredictionErrors`): the headline **pose MSE** compares the
+Metric (:class:`vertiakd.fe_training.PredictionErrors`): the headline **pose MSE** compares the
 predicted pose after every step, relative to the window's start pose, with the true one:
 ``[x, y, z]`` in m^2 and ``[roll, pitch, yaw]`` in rad^2, averaged over the 6 components and the horizon
 within a window, then mean +- std over the held-out windows. The per-step ``x_{t+1}`` MSE (the same
@@ -55,19 +55,21 @@ from vertiakd.config import DT, FunctionEncoderConfig, Preset, VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.experiments import write_report
 from vertiakd.experiments.worlds import default_worlds, require_this_simulator, trained_on
+from vertiakd.fe_training import (
+    TrainResult,
+    TrajectorySegments,
+    fit_coefficients,
+    prediction_errors,
+    train_function_encoder,
+)
 from vertiakd.frames import compose, relative_motion
 from vertiakd.function_encoder import (
     ProgressFn,
     TerrainConditionedBasis,
-    TrainResult,
-    TrajectorySegments,
     alpha_prior,
     combine,
-    fit_coefficients,
     increment_targets,
-    prediction_errors,
     rollout,
-    train_function_encoder,
 )
 from vertiakd.heap import retain_heap
 from vertiakd.library import TrainedModels

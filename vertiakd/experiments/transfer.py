@@ -42,13 +42,8 @@ from vertiakd.dataset import Dataset
 from vertiakd.descriptors import retain_top, swd_weights
 from vertiakd.experiments.identification import descriptor_owners
 from vertiakd.experiments.prediction import MODES, OneStep, trajectory_logs
-from vertiakd.function_encoder import (
-    TerrainConditionedBasis,
-    TrajectorySegments,
-    alpha_prior,
-    prediction_errors,
-    ridge_coefficients,
-)
+from vertiakd.fe_training import TrajectorySegments, prediction_errors
+from vertiakd.function_encoder import TerrainConditionedBasis, alpha_prior, ridge_coefficients
 from vertiakd.logs import Log
 from vertiakd.prior import PriorEngine
 from vertiakd.rls import RLS
