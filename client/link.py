@@ -49,6 +49,8 @@ from vertiakd.wire import (
 )
 
 STALE_S = 0.5  # s of wall time without a state after which the stream counts as stopped
+WAIT_S = 20.0  # s to wait for the vehicle (liveliness and a first state), and for a reset's first state
+BRAKE = np.zeros(2, dtype=np.float32)  # [steer, speed]: centred, zero throttle (the ESC brakes)
 _QUEUED = 1000  # states kept for a caller that falls behind (100 s at 10 Hz); older ones are dropped
 
 

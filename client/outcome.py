@@ -34,8 +34,8 @@ class ExitCode(IntEnum):
         import zenoh
 
         from client.link import VehicleNotFound
+        from client.prior import ServerUnreachable
         from client.sdk import ApiError
-        from client.vehicle_client import ServerUnreachable
         from vertiakd.bundle import BundleError
 
         if isinstance(exc, ApiError):  # the server answered and refused: the key, the log

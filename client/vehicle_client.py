@@ -2,11 +2,11 @@
 
 :func:`drive` is what ``vertiakd drive`` runs, in four steps that are also usable on their own:
 
-1. :func:`explore`: about one minute of the paper's sinusoidal exploration, answering every state of the
+1. :func:`client.explore.explore`: about one minute of the paper's sinusoidal exploration, answering every state of the
    vehicle with the exploration command and recording the transitions as a log.
-2. :func:`acquire_prior`: POST that log to the fleet server for ``alpha_prior`` (registering the vehicle
+2. :func:`client.prior.acquire_prior`: POST that log to the fleet server for ``alpha_prior`` (registering the vehicle
    if the server does not know it) and download the library bundle (cached by version). The answer is
-   kept in a :class:`PriorCache`; when the server cannot be reached (or fails, 5xx) the client uses the
+   kept in a :class:`~client.prior.PriorCache`; when the server cannot be reached (or fails, 5xx) the client uses the
    cached prior of the vehicle for that library, or else the bundle's fleet mean, and says which.
 3. :class:`Navigator`: MPPI (:mod:`client.mppi`) over the function encoder (:mod:`client.dynamics`) and
    the navigation cost (:mod:`client.costs`), one command per state received, taken from the newest
@@ -30,9 +30,8 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-import httpx
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -41,28 +40,16 @@ from rich.console import Console
 from client.adapt import OnlineAdaptation, TransitionRecorder, state_input
 from client.costs import ControlRateCost, NavigationCost, NavigationCostConfig, ReferencePath
 from client.dynamics import FunctionEncoderDynamics, planar_variance
-from client.link import Link, VehicleLink
+from client.explore import EXPLORE_S, explore
+from client.link import BRAKE, WAIT_S, Link, VehicleLink
 from client.mppi import MPPI, MPPIConfig
 from client.planner import Planner, PlanRequest, SampleBudget
-from client.sdk import ApiError, FleetClient
-from vertiakd import api
+from client.prior import PriorCache, PriorChoice, acquire_prior
 from vertiakd.bundle import Bundle
-from vertiakd.config import DT, MAX_SPEED_MPS, PatchConfig, StuckRule, VehicleConfig, preset
-from vertiakd.exploration import SinusoidalExploration, steer_home
+from vertiakd.config import DT, MAX_SPEED_MPS, StuckRule, VehicleConfig, preset
 from vertiakd.library import TrainedModels
 from vertiakd.logs import Log, LogMeta, read_log, write_log
 from vertiakd.wire import DEFAULT_ENDPOINT, StateMsg
-
-EXPLORE_S = 60.0  # s of vehicle time driven for the prior (the paper's one minute)
-EXPLORE_RADIUS_M = 8.0  # exploration stays in a square of this half side around its start
-EXPLORE_MARGIN_M = 2.0  # the guard steers back this close to that square's edge
-WAIT_S = 20.0  # s to wait for the vehicle (liveliness and a first state), and for a reset's first state
-BRAKE = np.zeros(2, dtype=np.float32)  # [steer, speed]: centred, stop
-PriorSource = Literal["server", "cache", "fleet_mean"]
-
-
-class ServerUnreachable(RuntimeError):
-    """The fleet server cannot serve a prior and nothing cached can stand in."""
 
 
 class NavigationConfig(BaseModel):
@@ -101,218 +88,6 @@ class NavigationConfig(BaseModel):
         description="s of vehicle time after its state that a plan is followed; past it the client brakes "
         "until a fresh plan arrives",
     )
-
-
-# --- 1. Exploration ----------------------------------------------------------------------------------
-
-
-def explore(
-    link: Link,
-    patch: PatchConfig,
-    duration_s: float = EXPLORE_S,
-    *,
-    seed: int = 0,
-    world_id: str = "unknown",
-    vehicle_config: VehicleConfig | None = None,
-    console: Console | None = None,
-) -> Log:
-    """Drive ``duration_s`` of recorded transitions of sinusoidal exploration; returns them as a log.
-
-    A fresh exploration signal starts with every vehicle episode; the guard of
-    :func:`vertiakd.exploration.steer_home` keeps the vehicle near where it started. A rollover resets
-    the vehicle to that start.
-    """
-    console = console or Console(stderr=True)
-    recorder = TransitionRecorder(patch)
-    rng = np.random.default_rng(seed)
-    target = round(duration_s / DT)
-    first = link.wait_for_vehicle(WAIT_S)
-    home = first.pose[:2].copy()
-    episode, t0, signal = first.episode, first.t, SinusoidalExploration.sample(rng)
-    console.print(f"exploring for {duration_s:g} s of vehicle time (sinusoidal commands, seed {seed})")
-    lost_since: float | None = None
-    while len(recorder) < target:
-        states = link.states(timeout=link.stale_s)
-        if not states:
-            lost_since = lost_since or time.monotonic()
-            if time.monotonic() - lost_since > WAIT_S:
-                raise TimeoutError(f"vehicle {link.vehicle_id!r} stopped streaming during exploration")
-            continue
-        lost_since = None
-        for state in states:
-            recorder.push(state, link.local_map)
-        newest = states[-1]
-        if newest.rolled_over:
-            console.print("[yellow]rolled over while exploring: resetting to the start[/yellow]")
-            link.reset((float(home[0]), float(home[1]), float(newest.pose[5])))
-            continue
-        if newest.episode != episode:
-            episode, t0, signal = newest.episode, newest.t, SinusoidalExploration.sample(rng)
-        relative = newest.pose.copy()
-        relative[:2] -= home
-        u = steer_home(relative, EXPLORE_RADIUS_M, EXPLORE_MARGIN_M, signal.command(newest.t - t0))
-        link.command(np.clip(u, -1.0, 1.0), newest.seq)
-    link.command(BRAKE, None)
-    meta = LogMeta(
-        world_id=world_id,
-        patch_size=patch.size,
-        patch_resolution=patch.resolution,
-        vehicle_config=vehicle_config,
-        vehicle_id=link.vehicle_id,
-        source="client-exploration",
-        extra={"seed": seed},
-    )
-    return recorder.log(meta)
-
-
-# --- 2. The prior --------------------------------------------------------------------------------------
-
-
-class PriorCache:
-    """``root/bundles/<version>`` (downloaded libraries) and ``root/priors/<vehicle>/<version>.json``
-    (the server's last answer for that vehicle and library)."""
-
-    def __init__(self, root: str | Path):
-        self.root = Path(root)
-        self.bundles = self.root / "bundles"
-
-    def _path(self, vehicle_id: str, version: str) -> Path:
-        return self.root / "priors" / vehicle_id / f"{version}.json"
-
-    def save(self, vehicle_id: str, response: api.PriorResponse) -> Path:
-        path = self._path(vehicle_id, response.library_version)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(response.model_dump_json(indent=1))
-        tmp.replace(path)
-        return path
-
-    def load(self, vehicle_id: str, version: str) -> api.PriorResponse | None:
-        path = self._path(vehicle_id, version)
-        return api.PriorResponse.model_validate_json(path.read_text()) if path.is_file() else None
-
-    def latest(self, vehicle_id: str) -> api.PriorResponse | None:
-        """The newest cached prior of the vehicle whose library bundle is cached too."""
-        found = [
-            api.PriorResponse.model_validate_json(p.read_text())
-            for p in sorted((self.root / "priors" / vehicle_id).glob("*.json"))
-        ]
-        usable = [r for r in found if (self.bundles / r.library_version).is_dir()]
-        return max(usable, key=lambda r: r.created_at, default=None)
-
-
-@dataclass(frozen=True)
-class PriorChoice:
-    """The coefficients the client starts from, and where they came from."""
-
-    alpha: np.ndarray  # (K_b,) float64
-    source: PriorSource
-    bundle_dir: Path
-    library_version: str
-    response: api.PriorResponse | None  # the server's answer, fresh or cached (None for the fleet mean)
-    note: str  # why this source, for people
-
-    def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
-            "source": self.source,
-            "library_version": self.library_version,
-            "note": self.note,
-            "alpha": [round(float(a), 6) for a in self.alpha],
-        }
-        if self.response is not None:
-            r = self.response
-            out.update(
-                request_id=r.request_id,
-                conditional=r.conditional,
-                out_of_distribution=r.out_of_distribution,
-                retained=r.retained,
-                descriptors=[d.model_dump() for d in r.descriptors],
-                warnings=r.warnings,
-            )
-        return out
-
-
-def _request(
-    fleet: FleetClient, log: Log, vehicle_id: str, config: VehicleConfig | None
-) -> api.PriorResponse:
-    """POST the log for the vehicle, registering it first if the server does not know it."""
-    try:
-        return fleet.request_prior(log, config=config, vehicle_id=vehicle_id)
-    except ApiError as exc:
-        if exc.status != 404 or exc.field != "vehicle_id":
-            raise
-    fleet.create_vehicle(vehicle_id, vehicle_id, config)
-    return fleet.request_prior(log, config=config, vehicle_id=vehicle_id)
-
-
-def _unavailable(exc: Exception) -> bool:
-    """Whether ``exc`` means the server cannot serve now (unreachable or failing), not a refusal."""
-    return isinstance(exc, httpx.TransportError) or (isinstance(exc, ApiError) and exc.status >= 500)
-
-
-def acquire_prior(
-    server: str,
-    api_key: str | None,
-    vehicle_id: str,
-    get_log: Any,
-    cache: PriorCache,
-    *,
-    config: VehicleConfig | None = None,
-    bundle_dir: Path | None = None,
-    console: Console | None = None,
-) -> tuple[PriorChoice, Log | None]:
-    """The prior for the vehicle, and the log it was computed from (None when the server was not used).
-
-    ``get_log()`` returns the adaptation log (an exploration drive, or a given log); it is called only
-    once the server answered its health probe. A refusal (4xx: bad key, invalid log) raises
-    :class:`~client.sdk.ApiError`; unreachable or failing servers fall back as the module docstring says.
-    """
-    console = console or Console(stderr=True)
-    log: Log | None = None
-    try:
-        with FleetClient(server, api_key, timeout=60.0) as fleet:
-            fleet.health()
-            log = get_log()
-            response = _request(fleet, log, vehicle_id, config)
-            bundle = fleet.download_bundle(response.library_version, cache.bundles)
-        cache.save(vehicle_id, response)
-        note = f"from the fleet server at {server} (request {response.request_id})"
-        choice = PriorChoice(
-            np.asarray(response.alpha_prior), "server", bundle, response.library_version, response, note
-        )
-        return choice, log
-    except (httpx.TransportError, ApiError) as exc:
-        if not _unavailable(exc):
-            raise
-        reason = f"fleet server {server} unavailable ({type(exc).__name__}: {exc})"
-    console.print(f"[yellow]{reason}[/yellow]")
-    if bundle_dir is not None:
-        library = Bundle.open(bundle_dir).version
-        cached = cache.load(vehicle_id, library)
-    else:
-        cached = cache.latest(vehicle_id)
-        library = cached.library_version if cached is not None else ""
-        bundle_dir = cache.bundles / library if cached is not None else None
-    if cached is not None and bundle_dir is not None:
-        note = (
-            f"{reason}; using the cached prior of request {cached.request_id} ({cached.created_at:%Y-%m-%d})"
-        )
-        choice = PriorChoice(np.asarray(cached.alpha_prior), "cache", bundle_dir, library, cached, note)
-    elif bundle_dir is not None:
-        models = TrainedModels.from_bundle(Bundle.open(bundle_dir))
-        note = f"{reason}; no cached prior for {vehicle_id!r} and library {library[:12]}: the fleet mean"
-        alpha = models.fleet_alpha.double().numpy()
-        choice = PriorChoice(alpha, "fleet_mean", bundle_dir, library, None, note)
-    else:
-        raise ServerUnreachable(
-            f"{reason}, and no library to fall back on: nothing cached under {cache.root} for "
-            f"{vehicle_id!r}; give --bundle DIR"
-        )
-    console.print(f"[yellow]{choice.note}[/yellow]")
-    return choice, log
-
-
-# --- 3. Navigation ----------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ def test_a_failure_before_the_run_ends_maps_to_its_code() -> None:
     import httpx
 
     from client.link import VehicleNotFound
-    from client.vehicle_client import ServerUnreachable
+    from client.prior import ServerUnreachable
     from vertiakd.bundle import BundleError
 
     assert ExitCode.for_error(ServerUnreachable("no server")) == ExitCode.SERVER_UNREACHABLE

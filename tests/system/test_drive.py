@@ -24,7 +24,8 @@ from client.costs import ReferencePath
 from client.link import VehicleLink
 from client.mppi import MPPIConfig
 from client.outcome import ExitCode
-from client.vehicle_client import NavigationConfig, NavigationResult, Navigator, PriorCache, acquire_prior
+from client.prior import PriorCache, acquire_prior
+from client.vehicle_client import NavigationConfig, NavigationResult, Navigator
 from sim.process import watchdog_events
 from vertiakd.bundle import Bundle
 from vertiakd.config import MAX_SPEED_MPS

@@ -61,8 +61,9 @@ def drive(
 
     from client.costs import ReferencePath
     from client.mppi import MPPIConfig
+    from client.prior import PriorCache, PriorChoice
     from client.sdk import ApiError
-    from client.vehicle_client import NavigationConfig, PriorCache, PriorChoice
+    from client.vehicle_client import NavigationConfig
     from client.vehicle_client import drive as run_drive
     from vertiakd.config import VehicleConfig
     from vertiakd.wire import DEFAULT_ENDPOINT, check_vehicle_id

@@ -35,8 +35,9 @@ from rich.table import Table
 
 from client.costs import ReferencePath
 from client.mppi import MPPIConfig
+from client.prior import PriorCache
 from client.sdk import ApiError, FleetClient
-from client.vehicle_client import NavigationConfig, PriorCache, drive
+from client.vehicle_client import NavigationConfig, drive
 from fleet_registry import open_registry
 from sim.terrain import WorldSpec
 from vertiakd.api import PriorResponse

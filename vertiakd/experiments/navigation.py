@@ -5,7 +5,7 @@ For every vehicle configuration, in a *seen* world (default: the bundle's first 
 *unseen* one (default: :func:`vertiakd.experiments.worlds.unseen_world`):
 
 1. the vehicle explores for ``explore_s`` of vehicle time (the paper's minute) with the client's own
-   drive (:func:`client.vehicle_client.explore`), and :class:`vertiakd.prior.PriorEngine` computes its
+   drive (:func:`client.explore.explore`), and :class:`vertiakd.prior.PriorEngine` computes its
    ``alpha_prior`` from that log with the configuration given (conditional embeddings);
 2. ``trials`` trials follow the reference path with the client's
    :class:`~client.vehicle_client.Navigator` in two modes, **adapted** (RLS refines alpha from the
@@ -50,15 +50,9 @@ from rich.console import Console
 from rich.progress import Progress
 
 from client.costs import NAMED_PATHS, NavigationCostConfig, ReferencePath
+from client.explore import EXPLORE_S, explore
 from client.mppi import MPPIConfig
-from client.vehicle_client import (
-    EXPLORE_S,
-    NavigationConfig,
-    NavigationResult,
-    Navigator,
-    explore,
-    path_start,
-)
+from client.vehicle_client import NavigationConfig, NavigationResult, Navigator, path_start
 from sim.collect import job_seed
 from sim.env import START_MARGIN_M
 from sim.inprocess import InProcessLink
