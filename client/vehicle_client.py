@@ -2,12 +2,13 @@
 
 :func:`drive` is what ``vertiakd drive`` runs, in four steps that are also usable on their own:
 
-1. :func:`client.explore.explore`: about one minute of the paper's sinusoidal exploration, answering every state of the
-   vehicle with the exploration command and recording the transitions as a log.
-2. :func:`client.prior.acquire_prior`: POST that log to the fleet server for ``alpha_prior`` (registering the vehicle
-   if the server does not know it) and download the library bundle (cached by version). The answer is
-   kept in a :class:`~client.prior.PriorCache`; when the server cannot be reached (or fails, 5xx) the client uses the
-   cached prior of the vehicle for that library, or else the bundle's fleet mean, and says which.
+1. :func:`client.explore.explore`: about one minute of the paper's sinusoidal exploration, answering
+   every state of the vehicle with the exploration command and recording the transitions as a log.
+2. :func:`client.prior.acquire_prior`: POST that log to the fleet server for ``alpha_prior``
+   (registering the vehicle if the server does not know it) and download the library bundle (cached by
+   version). The answer is kept in a :class:`~client.prior.PriorCache`; when the server cannot be
+   reached (or fails, 5xx) the client uses the cached prior of the vehicle for that library, or else
+   the bundle's fleet mean, and says which.
 3. :class:`Navigator`: MPPI (:mod:`client.mppi`) over the function encoder (:mod:`client.dynamics`) and
    the navigation cost (:mod:`client.costs`), one command per state received, taken from the newest
    plan while the next is planned (:mod:`client.planner`, within a time budget), RLS refining alpha

@@ -280,10 +280,6 @@ class World:
         row, col = self.cell(x, y)
         return int(self.classes[row, col])
 
-    def friction_at(self, x: float, y: float) -> float:
-        """Friction multiplier of the surface class at (x, y)."""
-        return self.spec.classes[self.class_at(x, y)].friction
-
     def contains(self, x: float, y: float, margin: float = 0.0) -> bool:
         """Whether (x, y) lies on the map at least ``margin`` metres inside its border."""
         half = self.spec.size_m / 2 - margin

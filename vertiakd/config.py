@@ -235,7 +235,8 @@ class DescriptorConfig(_Section):
 class FunctionEncoderConfig(_Section):
     n_basis: int = 8
     dt: float = DT  # s, RK4 step
-    integrator: str = "rk4"
+    # one of vertiakd.integrators.INTEGRATORS (a test keeps the two lists equal); the paper integrates rk4
+    integrator: Literal["euler", "midpoint", "rk4"] = "rk4"
     ridge_lambda: float = 1e-3
     feature_dim: int = 16  # state, control and fused terrain features
     hidden: int  # width of each basis MLP

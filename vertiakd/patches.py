@@ -28,8 +28,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-MAP_CHANNELS = 4  # elevation (m), r, g, b (0..255)
-
 
 def normalize_elevation(relative_m: torch.Tensor | np.ndarray, scale: float) -> torch.Tensor:
     """Paper, Sec. IV-A: elevation globally normalised to [-1, 1].

@@ -57,3 +57,11 @@ def test_registry_and_clear_errors():
         integrate(_decay, y0, 0.1, steps=0)
     with pytest.raises(ValueError, match="dt"):
         integrate(_decay, y0, 0.0)
+
+
+def test_the_preset_offers_exactly_the_registered_integrators():
+    from typing import get_args
+
+    from vertiakd.config import FunctionEncoderConfig
+
+    assert set(get_args(FunctionEncoderConfig.model_fields["integrator"].annotation)) == set(INTEGRATORS)

@@ -117,7 +117,6 @@ def test_lookups_follow_the_map_convention(high):
     i, j = 300, 120  # row follows +y, column +x
     x, y = high.origin[0] + j * high.resolution, high.origin[1] + i * high.resolution
     assert high.class_at(x + 0.01, y - 0.01) == high.classes[i, j]
-    assert high.friction_at(x, y) == high.spec.classes[high.classes[i, j]].friction
     assert high.contains(12.0, -12.0) and not high.contains(12.0, 0.0, margin=1.0)
     grid = high.grid_map()
     assert grid is high.grid_map() and grid.shape == high.elevation.shape

@@ -79,7 +79,6 @@ from vertiakd.prior import DescriptorScore, PriorEngine, PriorResult
 from vertiakd.training_data import MapTerrain, Rows, chunk_starts, log_features, refine_on_windows
 
 ROLES = ("adaptation", "scratch", "evaluation", "unused")
-PRIOR_SETS = ("trajectories", "minute")  # the adaptation subsets a prior is built from
 MODES = {"c": "config given", "u": "no config"}
 
 
