@@ -18,7 +18,8 @@ Callables must not modify their inputs in place: the initial state is shared acr
 
 Each :meth:`MPPI.plan` samples K control sequences around the warm-started nominal plan (sample 0 is
 the nominal itself), clamps them to the bounds, rolls all samples out together (one batched call per
-step, no loop over samples), weights them by ``softmax(-(cost - min) / lambda)`` and replaces the nominal
+step, no loop over samples), adds the optional control cost of information-theoretic MPPI
+(``MPPIConfig.control_cost``), weights them by ``softmax(-(cost - min) / lambda)`` and replaces the nominal
 by the weighted mean of the sampled sequences. :meth:`MPPI.command` plans, returns the plan's first
 control and shifts the plan by one step; a caller whose plans take longer than a control period shifts
 by the periods that passed instead (:meth:`MPPI.shift`), and may plan with fewer samples than K to meet
@@ -73,6 +74,14 @@ class MPPIConfig(BaseModel):
         lt=1,
         description="beta of AR(1) sampling noise along the horizon, 0 for white noise; the per-step "
         "standard deviation stays noise_sigma while consecutive controls of a sample correlate by beta",
+    )
+    control_cost: float = Field(
+        default=0.0,
+        ge=0,
+        description="gamma of information-theoretic MPPI's control cost (Williams et al., 2017): each "
+        "sample pays gamma * lambda * sum_t u_t^T Sigma^-1 eps_t for its perturbation eps_t (after "
+        "clamping) of the nominal u_t, Sigma = diag(noise_sigma^2); 0 leaves the term out (the default, "
+        "from Table III: reports/README.md)",
     )
     seed: int = Field(default=0, description="seed of the controller's own random generator")
     time_invariant_cost: bool = Field(
@@ -226,6 +235,13 @@ class MPPI:
             for f in futures:
                 f.result()
 
+        if self.config.control_cost > 0:
+            # eps after clamping: the perturbation the sample really applied; sample 0 pays nothing.
+            precision = self._sigma.to(dtype) ** -2
+            eps = controls - nominal
+            costs += (
+                self.config.control_cost * self.config.temperature * (nominal * precision * eps).sum((1, 2))
+            )
         if self.control_cost is not None:
             c = self.control_cost(controls, self._previous.to(dtype))
             if c.shape != (k,):

@@ -323,3 +323,23 @@ def test_a_slow_plan_keeps_its_committed_prefix_and_shifts_by_the_periods_passed
     second = controller.plan(torch.zeros(2), samples=16, committed=2)
     assert torch.equal(second[:2], first[3:5])
     assert controller.last is not None and controller.last.controls.shape[0] == 16
+
+
+def test_the_control_cost_is_gamma_lambda_u_sigma_inverse_eps_and_zero_for_the_nominal() -> None:
+    state = torch.zeros(2, dtype=torch.float64)
+    plain = MPPI(double_integrator, reach_cost, None, toy_config(temperature=0.5))
+    costed = MPPI(double_integrator, reach_cost, None, toy_config(temperature=0.5, control_cost=2.0))
+    for controller in (plain, costed):
+        controller.command(state)  # a non-zero nominal for the second plan
+        controller.plan(state)
+    first, second = plain.last, costed.last
+    assert first is not None and second is not None
+    torch.testing.assert_close(first.controls, second.controls)  # the same seed samples the same
+    nominal = second.controls[0]  # sample 0 is the nominal plan
+    assert nominal.abs().sum() > 0
+    eps = second.controls - nominal
+    expected = 2.0 * 0.5 * (nominal / 0.5**2 * eps).sum((1, 2))
+    torch.testing.assert_close(second.costs - first.costs, expected)
+    assert float(second.costs[0] - first.costs[0]) == 0.0
+    with pytest.raises(ValidationError):
+        toy_config(control_cost=-1.0)

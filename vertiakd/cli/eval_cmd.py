@@ -131,6 +131,9 @@ def navigation(
     explore_s: float = typer.Option(60.0, "--explore-s", help="s of exploration for the prior in each world"),
     samples: int = typer.Option(256, "--samples", help="MPPI samples K"),
     horizon: int = typer.Option(20, "--horizon", help="MPPI horizon T (steps of 0.1 s)"),
+    control_cost: float = typer.Option(
+        0.0, "--control-cost", min=0.0, help="gamma of MPPI's information-theoretic control cost (0: none)"
+    ),
     workers: int = MPPI_WORKERS,
     study: bool = typer.Option(
         True, "--study/--no-study", help="also the one-step model error with RLS on and off"
@@ -177,6 +180,7 @@ def navigation(
             explore_s=explore_s,
             samples=samples,
             horizon=horizon,
+            control_cost=control_cost,
             workers=workers,
             seed=seed,
             study=study,

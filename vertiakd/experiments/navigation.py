@@ -103,6 +103,7 @@ class NavigationSettings:
     explore_s: float = EXPLORE_S  # s of vehicle time explored for the prior in each world
     samples: int = 256  # MPPI K
     horizon: int = 20  # MPPI T (steps of 0.1 s)
+    control_cost: float = 0.0  # gamma of MPPI's information-theoretic control cost (client.mppi); 0: none
     workers: int = 1  # MPPI rollout threads (client.mppi); the in-process vehicle waits while MPPI plans
     start_offset_m: float = 0.3  # m, trial starts are moved sideways off the path by up to this
     start_yaw_rad: float = 0.1  # rad, and turned by up to this
@@ -148,7 +149,13 @@ class NavigationSettings:
     def navigation(
         self, path: ReferencePath, mppi_seed: int, mode: Mode = MODES["adapted"]
     ) -> NavigationConfig:
-        mppi = MPPIConfig(samples=self.samples, horizon=self.horizon, seed=mppi_seed, workers=self.workers)
+        mppi = MPPIConfig(
+            samples=self.samples,
+            horizon=self.horizon,
+            control_cost=self.control_cost,
+            seed=mppi_seed,
+            workers=self.workers,
+        )
         weight = mode.uncertainty_weight
         cost = NavigationCostConfig() if weight is None else NavigationCostConfig(uncertainty_weight=weight)
         return NavigationConfig(
@@ -616,7 +623,9 @@ def render_report(results: dict[str, Any]) -> str:
         f"`{s['path']}`, {results['path']['length_m']:.1f} m"
         + (", centred on the map" if s["path"] in NAMED_PATHS else "")
         + f". {s['trials']} trials per vehicle, world and mode; MPPI {s['samples']} samples, horizon "
-        f"{s['horizon']} steps. Each trial starts every mode from the same pose (the path start moved "
+        f"{s['horizon']} steps"
+        + (f", control cost gamma {s['control_cost']:g}" if s.get("control_cost") else "")
+        + ". Each trial starts every mode from the same pose (the path start moved "
         f"sideways by up to {s['start_offset_m']:g} m and turned by up to {s['start_yaw_rad']:g} rad) "
         "with the same MPPI seed. The prior of each world comes from "
         f"{s['explore_s']:g} s of the vehicle's exploration there, configuration given.",
