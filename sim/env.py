@@ -22,7 +22,15 @@ import mujoco
 import numpy as np
 
 from sim.terrain import World
-from sim.vehicle import FRONT, WHEELS, VehicleParams, build_model, default_config, rolling_torque
+from sim.vehicle import (
+    FRONT,
+    WHEELS,
+    VehicleParams,
+    build_model,
+    default_config,
+    rolling_torque,
+    wheel_offsets,
+)
 from vertiakd.config import CONTROL_DIM, DT, MAX_SPEED_MPS, MAX_STEER_RAD, PatchConfig, VehicleConfig
 from vertiakd.frames import quat_to_rpy, relative_motion, rpy_to_quat, state_vector, wrap_angle, yaw_rate
 from vertiakd.patches import crop_patches
@@ -123,7 +131,7 @@ class VehicleSim:
         p = self._params
         mujoco.mj_resetData(self.model, self.data)
         c, s = math.cos(yaw), math.sin(yaw)
-        corners = np.array([(fx * p.wheelbase / 2, fy * p.track / 2) for fx in (1, -1) for fy in (1, -1)])
+        corners = wheel_offsets(p)
         wx = x + c * corners[:, 0] - s * corners[:, 1]
         wy = y + s * corners[:, 0] + c * corners[:, 1]
         rest = float(self._surface.query(np.stack([wx, wy], axis=1))[:, 0].max())  # m, highest wheel rest

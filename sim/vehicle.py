@@ -153,6 +153,11 @@ def sprung_mass(vehicle: VehicleConfig, params: VehicleParams) -> float:
     return mass
 
 
+def wheel_offsets(params: VehicleParams) -> np.ndarray:
+    """(4, 2) body-frame (forward, left) positions of the wheel centres in m, :data:`WHEELS` order."""
+    return np.array([(fx * params.wheelbase / 2, fy * params.track / 2) for fx in (1, -1) for fy in (1, -1)])
+
+
 def rolling_torque(vehicle: VehicleConfig, params: VehicleParams) -> float:
     """N m of rolling resistance per wheel at the static load (a quarter of the total weight)."""
     return params.rolling_resistance * total_mass(vehicle, params) * GRAVITY / 4 * params.wheel_radius
@@ -203,10 +208,8 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
     zrange = max(float(world.elevation.max()) - zmin, 1e-3)  # m; MuJoCo needs a positive height scale
     length, width, height = p.chassis_size
     corners = {
-        "fl": (p.wheelbase / 2, p.track / 2, -p.wheel_drop),
-        "fr": (p.wheelbase / 2, -p.track / 2, -p.wheel_drop),
-        "rl": (-p.wheelbase / 2, p.track / 2, -p.wheel_drop),
-        "rr": (-p.wheelbase / 2, -p.track / 2, -p.wheel_drop),
+        name: (float(fx), float(fy), -p.wheel_drop)
+        for name, (fx, fy) in zip(WHEELS, wheel_offsets(p), strict=True)
     }
     bodies = "".join(_corner(name, corners[name], p, vehicle) for name in WHEELS)
     omega_0 = p.no_load_speed_factor * MAX_SPEED_MPS / p.wheel_radius  # rad/s, motor no-load speed

@@ -47,7 +47,7 @@ from matplotlib.colors import LogNorm
 
 from sim.collect import collect
 from sim.terrain import WheelSurface, WorldSpec, generate
-from sim.vehicle import SIMULATOR, VehicleParams, default_config
+from sim.vehicle import SIMULATOR, VehicleParams, default_config, wheel_offsets
 from vertiakd.config import DT, VehicleConfig
 from vertiakd.experiments.history import (
     COMPONENTS,
@@ -83,12 +83,8 @@ def terrain_regressors(surface: WheelSurface, params: VehicleParams | None = Non
     as the simulator blurs it, and the relief: the resting height ``AHEAD_M`` ahead of the centre over
     the wheels' mean, the front-minus-rear and the left-minus-right differences of the wheels' (m).
     ``surface``: the world's :class:`sim.terrain.WheelSurface` for the vehicle's wheels."""
-    p = params or default_config()
-    half_l, half_w = p.wheelbase / 2, p.track / 2
     # Vehicle-frame (x, y) of the wheels (sim.vehicle.WHEELS order) and of the point ahead.
-    points = np.array(
-        [(half_l, half_w), (half_l, -half_w), (-half_l, half_w), (-half_l, -half_w), (AHEAD_M, 0)]
-    )
+    points = np.vstack([wheel_offsets(params or default_config()), (AHEAD_M, 0.0)])
 
     def regressors(pose: np.ndarray) -> np.ndarray:
         c, s = np.cos(pose[:, 5:6]), np.sin(pose[:, 5:6])

@@ -71,11 +71,11 @@ def _float64(log: Log) -> tuple[np.ndarray, np.ndarray]:
     return log.x.astype(np.float64), log.u.astype(np.float64)
 
 
-def _history(log: Log, rows: np.ndarray, lags: int) -> History:
+def _history(log: Log, x: np.ndarray, u: np.ndarray, rows: np.ndarray, lags: int) -> History:
     """Per lag k = 1 .. ``lags`` of the rows t: speed, yaw rate and control of step t - k, and the lateral
     speed over the step from t - k to t - k + 1. The paper's state holds no lateral speed, and the
-    sideways slip of the step just taken is what tells a car sliding out of a turn from one gripping."""
-    x, u = _float64(log)
+    sideways slip of the step just taken is what tells a car sliding out of a turn from one gripping.
+    ``x`` (N, 8) and ``u`` (N, 2): the log's arrays in float64 (:func:`_float64`)."""
     return [
         (x[rows - k, _SPEED], increments(log, rows - k)[:, 1] / DT, x[rows - k, _YAW_RATE], u[rows - k])
         for k in range(1, lags + 1)
@@ -93,7 +93,7 @@ def features(log: Log, rows: np.ndarray, lags: int, terrain: PoseRegressors | No
         x[rows, _YAW_RATE],
         x[rows, _SPEED],
         u[rows],
-        _history(log, rows, lags),
+        _history(log, x, u, rows, lags),
     )
     if terrain is None:
         return F
@@ -215,7 +215,7 @@ def linear_rollout(
     terrain patch under it."""
     x, u = _float64(log)
     roll, pitch, w, v = (x[starts, c] for c in (_ROLL, _PITCH, _YAW_RATE, _SPEED))
-    history = _history(log, starts, lags)
+    history = _history(log, x, u, starts, lags)
     pose = torch.from_numpy(log.pose[starts].astype(np.float64))
     predicted = []
     with np.errstate(over="ignore", invalid="ignore"):  # a diverging rollout may overflow: _window_mse
