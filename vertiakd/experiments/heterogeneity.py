@@ -31,6 +31,7 @@ the twin's at most 1.05x.
 
 from __future__ import annotations
 
+import itertools
 import tempfile
 import time
 from collections.abc import Sequence
@@ -48,7 +49,7 @@ from matplotlib.colors import LogNorm
 from sim.collect import collect
 from sim.terrain import WheelSurface, WorldSpec, generate
 from sim.vehicle import SIMULATOR, VehicleParams, default_config, wheel_offsets
-from vertiakd.config import DT, VehicleConfig
+from vertiakd.config import CONFIG_FIELDS, DT, VehicleConfig
 from vertiakd.experiments.history import (
     COMPONENTS,
     LinearModel,
@@ -76,6 +77,9 @@ TWIN_TARGET = 1.05  # the twin's model at most this times the own 16-step error
 STEPS = ("1", str(HORIZON))  # keys of the error and ratio matrices
 AHEAD_M = 0.45  # m ahead of the vehicle centre where the relief regressor looks (a step at 4.5 m/s)
 SEPARATION_STEPS = 20  # first steps of every episode compared under the same commands (2 s)
+# Separation bins (rad/s of yaw rate) of the pairs' table: the twins sit near 1e-3, the quick fleet's
+# closest pair near 0.04.
+SEPARATION_BINS = (0.0, 0.05, 0.1, 0.2, float("inf"))
 
 
 def terrain_regressors(surface: WheelSurface, params: VehicleParams | None = None) -> PoseRegressors:
@@ -386,7 +390,63 @@ def cross_errors(
             "episodes": apart["episodes"].astype(int).tolist(),
         },
         "targets": _targets(roster, ratio, index, apart),
+        "pairs": pairs(roster, ratio, apart),
     }
+
+
+def pairs(
+    roster: Sequence[StudyVehicle], ratio: dict[str, np.ndarray], apart: dict[str, np.ndarray]
+) -> dict[str, Any]:
+    """What the nearest-vehicle target measures, over every ordered pair (model i, data j) of distinct
+    vehicles that are not twins: the 16-step ratio against the normalised configuration distance and
+    against the model-free yaw-rate separation (Spearman's rho of each), the configuration entry that
+    differs most, and the ratios per :data:`SEPARATION_BINS` bin with the share reaching
+    ``NEAREST_TARGET``. ``resolved_from`` is the smallest separation from which every pair reaches it
+    (None when the most separated pair does not): the simulator's difference a 10 Hz model resolves."""
+    from scipy.stats import spearmanr
+
+    steps = STEPS[1]
+    rows = []
+    for i, a in enumerate(roster):
+        for j, b in enumerate(roster):
+            if i == j or "twin" in (a.role, b.role):
+                continue
+            gap = np.abs(a.config.normalized() - b.config.normalized())
+            rows.append(
+                {
+                    "model": a.vehicle_id,
+                    "data": b.vehicle_id,
+                    "distance": round(a.config.distance(b.config), 4),
+                    "entry": CONFIG_FIELDS[int(np.argmax(gap))],
+                    "yaw_rate": round(float(apart["yaw_rate"][i, j]), 5),
+                    "ratio": round(float(ratio[steps][i, j]), 4),
+                }
+            )
+    doc: dict[str, Any] = {"rows": rows, "target": NEAREST_TARGET}
+    if len(rows) < 3:
+        return doc | {"spearman": None, "bins": [], "resolved_from": None}
+    r, d, s = (np.array([row[k] for row in rows]) for k in ("ratio", "distance", "yaw_rate"))
+    finite = np.isfinite(s)  # a pair whose commands never agreed has no separation
+    r, d, s = r[finite], d[finite], s[finite]
+    doc["spearman"] = {
+        # None where either side is constant: rho is undefined there
+        name: round(float(spearmanr(x, r).statistic), 3) if np.ptp(x) > 0 and np.ptp(r) > 0 else None
+        for name, x in (("distance", d), ("yaw_rate", s))
+    }
+    doc["bins"] = [
+        {
+            "yaw_rate": [lo, hi],
+            "pairs": int(inside.sum()),
+            "median_ratio": round(float(np.median(r[inside])), 3),
+            "reaching_target": round(float(np.mean(r[inside] >= NEAREST_TARGET)), 3),
+        }
+        for lo, hi in itertools.pairwise(SEPARATION_BINS)
+        if (inside := (s >= lo) & (s < hi)).any()
+    ]
+    failing = s[r < NEAREST_TARGET]
+    above = s[s > failing.max()] if len(failing) else s
+    doc["resolved_from"] = round(float(above.min()), 5) if len(above) else None
+    return doc
 
 
 def _targets(
@@ -495,18 +555,73 @@ def report(doc: dict[str, Any]) -> str:
             + f" | {apart['nearest']['yaw_rate']:.4f} / {apart['twin']['yaw_rate']:.4f} |"
         )
     lines += ["", f"All targets: **{'PASS' if doc['all_pass'] else 'FAIL'}**", ""]
-    return "\n".join(lines)
+    return "\n".join(lines + _pairs_report(doc["pairs"], steps))
+
+
+def _rho(value: float | None) -> str:
+    return "undefined (constant)" if value is None else f"{value:+.2f}"
+
+
+def _pairs_report(summary: dict[str, Any], steps: str) -> list[str]:
+    """The report's section on :func:`pairs`."""
+    if summary["spearman"] is None:
+        return []
+    target = summary["target"]
+    rows = summary["rows"]
+    resolved = summary["resolved_from"]
+    lines = [
+        f"## What the target measures: every pair of vehicles ({len(rows)} ordered pairs, no twins)",
+        "",
+        f"Spearman's rho of the {steps}-step ratio with the normalised configuration distance: "
+        f"{_rho(summary['spearman']['distance'])}; with the yaw-rate separation: "
+        f"{_rho(summary['spearman']['yaw_rate'])}. "
+        + (
+            f"Every pair whose trajectories part by at least {resolved:.3f} rad/s reaches {target}."
+            if resolved is not None
+            else f"Even the most separated pair stays below {target}."
+        ),
+        "",
+        f"| yaw-rate separation (rad/s) | pairs | median ratio | share >= {target} |",
+        "|---|---|---|---|",
+        *(
+            f"| {lo:g} - {hi:g} | {b['pairs']} | {b['median_ratio']:.2f} | {b['reaching_target']:.2f} |"
+            for b in summary["bins"]
+            for lo, hi in [b["yaw_rate"]]
+        ),
+        "",
+        f"| entry that differs most | pairs | median distance | median separation (rad/s) | median ratio | "
+        f"share >= {target} |",
+        "|---|---|---|---|---|---|",
+    ]
+    for entry in CONFIG_FIELDS:
+        group = [row for row in rows if row["entry"] == entry]
+        if group:
+            ratio = np.array([row["ratio"] for row in group])
+            lines.append(
+                f"| {entry} | {len(group)} | {np.median([row['distance'] for row in group]):.2f} | "
+                f"{np.nanmedian([row['yaw_rate'] for row in group]):.3f} | {np.median(ratio):.2f} | "
+                f"{np.mean(ratio >= target):.2f} |"
+            )
+    return [*lines, ""]
 
 
 def plot(doc: dict[str, Any], path: Path) -> None:
-    """Heat maps of the 1-step and 16-step ratio matrices, on a log scale centred on 1, annotated."""
+    """Heat maps of the 1-step and 16-step ratio matrices, on a log scale centred on 1, annotated; below
+    them every pair's 16-step ratio against its yaw-rate separation (:func:`pairs`)."""
     names = [vehicle_label(v) for v in doc["vehicles"]]
     matrices = {k: np.array(r) for k, r in doc["ratio"].items()}
     every = np.concatenate([m.ravel() for m in matrices.values()])
     bound = max(float(every.max()), 1 / float(every.min()), 1.1)  # symmetric about 1 on the log scale
     norm = LogNorm(vmin=1 / bound, vmax=bound)
     n = len(names)
-    fig, axes = plt.subplots(1, 2, figsize=(1.4 * n + 6.0, 0.6 * n + 3.0), layout="constrained")
+    fig, grid = plt.subplot_mosaic(
+        [list(matrices), ["pairs"] * len(matrices)],
+        figsize=(1.4 * n + 6.0, 0.6 * n + 7.0),
+        height_ratios=(0.6 * n + 3.0, 4.0),
+        layout="constrained",
+    )
+    axes = [grid[k] for k in matrices]
+    _plot_pairs(grid["pairs"], doc["pairs"])
     for ax, (steps, m) in zip(axes, matrices.items(), strict=True):
         image = ax.imshow(m, cmap="RdBu_r", norm=norm)
         for i in range(n):
@@ -526,3 +641,17 @@ def plot(doc: dict[str, Any], path: Path) -> None:
     bar.set_ticks(ticks, labels=[f"{t:.2f}" for t in ticks])
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _plot_pairs(ax: Any, summary: dict[str, Any]) -> None:
+    """Every pair's ratio against its separation, one colour per configuration entry that differs most."""
+    for entry in CONFIG_FIELDS:
+        group = [row for row in summary["rows"] if row["entry"] == entry]
+        if group:
+            ax.scatter([row["yaw_rate"] for row in group], [row["ratio"] for row in group], s=14, label=entry)
+    ax.axhline(summary["target"], color="k", lw=0.8, ls="--", label=f"target {summary['target']}")
+    ax.set_xscale("log")
+    ax.set_xlabel("yaw-rate separation under the same commands (rad/s, no model)")
+    ax.set_ylabel("16-step error / the data's own model's")
+    ax.set_title("every pair of vehicles (no twins), coloured by the entry that differs most", fontsize=10)
+    ax.legend(fontsize=8)
