@@ -1,4 +1,4 @@
-"""Alembic environment of the fleet registry. ``fleet_registry.repository.migrate`` hands in an open
+"""Alembic environment of the fleet registry. ``fleet_registry.engine.migrate`` hands in an open
 connection; run from the command line (``alembic revision --autogenerate -m ...`` in the repository
 root, configured by ``[tool.alembic]`` in pyproject.toml) it connects to ``$VERTIAKD_REGISTRY_URL``."""
 
@@ -16,7 +16,7 @@ def run() -> None:
     if connection is not None:
         _run(connection)
         return
-    from fleet_registry.repository import create_registry_engine
+    from fleet_registry.engine import create_registry_engine
 
     engine = create_registry_engine(defaults.registry_url())
     with engine.begin() as own:
