@@ -43,7 +43,7 @@ from sim.terrain import WorldSpec
 from vertiakd.api import PriorResponse
 from vertiakd.bundle import Bundle, BundleError
 from vertiakd.config import VehicleConfig
-from vertiakd.experiments.navigation import plot_executed_paths
+from vertiakd.experiments.path_plot import plot_executed_paths
 from vertiakd.experiments.processes import VERTIAKD, child_process, free_port, vehicle_process, wait_listening
 from vertiakd.logs import read_log
 

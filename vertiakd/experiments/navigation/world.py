@@ -1,0 +1,195 @@
+"""One vehicle in one world: explore, compute the prior, run every trial in every mode, and record the
+trials and Table III's cells of each mode."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+
+from client.costs import ReferencePath
+from client.explore import explore
+from client.vehicle_client import NavigationResult, Navigator
+from sim.collect import job_seed
+from sim.inprocess import InProcessLink
+from sim.terrain import World
+from vertiakd.config import VehicleConfig
+from vertiakd.experiments.navigation.settings import NavigationSettings, TrialPlan
+from vertiakd.experiments.navigation.study import one_step_study
+from vertiakd.logs import write_log
+from vertiakd.prior import PriorEngine
+
+
+@dataclass
+class Trial:
+    """One trial of one mode: its plan, the Navigator's result and its online one-step errors."""
+
+    plan: TrialPlan
+    mode: str
+    result: NavigationResult
+    online_errors: np.ndarray  # (n,) m, OnlineAdaptation.errors: one per transition of result.log
+    log_file: str | None  # relative to the output folder
+
+
+@dataclass
+class WorldRun:
+    """One vehicle in one world: ``record`` (JSON) and the arrays behind the plots."""
+
+    record: dict[str, Any]
+    paths: dict[str, list[np.ndarray]]  # mode -> per trial, (N, 2) executed x, y (m)
+    outcomes: dict[str, list[bool]]  # mode -> per trial, success
+
+
+def _stats(values: Sequence[float]) -> dict[str, float] | None:
+    """Mean and (population) std, None without values."""
+    if not values:
+        return None
+    a = np.asarray(values, dtype=np.float64)
+    return {"mean": float(a.mean()), "std": float(a.std())}
+
+
+def mode_metrics(trials: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Table III's cells for one mode: traversal time and Hausdorff distance over the successful trials,
+    roll and pitch (mean |angle| of each trial, deg) over all trials."""
+    ok = [t for t in trials if t["success"]]
+    control = [t["summary"]["control"] for t in trials]
+    return {
+        "trials": len(trials),
+        "successes": len(ok),
+        "success_rate": len(ok) / len(trials),
+        "time_s": _stats([t["time_s"] for t in ok]),
+        "hausdorff_m": _stats([t["hausdorff_m"] for t in ok]),
+        "roll_deg": _stats([t["roll_deg"] for t in trials]),
+        "pitch_deg": _stats([t["pitch_deg"] for t in trials]),
+        "ends": dict(Counter(t["end"] for t in trials)),
+        "control": {
+            "steps": sum(c["steps"] for c in control),
+            "steps_over_dt": sum(c["steps_over_dt"] for c in control),
+            "step_ms_p50": _stats([c["step_ms"]["p50"] for c in control if c["step_ms"]]),
+        },
+    }
+
+
+def _trial_record(t: Trial) -> dict[str, Any]:
+    s = t.result.summary
+    return {
+        "trial": t.plan.trial,
+        "mode": t.mode,
+        "start": list(t.plan.start),
+        "start_pose": t.result.poses[0].tolist(),  # the first state received after the reset
+        "mppi_seed": t.plan.mppi_seed,
+        "success": t.result.success,
+        "end": t.result.end,
+        "time_s": s["time_s"],
+        "hausdorff_m": s["path"]["hausdorff_m"],
+        "roll_deg": s["roll_deg"]["mean_abs"],
+        "pitch_deg": s["pitch_deg"]["mean_abs"],
+        "log": t.log_file,
+        "summary": s,
+    }
+
+
+def navigate_world(
+    engine: PriorEngine,
+    vehicle_id: str,
+    config: VehicleConfig,
+    role: str,
+    world: World,
+    path: ReferencePath,
+    plans: Sequence[TrialPlan],
+    settings: NavigationSettings,
+    out: Path,
+    progress: Progress | None = None,
+    task: Any = None,
+) -> WorldRun:
+    """Explore, prior, then every trial in every mode, for one vehicle in one world; logs under
+    ``out/logs/<vehicle>/<world>/``."""
+    models = engine.models
+    modes = settings.modes()
+    quiet = Console(quiet=True)  # the progress bar speaks for the runs
+    world_id = world.spec.world_id
+    logs = out / "logs" / vehicle_id / world_id
+
+    def status(what: str) -> None:
+        if progress is not None and task is not None:
+            progress.update(task, description=f"{vehicle_id} {world_id} ({role}): {what}")
+
+    seconds: dict[str, float] = {}
+    began = time.perf_counter()
+    status("exploring")
+    patch = models.preset.patch
+    link = InProcessLink.simulate(config, world, vehicle_id, patch, console=quiet)
+    explored = explore(
+        link,
+        patch,
+        settings.explore_s,
+        seed=job_seed(settings.seed, vehicle_id, world_id),
+        world_id=world_id,
+        vehicle_config=config,
+        console=quiet,
+    )
+    write_log(logs / "explore.npz", explored)
+    seconds["explore"] = round(time.perf_counter() - began, 2)
+    status("prior")
+    began = time.perf_counter()
+    prior = engine.prior(explored, config)
+    seconds["prior"] = round(time.perf_counter() - began, 2)
+
+    began = time.perf_counter()
+    trials: list[Trial] = []
+    for plan in plans:
+        for mode, spec in modes.items():
+            status(f"{mode} trial {plan.trial + 1}/{settings.trials}")
+            navigator = Navigator(
+                link,
+                models,
+                prior.alpha_prior,
+                adapt=spec.adapt,
+                config=settings.navigation(path, plan.mppi_seed, spec),
+                console=quiet,
+            )
+            result = navigator.run(path, start=plan.start, world_id=world_id)
+            log_file = None
+            if result.log is not None:
+                name = logs / f"{mode}-{plan.trial}.npz"
+                log_file = str(write_log(name, result.log).relative_to(out))
+            errors = np.asarray(navigator.adaptation.errors)
+            trials.append(Trial(plan, mode, result, errors, log_file))
+            if progress is not None and task is not None:
+                progress.advance(task)
+    seconds["trials"] = round(time.perf_counter() - began, 2)
+
+    records = [_trial_record(t) for t in trials]
+    record: dict[str, Any] = {
+        "role": role,
+        "world_id": world_id,
+        "exploration": {
+            "transitions": len(explored),
+            "episodes": len(np.unique(explored.episode)),
+            "log": str((logs / "explore.npz").relative_to(out)),
+        },
+        "prior": prior.record(),
+        "modes": {
+            mode: {"metrics": mode_metrics([r for r in records if r["mode"] == mode])} for mode in modes
+        },
+        "trials": records,
+        "wall_s": seconds,
+    }
+    run = WorldRun(
+        record,
+        paths={m: [t.result.poses[:, :2] for t in trials if t.mode == m] for m in modes},
+        outcomes={m: [t.result.success for t in trials if t.mode == m] for m in modes},
+    )
+    if settings.study:
+        status("one-step study")
+        began = time.perf_counter()
+        record["study"] = one_step_study(models, prior.alpha_prior, trials, settings.study_bin_s)
+        seconds["study"] = round(time.perf_counter() - began, 2)
+    return run
