@@ -20,7 +20,6 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -31,8 +30,9 @@ from vertiakd.config import DT, PatchConfig
 from vertiakd.frames import relative_motion
 from vertiakd.function_encoder import TerrainConditionedBasis, combine, increment_targets, with_history
 from vertiakd.library import TrainedModels
-from vertiakd.logs import Log, LogMeta, make_log
+from vertiakd.logs import Log, LogMeta
 from vertiakd.patches import GridMap, crop_patches
+from vertiakd.recording import Transition, transitions_log
 from vertiakd.rls import RLS
 from vertiakd.wire import LocalMapMsg, StateMsg
 
@@ -54,20 +54,6 @@ def _newest_input(xs: Sequence[np.ndarray], history: int) -> torch.Tensor:
     """The state input (8 + 2H,) float32 of the last of consecutive states x (8,) of one episode."""
     x = torch.from_numpy(np.stack(xs).astype(np.float32))
     return with_history(x, torch.zeros(len(xs), dtype=torch.long), history)[-1]
-
-
-@dataclass(frozen=True)
-class Transition:
-    """One step of the state contract with its terrain patches (see :mod:`vertiakd.logs`)."""
-
-    x: np.ndarray  # (8,) x_t
-    u: np.ndarray  # (2,) u_t applied during the step, normalised
-    x_next: np.ndarray  # (6,) x_{t+1} in the body frame of t (m, rad)
-    pose: np.ndarray  # (6,) world pose at t (m, rad)
-    elev_patch: np.ndarray  # (S, S) float32 m, relative to the ground under the vehicle at t
-    rgb_patch: np.ndarray  # (S, S, 3) uint8
-    episode: int  # log episode
-    t: float  # s, vehicle time of state t
 
 
 class TransitionRecorder:
@@ -126,24 +112,13 @@ class TransitionRecorder:
 
     def log(self, meta: LogMeta) -> Log:
         """Every transition so far as a log (``meta`` gives the world, vehicle and source)."""
-        rows = self.transitions
-        if not rows:
+        if not self.transitions:
             raise ValueError("no transitions recorded: the vehicle streamed no consecutive states")
-        s = self.patch.size
-
-        def stack(name: str) -> np.ndarray:
-            return np.stack([getattr(r, name) for r in rows])
-
-        return make_log(
-            meta.model_copy(update={"patch_size": s, "patch_resolution": self.patch.resolution}),
-            x=stack("x"),
-            u=stack("u"),
-            x_next=stack("x_next"),
-            pose=stack("pose"),
-            elev_patch=stack("elev_patch"),
-            rgb_patch=stack("rgb_patch"),
-            episode=np.array([r.episode for r in rows], dtype=np.int32),
-            t=np.array([r.t for r in rows], dtype=np.float32),
+        return transitions_log(
+            meta.model_copy(
+                update={"patch_size": self.patch.size, "patch_resolution": self.patch.resolution}
+            ),
+            self.transitions,
         )
 
 

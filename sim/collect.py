@@ -42,7 +42,8 @@ from vertiakd.dataset import (
 )
 from vertiakd.exploration import SinusoidalExploration, steer_home
 from vertiakd.frames import relative_motion
-from vertiakd.logs import Log, LogMeta, make_log, write_log
+from vertiakd.logs import Log, LogMeta, write_log
+from vertiakd.recording import Transition, transitions_log
 
 EDGE_MARGIN_M = 3.0  # the exploration guard steers home this close to the map edge
 START_RADIUS_M = 4.0  # start poses are drawn within this radius of the map centre
@@ -98,19 +99,19 @@ def record(
     half = world.spec.size_m / 2
     target = round(job.minutes * 60 / DT)
     stuck_steps = round(STUCK.window_s / DT)
-    rows: dict[str, list[Any]] = {k: [] for k in ("x", "u", "x_next", "pose", "elev", "rgb", "episode", "t")}
+    rows: list[Transition] = []
     ends: dict[str, str] = {}
     episode = 0
-    while len(rows["x"]) < target:
+    while len(rows) < target:
         r, a = START_RADIUS_M * math.sqrt(rng.uniform()), rng.uniform(0, 2 * math.pi)
         sim.reset(x=r * math.cos(a), y=r * math.sin(a), yaw=float(rng.uniform(-math.pi, math.pi)))
         signal = SinusoidalExploration.sample(rng)
-        ep_rows: dict[str, list[Any]] = {k: [] for k in rows}
+        ep_rows: list[Transition] = []
         planar: list[np.ndarray] = []
         commanded: list[float] = []
         reason = "time_limit"
         for k in range(round(job.episode_seconds / DT)):
-            if len(rows["x"]) + len(ep_rows["x"]) >= target:
+            if len(rows) + len(ep_rows) >= target:
                 reason = "collection_complete"
                 break
             t = k * DT
@@ -123,12 +124,7 @@ def record(
                 reason = "rollover"
                 break
             pose_next = sim.pose()
-            for key, value in zip(
-                ("x", "u", "x_next", "pose", "elev", "rgb", "t"),
-                (x, u, relative_motion(pose, pose_next), pose, elev, rgb, t),
-                strict=True,
-            ):
-                ep_rows[key].append(value)
+            ep_rows.append(Transition(x, u, relative_motion(pose, pose_next), pose, elev, rgb, episode, t))
             planar.append(pose_next[:2])
             commanded.append(float(u[1]) * MAX_SPEED_MPS)
             if not world.contains(pose_next[0], pose_next[1], margin=0.5):
@@ -139,13 +135,11 @@ def record(
                 if STUCK.is_stuck(moved, float(np.mean(commanded[-stuck_steps:]))):
                     reason = "stuck"
                     break
-        n = len(ep_rows["x"])
+        n = len(ep_rows)
         # The last episode is kept however short: dropping it would leave the same few rows to collect,
         # and every later episode would stop at that count and be dropped too (a loop without end).
         if n >= MIN_EPISODE_STEPS or reason == "collection_complete":
-            ep_rows["episode"] = [episode] * n
-            for key in rows:
-                rows[key].extend(ep_rows[key])
+            rows.extend(ep_rows)
             ends[str(episode)] = reason
             episode += 1
             if on_step is not None:
@@ -161,17 +155,7 @@ def record(
         episode_end=ends,
         extra={"seed": job.seed, "world_spec": world.spec.model_dump(mode="json")},
     )
-    return make_log(
-        meta,
-        x=np.asarray(rows["x"]),
-        u=np.asarray(rows["u"]),
-        x_next=np.asarray(rows["x_next"]),
-        pose=np.asarray(rows["pose"]),
-        elev_patch=np.asarray(rows["elev"]),
-        rgb_patch=np.asarray(rows["rgb"]),
-        episode=np.asarray(rows["episode"]),
-        t=np.asarray(rows["t"]),
-    )
+    return transitions_log(meta, rows)
 
 
 def run_job(job: CollectJob, patch: PatchConfig, out: Path, progress: Any = None) -> LogEntry:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from client.adapt import OnlineAdaptation, Transition, TransitionRecorder, state_input
+from client.adapt import OnlineAdaptation, TransitionRecorder, state_input
 from tests.client.test_dynamics import (
     PATCH,
     models,
@@ -17,6 +17,7 @@ from vertiakd.frames import relative_motion
 from vertiakd.function_encoder import increment_targets, with_history
 from vertiakd.logs import LogMeta, log_bytes, read_log
 from vertiakd.patches import crop_patches
+from vertiakd.recording import Transition
 from vertiakd.rls import RLS
 from vertiakd.wire import LocalMapMsg, StateMsg
 
