@@ -49,6 +49,7 @@ from sim.collect import collect
 from sim.terrain import WheelSurface, WorldSpec, generate
 from sim.vehicle import SIMULATOR, VehicleParams, default_config, wheel_offsets
 from vertiakd.config import DT, VehicleConfig
+from vertiakd.experiments.common import nearest_training_vehicle
 from vertiakd.experiments.history import (
     COMPONENTS,
     LinearModel,
@@ -63,7 +64,6 @@ from vertiakd.experiments.history import (
     rollout_starts,
     usable_rows,
 )
-from vertiakd.experiments.prediction import nearest_training_vehicle
 from vertiakd.logs import Log, read_log
 
 PAPER_NOVEL = tuple(VehicleConfig.parse(v) for v in ("0.6,0.75,1.2", "1.6,0.8,1.6", "0.6,0.7,0.8"))

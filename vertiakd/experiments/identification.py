@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from vertiakd.experiments.prediction import MODES, trajectory_logs
+from vertiakd.experiments.common import MODES, trajectory_logs
 from vertiakd.logs import Log
 from vertiakd.prior import PriorEngine
 

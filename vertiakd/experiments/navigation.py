@@ -60,7 +60,7 @@ from sim.terrain import World, WorldSpec, generate
 from vertiakd.bundle import Bundle
 from vertiakd.config import DT, VehicleConfig
 from vertiakd.experiments import write_report
-from vertiakd.experiments.prediction import OneStep
+from vertiakd.experiments.common import OneStep
 from vertiakd.experiments.worlds import require_this_simulator, trained_on, training_worlds, unseen_world
 from vertiakd.function_encoder import ridge_coefficients
 from vertiakd.library import TrainedModels

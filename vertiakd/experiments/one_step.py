@@ -49,11 +49,10 @@ from torch import Tensor, nn
 from vertiakd.bundle import Bundle
 from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, VehicleConfig
 from vertiakd.dataset import read_manifest
+from vertiakd.experiments.common import OneStep, paired_difference
 from vertiakd.experiments.prediction import (
-    OneStep,
     PredictionSettings,
     PreparedVehicle,
-    paired_difference,
     prepare_vehicle,
     shorter_horizons,
 )
@@ -285,7 +284,7 @@ def zero_increment(x: Tensor, u: Tensor, elev: Tensor, sem: Tensor) -> Tensor:
 
 def one_step_r2(model: IncrementModel, windows: TrajectorySegments, batch: int = 4096) -> list[float]:
     """(6,) teacher-forced one-step R^2 of each increment component on every transition of ``windows``,
-    by Table I's formula (:class:`vertiakd.experiments.prediction.OneStep`)."""
+    by Table I's formula (:class:`vertiakd.experiments.common.OneStep`)."""
     x, u = windows.x.flatten(0, 1), windows.u.flatten(0, 1)
     elev, sem = windows.elev.flatten(0, 1), windows.sem.flatten(0, 1)
     with torch.no_grad():

@@ -40,8 +40,8 @@ import torch
 from vertiakd.config import RLSConfig, VehicleConfig
 from vertiakd.dataset import Dataset
 from vertiakd.descriptors import retain_top, swd_weights
+from vertiakd.experiments.common import MODES, OneStep, trajectory_logs
 from vertiakd.experiments.identification import descriptor_owners
-from vertiakd.experiments.prediction import MODES, OneStep, trajectory_logs
 from vertiakd.fe_training import TrajectorySegments, prediction_errors
 from vertiakd.function_encoder import TerrainConditionedBasis, alpha_prior, ridge_coefficients
 from vertiakd.logs import Log

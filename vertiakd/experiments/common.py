@@ -1,0 +1,94 @@
+"""Helpers several experiments share: the prior's two modes, the training fleet's configurations and
+a novel vehicle's nearest one, trajectories cut out of logs, a basis's teacher-forced one-step fit, and
+the paired bootstrap of two models scored on the same windows.
+
+They began in Table I (:mod:`vertiakd.experiments.prediction`), which re-exports them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from vertiakd.bundle import Bundle
+from vertiakd.config import VehicleConfig
+from vertiakd.fe_training import TrajectorySegments
+from vertiakd.function_encoder import TerrainConditionedBasis, combine, increment_targets
+from vertiakd.logs import Log
+
+MODES = {"c": "config given", "u": "no config"}
+
+
+def training_vehicles(bundle: Bundle) -> dict[str, VehicleConfig]:
+    """Training fleet configurations by vehicle id, from the bundle's provenance labels ``[m, f, s]``."""
+    labels = bundle.manifest.provenance.get("vehicles", {})
+    return {vid: VehicleConfig.parse(label.strip("[]")) for vid, label in labels.items()}
+
+
+def nearest_training_vehicle(config: VehicleConfig, fleet: dict[str, VehicleConfig]) -> dict[str, Any]:
+    """The training vehicle closest in the normalised configuration space; refuses an identical one."""
+    if not fleet:
+        return {}
+    dist = {vid: config.distance(c) for vid, c in fleet.items()}
+    vid = min(dist, key=dist.__getitem__)
+    if dist[vid] < 1e-9:
+        raise ValueError(
+            f"novel vehicle {config.label()} equals training vehicle {vid}: it would not test transfer"
+        )
+    return {"vehicle": vid, "config": fleet[vid].label(), "normalized_distance": dist[vid]}
+
+
+def trajectory_logs(logs: Sequence[Log], starts: np.ndarray, length: int) -> list[Log]:
+    """Trajectories of ``length`` rows from global ``starts``, as one log per source log that holds any;
+    each trajectory is its own episode, so that no embedding window straddles two of them."""
+    offsets = np.cumsum([0, *(len(log) for log in logs)])
+    out = []
+    for i, log in enumerate(logs):
+        local = np.sort(starts[(starts >= offsets[i]) & (starts < offsets[i + 1])]) - offsets[i]
+        if len(local):
+            picked = log.select((local[:, None] + np.arange(length)).reshape(-1))
+            out.append(replace(picked, episode=np.repeat(np.arange(len(local), dtype=np.int32), length)))
+    return out
+
+
+@dataclass(frozen=True)
+class OneStep:
+    """Teacher-forced one-step outputs of a basis on every transition of some windows: does it fit at all?"""
+
+    G: torch.Tensor  # (n, 6, K_b) basis outputs at the true states
+    y: torch.Tensor  # (n, 6) true increments x_{t+1} - s0 (m, rad)
+
+    @classmethod
+    def of(cls, basis: TerrainConditionedBasis, windows: TrajectorySegments) -> OneStep:
+        x = windows.x.flatten(0, 1)
+        with torch.no_grad():
+            G = basis(x, windows.u.flatten(0, 1), windows.elev.flatten(0, 1), windows.sem.flatten(0, 1))
+        return cls(G, increment_targets(x, windows.x_next.flatten(0, 1)))
+
+    def r2(self, alpha: torch.Tensor) -> list[float]:
+        """(6,) 1 - MSE / variance of each increment component under ``alpha`` (K_b,)."""
+        residual = self.G @ alpha.to(self.G) - self.y
+        return (1 - residual.square().mean(0) / self.y.var(0)).tolist()
+
+    def position_errors(self, alpha: torch.Tensor) -> np.ndarray:
+        """(n,) m, |[dx, dy, dz] predicted - true| of each transition under ``alpha`` (K_b,): the error
+        :class:`client.adapt.OnlineAdaptation` tracks."""
+        return (combine(self.G, alpha) - self.y)[:, :3].norm(dim=1).numpy()
+
+
+def paired_difference(a: np.ndarray, b: np.ndarray, seed: int, resamples: int = 2000) -> dict[str, float]:
+    """Mean of a - b over paired samples (W,) with a 95% percentile-bootstrap interval (seeded).
+
+    Both models are scored on the same held-out windows, so their difference is far less noisy than
+    either mean: the interval says whether a gain of a few percent is more than window-to-window noise.
+    """
+    if a.shape != b.shape or a.ndim != 1 or a.size < 2:
+        raise ValueError(f"paired samples must be two (W,) arrays with W >= 2, got {a.shape} and {b.shape}")
+    diff = a - b
+    idx = np.random.default_rng(seed).integers(0, diff.size, size=(resamples, diff.size))
+    lo, hi = np.percentile(diff[idx].mean(axis=1), [2.5, 97.5])
+    return {"mean": float(diff.mean()), "ci95_low": float(lo), "ci95_high": float(hi)}
