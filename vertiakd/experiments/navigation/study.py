@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from vertiakd.experiments.prediction import OneStep
+from vertiakd.experiments.common import OneStep
 from vertiakd.function_encoder import ridge_coefficients
 from vertiakd.library import TrainedModels
 from vertiakd.logs import Log

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from vertiakd.config import DT, NEXT_STATE_DIM
-from vertiakd.experiments.prediction import OneStep
+from vertiakd.experiments.common import OneStep
 from vertiakd.fe_training import PredictionErrors, TrajectorySegments, pose_errors
 from vertiakd.frames import compose, wrap_angle
 from vertiakd.function_encoder import (
@@ -106,7 +106,7 @@ def zero_increment(x: Tensor, u: Tensor, elev: Tensor, sem: Tensor) -> Tensor:
 
 def one_step_r2(model: IncrementModel, windows: TrajectorySegments, batch: int = 4096) -> list[float]:
     """(6,) teacher-forced one-step R^2 of each increment component on every transition of ``windows``,
-    by Table I's formula (:class:`vertiakd.experiments.prediction.OneStep`)."""
+    by Table I's formula (:class:`vertiakd.experiments.common.OneStep`)."""
     x, u = windows.x.flatten(0, 1), windows.u.flatten(0, 1)
     elev, sem = windows.elev.flatten(0, 1), windows.sem.flatten(0, 1)
     with torch.no_grad():

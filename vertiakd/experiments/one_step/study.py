@@ -16,13 +16,13 @@ import torch
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.dataset import read_manifest
+from vertiakd.experiments.common import paired_difference
 from vertiakd.experiments.one_step.scoring import one_step_r2, window_errors, zero_increment
 from vertiakd.experiments.one_step.settings import OneStepSettings
 from vertiakd.experiments.one_step.training import train_one_step, validation_split
 from vertiakd.experiments.prediction import (
     PredictionSettings,
     PreparedVehicle,
-    paired_difference,
     prepare_vehicle,
     shorter_horizons,
 )
