@@ -1,10 +1,12 @@
-"""Fixtures for tests that talk to a live fleet server over real HTTP (tests/server, tests/client):
-uvicorn on a free 127.0.0.1 port in a background thread, over a SQLite registry under tmp_path with
-one API key per role and, unless asked otherwise, an active library. Loaded by the root conftest.py."""
+"""Fixtures for tests that talk to a live fleet server over HTTP (tests/server, tests/client): the app
+in this process (:func:`in_process`) or, where the socket is the point, uvicorn on a free 127.0.0.1
+port in a background thread (:class:`LocalServer`), over a SQLite registry under tmp_path with one API
+key per role and, unless asked otherwise, an active library. Loaded by the root conftest.py."""
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import signal
@@ -13,12 +15,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import AsyncIterator, Callable, Iterator
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import anyio.from_thread
 import httpx
 import numpy as np
 import pytest
@@ -107,21 +110,88 @@ class LocalServer:
         self._sock.close()
 
 
+class InProcessTransport(httpx.BaseTransport):
+    """A sync httpx transport that hands each request to the app in this process, from any thread:
+    ``httpx.ASGITransport`` run on the event loop of an anyio blocking portal (whose ``call`` is
+    thread-safe). :func:`in_process` makes one and runs the app's lifespan around it.
+
+    Why: most server tests are about the app, not the socket, and uvicorn on a loopback port costs each
+    test a server start and stop and each request a TCP round trip. Starlette's ``TestClient`` would do
+    this, but starlette 1.11 deprecates it with httpx (it wants the httpx2 package). Tests that need the
+    socket (a URL for the SDK, the CLI or another process; connections; a body chunked over the wire;
+    concurrent load; timeouts) run :class:`LocalServer` instead (``make_fleet(socket=True)``)."""
+
+    def __init__(self, portal: anyio.from_thread.BlockingPortal, app: Any, lifespan_state: dict[str, Any]):
+        self._portal = portal
+        self._app = app
+        self._lifespan_state = lifespan_state
+        # A real server answers an app's exception with 500; the ASGI transport would re-raise it.
+        self._asgi = httpx.ASGITransport(self._with_state, raise_app_exceptions=False)
+
+    async def _with_state(self, scope: Any, receive: Any, send: Any) -> None:
+        # As a real server does, each request gets a copy of the state the lifespan yielded.
+        await self._app({**scope, "state": dict(self._lifespan_state)}, receive, send)
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        return self._portal.call(self._handle, request)
+
+    async def _handle(self, request: httpx.Request) -> httpx.Response:
+        if not isinstance(request.stream, httpx.AsyncByteStream):  # a body from a sync iterator
+            request = httpx.Request(
+                request.method, request.url, headers=request.headers, stream=_AsyncBody(request.stream)
+            )
+        response = await self._asgi.handle_async_request(request)
+        # The ASGI transport's body is async only: read it here, raw (the client decodes it).
+        body = b"".join([chunk async for chunk in response.aiter_raw()])
+        return httpx.Response(response.status_code, headers=response.headers, stream=httpx.ByteStream(body))
+
+
+class _AsyncBody(httpx.AsyncByteStream):
+    def __init__(self, stream: httpx.SyncByteStream):
+        self._stream = stream
+
+    async def __aiter__(self) -> AsyncIterator[bytes]:
+        for chunk in self._stream:
+            yield chunk
+
+
+@contextmanager
+def in_process(app: Any) -> Iterator[InProcessTransport]:
+    """A transport to ``app`` in this process, its lifespan started on entry and shut down on exit."""
+    with anyio.from_thread.start_blocking_portal() as portal:
+        with portal.wrap_async_context_manager(app.router.lifespan_context(app)) as state:
+            yield InProcessTransport(portal, app, state or {})
+
+
 @dataclass
 class Fleet:
     """A running server and direct access to its registry (for set-up and for checking effects)."""
 
-    url: str
+    base_url: str
+    transport: httpx.BaseTransport | None  # to the app in process; None: over the socket at base_url
     registry: Any
     settings: Any
     keys: dict[str, str]  # role -> token: admin, operator, vehicle, both, revoked
     key_ids: dict[str, str]
     bundles: list[Path] = field(default_factory=list)  # the libraries; the first is active by default
 
+    @property
+    def url(self) -> str:
+        """The server's address, for code under test that connects by itself (the SDK, the CLI, another
+        process): only a fleet made with ``socket=True`` has one."""
+        if self.transport is not None:
+            raise RuntimeError("this fleet runs in process, with no address: use make_fleet(socket=True)")
+        return self.base_url
+
     def client(self, role: str | None = "vehicle", headers: dict[str, str] | None = None) -> httpx.Client:
         """An HTTP client sending the key of ``role`` (none for None), and ``headers``."""
         sent = {} if role is None else {"X-API-Key": self.keys[role]}
-        return httpx.Client(base_url=self.url, headers={**sent, **(headers or {})}, timeout=30)
+        return httpx.Client(
+            base_url=self.base_url,
+            transport=self.transport,
+            headers={**sent, **(headers or {})},
+            timeout=30,
+        )
 
     @property
     def active_version(self) -> str | None:
@@ -138,16 +208,20 @@ def libraries(tiny_library: tuple[Path, Path], tmp_path_factory: pytest.TempPath
 
 @pytest.fixture
 def make_fleet(tmp_path: Path, libraries: list[Path]) -> Iterator[Callable[..., Fleet]]:
-    """``make_fleet(active=True, library=None, **settings)``: a live server; ``library`` (default: the
-    first of ``libraries``) is published and active unless not ``active``."""
+    """``make_fleet(active=True, library=None, socket=False, **settings)``: a live server, in process
+    unless ``socket`` (then uvicorn on loopback, with a ``url``); ``library`` (default: the first of
+    ``libraries``) is published and active unless not ``active``."""
     from fleet_registry import open_registry
     from server.app import create_app
     from server.settings import Settings
 
-    stack: list[tuple[LocalServer, Any]] = []
+    numbers = itertools.count()
+    stack = ExitStack()  # each server stops before its registry closes, the last made first
 
-    def make(*, active: bool = True, library: Path | None = None, **overrides: Any) -> Fleet:
-        root = tmp_path / f"fleet{len(stack)}"
+    def make(
+        *, active: bool = True, library: Path | None = None, socket: bool = False, **overrides: Any
+    ) -> Fleet:
+        root = tmp_path / f"fleet{next(numbers)}"
         values: dict[str, Any] = dict(
             registry_url=f"sqlite:///{root}/registry.db",
             artifact_dir=root / "artifacts",
@@ -156,7 +230,7 @@ def make_fleet(tmp_path: Path, libraries: list[Path]) -> Iterator[Callable[..., 
         )
         values.update(overrides)
         settings = Settings(**values)
-        registry = open_registry(settings.registry_url, settings.artifact_dir)
+        registry = stack.enter_context(open_registry(settings.registry_url, settings.artifact_dir))
         keys, ids = {}, {}
         for role, scopes in {
             "admin": ["admin"],
@@ -169,19 +243,20 @@ def make_fleet(tmp_path: Path, libraries: list[Path]) -> Iterator[Callable[..., 
         registry.revoke_api_key(ids["revoked"])
         if active:
             registry.publish_library(library or libraries[0], activate=True)
-        server = LocalServer(create_app(settings)).__enter__()
-        stack.append((server, registry))
-        return Fleet(server.url, registry, settings, keys, ids, libraries)
+        app = create_app(settings)
+        if socket:
+            url, transport = stack.enter_context(LocalServer(app)).url, None
+        else:
+            url, transport = "http://testserver", stack.enter_context(in_process(app))
+        return Fleet(url, transport, registry, settings, keys, ids, libraries)
 
-    yield make
-    for server, registry in reversed(stack):
-        server.__exit__()
-        registry.close()
+    with stack:
+        yield make
 
 
 @pytest.fixture
 def fleet(make_fleet: Callable[..., Fleet]) -> Fleet:
-    """A live server with an active library."""
+    """A live server in process with an active library."""
     return make_fleet()
 
 

@@ -1,5 +1,5 @@
-"""The SDK against a live server over real HTTP: every method, typed errors, the bundle cache and
-retries on connection errors only."""
+"""The SDK against a live server over real HTTP (a socket: the SDK connects by URL): every method, typed
+errors, the bundle cache and retries on connection errors only."""
 
 import threading
 
@@ -20,7 +20,8 @@ from vertiakd.logs import log_bytes, write_log
 pytestmark = pytest.mark.slow
 
 
-def test_every_method_returns_the_typed_models(fleet, tmp_path):
+def test_every_method_returns_the_typed_models(make_fleet, tmp_path):
+    fleet = make_fleet(socket=True)
     new = Bundle.open(fleet.bundles[1]).version
     config = VehicleConfig.parse("1.1,0.75,1.3")
     with FleetClient(fleet.url, fleet.keys["both"]) as sdk:
@@ -52,7 +53,8 @@ def test_every_method_returns_the_typed_models(fleet, tmp_path):
         assert sdk.descriptors(new).descriptors == Bundle.open(fleet.bundles[1]).document("descriptors")
 
 
-def test_errors_are_typed(fleet):
+def test_errors_are_typed(make_fleet):
+    fleet = make_fleet(socket=True)
     with FleetClient(fleet.url, fleet.keys["vehicle"]) as sdk:
         with pytest.raises(ApiError) as missing:
             sdk.get_vehicle("ghost")
@@ -82,7 +84,8 @@ def _bundle_downloads(fleet):
     )
 
 
-def test_download_bundle_is_verified_and_cached_by_version(fleet, tmp_path):
+def test_download_bundle_is_verified_and_cached_by_version(make_fleet, tmp_path):
+    fleet = make_fleet(socket=True)
     version = fleet.active_version
     with FleetClient(fleet.url, fleet.keys["vehicle"]) as sdk:
         path = sdk.download_bundle(version[:10], tmp_path / "cache")
@@ -113,7 +116,8 @@ def test_connection_errors_are_retried(fleet):
         server.__exit__()
 
 
-def test_a_server_error_is_not_retried(fleet, monkeypatch):
+def test_a_server_error_is_not_retried(make_fleet, monkeypatch):
+    fleet = make_fleet(socket=True)
     calls = []
 
     def fail(self, *args, **kwargs):

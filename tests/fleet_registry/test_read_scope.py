@@ -1,5 +1,5 @@
 """Who acts for and reads which vehicles and priors (``server.deps``), on SQLite and PostgreSQL: the
-registry's bindings, their migration, ``vertiakd keys`` and the routes over real HTTP."""
+registry's bindings, their migration, ``vertiakd keys`` and the routes over HTTP."""
 
 import pytest
 from alembic import command

@@ -1,4 +1,4 @@
-"""The fleet server's main flow over real HTTP on each registry backend: this folder's ``db_url``
+"""The fleet server's main flow over HTTP on each registry backend: this folder's ``db_url``
 fixture gives SQLite and PostgreSQL (skipped, saying why, only when PostgreSQL is absent)."""
 
 import hashlib

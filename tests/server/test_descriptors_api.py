@@ -1,4 +1,4 @@
-"""GET /v1/descriptors over real HTTP: the active library's descriptor document, or a given version's."""
+"""GET /v1/descriptors over HTTP: the active library's descriptor document, or a given version's."""
 
 from tests.fleet_server_fixtures import assert_error, make_test_bundle
 from tests.tiny import TINY_VEHICLES

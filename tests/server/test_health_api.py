@@ -1,4 +1,4 @@
-"""Probes, metrics and the OpenAPI page over real HTTP, without keys."""
+"""Probes, metrics and the OpenAPI page over HTTP, without keys."""
 
 import re
 

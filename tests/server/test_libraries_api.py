@@ -1,4 +1,4 @@
-"""/v1/libraries over real HTTP: publish (validated, atomic, optional activation), list and read,
+"""/v1/libraries over HTTP: publish (validated, atomic, optional activation), list and read,
 switch and roll back the active library (the engine follows), download a bundle."""
 
 import io

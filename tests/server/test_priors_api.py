@@ -1,4 +1,5 @@
-"""POST/GET /v1/priors over real HTTP: the prior, its record, and every kind of bad input."""
+"""POST/GET /v1/priors over HTTP (in process; on a socket where the connection matters): the prior, its
+record, and every kind of bad input."""
 
 import io
 import threading
@@ -227,7 +228,8 @@ def test_a_log_the_library_cannot_read_names_the_field(fleet):
 
 
 def test_uploads_over_the_limit_are_413_while_streaming(make_fleet):
-    fleet = make_fleet(max_upload_bytes=1 << 20)
+    # On a socket: the server stops reading a body chunked over the wire, and answers on that connection.
+    fleet = make_fleet(max_upload_bytes=1 << 20, socket=True)
     chunk = b"\0" * (64 << 10)
     with fleet.client() as client:
         declared = client.post("/v1/priors", files={"log": ("big.npz", chunk * 32)})
@@ -251,7 +253,9 @@ def test_unknown_vehicle_is_404_naming_vehicle_id(fleet):
         assert_error(client.get("/v1/priors", params={"limit": 0}), 422, "invalid_request", "limit")
 
 
-def test_an_unexpected_error_is_500_closing_the_connection(fleet, monkeypatch):
+def test_an_unexpected_error_is_500_closing_the_connection(make_fleet, monkeypatch):
+    fleet = make_fleet(socket=True)  # the connection the 500 closes, and a new one after it
+
     def broken(self, log, config=None):
         raise RuntimeError("a bug")
 
@@ -293,7 +297,8 @@ def test_prior_auth_failures(fleet, role, headers, status):
 
 
 @pytest.mark.slow
-def test_32_concurrent_requests_all_succeed(fleet):
+def test_32_concurrent_requests_all_succeed(make_fleet):
+    fleet = make_fleet(socket=True)  # 32 connections to the real server at once
     data = log_bytes(make_test_log(128, seed=5))
     with fleet.client() as client, ThreadPoolExecutor(32) as pool:
         responses = list(pool.map(lambda _: post_prior(client, data), range(32)))
@@ -307,7 +312,7 @@ def test_32_concurrent_requests_all_succeed(fleet):
 @pytest.mark.slow
 def test_a_request_over_the_timeout_is_503_and_the_server_recovers(make_fleet, monkeypatch):
     # 1 s of margin on both sides: under the full suite a 100-row upload once took over 0.3 s to arrive.
-    fleet = make_fleet(request_timeout_s=1.0)
+    fleet = make_fleet(request_timeout_s=1.0, socket=True)
     fast = PriorEngine.prior
     abandoned = threading.Event()
 
@@ -332,7 +337,7 @@ def test_a_request_over_the_timeout_is_503_and_the_server_recovers(make_fleet, m
 def test_a_timed_out_prior_is_not_recorded_and_queued_ones_are_not_computed(make_fleet, monkeypatch):
     """One prior slot, two requests over the timeout: the running one finishes but records nothing, the
     queued one never reaches the engine; neither client's 503 hides a recorded prior."""
-    fleet = make_fleet(request_timeout_s=1.0, prior_slots=1)
+    fleet = make_fleet(request_timeout_s=1.0, prior_slots=1, socket=True)
     fast = PriorEngine.prior
     calls, finished = [], threading.Event()
 

@@ -24,7 +24,7 @@ runner = CliRunner()
 
 
 def test_publish_then_prior(make_fleet, tmp_path):
-    fleet = make_fleet(active=False)
+    fleet = make_fleet(active=False, socket=True)
     version = Bundle.open(fleet.bundles[0]).version
     server = ["--server", fleet.url]
     published = runner.invoke(
@@ -64,7 +64,8 @@ def test_publish_then_prior(make_fleet, tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_errors_are_one_line_and_an_exit_status(fleet, tmp_path):
+def test_cli_errors_are_one_line_and_an_exit_status(make_fleet, tmp_path):
+    fleet = make_fleet(socket=True)
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a log")
     vehicle = {"VERTIAKD_API_KEY": fleet.keys["vehicle"]}

@@ -1,4 +1,4 @@
-"""/v1/vehicles over real HTTP: register, list, one with its prior history; scopes and bad input."""
+"""/v1/vehicles over HTTP: register, list, one with its prior history; scopes and bad input."""
 
 import pytest
 

@@ -88,7 +88,7 @@ def run_drive(args: list[str], api_key: str, timeout: float = 150) -> tuple[dict
 def test_explores_gets_a_prior_and_drives_a_path_to_its_end(
     sim: SimProcess, make_fleet: Callable[..., Any], tmp_path: Path
 ) -> None:
-    fleet = make_fleet(library=COMMITTED_BUNDLE)
+    fleet = make_fleet(library=COMMITTED_BUNDLE, socket=True)
     out, cache = tmp_path / "out", tmp_path / "cache"
     args = ["--server", fleet.url, "--vehicle-id", VEHICLE, "--zenoh", sim.endpoint, "--config", CONFIG]
     args += ["--path", "straight", "--path-length", str(PATH_M), "--explore-s", "8", *LIGHT]
@@ -220,8 +220,9 @@ def test_slow_plans_never_trip_the_watchdog_and_the_vehicle_reaches_the_goal(sim
 
 @pytest.mark.system
 def test_a_dead_server_falls_back_to_the_cached_prior(
-    sim: SimProcess, fleet: Any, tiny_library: tuple[Path, Path], tmp_path: Path
+    sim: SimProcess, make_fleet: Callable[..., Any], tiny_library: tuple[Path, Path], tmp_path: Path
 ) -> None:
+    fleet = make_fleet(socket=True)
     data, bundle = tiny_library
     cache = PriorCache(tmp_path / "cache")
     given = next((data / "logs").glob("*.npz"))
