@@ -32,6 +32,7 @@ test: $(STAMP) lint
 
 # The fast tier for the edit-test loop: no multi-process (system) and no slow test (each over about a
 # second here, or a module whose fixtures train or collect). `make test` stays the one full command.
+# The tiny test library is copied from .pytest_cache while sim/ and vertiakd/ are unchanged (tests/tiny.py).
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow and not system"
 

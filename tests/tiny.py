@@ -1,8 +1,12 @@
 """A real, tiny library for tests: a short simulated fleet dataset and a bundle trained on it with the
-quick preset's architecture and a handful of steps per stage (built once per test session)."""
+quick preset's architecture and a handful of steps per stage (built once per test session, or copied
+from pytest's cache when none of the code that builds it changed: :func:`cached_tiny`)."""
 
 from __future__ import annotations
 
+import hashlib
+import shutil
+import tempfile
 from pathlib import Path
 
 from vertiakd.config import Preset, VehicleConfig, preset
@@ -51,3 +55,44 @@ def build_tiny(root: Path) -> tuple[Path, Path]:
     )
     report = train(data, root / "train", tiny_preset())
     return data, report.bundle
+
+
+ROOT = Path(__file__).resolve().parent.parent
+BUILT_BY = ("sim", "vertiakd")  # the packages whose code collects and trains the tiny library
+
+
+def source_key() -> str:
+    """Hash of what the tiny library is a function of: every module of ``BUILT_BY``, this file, and the
+    versions of the numerical libraries."""
+    import mujoco
+    import numpy
+    import torch
+
+    h = hashlib.sha256()
+    sources = sorted(p for d in BUILT_BY for p in (ROOT / d).rglob("*.py"))
+    for path in [*sources, Path(__file__).resolve()]:
+        h.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
+    h.update(" ".join(m.__version__ for m in (mujoco, numpy, torch)).encode())
+    return h.hexdigest()[:16]
+
+
+def cached_tiny(cache: Path | None, dest: Path) -> tuple[Path, Path]:
+    """(dataset dir, bundle dir) of the tiny library under ``dest``: built there when ``cache`` is None,
+    else copied from ``cache/<source_key>``, which is built first when missing (and older keys
+    removed). A session gets its own copy, so a test that writes into the library spoils no other
+    session's; the fast test tier skips the minute of collection and training on repeat runs."""
+    if cache is None:
+        return build_tiny(dest)
+    entry = cache / source_key()
+    if not entry.is_dir():
+        staging = Path(tempfile.mkdtemp(dir=cache, prefix=".building-"))
+        build_tiny(staging)
+        try:
+            staging.rename(entry)  # atomic: a session never copies half a build
+        except OSError:  # another session finished the same key first
+            shutil.rmtree(staging)
+        for old in cache.iterdir():
+            if old != entry and not old.name.startswith("."):
+                shutil.rmtree(old, ignore_errors=True)
+    shutil.copytree(entry, dest, dirs_exist_ok=True)
+    return dest / "data", dest / "train" / "bundle"
