@@ -4,7 +4,8 @@ the study's matrices, so no simulation."""
 import numpy as np
 
 from vertiakd.config import VehicleConfig
-from vertiakd.experiments.heterogeneity import StudyVehicle, _pairs_report, pairs
+from vertiakd.experiments.heterogeneity import StudyVehicle, pairs
+from vertiakd.experiments.heterogeneity_report import _pairs_report
 
 ROSTER = [
     StudyVehicle("veh-0", VehicleConfig.parse("0.5,0.75,1.2"), "training"),

@@ -426,13 +426,8 @@ def heterogeneity(
     from sim.collect import sample_fleet
     from sim.terrain import WorldSpec
     from vertiakd.config import VehicleConfig, preset
-    from vertiakd.experiments.heterogeneity import (
-        PAPER_NOVEL,
-        heterogeneity_study,
-        plot,
-        report,
-        vehicle_label,
-    )
+    from vertiakd.experiments.heterogeneity import PAPER_NOVEL, heterogeneity_study
+    from vertiakd.experiments.heterogeneity_report import plot, report, vehicle_label
 
     console = Console()
     with _exit_2_on_bad_input(console):
