@@ -59,17 +59,24 @@ def build_tiny(root: Path) -> tuple[Path, Path]:
 
 ROOT = Path(__file__).resolve().parent.parent
 BUILT_BY = ("sim", "vertiakd")  # the packages whose code collects and trains the tiny library
+# Wiring that neither sim nor the learning core may import (the import-linter contracts in pyproject).
+NOT_BUILT_BY = ("vertiakd/cli", "vertiakd/experiments")
 
 
 def source_key() -> str:
-    """Hash of what the tiny library is a function of: every module of ``BUILT_BY``, this file, and the
-    versions of the numerical libraries."""
+    """Hash of what the tiny library is a function of: every module of ``BUILT_BY`` outside
+    ``NOT_BUILT_BY``, this file, and the versions of the numerical libraries."""
     import mujoco
     import numpy
     import torch
 
     h = hashlib.sha256()
-    sources = sorted(p for d in BUILT_BY for p in (ROOT / d).rglob("*.py"))
+    sources = sorted(
+        p
+        for d in BUILT_BY
+        for p in (ROOT / d).rglob("*.py")
+        if not str(p.relative_to(ROOT)).startswith(NOT_BUILT_BY)
+    )
     for path in [*sources, Path(__file__).resolve()]:
         h.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
     h.update(" ".join(m.__version__ for m in (mujoco, numpy, torch)).encode())
