@@ -6,7 +6,7 @@ linearly from ``brake_torque`` at zero throttle to none at ``|speed| = brake_ban
 resistance). No hidden loop restores a commanded speed, so the vehicle's mass shows in how it
 accelerates, climbs and stops.
 
-Before every physics step, for each wheel (one vectorised :meth:`sim.terrain.WheelSurface.query`):
+Before every physics step, for each wheel (one vectorised :meth:`sim.surface.WheelSurface.query`):
 
 * its ground plane is placed on the terrain (see :mod:`sim.vehicle`);
 * its tyre friction becomes ``tire_friction * friction(x, y)``, the surface-class friction blurred over
@@ -188,7 +188,7 @@ class VehicleSim:
 
     def _place_ground(self) -> np.ndarray:
         """Put each wheel's ground plane where a sphere resting at the wheel's (x, y) would touch the
-        terrain (:class:`sim.terrain.WheelSurface`), with the surface friction there. Returns (4,) bool:
+        terrain (:class:`sim.surface.WheelSurface`), with the surface friction there. Returns (4,) bool:
         which tyres penetrate their plane, i.e. touch in the physics step that follows (a wheel centre
         below its resting height ``Z``)."""
         centre = self.data.xpos[self._wheel_bodies]  # (4, 3) m

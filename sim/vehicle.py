@@ -33,7 +33,7 @@ How the configuration ``c = [mass_scale, tire_friction, spring_scale]`` enters:
 
 Wheel contact. Each wheel touches its own ground plane (a mocap body and an explicit contact ``pair``,
 whose friction :mod:`sim.env` sets), placed before every physics step where a sphere resting at the
-wheel's (x, y) would touch the terrain (:class:`sim.terrain.WheelSurface`). MuJoCo's own
+wheel's (x, y) would touch the terrain (:class:`sim.surface.WheelSurface`). MuJoCo's own
 sphere-heightfield collision creates and drops per-triangle contacts at cell edges, and those kicks
 made a 1 micrometre start offset grow to decimetres within 4 s even on flat ground; the smooth contact
 keeps it at micrometres there (see ``vertiakd study divergence``). The tyre is compliant: a soft

@@ -3,16 +3,9 @@ import json
 import numpy as np
 import pytest
 
-from sim.terrain import (
-    DEFAULT_CLASSES,
-    RELIEF,
-    World,
-    WorldFormatError,
-    WorldSpec,
-    generate,
-    slope_deg,
-    smooth,
-)
+from sim.surface import smooth
+from sim.terrain import World, generate, slope_deg
+from sim.world_spec import DEFAULT_CLASSES, RELIEF, WorldFormatError, WorldSpec
 
 
 @pytest.fixture(scope="module")

@@ -42,7 +42,8 @@ from typing import Any
 import numpy as np
 
 from sim.collect import collect
-from sim.terrain import WheelSurface, WorldSpec, generate
+from sim.surface import WheelSurface
+from sim.terrain import WorldSpec, generate
 from sim.vehicle import SIMULATOR, VehicleParams, default_config, wheel_offsets
 from vertiakd.config import CONFIG_FIELDS, DT, VehicleConfig
 from vertiakd.experiments.common import nearest_training_vehicle
@@ -81,7 +82,7 @@ def terrain_regressors(surface: WheelSurface, params: VehicleParams | None = Non
     """The terrain at a pose as 7 regressors: the surface friction multiplier under each wheel, blurred
     as the simulator blurs it, and the relief: the resting height ``AHEAD_M`` ahead of the centre over
     the wheels' mean, the front-minus-rear and the left-minus-right differences of the wheels' (m).
-    ``surface``: the world's :class:`sim.terrain.WheelSurface` for the vehicle's wheels."""
+    ``surface``: the world's :class:`sim.surface.WheelSurface` for the vehicle's wheels."""
     # Vehicle-frame (x, y) of the wheels (sim.vehicle.WHEELS order) and of the point ahead.
     points = np.vstack([wheel_offsets(params or default_config()), (AHEAD_M, 0.0)])
 

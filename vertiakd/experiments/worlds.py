@@ -1,7 +1,7 @@
 """The worlds an experiment runs in by default: the bundle's training worlds, and an unseen one.
 
 A bundle's provenance names its training worlds by id (``w<seed>-<difficulty>``, see
-:attr:`sim.terrain.WorldSpec.world_id`); a world it was not trained on is the next seed after them, at
+:attr:`sim.world_spec.WorldSpec.world_id`); a world it was not trained on is the next seed after them, at
 ``UNSEEN_DIFFICULTY``.
 """
 
