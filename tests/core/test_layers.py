@@ -6,7 +6,14 @@ import sys
 
 import pytest
 
-TRAINING = ("sklearn", "ot", "vertiakd.pipeline", "vertiakd.triplets", "vertiakd.experiments")
+TRAINING = (
+    "sklearn",
+    "ot",
+    "vertiakd.pipeline",
+    "vertiakd.checkpoints",
+    "vertiakd.triplets",
+    "vertiakd.experiments",
+)
 
 
 @pytest.mark.parametrize("module", ["client.vehicle_client", "server.app", "vertiakd.prior"])
