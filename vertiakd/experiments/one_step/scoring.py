@@ -40,9 +40,15 @@ def rollout_model(
     :func:`vertiakd.function_encoder.rollout` steps a basis: x_{t+1} = s0 + model(x_in, u_t, terrain),
     the world pose composed with :func:`vertiakd.frames.compose`, the next state input formed by
     :func:`vertiakd.function_encoder.advance`, terrain re-read at the (detached) predicted pose
-    (``terrain0`` may supply the first step's). x0 (N, 8 + 2H), pose0 (N, 6), u_seq (N, T, 2)."""
+    (``terrain0`` may supply the first step's). x0 (N, 8 + 2H), pose0 (N, 6), u_seq (N, T, 2).
+
+    A model with memory of its own earlier inputs (a sequence model, e.g. the AnyCar baseline) has a
+    ``begin_rollout(n)`` method, called with the batch size before the first step of every rollout."""
     if u_seq.ndim != 3 or u_seq.shape[0] != x0.shape[0] or u_seq.shape[1] < 1:
         raise ValueError(f"u_seq must be (N={x0.shape[0]}, T >= 1, 2), got {tuple(u_seq.shape)}")
+    begin = getattr(model, "begin_rollout", None)
+    if begin is not None:
+        begin(x0.shape[0])
     x, pose = x0, pose0
     preds, poses = [], [pose0]
     for t in range(u_seq.shape[1]):
