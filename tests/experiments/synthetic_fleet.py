@@ -61,7 +61,8 @@ def fleet(n_per_vehicle: int = 48, length: int = 16) -> dict[str, TrajectorySegm
     """Four training vehicles at the corners of a gain box."""
     gains = {"a": (0.6, 0.5), "b": (0.6, 1.5), "c": (1.4, 0.5), "d": (1.4, 1.5)}
     return {
-        vid: vehicle_segments(s, g, n_per_vehicle, length, seed=i) for i, (vid, (s, g)) in enumerate(gains.items())
+        vid: vehicle_segments(s, g, n_per_vehicle, length, seed=i)
+        for i, (vid, (s, g)) in enumerate(gains.items())
     }
 
 

@@ -1,0 +1,151 @@
+"""`vertiakd eval baselines` (Table II) on the tiny library: one novel vehicle, 16-step windows, a
+least-squares baseline that stands for any :class:`vertiakd.experiments.baselines.Baseline`."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from sim.terrain import WorldSpec
+from tests.tiny import tiny_preset
+from vertiakd.config import VehicleConfig
+from vertiakd.experiments.few_shot import FewShotSettings, episode_chunks, render_report, run_few_shot
+from vertiakd.experiments.prediction import PredictionSettings
+from vertiakd.fe_training import TrajectorySegments
+from vertiakd.function_encoder import increment_targets
+
+NOVEL = VehicleConfig.parse("2.4,0.7,1.0")
+PREDICTION = PredictionSettings.from_preset(
+    tiny_preset(),
+    horizon=16,
+    adapt_minutes=0.4,
+    scratch_trajectories=12,
+    heldout_windows=6,
+    scratch_steps=2,
+    minutes=3.0,
+    episode_seconds=20.0,
+)
+SETTINGS = FewShotSettings(PREDICTION, seeds=2, trajectories=(3, 12), baselines=("lsq",))
+WORLDS = [WorldSpec.parse("1:low")]
+
+pytestmark = pytest.mark.slow
+
+
+class LeastSquares:
+    """A linear one-step model of [x_in, u, 1] fit by ridge on the fleet, refit on the adaptation data
+    with a ridge towards the fleet's weights: a baseline whose every number the test can predict."""
+
+    name = "lsq"
+    fits = 0
+
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+        self.W: torch.Tensor | None = None
+
+    @staticmethod
+    def _design(seg: TrajectorySegments) -> tuple[torch.Tensor, torch.Tensor]:
+        x, u = seg.x.flatten(0, 1), seg.u.flatten(0, 1)
+        phi = torch.cat([x, u, torch.ones(len(x), 1)], -1).double()
+        return phi, increment_targets(x, seg.x_next.flatten(0, 1)).double()
+
+    def _solve(self, phi, y, centre, lam):
+        eye = torch.eye(phi.shape[1], dtype=phi.dtype)
+        return torch.linalg.solve(phi.T @ phi + lam * eye, phi.T @ y + lam * centre)
+
+    def fit(self, tasks, terrain_fn, progress=None):
+        type(self).fits += 1
+        parts = [self._design(seg) for seg in tasks.values()]
+        phi, y = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+        self.W = self._solve(phi, y, torch.zeros(phi.shape[1], 6, dtype=phi.dtype), 1e-3)
+        return {"steps": 1, "best_step": 1, "initial_val_loss": 1.0, "best_val_loss": 0.5, "seconds": 0.0}
+
+    def adapt(self, data, terrain_fn, progress=None):
+        if self.W is None:
+            raise ValueError("fit first")
+        phi, y = self._design(data)
+        W = self._solve(phi, y, self.W, 10.0)
+
+        def model(x, u, elev, sem):
+            return (torch.cat([x, u, torch.ones(len(x), 1)], -1).double() @ W).float()
+
+        return model, {"steps": 1, "transitions": len(phi), "seconds": 0.0}
+
+
+@pytest.fixture(scope="module")
+def table(tiny_library, tmp_path_factory):
+    data, bundle = tiny_library
+    out = tmp_path_factory.mktemp("eval_baselines")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        results = run_few_shot(bundle, data, [NOVEL], out, SETTINGS, {"lsq": LeastSquares}, WORLDS)
+    finally:
+        torch.set_num_threads(threads)
+    return out, results
+
+
+def test_every_model_and_amount_of_data_is_scored_on_the_same_windows(table):
+    _, results = table
+    (vehicle,) = results["vehicles"]
+    keys = [(r["model"], r["trajectories"]) for r in vehicle["rows"]]
+    assert keys == [("vertiakd", 3), ("fleet_basis_eqn2", 12), ("lsq", 3), ("lsq", 12)]
+    assert vehicle["adaptation_transitions"]["12"] == 12 * 16
+    for row in vehicle["rows"]:
+        assert all(np.isfinite(row["mse"])) and row["mean_mse"] > 0
+        assert row["vertiakd_reduction"] == pytest.approx(
+            1 - vehicle["rows"][0]["mean_mse"] / row["mean_mse"]
+        )
+    lsq = [r for r in vehicle["rows"] if r["model"] == "lsq"]
+    # Deterministic baseline: both seeds agree, so the spread is a point.
+    assert all(r["spread"][0] == pytest.approx(r["spread"][1]) for r in lsq)
+    assert all(len(r["paired_vs_vertiakd"]) == 2 for r in lsq)
+    assert results["fleet"].keys() == {"tiny-a", "tiny-b", "tiny-c"}
+
+
+def test_the_report_renders_from_the_results_file_alone(table):
+    out, _ = table
+    doc = json.loads((out / "results.json").read_text())
+    assert render_report(doc) == (out / "report.md").read_text()
+    assert "| **VertiAKD** | 3 trajectories |" in render_report(doc)
+    assert (out / "few_shot.png").stat().st_size > 0
+
+
+def test_a_rerun_resumes_from_the_kept_parts(table, tiny_library):
+    out, results = table
+    data, bundle = tiny_library
+    before = LeastSquares.fits
+    again = run_few_shot(bundle, data, [NOVEL], out, SETTINGS, {"lsq": LeastSquares}, WORLDS)
+    assert LeastSquares.fits == before
+    rows, kept = again["vehicles"][0]["rows"], results["vehicles"][0]["rows"]
+    assert [r["mse"] for r in rows if r["model"] == "lsq"] == [r["mse"] for r in kept if r["model"] == "lsq"]
+    assert rows[0]["mean_mse"] == pytest.approx(kept[0]["mean_mse"], rel=1e-5)
+    # Other settings are another run: the kept part is not reused.
+    other = replace(SETTINGS, segment_length=8)
+    run_few_shot(bundle, data, [NOVEL], out, other, {"lsq": LeastSquares}, WORLDS)
+    assert LeastSquares.fits == before + other.seeds
+
+
+def test_bad_runs_are_refused(table, tiny_library, tmp_path):
+    out, _ = table
+    data, bundle = tiny_library
+    with pytest.raises(ValueError, match="unknown baseline"):
+        run_few_shot(bundle, data, [NOVEL], tmp_path, replace(SETTINGS, baselines=("nope",)), {}, WORLDS)
+    factories = {"lsq": LeastSquares}
+    with pytest.raises(ValueError, match="not a dataset"):
+        run_few_shot(bundle, tmp_path / "elsewhere", [NOVEL], tmp_path, SETTINGS, factories, WORLDS)
+    # A real dataset, but the novel vehicle's, not the fleet's the bundle was trained on.
+    with pytest.raises(ValueError, match="not the dataset bundle"):
+        run_few_shot(bundle, out / "novel" / "novel-0", [NOVEL], tmp_path, SETTINGS, factories, WORLDS)
+    with pytest.raises(ValueError, match="trajectories"):
+        FewShotSettings(PREDICTION, trajectories=())
+
+
+def test_episode_chunks_stay_inside_episodes():
+    episode = np.array([0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2])
+    starts = episode_chunks(episode, 3)
+    assert starts.tolist() == [0, 5, 8, 11]
+    for s in starts:
+        assert len(set(episode[s : s + 3])) == 1
+    assert episode_chunks(episode, 9).tolist() == []

@@ -1,0 +1,339 @@
+"""The whole Table II run (:func:`run_few_shot`): the novel vehicles' data and Table I's split, VertiAKD's
+prior from three trajectories, then every baseline fit on the training fleet once per seed and adapted
+to each vehicle with each amount of data, all scored on the same held-out windows with Table I's metric.
+A finished (baseline, seed) is kept under ``OUT/parts`` so that an interrupted run resumes there."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.console import Console
+
+from sim.collect import collect
+from sim.terrain import WorldSpec
+from vertiakd.bundle import Bundle
+from vertiakd.config import VehicleConfig
+from vertiakd.dataset import Dataset, content_sha256, read_manifest
+from vertiakd.experiments import write_report
+from vertiakd.experiments.baselines import Baseline
+from vertiakd.experiments.common import paired_difference, trajectory_logs
+from vertiakd.experiments.few_shot.fleet import fleet_tasks
+from vertiakd.experiments.few_shot.report import plot_few_shot, render_report
+from vertiakd.experiments.few_shot.settings import FewShotSettings
+from vertiakd.experiments.one_step import window_errors
+from vertiakd.experiments.prediction import PreparedVehicle, prepare_vehicle
+from vertiakd.experiments.prediction.settings import timed
+from vertiakd.experiments.worlds import default_worlds, require_this_simulator
+from vertiakd.fe_training import PredictionErrors, TrajectorySegments, fit_coefficients, prediction_errors
+from vertiakd.pipeline import progress_display
+from vertiakd.prior import PriorEngine
+
+BaselineFactory = Callable[[int], Baseline]  # seed -> an unfitted baseline
+
+
+@dataclass
+class _Vehicle:
+    prep: PreparedVehicle
+    windows: TrajectorySegments  # (E, horizon) Table I's held-out windows
+    adaptation: dict[int, TrajectorySegments]  # trajectories -> the data a baseline adapts on
+
+
+def adaptation_data(prep: PreparedVehicle, n: int, window: int, horizon: int) -> TrajectorySegments:
+    """The novel vehicle's ``n`` adaptation trajectories: the prior's own trajectories of ``window`` (L)
+    steps when there are enough of them (so three are the three VertiAKD's prior sees), else the first
+    ``n`` From Scratch trajectories of ``horizon`` steps."""
+    split = prep.split
+    if n <= len(split.adapt_starts):
+        return prep.rows.segments(split.adapt_starts[:n], window)
+    if n > len(split.scratch_starts):
+        raise ValueError(
+            f"{prep.vehicle_id}: {n} adaptation trajectories asked, "
+            f"the split holds {len(split.scratch_starts)}"
+        )
+    return prep.rows.segments(split.scratch_starts[:n], horizon)
+
+
+def _per_window(errors: PredictionErrors) -> np.ndarray:
+    """(E,) pose MSE of each window over the 6 components and the horizon (Table I's headline)."""
+    return errors.pose_sq.mean(axis=(1, 2))
+
+
+def _novel_data(
+    folder: Path,
+    vid: str,
+    config: VehicleConfig,
+    worlds: Sequence[WorldSpec],
+    settings: FewShotSettings,
+    preset: str,
+) -> None:
+    """Collect the novel vehicle's exploration as Table I does, unless ``folder`` already holds it."""
+    if (folder / "dataset.json").is_file():
+        held = {v.vehicle_id: v.config for v in read_manifest(folder).vehicles}
+        if held.get(vid) != config:
+            raise ValueError(f"{folder} holds {held}, not {vid} {config.label()}: choose another --out")
+        return
+    p = settings.prediction
+    collect(
+        [(vid, config)],
+        worlds,
+        folder,
+        preset_name=preset,
+        minutes=p.minutes / len(worlds),
+        seed=p.seed,
+        workers=p.workers,
+        show_progress=False,
+        episode_seconds=p.episode_seconds,
+    )
+
+
+def run_few_shot(
+    bundle_dir: str | Path,
+    data_dir: str | Path,
+    novel: Sequence[VehicleConfig],
+    out_dir: str | Path,
+    settings: FewShotSettings,
+    factories: Mapping[str, BaselineFactory],
+    worlds: Sequence[WorldSpec] | None = None,
+    console: Console | None = None,
+) -> dict[str, Any]:
+    """Table II for every ``novel`` configuration; ``data_dir`` is the fleet dataset the bundle was trained
+    on (checked by its content hash). Writes ``report.md``, ``results.json`` and ``few_shot.png`` to
+    ``out_dir`` and returns the results document."""
+    if not novel:
+        raise ValueError("name at least one novel vehicle configuration")
+    unknown = sorted(set(settings.baselines) - set(factories))
+    if unknown:
+        raise ValueError(f"unknown baseline(s) {unknown}; known: {sorted(factories)}")
+    start = time.perf_counter()
+    out = Path(out_dir)
+    (out / "parts").mkdir(parents=True, exist_ok=True)
+    bundle = Bundle.open(bundle_dir)
+    simulator = require_this_simulator(bundle)
+    if content_sha256(data_dir) != bundle.manifest.provenance.get("dataset_sha256"):
+        raise ValueError(f"{data_dir} is not the dataset bundle {bundle.version} was trained on")
+    engine = PriorEngine.from_bundle(bundle)
+    models = engine.models
+    p = settings.prediction
+    worlds = list(worlds) if worlds else default_worlds(bundle)
+    phases: dict[str, float] = {}
+    progress = progress_display(console)
+    vehicles: dict[str, _Vehicle] = {}
+    reference: dict[str, dict[str, Any]] = {}
+    with progress:
+        task = progress.add_task("Table II", total=len(novel) + len(settings.baselines) * settings.seeds)
+        with timed(phases, "fleet_tasks"):
+            tasks, fleet_terrain = fleet_tasks(
+                Dataset.load(data_dir), models, settings.segment_length, settings.max_segments, p.seed
+            )
+        with timed(phases, "novel_vehicles"):
+            for i, config in enumerate(novel):
+                vid = f"novel-{i}"
+                progress.update(task, description=f"Table II: {vid} {config.label()} data and prior")
+                _novel_data(out / "novel" / vid, vid, config, worlds, settings, models.preset.name)
+                prep = prepare_vehicle(engine, vid, config, out / "novel" / vid, p)
+                windows = prep.rows.segments(prep.split.eval_starts, p.horizon)
+                adaptation = {
+                    n: adaptation_data(prep, n, models.preset.encoder.window, p.horizon)
+                    for n in settings.trajectories
+                }
+                vehicles[vid] = _Vehicle(prep, windows, adaptation)
+                reference[vid] = _vertiakd_rows(vehicles[vid], engine, settings)
+                progress.advance(task)
+        key = _run_key(bundle.version, novel, settings)
+        parts: dict[str, list[dict[str, Any]]] = {}
+        with timed(phases, "baselines"):
+            for name in settings.baselines:
+                parts[name] = []
+                for s in range(settings.seeds):
+                    seed = p.seed + s
+                    progress.update(task, description=f"Table II: {name} seed {seed}")
+                    parts[name].append(
+                        _baseline_part(
+                            out / "parts" / f"{name}-seed{seed}.json",
+                            key,
+                            factories[name](seed),
+                            tasks,
+                            fleet_terrain,
+                            vehicles,
+                            settings,
+                            progress,
+                        )
+                    )
+                    progress.advance(task)
+    with_plots = time.perf_counter()
+    results = {
+        "bundle": {
+            "dir": str(bundle_dir),
+            "version": bundle.version,
+            "preset": models.preset.name,
+            "simulator": simulator,
+        },
+        "dataset_sha256": bundle.manifest.provenance.get("dataset_sha256"),
+        "settings": asdict(settings),
+        "fleet": {
+            vid: {"segments": len(seg), "transitions": len(seg) * seg.horizon} for vid, seg in tasks.items()
+        },
+        "metric": "64-step pose MSE as in Table I, mean over held-out windows; spread over fit seeds",
+        "vehicles": [_vehicle_record(vid, v, reference[vid], parts, settings) for vid, v in vehicles.items()],
+        "fits": {name: [part["fit"] for part in runs] for name, runs in parts.items()},
+        "phases_s": phases,
+        "wall_s": {},
+    }
+    plot_few_shot(results, out / "few_shot.png")
+    return write_report(out, results, render_report, start, with_plots)
+
+
+def _vertiakd_rows(vehicle: _Vehicle, engine: PriorEngine, settings: FewShotSettings) -> dict[str, Any]:
+    """VertiAKD's prior from the adaptation trajectories (configuration given), and the fleet basis with
+    alpha by Eqn. 2 on the most adaptation data, scored on the windows: what the baselines are set
+    against."""
+    prep, p, models = vehicle.prep, settings.prediction, engine.models
+    most = max(settings.trajectories)
+    lam = models.preset.function_encoder.ridge_lambda
+    # The served prior again, timed alone: its wall time is VertiAKD's adaptation time.
+    logs = trajectory_logs(
+        prep.logs, prep.split.adapt_starts[: p.adapt_trajectories], models.preset.encoder.window
+    )
+    seconds = []
+    for _ in range(3):  # the first call of a process pays for lazy imports: the median of three
+        t0 = time.perf_counter()
+        prior = engine.prior(logs, prep.config)
+        seconds.append(time.perf_counter() - t0)
+    prior_s = round(float(np.median(seconds)), 3)
+    alphas = {
+        "vertiakd": (p.adapt_trajectories, torch.from_numpy(prior.alpha_prior)),
+        "eqn2": (most, fit_coefficients(models.basis, vehicle.adaptation[most], lam)),
+    }
+    rows = {}
+    for key, (n, alpha) in alphas.items():
+        t0 = time.perf_counter()
+        errors = prediction_errors(models.basis, alpha.float(), vehicle.windows, prep.terrain_fn, p.horizon)
+        rows[key] = {
+            "trajectories": n,
+            "per_window": _per_window(errors).tolist(),
+            "score_s": round(time.perf_counter() - t0, 2),
+        }
+    rows["vertiakd"]["adapt_s"] = prior_s
+    return rows
+
+
+def _run_key(version: str, novel: Sequence[VehicleConfig], settings: FewShotSettings) -> str:
+    """What a kept part must have been computed for: the bundle, the vehicles and the settings."""
+    doc = {"bundle": version, "novel": [c.label() for c in novel], "settings": asdict(settings)}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _baseline_part(
+    path: Path,
+    key: str,
+    baseline: Baseline,
+    tasks: Mapping[str, TrajectorySegments],
+    fleet_terrain: Any,
+    vehicles: Mapping[str, _Vehicle],
+    settings: FewShotSettings,
+    progress: Any,
+) -> dict[str, Any]:
+    """One baseline and seed: its fleet fit, then per vehicle and amount of data its adaptation and the
+    windows' errors; kept in ``path`` (reused when it was made for the same ``key``)."""
+    if path.is_file():
+        kept = json.loads(path.read_text())
+        if kept.get("key") == key:
+            return kept
+    horizon = settings.prediction.horizon
+    fit_task = progress.add_task(f"{baseline.name} fit", total=None)
+
+    def on_step(step: int, total: int, loss: float) -> None:
+        progress.update(
+            fit_task, completed=step, total=total, description=f"{baseline.name} fit loss {loss:.4f}"
+        )
+
+    fit = baseline.fit(tasks, fleet_terrain, on_step)
+    progress.remove_task(fit_task)
+    scored: dict[str, dict[str, Any]] = {}
+    for vid, vehicle in vehicles.items():
+        for n, data in vehicle.adaptation.items():
+            model, record = baseline.adapt(data, vehicle.prep.terrain_fn)
+            t0 = time.perf_counter()
+            errors = window_errors(model, vehicle.windows, vehicle.prep.terrain_fn, horizon)
+            scored[f"{vid}/{n}"] = {
+                **record,
+                "per_window": _per_window(errors).tolist(),
+                "score_s": round(time.perf_counter() - t0, 2),
+            }
+    part = {"key": key, "baseline": baseline.name, "fit": fit, "scored": scored}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(part))
+    tmp.replace(path)
+    return part
+
+
+def _vehicle_record(
+    vid: str,
+    vehicle: _Vehicle,
+    reference: Mapping[str, dict[str, Any]],
+    parts: Mapping[str, list[dict[str, Any]]],
+    settings: FewShotSettings,
+) -> dict[str, Any]:
+    """A vehicle's Table II rows: each model and amount of data, its MSE per seed, mean and spread, its
+    adaptation time, and its paired difference to VertiAKD over the windows."""
+    ours = np.asarray(reference["vertiakd"]["per_window"])
+    rows = [
+        {
+            "model": "vertiakd",
+            "trajectories": reference["vertiakd"]["trajectories"],
+            "seeds": [None],
+            "mse": [float(ours.mean())],
+            "std": [float(ours.std())],
+            "adapt_s": [reference["vertiakd"]["adapt_s"]],
+        },
+    ]
+    eqn2 = np.asarray(reference["eqn2"]["per_window"])
+    rows.append(
+        {
+            "model": "fleet_basis_eqn2",
+            "trajectories": reference["eqn2"]["trajectories"],
+            "seeds": [None],
+            "mse": [float(eqn2.mean())],
+            "std": [float(eqn2.std())],
+            "adapt_s": [None],
+            "paired_vs_vertiakd": [paired_difference(eqn2, ours, settings.prediction.seed)],
+        }
+    )
+    for name, runs in parts.items():
+        for n in settings.trajectories:
+            cells = [run["scored"][f"{vid}/{n}"] for run in runs]
+            errs = [np.asarray(c["per_window"]) for c in cells]
+            rows.append(
+                {
+                    "model": name,
+                    "trajectories": n,
+                    "seeds": [settings.prediction.seed + s for s in range(len(runs))],
+                    "mse": [float(e.mean()) for e in errs],
+                    "std": [float(e.std()) for e in errs],
+                    "adapt_s": [c["seconds"] for c in cells],
+                    "adapt_steps": [c["steps"] for c in cells],
+                    "paired_vs_vertiakd": [
+                        paired_difference(e, ours, settings.prediction.seed) for e in errs
+                    ],
+                }
+            )
+    for row in rows:
+        row["mean_mse"] = float(np.mean(row["mse"]))
+        row["spread"] = [float(np.min(row["mse"])), float(np.max(row["mse"]))]
+        row["vertiakd_reduction"] = 1 - float(ours.mean()) / row["mean_mse"]
+    prep = vehicle.prep
+    return {
+        "vehicle_id": vid,
+        "config": prep.config.label(),
+        "windows": len(vehicle.windows),
+        "adaptation_transitions": {str(n): len(d) * d.horizon for n, d in vehicle.adaptation.items()},
+        "rows": rows,
+    }
