@@ -200,3 +200,65 @@ def navigation(
                 cells.append(f"{mode} {m['successes']}/{m['trials']} (HD {hd})")
             console.print(f"{v['label']} {role} {w['world_id']}: " + ", ".join(cells))
     console.print(f"report written to {out / 'report.md'} ({results['wall_s']['total']:.0f} s)")
+
+
+@eval_app.command("baselines")
+def baselines(
+    bundle: Path = typer.Option(..., "--bundle", help="bundle directory (vertiakd train's OUT/bundle)"),
+    data: Path = typer.Option(..., "--data", help="the fleet dataset the bundle was trained on"),
+    novel: list[str] = typer.Option(
+        ..., "--novel", help="novel vehicle mass_scale,tire_friction,spring_scale; repeat for several"
+    ),
+    world: list[str] = typer.Option(
+        [], "--world", help="SEED:DIFFICULTY to collect the novel vehicles in (default: as Table I)"
+    ),
+    baseline: list[str] = typer.Option(
+        [], "--baseline", help="maml, anycar or anycar_terrain; repeat for several (default: all)"
+    ),
+    seeds: int = typer.Option(3, "--seeds", min=1, help="fleet fits per baseline (seeds SEED, SEED+1, ...)"),
+    trajectories: list[int] = typer.Option(
+        [3, 400],
+        "--trajectories",
+        help="adaptation trajectories of the novel vehicle; repeat (paper: 3, 400)",
+    ),
+    seed: int = typer.Option(0, "--seed", help="seed of collection, split and the first fit"),
+    minutes: float | None = typer.Option(
+        None, "--minutes", help="simulated minutes per novel vehicle (default: preset collect.novel_minutes)"
+    ),
+    workers: int = typer.Option(2, "--workers", help="parallel collection processes"),
+    threads: int = typer.Option(1, "--threads", help="torch threads"),
+    out: Path = typer.Option(..., "--out", help="folder for report.md, results.json, the PNG and the data"),
+) -> None:
+    """Table II: VertiAKD's three-trajectory prior against MAML, AnyCar and AnyCar-Terrain trained on the
+    same fleet data and adapted with 3 and 400 trajectories, on Table I's held-out windows. An interrupted
+    run resumes from its finished baselines and seeds."""
+    from rich.console import Console
+
+    from sim.terrain import WorldSpec
+    from vertiakd.bundle import Bundle
+    from vertiakd.config import VehicleConfig, preset
+    from vertiakd.experiments.baselines import BASELINES
+    from vertiakd.experiments.few_shot import FewShotSettings, run_few_shot
+    from vertiakd.experiments.prediction import PredictionSettings
+
+    use_cores(threads)
+    console = Console()
+    try:
+        configs = [VehicleConfig.parse(v) for v in novel]
+        specs = [WorldSpec.parse(w) for w in world]
+        cfg = preset(Bundle.open(bundle).manifest.preset)
+        overrides = {"minutes": minutes} if minutes is not None else {}
+        prediction = PredictionSettings.from_preset(cfg, seed=seed, workers=workers, **overrides)
+        settings = FewShotSettings(
+            prediction,
+            seeds=seeds,
+            trajectories=tuple(trajectories),
+            baselines=tuple(baseline) or tuple(BASELINES),
+        )
+        results = run_few_shot(bundle, data, configs, out, settings, BASELINES, specs or None, console)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    for vehicle in results["vehicles"]:
+        cells = ", ".join(f"{r['model']}/{r['trajectories']} {r['mean_mse']:.4f}" for r in vehicle["rows"])
+        console.print(f"{vehicle['config']}: {cells}")
+    console.print(f"report written to {out / 'report.md'} ({results['wall_s']['total']:.0f} s)")
