@@ -16,10 +16,10 @@ from vertiakd.config import DT
 from vertiakd.experiments.navigation import (
     Mode,
     NavigationSettings,
-    mcnemar_exact,
     stream_rows,
     trial_plans,
 )
+from vertiakd.experiments.statistics import wilson_interval
 from vertiakd.library import TrainedModels
 from vertiakd.logs import read_log
 from vertiakd.rls import RLS
@@ -81,6 +81,7 @@ def test_writes_the_table_for_both_worlds_and_every_mode(table):
             assert m["trials"] == len(trials) == 1
             assert m["successes"] == sum(t["success"] for t in trials)
             assert m["success_rate"] == m["successes"] / m["trials"]
+            assert m["success_rate_ci95"] == list(wilson_interval(m["successes"], m["trials"]))
             # Time and HD over the successful trials only; roll and pitch over all of them.
             if m["successes"]:
                 assert m["time_s"]["mean"] == trials[0]["time_s"] and m["hausdorff_m"]["std"] == 0
@@ -96,6 +97,13 @@ def test_writes_the_table_for_both_worlds_and_every_mode(table):
     for text in ("| Success rate ↑ |", "| HD ↓ |", "**Seen environment** (w1-low)", "(w2-mid)", "8.0 s"):
         assert text in report
     assert "| | Adapted prior | Fixed prior | Cautious (w 300) |" in report
+    for world in _worlds(results).values():  # each success rate with its Wilson interval
+        cells = []
+        for mode in results["modes"]:
+            m = world["modes"][mode]["metrics"]
+            low, high = m["success_rate_ci95"]
+            cells.append(f"{m['successes']}/1 [{low:.2f}, {high:.2f}]")
+        assert f"| Success rate ↑ | {' | '.join(cells)} |" in report
     assert "| Cautious (w 300) | seen |" in report and "| Cautious (w 300) | unseen |" in report
     assert "[0.9, 0.7, 1]" in report and "one-step model error" in report
     assert "| both worlds |" in report and "McNemar p" in report
@@ -249,13 +257,3 @@ def test_settings_name_the_bad_field():
         NavigationSettings(trials=0)
     with pytest.raises(ValueError, match="nominal_speed_mps"):
         NavigationSettings(nominal_speed_mps=0.0)
-
-
-def test_mcnemar_exact_is_the_two_sided_binomial_test_of_the_discordant_pairs():
-    assert mcnemar_exact(0, 0) == 1.0 and mcnemar_exact(3, 3) == 1.0
-    assert mcnemar_exact(5, 0) == pytest.approx(2 / 2**5)  # all 5 discordant pairs one way
-    assert (
-        mcnemar_exact(6, 3)
-        == mcnemar_exact(3, 6)
-        == pytest.approx(2 * sum(math.comb(9, k) for k in range(4)) / 2**9)
-    )

@@ -23,7 +23,6 @@ from vertiakd.experiments.prediction import (
     horizon_diagnosis,
     minute_trajectories,
     nearest_training_vehicle,
-    paired_difference,
     run_prediction,
     scratch_groups,
     shorter_horizons,
@@ -274,20 +273,6 @@ def test_held_out_choice_separates_selection_luck_from_a_real_best():
     assert held_out_choice(real, ours, seed=0) == clear  # seeded
     with pytest.raises(ValueError, match="W >= 4"):
         held_out_choice(real[:, :3], ours[:3], seed=0)
-
-
-def test_paired_difference_sees_a_small_shift_through_large_shared_noise():
-    rng = np.random.default_rng(1)
-    shared = rng.exponential(2.0, size=200)  # window-to-window spread far above the shift
-    a, b = shared + 0.05 + rng.normal(0, 0.01, 200), shared
-    d = paired_difference(a, b, seed=0)
-    assert d["mean"] == pytest.approx(0.05, abs=0.005)
-    assert 0 < d["ci95_low"] < 0.05 < d["ci95_high"]
-    assert paired_difference(a, b, seed=0) == d  # seeded
-    same = paired_difference(b, b, seed=0)
-    assert same["ci95_low"] == same["mean"] == same["ci95_high"] == 0
-    with pytest.raises(ValueError, match="paired samples"):
-        paired_difference(a, b[:-1], seed=0)
 
 
 def test_split_keeps_evaluation_episodes_apart(table):

@@ -1,6 +1,7 @@
 """Helpers several experiments share: the prior's two modes, the training fleet's configurations and
-a novel vehicle's nearest one, trajectories cut out of logs, a basis's teacher-forced one-step fit, and
-the paired bootstrap of two models scored on the same windows.
+a novel vehicle's nearest one, trajectories cut out of logs and a basis's teacher-forced one-step fit.
+The paired bootstrap of two models scored on the same windows (:func:`paired_difference`) lives in
+:mod:`vertiakd.experiments.statistics` and is re-exported here.
 
 They began in Table I (:mod:`vertiakd.experiments.prediction`), which re-exports them.
 """
@@ -16,6 +17,7 @@ import torch
 
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
+from vertiakd.experiments.statistics import paired_difference as paired_difference
 from vertiakd.fe_training import TrajectorySegments
 from vertiakd.function_encoder import TerrainConditionedBasis, combine, increment_targets
 from vertiakd.logs import Log
@@ -78,17 +80,3 @@ class OneStep:
         """(n,) m, |[dx, dy, dz] predicted - true| of each transition under ``alpha`` (K_b,): the error
         :class:`client.adapt.OnlineAdaptation` tracks."""
         return (combine(self.G, alpha) - self.y)[:, :3].norm(dim=1).numpy()
-
-
-def paired_difference(a: np.ndarray, b: np.ndarray, seed: int, resamples: int = 2000) -> dict[str, float]:
-    """Mean of a - b over paired samples (W,) with a 95% percentile-bootstrap interval (seeded).
-
-    Both models are scored on the same held-out windows, so their difference is far less noisy than
-    either mean: the interval says whether a gain of a few percent is more than window-to-window noise.
-    """
-    if a.shape != b.shape or a.ndim != 1 or a.size < 2:
-        raise ValueError(f"paired samples must be two (W,) arrays with W >= 2, got {a.shape} and {b.shape}")
-    diff = a - b
-    idx = np.random.default_rng(seed).integers(0, diff.size, size=(resamples, diff.size))
-    lo, hi = np.percentile(diff[idx].mean(axis=1), [2.5, 97.5])
-    return {"mean": float(diff.mean()), "ci95_low": float(lo), "ci95_high": float(hi)}

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from vertiakd.config import DT
-from vertiakd.experiments.common import paired_difference
+from vertiakd.experiments.statistics import paired_difference
 from vertiakd.fe_training import pose_errors
 from vertiakd.frames import compose
 from vertiakd.function_encoder import increment_targets, ridge_coefficients

@@ -33,7 +33,6 @@ world), :mod:`.study` (the one-step study), :mod:`.run` (the whole run), :mod:`.
 :mod:`.plots`.
 """
 
-from vertiakd.experiments.navigation.report import mcnemar_exact
 from vertiakd.experiments.navigation.run import run_navigation
 from vertiakd.experiments.navigation.settings import (
     ROLES,
@@ -43,6 +42,7 @@ from vertiakd.experiments.navigation.settings import (
     trial_plans,
 )
 from vertiakd.experiments.navigation.study import stream_rows
+from vertiakd.experiments.statistics import mcnemar_exact
 
 __all__ = [
     "ROLES",

@@ -11,10 +11,16 @@ import numpy as np
 from client.costs import NAMED_PATHS
 from vertiakd.config import DT
 from vertiakd.experiments.navigation.settings import ROLES
+from vertiakd.experiments.statistics import mcnemar_exact
 
 
 def _cell(stat: dict[str, float] | None, unit: str) -> str:
     return "–" if stat is None else f"{stat['mean']:.2f}{unit} ± {stat['std']:.2f}{unit}"
+
+
+def _success(metrics: dict[str, Any]) -> str:
+    low, high = metrics["success_rate_ci95"]
+    return f"{metrics['successes']}/{metrics['trials']} [{low:.2f}, {high:.2f}]"
 
 
 def _opt(value: float | None, fmt: str = ".3f") -> str:
@@ -60,9 +66,10 @@ def render_report(results: dict[str, Any]) -> str:
             else ""
         ),
         "",
-        f"**Success**: {results['success']['definition']}. Traversal time and Hausdorff distance (HD, "
-        "planar, to the reference path) are over the successful trials; roll and pitch (mean |angle| of "
-        "each trial) over all trials; mean ± std (population) over trials.",
+        f"**Success**: {results['success']['definition']}; the success rate is given with its 95% Wilson "
+        "score interval in brackets. Traversal time and Hausdorff distance (HD, planar, to the reference "
+        "path) are over the successful trials; roll and pitch (mean |angle| of each trial) over all "
+        "trials; mean ± std (population) over trials.",
         "",
     ]
     for v in results["vehicles"]:
@@ -78,7 +85,7 @@ def render_report(results: dict[str, Any]) -> str:
             m = {mode: w["modes"][mode]["metrics"] for mode in modes}
             lines.append(f"| **{role.capitalize()} environment** ({w['world_id']}) |" + " |" * len(modes))
             rows = [
-                ("Success rate ↑", lambda x: f"{x['successes']}/{x['trials']}"),
+                ("Success rate ↑", _success),
                 ("Traversal time ↓", lambda x: _cell(x["time_s"], "s")),
                 ("HD ↓", lambda x: _cell(x["hausdorff_m"], "m")),
                 ("Roll ↓", lambda x: _cell(x["roll_deg"], "°")),
@@ -157,14 +164,6 @@ def render_report(results: dict[str, Any]) -> str:
         "",
     ]
     return "\n".join(lines)
-
-
-def mcnemar_exact(b: int, c: int) -> float:
-    """Two-sided exact McNemar p of ``b`` pairs where only the first mode succeeded against ``c`` where
-    only the second did: the binomial test of b in b + c at 1/2 (1 with no discordant pair)."""
-    from scipy.stats import binomtest
-
-    return 1.0 if b + c == 0 else float(binomtest(b, b + c, 0.5).pvalue)
 
 
 def adapted_vs_fixed_section(results: dict[str, Any]) -> list[str]:

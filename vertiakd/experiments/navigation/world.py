@@ -23,6 +23,7 @@ from sim.terrain import World
 from vertiakd.config import VehicleConfig
 from vertiakd.experiments.navigation.settings import NavigationSettings, TrialPlan
 from vertiakd.experiments.navigation.study import one_step_study
+from vertiakd.experiments.statistics import wilson_interval
 from vertiakd.logs import write_log
 from vertiakd.prior import PriorEngine
 
@@ -56,14 +57,16 @@ def _stats(values: Sequence[float]) -> dict[str, float] | None:
 
 
 def mode_metrics(trials: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Table III's cells for one mode: traversal time and Hausdorff distance over the successful trials,
-    roll and pitch (mean |angle| of each trial, deg) over all trials."""
+    """Table III's cells for one mode: the success rate with its 95% Wilson interval
+    (:func:`~vertiakd.experiments.statistics.wilson_interval`), traversal time and Hausdorff distance over
+    the successful trials, roll and pitch (mean |angle| of each trial, deg) over all trials."""
     ok = [t for t in trials if t["success"]]
     control = [t["summary"]["control"] for t in trials]
     return {
         "trials": len(trials),
         "successes": len(ok),
         "success_rate": len(ok) / len(trials),
+        "success_rate_ci95": list(wilson_interval(len(ok), len(trials))),
         "time_s": _stats([t["time_s"] for t in ok]),
         "hausdorff_m": _stats([t["hausdorff_m"] for t in ok]),
         "roll_deg": _stats([t["roll_deg"] for t in trials]),

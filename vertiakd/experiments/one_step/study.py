@@ -16,7 +16,6 @@ import torch
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.dataset import read_manifest
-from vertiakd.experiments.common import paired_difference
 from vertiakd.experiments.one_step.scoring import one_step_r2, window_errors, zero_increment
 from vertiakd.experiments.one_step.settings import OneStepSettings
 from vertiakd.experiments.one_step.training import train_one_step, validation_split
@@ -26,6 +25,7 @@ from vertiakd.experiments.prediction import (
     prepare_vehicle,
     shorter_horizons,
 )
+from vertiakd.experiments.statistics import paired_difference
 from vertiakd.experiments.worlds import require_this_simulator
 from vertiakd.fe_training import PredictionErrors
 from vertiakd.prior import PriorEngine

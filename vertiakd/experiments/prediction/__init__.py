@@ -37,8 +37,8 @@ The run is split by job:
 * :mod:`.report` and :mod:`.plots`: ``report.md`` and the PNG plots.
 
 Helpers other experiments use as well (the modes, the training fleet and a vehicle's nearest member,
-trajectory logs, :class:`OneStep`, :func:`paired_difference`) live in :mod:`vertiakd.experiments.common`,
-and this package re-exports them.
+trajectory logs, :class:`OneStep`) live in :mod:`vertiakd.experiments.common`, :func:`paired_difference`
+in :mod:`vertiakd.experiments.statistics`, and this package re-exports them.
 """
 
 from __future__ import annotations
@@ -47,7 +47,6 @@ from vertiakd.experiments.common import (
     MODES,
     OneStep,
     nearest_training_vehicle,
-    paired_difference,
     training_vehicles,
     trajectory_logs,
 )
@@ -65,6 +64,7 @@ from vertiakd.experiments.prediction.score import VehicleRun, score_vehicle
 from vertiakd.experiments.prediction.scratch import ScratchJob, scratch_groups, scratch_seeds, train_scratch
 from vertiakd.experiments.prediction.settings import PredictionSettings, minute_trajectories
 from vertiakd.experiments.prediction.split import ROLES, EpisodeRef, Split, split_episodes
+from vertiakd.experiments.statistics import paired_difference
 
 __all__ = [
     "MODES",

@@ -10,8 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from vertiakd.experiments.common import MODES, paired_difference
+from vertiakd.experiments.common import MODES
 from vertiakd.experiments.prediction.settings import model_key
+from vertiakd.experiments.statistics import paired_difference
 from vertiakd.prior import DescriptorScore, PriorResult
 
 
