@@ -24,13 +24,14 @@ from vertiakd.config import VehicleConfig
 from vertiakd.dataset import Dataset, content_sha256, read_manifest
 from vertiakd.experiments import write_report
 from vertiakd.experiments.baselines import Baseline
-from vertiakd.experiments.common import paired_difference, trajectory_logs
+from vertiakd.experiments.common import trajectory_logs
 from vertiakd.experiments.few_shot.fleet import fleet_tasks
 from vertiakd.experiments.few_shot.report import plot_few_shot, render_report
 from vertiakd.experiments.few_shot.settings import FewShotSettings
 from vertiakd.experiments.one_step import window_errors
 from vertiakd.experiments.prediction import PreparedVehicle, prepare_vehicle
 from vertiakd.experiments.prediction.settings import timed
+from vertiakd.experiments.statistics import paired_difference
 from vertiakd.experiments.worlds import default_worlds, require_this_simulator
 from vertiakd.fe_training import PredictionErrors, TrajectorySegments, fit_coefficients, prediction_errors
 from vertiakd.pipeline import progress_display
