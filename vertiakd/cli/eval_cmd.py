@@ -262,3 +262,72 @@ def baselines(
         cells = ", ".join(f"{r['model']}/{r['trajectories']} {r['mean_mse']:.4f}" for r in vehicle["rows"])
         console.print(f"{vehicle['config']}: {cells}")
     console.print(f"report written to {out / 'report.md'} ({results['wall_s']['total']:.0f} s)")
+
+
+# The paper's three novel vehicles, one more inside the training ranges and one outside them in every entry.
+DEFAULT_NOVEL = ["0.6,0.75,1.2", "1.6,0.8,1.6", "0.6,0.7,0.8", "1.2,0.65,1.0", "2.4,0.95,0.5"]
+
+
+@eval_app.command("all")
+def all_tables(
+    preset_name: str = typer.Option(
+        "quick", "--preset", help="the library's preset: its sizes for every part"
+    ),
+    bundle: Path | None = typer.Option(None, "--bundle", help="bundle directory (default: bundles/PRESET)"),
+    data: Path | None = typer.Option(
+        None,
+        "--data",
+        help="the fleet dataset the bundle was trained on (default: runs/PRESET/data, collected if missing)",
+    ),
+    novel: list[str] = typer.Option(
+        DEFAULT_NOVEL,
+        "--novel",
+        help="novel vehicles for Table I; Tables II and III take the first ones (default: the paper's three, "
+        "1.2,0.65,1.0 and 2.4,0.95,0.5)",
+    ),
+    part: list[str] = typer.Option([], "--part", help="table1, table2 or table3; repeat (default: all)"),
+    seeds: int = typer.Option(3, "--seeds", min=1, help="Table II's fleet fits per baseline"),
+    trials: int = typer.Option(5, "--trials", min=1, help="Table III's trials per vehicle, world and mode"),
+    seed: int = typer.Option(0, "--seed", help="seed of every part"),
+    workers: int = typer.Option(2, "--workers", help="parallel collection and From Scratch processes"),
+    threads: int = typer.Option(1, "--threads", help="torch threads"),
+    out: Path = typer.Option(..., "--out", help="folder of the parts and the combined report.md"),
+) -> None:
+    """Tables I, II and III in one run; a part finished earlier on the same bundle and settings is kept."""
+    from rich.console import Console
+
+    from vertiakd.bundle import Bundle
+    from vertiakd.cli.train_cmd import ensure_fleet_data
+    from vertiakd.config import VehicleConfig, preset
+    from vertiakd.experiments.navigation import NavigationSettings
+    from vertiakd.experiments.prediction import PredictionSettings
+    from vertiakd.experiments.suite import PARTS, SuiteSettings, run_suite
+
+    use_cores(threads)
+    console = Console()
+    bundle = bundle or Path("bundles") / preset_name
+    data = data or Path("runs") / preset_name / "data"
+    try:
+        library = Bundle.open(bundle)
+        if library.manifest.preset != preset_name:
+            raise ValueError(f"{bundle} is a {library.manifest.preset} library, not {preset_name}")
+        cfg = preset(preset_name)
+        ensure_fleet_data(
+            cfg.model_copy(update={"seed": library.manifest.provenance.get("seed", cfg.seed)}),
+            data,
+            workers,
+            console,
+        )
+        settings = SuiteSettings(
+            tuple(VehicleConfig.parse(v) for v in novel),
+            PredictionSettings.from_preset(cfg, seed=seed, workers=workers),
+            NavigationSettings(trials=trials, seed=seed),
+            few_shot_seeds=seeds,
+            few_shot_vehicles=min(2, len(novel)),
+            navigation_vehicles=min(3, len(novel)),
+        )
+        doc = run_suite(bundle, data, out, settings, tuple(part) or PARTS, console)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    times = ", ".join(f"{p} {d['wall_s']:.0f} s" for p, d in doc["parts"].items())
+    console.print(f"report written to {out / 'report.md'} ({times})")

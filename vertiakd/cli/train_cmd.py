@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from vertiakd.cli import app
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from vertiakd.config import Preset
 
 
 @app.command()
@@ -31,14 +37,12 @@ def train(
     ),
 ) -> None:
     """Train autoencoders, mobility encoder, descriptors, function encoder and coefficient library."""
-    import time
 
     from rich.console import Console
     from rich.table import Table
 
     from vertiakd.bundle import Bundle, BundleError
     from vertiakd.config import preset, with_overrides
-    from vertiakd.dataset import MANIFEST
     from vertiakd.pipeline import train as run_train
 
     console = Console()
@@ -47,27 +51,9 @@ def train(
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--set") from exc
     seconds: dict[str, float] = {}
-    if (data / MANIFEST).is_file():
-        from sim.vehicle import SIMULATOR
-        from vertiakd.dataset import read_manifest
-
-        recorded = read_manifest(data).simulator
-        if recorded != SIMULATOR:
-            console.print(
-                f"[red]{data} was recorded by simulator {recorded or 'unknown (older)'}, this build "
-                f"simulates {SIMULATOR}: collect it again (remove the folder) rather than mix physics[/red]"
-            )
-            raise typer.Exit(2)
-    else:
-        from sim.collect import collect, sample_fleet
-        from sim.terrain import WorldSpec
-
-        console.rule(f"collect the {cfg.name} fleet dataset")
-        start = time.perf_counter()
-        fleet = [(f"train-{i}", c) for i, c in enumerate(sample_fleet(cfg.collect.fleet_size, cfg.seed))]
-        worlds = [WorldSpec.parse(w) for w in cfg.collect.worlds]
-        collect(fleet, worlds, data, preset_name=cfg.name, seed=cfg.seed, workers=workers)
-        seconds["collect"] = round(time.perf_counter() - start, 2)
+    collected = ensure_fleet_data(cfg, data, workers, console)
+    if collected is not None:
+        seconds["collect"] = collected
     console.rule(f"train ({cfg.name} preset, seed {cfg.seed})")
     try:
         earlier = None if reuse is None else Bundle.open(reuse)
@@ -91,3 +77,31 @@ def train(
     table.add_row("total", f"{sum(seconds.values()):.1f}", "")
     console.print(table)
     console.print(f"bundle {report.manifest.version[:12]} written to {report.bundle}")
+
+
+def ensure_fleet_data(cfg: Preset, data: Path, workers: int, console: Console) -> float | None:
+    """Collect the preset's training fleet into ``data`` unless a dataset is there; refuse one recorded by
+    another simulator (exit 2). Returns the collection's wall time (s), None when nothing was collected."""
+    import time
+
+    from sim.vehicle import SIMULATOR
+    from vertiakd.dataset import MANIFEST, read_manifest
+
+    if (data / MANIFEST).is_file():
+        recorded = read_manifest(data).simulator
+        if recorded != SIMULATOR:
+            console.print(
+                f"[red]{data} was recorded by simulator {recorded or 'unknown (older)'}, this build "
+                f"simulates {SIMULATOR}: collect it again (remove the folder) rather than mix physics[/red]"
+            )
+            raise typer.Exit(2)
+        return None
+    from sim.collect import collect, sample_fleet
+    from sim.terrain import WorldSpec
+
+    console.rule(f"collect the {cfg.name} fleet dataset")
+    start = time.perf_counter()
+    fleet = [(f"train-{i}", c) for i, c in enumerate(sample_fleet(cfg.collect.fleet_size, cfg.seed))]
+    worlds = [WorldSpec.parse(w) for w in cfg.collect.worlds]
+    collect(fleet, worlds, data, preset_name=cfg.name, seed=cfg.seed, workers=workers)
+    return round(time.perf_counter() - start, 2)

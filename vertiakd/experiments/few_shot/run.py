@@ -104,10 +104,13 @@ def run_few_shot(
     factories: Mapping[str, BaselineFactory],
     worlds: Sequence[WorldSpec] | None = None,
     console: Console | None = None,
+    novel_root: str | Path | None = None,
 ) -> dict[str, Any]:
     """Table II for every ``novel`` configuration; ``data_dir`` is the fleet dataset the bundle was trained
-    on (checked by its content hash). Writes ``report.md``, ``results.json`` and ``few_shot.png`` to
-    ``out_dir`` and returns the results document."""
+    on (checked by its content hash). The novel vehicles' data go to ``novel_root`` (default
+    ``out_dir/novel``) as ``novel-<i>``, and data already there are used (a Table I run's, with the same
+    collection settings, give Table I's windows). Writes ``report.md``, ``results.json`` and
+    ``few_shot.png`` to ``out_dir`` and returns the results document."""
     if not novel:
         raise ValueError("name at least one novel vehicle configuration")
     unknown = sorted(set(settings.baselines) - set(factories))
@@ -116,6 +119,7 @@ def run_few_shot(
     start = time.perf_counter()
     out = Path(out_dir)
     (out / "parts").mkdir(parents=True, exist_ok=True)
+    novel_dir = Path(novel_root) if novel_root is not None else out / "novel"
     bundle = Bundle.open(bundle_dir)
     simulator = require_this_simulator(bundle)
     if content_sha256(data_dir) != bundle.manifest.provenance.get("dataset_sha256"):
@@ -138,8 +142,8 @@ def run_few_shot(
             for i, config in enumerate(novel):
                 vid = f"novel-{i}"
                 progress.update(task, description=f"Table II: {vid} {config.label()} data and prior")
-                _novel_data(out / "novel" / vid, vid, config, worlds, settings, models.preset.name)
-                prep = prepare_vehicle(engine, vid, config, out / "novel" / vid, p)
+                _novel_data(novel_dir / vid, vid, config, worlds, settings, models.preset.name)
+                prep = prepare_vehicle(engine, vid, config, novel_dir / vid, p)
                 windows = prep.rows.segments(prep.split.eval_starts, p.horizon)
                 adaptation = {
                     n: adaptation_data(prep, n, models.preset.encoder.window, p.horizon)

@@ -1,0 +1,173 @@
+"""``vertiakd eval all``: the paper's tables in one run (:func:`run_suite`), each a part in its own folder
+and skipped when a finished run of the same bundle and settings is already there.
+
+* ``table1``: :func:`vertiakd.experiments.prediction.run_prediction` on every novel vehicle;
+* ``table2``: :func:`vertiakd.experiments.few_shot.run_few_shot` on the first ``few_shot_vehicles`` of
+  them, on Table I's collected data, so its windows are Table I's;
+* ``table3``: :func:`vertiakd.experiments.navigation.run_navigation` on the first
+  ``navigation_vehicles``, a seen and an unseen world.
+
+``OUT/report.md`` holds the software, the seeds, each part's wall time and every part's own report;
+``OUT/results.json`` the same as data, each part's full results staying in its folder."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+from vertiakd.bundle import Bundle
+from vertiakd.config import VehicleConfig
+from vertiakd.experiments.baselines import BASELINES
+from vertiakd.experiments.few_shot import FewShotSettings, run_few_shot
+from vertiakd.experiments.navigation import NavigationSettings, run_navigation
+from vertiakd.experiments.prediction import PredictionSettings, run_prediction
+
+PARTS = ("table1", "table2", "table3")
+SOFTWARE = ("torch", "numpy", "scipy", "mujoco", "pot", "scikit-learn")
+
+
+@dataclass(frozen=True)
+class SuiteSettings:
+    """What every part runs on."""
+
+    novel: tuple[VehicleConfig, ...]  # Table I's vehicles; Tables II and III take the first few
+    prediction: PredictionSettings  # Table I, and Table II's split and windows
+    navigation: NavigationSettings
+    few_shot_seeds: int = 3
+    few_shot_trajectories: tuple[int, ...] = (3, 400)
+    few_shot_vehicles: int = 2
+    navigation_vehicles: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.novel:
+            raise ValueError("suite settings: name at least one novel vehicle")
+        for name in ("few_shot_vehicles", "navigation_vehicles"):
+            if not 1 <= getattr(self, name) <= len(self.novel):
+                raise ValueError(
+                    f"suite settings: {name} must be in [1, {len(self.novel)}] (the novel vehicles)"
+                )
+
+
+def software() -> dict[str, str]:
+    """Versions of Python and of the packages the numbers depend on."""
+    found = {"python": platform.python_version()}
+    for name in SOFTWARE:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            found[name] = "absent"
+    return found
+
+
+def _key(bundle: Bundle, part: str, settings: SuiteSettings) -> str:
+    doc = {"bundle": bundle.version, "part": part, "settings": asdict(settings)}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def run_suite(
+    bundle_dir: str | Path,
+    data_dir: str | Path,
+    out_dir: str | Path,
+    settings: SuiteSettings,
+    parts: Sequence[str] = PARTS,
+    console: Console | None = None,
+) -> dict[str, Any]:
+    """Run ``parts`` in order into ``out_dir/<part>`` (a finished part of the same key is kept), then write
+    ``out_dir/report.md`` and ``out_dir/results.json``. ``data_dir``: the bundle's fleet dataset."""
+    unknown = [p for p in parts if p not in PARTS]
+    if unknown or not parts:
+        raise ValueError(f"unknown or no parts {unknown}; the parts are {list(PARTS)}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    bundle = Bundle.open(bundle_dir)
+    p = settings.prediction
+    runs: dict[str, Callable[[Path], dict[str, Any]]] = {
+        "table1": lambda folder: run_prediction(bundle_dir, settings.novel, folder, p, None, console),
+        "table2": lambda folder: run_few_shot(
+            bundle_dir,
+            data_dir,
+            settings.novel[: settings.few_shot_vehicles],
+            folder,
+            FewShotSettings(
+                p,
+                seeds=settings.few_shot_seeds,
+                trajectories=settings.few_shot_trajectories,
+                baselines=tuple(BASELINES),
+            ),
+            BASELINES,
+            None,
+            console,
+            out / "table1" / "novel",
+        ),
+        "table3": lambda folder: run_navigation(
+            bundle_dir,
+            settings.novel[: settings.navigation_vehicles],
+            folder,
+            settings.navigation,
+            console=console,
+        ),
+    }
+    done: dict[str, dict[str, Any]] = {}
+    for part in parts:
+        folder = out / part
+        marker = folder / "suite.json"
+        key = _key(bundle, part, settings)
+        if marker.is_file() and json.loads(marker.read_text()).get("key") == key:
+            done[part] = json.loads(marker.read_text())
+            if console is not None:
+                console.print(f"{part}: kept from an earlier run ({done[part]['wall_s']:.0f} s then)")
+            continue
+        if console is not None:
+            console.rule(part)
+        t0 = time.perf_counter()
+        runs[part](folder)
+        done[part] = {"key": key, "wall_s": round(time.perf_counter() - t0, 1), "finished": time.time()}
+        marker.write_text(json.dumps(done[part]))
+    doc = {
+        "bundle": {
+            "dir": str(bundle_dir),
+            "version": bundle.version,
+            "preset": bundle.manifest.preset,
+            "simulator": bundle.manifest.provenance.get("simulator"),
+        },
+        "software": software(),
+        "settings": asdict(settings),
+        "parts": {part: {"wall_s": d["wall_s"], "folder": part} for part, d in done.items()},
+    }
+    (out / "results.json").write_text(json.dumps(doc, indent=1, default=str))
+    (out / "report.md").write_text(
+        render_suite(doc, {part: (out / part / "report.md").read_text() for part in done})
+    )
+    return doc
+
+
+def render_suite(doc: dict[str, Any], reports: dict[str, str]) -> str:
+    """The suite's report: what it ran on and how long each part took, then each part's report with its
+    headings one level down."""
+    b, s = doc["bundle"], doc["settings"]
+    lines = [
+        "# VertiAKD on our simulator: the paper's tables",
+        "",
+        f"Bundle `{b['version'][:12]}` ({b['preset']} preset), simulator `{b['simulator']}`, seed "
+        f"{s['prediction']['seed']}. Software: "
+        + ", ".join(f"{k} {v}" for k, v in doc["software"].items())
+        + ".",
+        "",
+        "| part | folder | wall time (s) |",
+        "|---|---|---|",
+        *(f"| {part} | `{d['folder']}/` | {d['wall_s']:.0f} |" for part, d in doc["parts"].items()),
+        "",
+    ]
+    for text in reports.values():
+        lines += [("#" + line) if line.startswith("#") else line for line in text.splitlines()]
+        lines.append("")
+    return "\n".join(lines)
