@@ -9,12 +9,11 @@ import pytest
 import torch
 
 from sim.terrain import WorldSpec
+from tests.experiments.lsq_baseline import LeastSquares
 from tests.tiny import tiny_preset
 from vertiakd.config import VehicleConfig
 from vertiakd.experiments.few_shot import FewShotSettings, episode_chunks, render_report, run_few_shot
 from vertiakd.experiments.prediction import PredictionSettings
-from vertiakd.fe_training import TrajectorySegments
-from vertiakd.function_encoder import increment_targets
 
 NOVEL = VehicleConfig.parse("2.4,0.7,1.0")
 PREDICTION = PredictionSettings.from_preset(
@@ -33,46 +32,6 @@ WORLDS = [WorldSpec.parse("1:low")]
 pytestmark = pytest.mark.slow
 
 
-class LeastSquares:
-    """A linear one-step model of [x_in, u, 1] fit by ridge on the fleet, refit on the adaptation data
-    with a ridge towards the fleet's weights: a baseline whose every number the test can predict."""
-
-    name = "lsq"
-    fits = 0
-
-    def __init__(self, seed: int) -> None:
-        self.seed = seed
-        self.W: torch.Tensor | None = None
-
-    @staticmethod
-    def _design(seg: TrajectorySegments) -> tuple[torch.Tensor, torch.Tensor]:
-        x, u = seg.x.flatten(0, 1), seg.u.flatten(0, 1)
-        phi = torch.cat([x, u, torch.ones(len(x), 1)], -1).double()
-        return phi, increment_targets(x, seg.x_next.flatten(0, 1)).double()
-
-    def _solve(self, phi, y, centre, lam):
-        eye = torch.eye(phi.shape[1], dtype=phi.dtype)
-        return torch.linalg.solve(phi.T @ phi + lam * eye, phi.T @ y + lam * centre)
-
-    def fit(self, tasks, terrain_fn, progress=None):
-        type(self).fits += 1
-        parts = [self._design(seg) for seg in tasks.values()]
-        phi, y = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-        self.W = self._solve(phi, y, torch.zeros(phi.shape[1], 6, dtype=phi.dtype), 1e-3)
-        return {"steps": 1, "best_step": 1, "initial_val_loss": 1.0, "best_val_loss": 0.5, "seconds": 0.0}
-
-    def adapt(self, data, terrain_fn, progress=None):
-        if self.W is None:
-            raise ValueError("fit first")
-        phi, y = self._design(data)
-        W = self._solve(phi, y, self.W, 10.0)
-
-        def model(x, u, elev, sem):
-            return (torch.cat([x, u, torch.ones(len(x), 1)], -1).double() @ W).float()
-
-        return model, {"steps": 1, "transitions": len(phi), "seconds": 0.0}
-
-
 @pytest.fixture(scope="module")
 def table(tiny_library, tmp_path_factory):
     data, bundle = tiny_library
@@ -89,8 +48,26 @@ def table(tiny_library, tmp_path_factory):
 def test_every_model_and_amount_of_data_is_scored_on_the_same_windows(table):
     _, results = table
     (vehicle,) = results["vehicles"]
-    keys = [(r["model"], r["trajectories"]) for r in vehicle["rows"]]
-    assert keys == [("vertiakd", 3), ("fleet_basis_eqn2", 12), ("lsq", 3), ("lsq", 12)]
+    keys = [(r["model"], r["data"]) for r in vehicle["rows"]]
+    # The tiny run streams 0.4 min, rounded up to whole trajectories: both stream rows see all 26 s.
+    assert keys == [
+        ("vertiakd", "3 trajectories"),
+        ("unconditional", "3 trajectories"),
+        ("plain_mean", "none"),
+        ("nearest_descriptor", "3 trajectories"),
+        ("rls_prior_30s", "26 s stream"),
+        ("rls_zero_30s", "26 s stream"),
+        ("rls_prior_60s", "26 s stream"),
+        ("rls_zero_60s", "26 s stream"),
+        ("rls_zero_12traj", "12 trajectories"),
+        ("fleet_basis_eqn2", "12 trajectories"),
+        ("lsq", "3 trajectories"),
+        ("lsq", "12 trajectories"),
+    ]
+    by_model = {r["model"]: r for r in vehicle["rows"]}
+    # RLS moved the prior, and from the prior it stays nearer to it than from zero does.
+    assert by_model["rls_prior_30s"]["mean_mse"] != by_model["vertiakd"]["mean_mse"]
+    assert by_model["vertiakd"]["adapt_s"][0] > 0 and by_model["rls_zero_12traj"]["adapt_s"][0] > 0
     assert vehicle["adaptation_transitions"]["12"] == 12 * 16
     for row in vehicle["rows"]:
         assert all(np.isfinite(row["mse"])) and row["mean_mse"] > 0

@@ -16,7 +16,7 @@ import hashlib
 import json
 import platform
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
@@ -28,6 +28,7 @@ from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.experiments.baselines import BASELINES
 from vertiakd.experiments.few_shot import FewShotSettings, run_few_shot
+from vertiakd.experiments.few_shot.run import BaselineFactory
 from vertiakd.experiments.navigation import NavigationSettings, run_navigation
 from vertiakd.experiments.prediction import PredictionSettings, run_prediction
 
@@ -68,8 +69,13 @@ def software() -> dict[str, str]:
     return found
 
 
-def _key(bundle: Bundle, part: str, settings: SuiteSettings) -> str:
-    doc = {"bundle": bundle.version, "part": part, "settings": asdict(settings)}
+def _key(bundle: Bundle, part: str, settings: SuiteSettings, baselines: Sequence[str]) -> str:
+    doc = {
+        "bundle": bundle.version,
+        "part": part,
+        "settings": asdict(settings),
+        "baselines": sorted(baselines),
+    }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -80,9 +86,11 @@ def run_suite(
     settings: SuiteSettings,
     parts: Sequence[str] = PARTS,
     console: Console | None = None,
+    baselines: Mapping[str, BaselineFactory] = BASELINES,
 ) -> dict[str, Any]:
     """Run ``parts`` in order into ``out_dir/<part>`` (a finished part of the same key is kept), then write
-    ``out_dir/report.md`` and ``out_dir/results.json``. ``data_dir``: the bundle's fleet dataset."""
+    ``out_dir/report.md`` and ``out_dir/results.json``. ``data_dir``: the bundle's fleet dataset;
+    ``baselines``: Table II's, by name."""
     unknown = [p for p in parts if p not in PARTS]
     if unknown or not parts:
         raise ValueError(f"unknown or no parts {unknown}; the parts are {list(PARTS)}")
@@ -101,9 +109,9 @@ def run_suite(
                 p,
                 seeds=settings.few_shot_seeds,
                 trajectories=settings.few_shot_trajectories,
-                baselines=tuple(BASELINES),
+                baselines=tuple(baselines),
             ),
-            BASELINES,
+            baselines,
             None,
             console,
             out / "table1" / "novel",
@@ -120,7 +128,7 @@ def run_suite(
     for part in parts:
         folder = out / part
         marker = folder / "suite.json"
-        key = _key(bundle, part, settings)
+        key = _key(bundle, part, settings, list(baselines))
         if marker.is_file() and json.loads(marker.read_text()).get("key") == key:
             done[part] = json.loads(marker.read_text())
             if console is not None:

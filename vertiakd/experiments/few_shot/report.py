@@ -9,6 +9,13 @@ import numpy as np
 
 LABELS = {
     "vertiakd": "VertiAKD",
+    "unconditional": "VertiAKD, no configuration (unconditional embeddings)",
+    "plain_mean": "Plain mean of the descriptors' alpha",
+    "nearest_descriptor": "Nearest descriptor by SWD only",
+    "rls_prior_30s": "RLS from the prior",
+    "rls_prior_60s": "RLS from the prior",
+    "rls_zero_30s": "RLS from zero",
+    "rls_zero_60s": "RLS from zero",
     "fleet_basis_eqn2": "Fleet basis, alpha by Eqn. 2",
     "maml": "MAML",
     "anycar": "AnyCar",
@@ -17,6 +24,8 @@ LABELS = {
 
 
 def _label(model: str) -> str:
+    if model.startswith("rls_zero_") and model.endswith("traj"):
+        return "RLS from zero"
     return LABELS.get(model, model)
 
 
@@ -66,7 +75,7 @@ def render_report(results: dict[str, Any]) -> str:
             below = "–" if ours else f"{100 * r['vertiakd_reduction']:+.1f}%"
             mse = f"{r['mean_mse']:.4f} ± {np.mean(r['std']):.4f}"
             lines.append(
-                f"| {name} | {r['trajectories']} trajectories | {mse} | {spread} | "
+                f"| {name} | {r['data']} | {mse} | {spread} | "
                 f"{_seconds(r['adapt_s'])} | {below} | {paired or '–'} |"
             )
         lines.append("")
@@ -118,7 +127,7 @@ def plot_few_shot(results: dict[str, Any], path: Path) -> None:
         )
         ax.set_xticks(
             range(len(rows)),
-            [f"{_label(r['model'])}\n{r['trajectories']} traj." for r in rows],
+            [f"{_label(r['model'])}\n{r['data']}" for r in rows],
             rotation=60,
             ha="right",
             fontsize=7,

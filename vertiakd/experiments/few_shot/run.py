@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from rich.console import Console
 
 from sim.collect import collect
@@ -24,7 +23,7 @@ from vertiakd.config import VehicleConfig
 from vertiakd.dataset import Dataset, content_sha256, read_manifest
 from vertiakd.experiments import write_report
 from vertiakd.experiments.baselines import Baseline
-from vertiakd.experiments.common import trajectory_logs
+from vertiakd.experiments.few_shot.ablations import vertiakd_alphas
 from vertiakd.experiments.few_shot.fleet import fleet_tasks
 from vertiakd.experiments.few_shot.report import plot_few_shot, render_report
 from vertiakd.experiments.few_shot.settings import FewShotSettings
@@ -33,7 +32,7 @@ from vertiakd.experiments.prediction import PreparedVehicle, prepare_vehicle
 from vertiakd.experiments.prediction.settings import timed
 from vertiakd.experiments.statistics import paired_difference
 from vertiakd.experiments.worlds import default_worlds, require_this_simulator
-from vertiakd.fe_training import PredictionErrors, TrajectorySegments, fit_coefficients, prediction_errors
+from vertiakd.fe_training import PredictionErrors, TrajectorySegments, prediction_errors
 from vertiakd.pipeline import progress_display
 from vertiakd.prior import PriorEngine
 
@@ -197,36 +196,19 @@ def run_few_shot(
 
 
 def _vertiakd_rows(vehicle: _Vehicle, engine: PriorEngine, settings: FewShotSettings) -> dict[str, Any]:
-    """VertiAKD's prior from the adaptation trajectories (configuration given), and the fleet basis with
-    alpha by Eqn. 2 on the most adaptation data, scored on the windows: what the baselines are set
-    against."""
-    prep, p, models = vehicle.prep, settings.prediction, engine.models
-    most = max(settings.trajectories)
-    lam = models.preset.function_encoder.ridge_lambda
-    # The served prior again, timed alone: its wall time is VertiAKD's adaptation time.
-    logs = trajectory_logs(
-        prep.logs, prep.split.adapt_starts[: p.adapt_trajectories], models.preset.encoder.window
-    )
-    seconds = []
-    for _ in range(3):  # the first call of a process pays for lazy imports: the median of three
-        t0 = time.perf_counter()
-        prior = engine.prior(logs, prep.config)
-        seconds.append(time.perf_counter() - t0)
-    prior_s = round(float(np.median(seconds)), 3)
-    alphas = {
-        "vertiakd": (p.adapt_trajectories, torch.from_numpy(prior.alpha_prior)),
-        "eqn2": (most, fit_coefficients(models.basis, vehicle.adaptation[most], lam)),
-    }
+    """VertiAKD's prior and its ablations (:func:`vertiakd_alphas`) scored on the windows: what the
+    baselines are set against."""
+    prep, p = vehicle.prep, settings.prediction
     rows = {}
-    for key, (n, alpha) in alphas.items():
+    for key, (data, alpha, adapt_s) in vertiakd_alphas(prep, engine, vehicle.adaptation, p).items():
         t0 = time.perf_counter()
-        errors = prediction_errors(models.basis, alpha.float(), vehicle.windows, prep.terrain_fn, p.horizon)
+        errors = prediction_errors(engine.models.basis, alpha, vehicle.windows, prep.terrain_fn, p.horizon)
         rows[key] = {
-            "trajectories": n,
+            "data": data,
+            "adapt_s": adapt_s,
             "per_window": _per_window(errors).tolist(),
             "score_s": round(time.perf_counter() - t0, 2),
         }
-    rows["vertiakd"]["adapt_s"] = prior_s
     return rows
 
 
@@ -290,44 +272,39 @@ def _vehicle_record(
     """A vehicle's Table II rows: each model and amount of data, its MSE per seed, mean and spread, its
     adaptation time, and its paired difference to VertiAKD over the windows."""
     ours = np.asarray(reference["vertiakd"]["per_window"])
-    rows = [
-        {
-            "model": "vertiakd",
-            "trajectories": reference["vertiakd"]["trajectories"],
-            "seeds": [None],
-            "mse": [float(ours.mean())],
-            "std": [float(ours.std())],
-            "adapt_s": [reference["vertiakd"]["adapt_s"]],
-        },
-    ]
-    eqn2 = np.asarray(reference["eqn2"]["per_window"])
-    rows.append(
-        {
-            "model": "fleet_basis_eqn2",
-            "trajectories": reference["eqn2"]["trajectories"],
-            "seeds": [None],
-            "mse": [float(eqn2.mean())],
-            "std": [float(eqn2.std())],
-            "adapt_s": [None],
-            "paired_vs_vertiakd": [paired_difference(eqn2, ours, settings.prediction.seed)],
-        }
-    )
+    seed = settings.prediction.seed
+    rows = []
+    for model, ref in reference.items():
+        errs = np.asarray(ref["per_window"])
+        rows.append(
+            {
+                "model": model,
+                "data": ref["data"],
+                "seeds": [None],
+                "mse": [float(errs.mean())],
+                "std": [float(errs.std())],
+                "adapt_s": [ref["adapt_s"]],
+                **(
+                    {}
+                    if model == "vertiakd"
+                    else {"paired_vs_vertiakd": [paired_difference(errs, ours, seed)]}
+                ),
+            }
+        )
     for name, runs in parts.items():
         for n in settings.trajectories:
             cells = [run["scored"][f"{vid}/{n}"] for run in runs]
-            errs = [np.asarray(c["per_window"]) for c in cells]
+            seeded = [np.asarray(c["per_window"]) for c in cells]
             rows.append(
                 {
                     "model": name,
-                    "trajectories": n,
-                    "seeds": [settings.prediction.seed + s for s in range(len(runs))],
-                    "mse": [float(e.mean()) for e in errs],
-                    "std": [float(e.std()) for e in errs],
+                    "data": f"{n} trajectories",
+                    "seeds": [seed + s for s in range(len(runs))],
+                    "mse": [float(e.mean()) for e in seeded],
+                    "std": [float(e.std()) for e in seeded],
                     "adapt_s": [c["seconds"] for c in cells],
                     "adapt_steps": [c["steps"] for c in cells],
-                    "paired_vs_vertiakd": [
-                        paired_difference(e, ours, settings.prediction.seed) for e in errs
-                    ],
+                    "paired_vs_vertiakd": [paired_difference(e, ours, seed) for e in seeded],
                 }
             )
     for row in rows:

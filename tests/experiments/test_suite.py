@@ -1,0 +1,72 @@
+"""`vertiakd eval all` on the tiny library: Tables I and II in one run, the combined report, and a rerun
+that keeps the finished parts."""
+
+import json
+
+import pytest
+import torch
+
+from tests.experiments.lsq_baseline import LeastSquares
+from tests.experiments.test_few_shot import NOVEL, PREDICTION
+from vertiakd.experiments.navigation import NavigationSettings
+from vertiakd.experiments.suite import SuiteSettings, render_suite, run_suite, software
+
+pytestmark = pytest.mark.slow
+
+SETTINGS = SuiteSettings(
+    (NOVEL,),
+    PREDICTION,
+    NavigationSettings(trials=1),
+    few_shot_seeds=1,
+    few_shot_trajectories=(3,),
+    few_shot_vehicles=1,
+    navigation_vehicles=1,
+)
+PARTS = ("table1", "table2")
+
+
+@pytest.fixture(scope="module")
+def suite(tiny_library, tmp_path_factory):
+    data, bundle = tiny_library
+    out = tmp_path_factory.mktemp("eval_all")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        doc = run_suite(bundle, data, out, SETTINGS, PARTS, baselines={"lsq": LeastSquares})
+    finally:
+        torch.set_num_threads(threads)
+    return out, doc
+
+
+def test_every_part_lands_in_its_folder_and_in_one_report(suite):
+    out, doc = suite
+    assert list(doc["parts"]) == list(PARTS)
+    report = (out / "report.md").read_text()
+    assert "## Kinodynamic prediction accuracy" in report and "## Few-shot generalisation" in report
+    assert doc["software"]["torch"] == torch.__version__
+    assert json.loads((out / "results.json").read_text())["bundle"]["version"] == doc["bundle"]["version"]
+    # Table II ran on Table I's collected data: no second collection of the novel vehicle.
+    assert not (out / "table2" / "novel").exists()
+    assert render_suite(doc, {p: (out / p / "report.md").read_text() for p in PARTS}) == report
+
+
+def test_a_rerun_keeps_finished_parts(suite, tiny_library):
+    out, doc = suite
+    data, bundle = tiny_library
+    before = LeastSquares.fits
+    again = run_suite(bundle, data, out, SETTINGS, PARTS, baselines={"lsq": LeastSquares})
+    assert LeastSquares.fits == before
+    assert again["parts"] == doc["parts"]
+
+
+def test_unknown_parts_and_settings_are_refused(tiny_library, tmp_path):
+    data, bundle = tiny_library
+    with pytest.raises(ValueError, match="unknown or no parts"):
+        run_suite(bundle, data, tmp_path, SETTINGS, ("table9",))
+    with pytest.raises(ValueError, match="few_shot_vehicles"):
+        SuiteSettings((NOVEL,), PREDICTION, NavigationSettings(), few_shot_vehicles=2)
+
+
+def test_software_names_the_packages_behind_the_numbers():
+    found = software()
+    assert {"python", "torch", "numpy", "scipy", "mujoco"} <= found.keys()
