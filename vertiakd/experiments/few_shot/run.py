@@ -214,7 +214,9 @@ def _vertiakd_rows(vehicle: _Vehicle, engine: PriorEngine, settings: FewShotSett
 
 def _run_key(version: str, novel: Sequence[VehicleConfig], settings: FewShotSettings) -> str:
     """What a kept part must have been computed for: the bundle, the vehicles and the settings."""
-    doc = {"bundle": version, "novel": [c.label() for c in novel], "settings": asdict(settings)}
+    # Which other baselines run beside it does not change a part.
+    kept = {k: v for k, v in asdict(settings).items() if k != "baselines"}
+    doc = {"bundle": version, "novel": [c.label() for c in novel], "settings": kept}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
