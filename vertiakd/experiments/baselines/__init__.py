@@ -3,6 +3,7 @@ to a novel vehicle's trajectories, behind one protocol (:class:`Baseline`)."""
 
 from __future__ import annotations
 
+from vertiakd.experiments.baselines.anycar import AnyCar, AnyCarModel, AnyCarSettings
 from vertiakd.experiments.baselines.protocol import AdaptedModel, Baseline, Progress
 
-__all__ = ["AdaptedModel", "Baseline", "Progress"]
+__all__ = ["AdaptedModel", "AnyCar", "AnyCarModel", "AnyCarSettings", "Baseline", "Progress"]
