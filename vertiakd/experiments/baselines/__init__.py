@@ -5,12 +5,25 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from vertiakd.experiments.baselines.anycar import AnyCar, AnyCarModel, AnyCarSettings
 from vertiakd.experiments.baselines.maml import MAML, MAMLSettings
 from vertiakd.experiments.baselines.protocol import AdaptedModel, Baseline, Progress
 
 # Table II's baselines by key, each built from a seed with its default settings (its stated budget).
 BASELINES: dict[str, Callable[[int], Baseline]] = {
     "maml": lambda seed: MAML(MAMLSettings(), seed),
+    "anycar": lambda seed: AnyCar(AnyCarSettings(), seed),
+    "anycar_terrain": lambda seed: AnyCar(AnyCarSettings(), seed, terrain=True),
 }
 
-__all__ = ["BASELINES", "MAML", "AdaptedModel", "Baseline", "MAMLSettings", "Progress"]
+__all__ = [
+    "BASELINES",
+    "MAML",
+    "AdaptedModel",
+    "AnyCar",
+    "AnyCarModel",
+    "AnyCarSettings",
+    "Baseline",
+    "MAMLSettings",
+    "Progress",
+]
