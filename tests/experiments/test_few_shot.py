@@ -126,3 +126,20 @@ def test_episode_chunks_stay_inside_episodes():
     for s in starts:
         assert len(set(episode[s : s + 3])) == 1
     assert episode_chunks(episode, 9).tolist() == []
+
+
+def test_the_commands_refuse_bad_input_with_a_clear_error(tiny_library, tmp_path):
+    from typer.testing import CliRunner
+
+    from vertiakd.cli import app
+
+    data, bundle = tiny_library
+    runner = CliRunner()
+    common = ["--bundle", str(bundle), "--data", str(data), "--out", str(tmp_path)]
+    result = runner.invoke(
+        app, ["eval", "baselines", *common, "--novel", "2.4,0.7,1.0", "--baseline", "nope"]
+    )
+    assert result.exit_code == 2 and "unknown baseline" in result.output
+    # The tiny library is a quick-preset bundle; asking for the paper preset's tables is refused.
+    result = runner.invoke(app, ["eval", "all", "--preset", "paper", *common])
+    assert result.exit_code == 2 and "not paper" in result.output
