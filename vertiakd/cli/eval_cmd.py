@@ -259,7 +259,7 @@ def baselines(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     for vehicle in results["vehicles"]:
-        cells = ", ".join(f"{r['model']}/{r['trajectories']} {r['mean_mse']:.4f}" for r in vehicle["rows"])
+        cells = ", ".join(f"{r['model']} ({r['data']}) {r['mean_mse']:.4f}" for r in vehicle["rows"])
         console.print(f"{vehicle['config']}: {cells}")
     console.print(f"report written to {out / 'report.md'} ({results['wall_s']['total']:.0f} s)")
 
