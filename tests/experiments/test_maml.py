@@ -184,3 +184,25 @@ def test_adapt_rejects_data_of_another_width(fitted):
     maml, _ = fitted
     with pytest.raises(ValueError, match="adaptation data has state width 12"):
         maml.adapt(vehicle_segments(0.9, 1.1, 3, 16, seed=5, history=2), flat_terrain)
+
+
+@pytest.mark.slow
+def test_a_non_finite_meta_step_is_skipped_not_taken(threads, tasks, monkeypatch):
+    from vertiakd.experiments.baselines import maml
+
+    calls = {"n": 0}
+    real = maml._loss
+
+    def sometimes_nan(*args):
+        calls["n"] += 1
+        loss = real(*args)
+        # The initial validation makes 4 tasks x (2 inner + 1 query) calls and each meta-step 2 x 3:
+        # call 21 is the second meta-step's first query loss.
+        return loss * float("nan") if calls["n"] == 21 else loss
+
+    monkeypatch.setattr(maml, "_loss", sometimes_nan)
+    model = MAML(TINY, seed=0)
+    record = model.fit(tasks, flat_terrain)
+    assert record["skipped_steps"] == 1
+    assert all(torch.isfinite(p).all() for p in model.model.parameters())
+    assert all(h["train_loss"] == h["train_loss"] for h in record["history"])  # no NaN reached the log

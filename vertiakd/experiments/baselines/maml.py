@@ -58,6 +58,9 @@ class MAMLSettings:
     val_fraction: float = 0.1  # segments of each task held back (at least support_segments + 1)
     eval_every: int = 50  # outer steps between validation losses
     patience: int = 6  # validation losses without a gain before meta-training stops
+    # Bound on the meta-gradient's norm: second-order meta-gradients spike (the quick fleet's went to NaN
+    # within 300 steps at inner_lr 0.2 unclipped).
+    max_grad_norm: float = 1.0
     adapt_steps: int = 10  # SGD steps of adapt(); more than inner_steps is allowed
     adapt_batch: int = 2048  # transitions per adaptation step; all of them where they are fewer
 
@@ -66,7 +69,7 @@ class MAMLSettings:
         positive += ("inner_steps", "hidden", "terrain_dim", "eval_every", "patience")
         positive += ("adapt_steps", "adapt_batch")
         bad = [n for n in positive if getattr(self, n) < 1]
-        bad += [n for n in ("inner_lr", "meta_lr") if not getattr(self, n) > 0]
+        bad += [n for n in ("inner_lr", "meta_lr", "max_grad_norm") if not getattr(self, n) > 0]
         if not 0 < self.val_fraction < 1:
             bad.append("val_fraction (in (0, 1))")
         if bad:
@@ -204,7 +207,7 @@ class MAML:
         best, best_step, best_state = initial, 0, copy.deepcopy(model.state_dict())
         history: list[dict[str, float]] = []
         since: list[float] = []
-        stale, step = 0, 0
+        stale, step, skipped = 0, 0, 0
         for step in range(1, s.meta_steps + 1):
             optimizer.zero_grad(set_to_none=True)
             chosen = torch.randperm(n_tasks, generator=gen)[: s.meta_batch].tolist()
@@ -217,6 +220,12 @@ class MAML:
                 loss = _loss(model, adapted, query) / len(chosen)
                 loss.backward()  # per task, so that only one task's graph is held at a time
                 total += float(loss.detach())
+            if not np.isfinite(total):
+                # A non-finite meta-gradient would poison Adam's moments for good: skip the step, count it.
+                skipped += 1
+                optimizer.zero_grad(set_to_none=True)
+                continue
+            torch.nn.utils.clip_grad_norm_(params.values(), s.max_grad_norm)
             optimizer.step()
             since.append(total)
             if progress is not None:
@@ -240,6 +249,7 @@ class MAML:
             "tasks": list(tasks),
             "steps": step,
             "best_step": best_step,
+            "skipped_steps": skipped,
             "initial_val_loss": initial,
             "best_val_loss": best,
             "history": history,
