@@ -52,8 +52,9 @@ Changed from the original, and why:
 * Fine-tuning: every weight, as the original (which steps at a tenth of its training step, 5e-5); ours
   at ``finetune_lr`` = 0.3 x ``lr`` for at most 1,000 steps. On the synthetic fleet (defaults, 64-step
   pose MSE) 40 segments of a vehicle outside the fleet's gains took it from 3.05 to 0.48 (0.94 to 0.053
-  inside them); 3 segments, fine-tuned for the fixed 1,000 steps, made it worse (5.89, 1.19): with so
-  little data the fine-tuned copy overfits, and no held-back segment can stop it.
+  inside them); 3 segments, fine-tuned for a fixed 1,000 steps, made it worse (5.89, 1.19): with so
+  little data the fine-tuned copy overfits, and no held-back segment can stop it. Below 10 segments it
+  therefore takes ``few_shot_steps`` (300), which gained a little on the vehicle inside the gains.
 """
 
 from __future__ import annotations
