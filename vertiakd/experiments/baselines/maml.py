@@ -41,16 +41,19 @@ _Params = Mapping[str, Tensor]
 @dataclass(frozen=True)
 class MAMLSettings:
     """The network, the meta-training and the adaptation. Budget of the defaults: a fit on about 27,000
-    fleet transitions (5 vehicles x 5,400, 16-step segments, terrain features (4, 8, 8)) takes about 2-4
-    minutes on one CPU core, second order: about 0.2 s an outer step, at most 1,000 of them (158 s to an
-    early stop at step 850 on a synthetic fleet of that size)."""
+    fleet transitions (5 vehicles x 5,400, 16-step segments) takes about 3-7 minutes on one CPU core,
+    second order: 0.1-0.2 s an outer step, at most 2,000 of them (1,000 took 99-136 s on the quick
+    fleet beside other jobs), and a search of three inner steps (below)."""
 
-    meta_steps: int = 1000  # most outer (Adam) steps
+    meta_steps: int = 2000  # most outer (Adam) steps; the quick fleet's validation loss still fell at 1000
     meta_batch: int = 4  # tasks (vehicles) per outer step; all of them where there are fewer
     support_segments: int = 3  # whole segments per support set: the evaluation adapts on 3 trajectories
     query_segments: int = 8  # other segments of the same vehicle per query set
     inner_steps: int = 3  # SGD steps on the support set per task
-    inner_lr: float = 0.2  # SGD step of the inner loop and of the adaptation
+    # SGD step of the inner loop and of the adaptation. Searched on the quick fleet's validation loss
+    # (1000 steps, clipped, seed 0): 0.2 -> 0.302, 0.05 -> 0.261, 0.01 -> 0.256; 0.05 keeps the
+    # adaptation's steps large enough to move the network.
+    inner_lr: float = 0.05
     meta_lr: float = 1e-3  # Adam step on the initial weights
     first_order: bool = False  # FOMAML: no gradient through the inner steps' gradients
     hidden: int = 128  # width of both hidden layers of the OneStepMLP
