@@ -105,36 +105,34 @@ def render_report(results: dict[str, Any]) -> str:
 
 
 def plot_few_shot(results: dict[str, Any], path: Path) -> None:
-    """Bars of each model's mean MSE per novel vehicle, whiskers over the seeds' spread."""
+    """Horizontal bars of each model's mean MSE per novel vehicle (log scale), whiskers over the seeds'
+    spread, VertiAKD in green and the baselines in blue."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     vehicles = results["vehicles"]
-    fig, axes = plt.subplots(1, len(vehicles), figsize=(5 * len(vehicles), 4), squeeze=False)
+    rows = max(len(v["rows"]) for v in vehicles)
+    fig, axes = plt.subplots(
+        1, len(vehicles), figsize=(5.5 * len(vehicles) + 3, 0.32 * rows + 1.2), squeeze=False, sharey=True
+    )
+    baselines = set(results["settings"]["baselines"])
     for ax, v in zip(axes[0], vehicles, strict=True):
-        rows = v["rows"]
-        means = np.array([r["mean_mse"] for r in rows])
-        low = means - np.array([r["spread"][0] for r in rows])
-        high = np.array([r["spread"][1] for r in rows]) - means
-        ax.bar(
-            range(len(rows)),
-            means,
-            yerr=[low, high],
-            capsize=3,
-            color=["tab:green" if r["model"] == "vertiakd" else "tab:gray" for r in rows],
-        )
-        ax.set_xticks(
-            range(len(rows)),
-            [f"{_label(r['model'])}\n{r['data']}" for r in rows],
-            rotation=60,
-            ha="right",
-            fontsize=7,
-        )
-        ax.set_yscale("log")
-        ax.set_ylabel("pose MSE over the horizon")
-        ax.set_title(v["config"])
+        rs = v["rows"][::-1]  # VertiAKD at the top
+        means = np.array([r["mean_mse"] for r in rs])
+        low = means - np.array([r["spread"][0] for r in rs])
+        high = np.array([r["spread"][1] for r in rs]) - means
+        colours = [
+            "tab:green" if r["model"] == "vertiakd" else "tab:blue" if r["model"] in baselines else "tab:gray"
+            for r in rs
+        ]
+        ax.barh(range(len(rs)), means, xerr=[low, high], capsize=2, color=colours)
+        ax.set_yticks(range(len(rs)), [f"{_label(r['model'])} ({r['data']})" for r in rs], fontsize=7)
+        ax.set_xscale("log")
+        ax.set_xlabel("pose MSE over the horizon (log)")
+        ax.set_title(v["config"], fontsize=9)
+        ax.axvline(v["rows"][0]["mean_mse"], color="tab:green", lw=0.8, ls="--")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
