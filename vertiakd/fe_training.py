@@ -273,6 +273,10 @@ class PredictionErrors:
     pose_sq: np.ndarray
     travel: np.ndarray
 
+    def pose_per_window(self) -> np.ndarray:
+        """(W,) each window's pose MSE over the 6 components and T steps: Table I's headline per window."""
+        return self.pose_sq.mean(axis=(1, 2))
+
     def summary(self) -> dict[str, Any]:
         """JSON-able MSE +- std over windows: overall, per component (6,), per horizon step (T, 6)."""
 

@@ -72,7 +72,7 @@ from torch import Tensor, nn
 from vertiakd.config import CONTROL_DIM, NEXT_STATE_DIM
 from vertiakd.experiments.baselines.protocol import Progress
 from vertiakd.experiments.one_step.model import OneStepMLP
-from vertiakd.experiments.one_step.training import _offset_segments, validation_split
+from vertiakd.experiments.one_step.training import BestWeights, _offset_segments, validation_split
 from vertiakd.fe_training import TrajectorySegments, _concat
 from vertiakd.function_encoder import WorldTerrainFn, increment_targets, input_dim
 
@@ -245,10 +245,10 @@ def _train(
     gen = torch.Generator().manual_seed(seed)
     net.train()
     initial = _mean_loss(net, val, length) if val is not None else float("inf")
-    best, best_step, best_state = initial, 0, copy.deepcopy(net.state_dict())
+    keep = BestWeights(net, initial, s.patience)
     log: list[dict[str, float]] = []
     since: list[float] = []
-    stale, step = 0, 0
+    step = 0
     for step in range(1, steps + 1):
         rows = torch.randint(len(train), (batch,), generator=gen).numpy()
         offsets = torch.randint(train.horizon - length + 1, (batch,), generator=gen).numpy()
@@ -265,12 +265,8 @@ def _train(
             val_loss = _mean_loss(net, val, length)
             log.append({"step": step, "train_loss": float(np.mean(since)), "val_loss": val_loss})
             since = []
-            if val_loss < best:
-                best, best_step, best_state, stale = val_loss, step, copy.deepcopy(net.state_dict()), 0
-            else:
-                stale += 1
-                if stale >= s.patience:
-                    break
+            if keep.update(net, val_loss, step):
+                break
     net.eval()
     if val is None:
         return {
@@ -280,12 +276,12 @@ def _train(
             "best_val_loss": None,
             "history": log,
         }
-    net.load_state_dict(best_state)
+    keep.restore(net)
     return {
         "steps": step,
-        "best_step": best_step,
+        "best_step": keep.step,
         "initial_val_loss": initial,
-        "best_val_loss": best,
+        "best_val_loss": keep.loss,
         "history": log,
     }
 

@@ -29,7 +29,7 @@ from torch.func import functional_call
 
 from vertiakd.experiments.baselines.protocol import Progress
 from vertiakd.experiments.one_step.model import OneStepMLP
-from vertiakd.experiments.one_step.training import _one_step_loss, _Transitions
+from vertiakd.experiments.one_step.training import BestWeights, _one_step_loss, _Transitions
 from vertiakd.fe_training import TrajectorySegments
 from vertiakd.function_encoder import WorldTerrainFn, input_dim
 
@@ -207,10 +207,10 @@ class MAML:
         n_tasks, draw = len(split), s.support_segments + s.query_segments
 
         initial = self._val_loss(model, split)
-        best, best_step, best_state = initial, 0, copy.deepcopy(model.state_dict())
+        keep = BestWeights(model, initial, s.patience)
         history: list[dict[str, float]] = []
         since: list[float] = []
-        stale, step, skipped = 0, 0, 0
+        step, skipped = 0, 0
         for step in range(1, s.meta_steps + 1):
             optimizer.zero_grad(set_to_none=True)
             chosen = torch.randperm(n_tasks, generator=gen)[: s.meta_batch].tolist()
@@ -237,13 +237,9 @@ class MAML:
                 val = self._val_loss(model, split)
                 history.append({"step": step, "train_loss": float(np.mean(since)), "val_loss": val})
                 since = []
-                if val < best:
-                    best, best_step, best_state, stale = val, step, copy.deepcopy(model.state_dict()), 0
-                else:
-                    stale += 1
-                    if stale >= s.patience:
-                        break
-        model.load_state_dict(best_state)
+                if keep.update(model, val, step):
+                    break
+        keep.restore(model)
         model.eval()
         self.model = model
         return {
@@ -251,10 +247,10 @@ class MAML:
             "seed": self.seed,
             "tasks": list(tasks),
             "steps": step,
-            "best_step": best_step,
+            "best_step": keep.step,
             "skipped_steps": skipped,
             "initial_val_loss": initial,
-            "best_val_loss": best,
+            "best_val_loss": keep.loss,
             "history": history,
             "seconds": time.perf_counter() - start,
         }

@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from sim.collect import collect
 from sim.terrain import WorldSpec
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
@@ -29,10 +28,11 @@ from vertiakd.experiments.few_shot.report import plot_few_shot, render_report
 from vertiakd.experiments.few_shot.settings import FewShotSettings
 from vertiakd.experiments.one_step import window_errors
 from vertiakd.experiments.prediction import PreparedVehicle, prepare_vehicle
+from vertiakd.experiments.prediction.run import collect_novel
 from vertiakd.experiments.prediction.settings import timed
 from vertiakd.experiments.statistics import paired_difference
 from vertiakd.experiments.worlds import default_worlds, require_this_simulator
-from vertiakd.fe_training import PredictionErrors, TrajectorySegments, prediction_errors
+from vertiakd.fe_training import TrajectorySegments, prediction_errors
 from vertiakd.pipeline import progress_display
 from vertiakd.prior import PriorEngine
 
@@ -61,11 +61,6 @@ def adaptation_data(prep: PreparedVehicle, n: int, window: int, horizon: int) ->
     return prep.rows.segments(split.scratch_starts[:n], horizon)
 
 
-def _per_window(errors: PredictionErrors) -> np.ndarray:
-    """(E,) pose MSE of each window over the 6 components and the horizon (Table I's headline)."""
-    return errors.pose_sq.mean(axis=(1, 2))
-
-
 def _novel_data(
     folder: Path,
     vid: str,
@@ -80,18 +75,7 @@ def _novel_data(
         if held.get(vid) != config:
             raise ValueError(f"{folder} holds {held}, not {vid} {config.label()}: choose another --out")
         return
-    p = settings.prediction
-    collect(
-        [(vid, config)],
-        worlds,
-        folder,
-        preset_name=preset,
-        minutes=p.minutes / len(worlds),
-        seed=p.seed,
-        workers=p.workers,
-        show_progress=False,
-        episode_seconds=p.episode_seconds,
-    )
+    collect_novel(vid, config, worlds, folder, preset, settings.prediction)
 
 
 def run_few_shot(
@@ -206,7 +190,7 @@ def _vertiakd_rows(vehicle: _Vehicle, engine: PriorEngine, settings: FewShotSett
         rows[key] = {
             "data": data,
             "adapt_s": adapt_s,
-            "per_window": _per_window(errors).tolist(),
+            "per_window": errors.pose_per_window().tolist(),
             "score_s": round(time.perf_counter() - t0, 2),
         }
     return rows
@@ -254,7 +238,7 @@ def _baseline_part(
             errors = window_errors(model, vehicle.windows, vehicle.prep.terrain_fn, horizon)
             scored[f"{vid}/{n}"] = {
                 **record,
-                "per_window": _per_window(errors).tolist(),
+                "per_window": errors.pose_per_window().tolist(),
                 "score_s": round(time.perf_counter() - t0, 2),
             }
     part = {"key": key, "baseline": baseline.name, "fit": fit, "scored": scored}

@@ -89,7 +89,7 @@ def _early(pose_sq: np.ndarray, h: int) -> float:
 def _model_record(
     label: str, errors: PredictionErrors, early: Sequence[int], r2: list[float] | None
 ) -> dict[str, Any]:
-    per_window = errors.pose_sq.mean(axis=(1, 2))
+    per_window = errors.pose_per_window()
     return {
         "label": label,
         "errors": errors.summary(),

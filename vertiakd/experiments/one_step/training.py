@@ -59,6 +59,28 @@ class _Transitions:
         return self.x[rows], self.u[rows], self.elev[rows], self.sem[rows], self.y[rows]
 
 
+class BestWeights:
+    """Early stopping on a validation loss: the weights of the best loss so far (from ``initial``, the
+    untrained model's, at step 0), and whether ``patience`` validations in a row brought no gain."""
+
+    def __init__(self, model: torch.nn.Module, initial: float, patience: int) -> None:
+        self.loss, self.step, self.patience, self._stale = initial, 0, patience, 0
+        self._state = copy.deepcopy(model.state_dict())
+
+    def update(self, model: torch.nn.Module, loss: float, step: int) -> bool:
+        """Keep ``model``'s weights if ``loss`` is the best yet; True when training should stop."""
+        if loss < self.loss:
+            self.loss, self.step, self._stale = loss, step, 0
+            self._state = copy.deepcopy(model.state_dict())
+            return False
+        self._stale += 1
+        return self._stale >= self.patience
+
+    def restore(self, model: torch.nn.Module) -> None:
+        """Load the kept weights into ``model``."""
+        model.load_state_dict(self._state)
+
+
 def _one_step_loss(model: OneStepMLP, data: _Transitions, batch: int = 4096) -> float:
     """The normalised one-step MSE over every transition of ``data``."""
     total = 0.0
@@ -106,9 +128,9 @@ def train_one_step(
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, settings.steps, settings.lr / 10)
 
     initial = _one_step_loss(model, held)
-    best, best_step, best_state = initial, 0, copy.deepcopy(model.state_dict())
+    keep = BestWeights(model, initial, settings.patience)
     log: list[dict[str, float]] = []
-    since, stale, step = [], 0, 0
+    since, step = [], 0
     for step in range(1, settings.steps + 1):
         x, u, e, s, y = data.take(torch.randint(len(data.x), (settings.batch,), generator=gen))
         loss = ((model.normalized(x, u, e, s) - (y - model.y_mean) / model.y_std) ** 2).mean()
@@ -123,14 +145,10 @@ def train_one_step(
             val_loss = _one_step_loss(model, held)
             log.append({"step": step, "phase": 0, "train_loss": float(np.mean(since)), "val_loss": val_loss})
             since = []
-            if val_loss < best:
-                best, best_step, best_state, stale = val_loss, step, copy.deepcopy(model.state_dict()), 0
-            else:
-                stale += 1
-                if stale >= settings.patience:
-                    break
-    model.load_state_dict(best_state)
-    result = OneStepTraining(model, log, initial, best, best_step, step)
+            if keep.update(model, val_loss, step):
+                break
+    keep.restore(model)
+    result = OneStepTraining(model, log, initial, keep.loss, keep.step, step)
     if settings.finetune_steps and terrain_fn is not None:
         result.finetune = _finetune(model, train, val, settings, terrain_fn, log, progress, dt)
     model.eval()
@@ -163,10 +181,10 @@ def _finetune(
 
     with torch.no_grad():
         initial = float(rollout_loss(val_k))
-    best, best_step, best_state = initial, 0, copy.deepcopy(model.state_dict())
+    keep = BestWeights(model, initial, settings.patience)
     gen = torch.Generator().manual_seed(settings.seed + 1)
     optimizer = torch.optim.Adam(model.parameters(), lr=settings.finetune_lr)
-    since, stale = [], 0
+    since = []
     for step in range(1, settings.finetune_steps + 1):
         traj = torch.randint(len(train), (settings.finetune_batch,), generator=gen).numpy()
         offset = torch.randint(train.horizon - k + 1, (settings.finetune_batch,), generator=gen).numpy()
@@ -182,18 +200,14 @@ def _finetune(
                 val_loss = float(rollout_loss(val_k))
             log.append({"step": step, "phase": 1, "train_loss": float(np.mean(since)), "val_loss": val_loss})
             since = []
-            if val_loss < best:
-                best, best_step, best_state, stale = val_loss, step, copy.deepcopy(model.state_dict()), 0
-            else:
-                stale += 1
-                if stale >= settings.patience:
-                    break
-    model.load_state_dict(best_state)
+            if keep.update(model, val_loss, step):
+                break
+    keep.restore(model)
     return {
         "horizon": k,
         "initial_val_loss": initial,
-        "best_val_loss": best,
-        "best_step": best_step,
+        "best_val_loss": keep.loss,
+        "best_step": keep.step,
         "stopped_at": step,
     }
 

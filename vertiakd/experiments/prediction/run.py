@@ -48,6 +48,29 @@ def evaluate_vehicle(
     return score_vehicle(engine, prep, runs, settings, progress)
 
 
+def collect_novel(
+    vehicle_id: str,
+    config: VehicleConfig,
+    worlds: Sequence[WorldSpec],
+    folder: Path,
+    preset_name: str,
+    settings: PredictionSettings,
+) -> None:
+    """A novel vehicle's exploration as Table I collects it: ``settings.minutes`` spread over ``worlds``,
+    seeded by ``settings.seed``. Table II collects through it too, so that its split is Table I's."""
+    collect(
+        [(vehicle_id, config)],
+        worlds,
+        folder,
+        preset_name=preset_name,
+        minutes=settings.minutes / len(worlds),
+        seed=settings.seed,
+        workers=settings.workers,
+        show_progress=False,
+        episode_seconds=settings.episode_seconds,
+    )
+
+
 def run_prediction(
     bundle_dir: str | Path,
     novel: Sequence[VehicleConfig],
@@ -84,17 +107,7 @@ def run_prediction(
                 vid = f"novel-{i}"
                 progress.update(overall, description=f"novel vehicles: collecting {vid} {config.label()}")
                 t0 = time.perf_counter()
-                collect(
-                    [(vid, config)],
-                    worlds,
-                    out / "novel" / vid,
-                    preset_name=cfg.name,
-                    minutes=settings.minutes / len(worlds),
-                    seed=settings.seed,
-                    workers=settings.workers,
-                    show_progress=False,
-                    episode_seconds=settings.episode_seconds,
-                )
+                collect_novel(vid, config, worlds, out / "novel" / vid, cfg.name, settings)
                 collect_s = round(time.perf_counter() - t0, 2)
                 prep = prepare_vehicle(engine, vid, config, out / "novel" / vid, settings)
                 prep.seconds = {"collect": collect_s, **prep.seconds}

@@ -173,7 +173,7 @@ def score_vehicle(
     with timed(seconds, "evaluation"):
         for key, (label, basis, alpha) in candidates.items():
             errors = prediction_errors(basis, alpha, windows, terrain_fn, settings.horizon)
-            per_window[key] = errors.pose_sq.mean(axis=(1, 2))
+            per_window[key] = errors.pose_per_window()
             for h in shorter:
                 early[h][key] = errors.pose_sq[:, :h].mean(axis=(1, 2))
             results[key] = {
