@@ -1,6 +1,6 @@
 """Wall time of Table I's From Scratch trainings (``vertiakd eval prediction``) run one after the other
 in this process on every core's torch threads, against side by side in worker processes at one thread
-each (:func:`vertiakd.experiments.prediction.train_scratch`).
+each (:func:`vertiakd.experiments.workers.run_jobs`).
 
 ``JOBS`` trainings of ``STEPS`` steps each (seeds 0, 1, ...), with the library's function encoder, on
 as many trajectories of the dataset as Table I gives From Scratch; the two ways alternate ``REPEATS`` times
@@ -58,7 +58,7 @@ def run() -> dict[str, Any]:
     from bench.common import commit
     from bench.server import BUNDLE_ENV, DEFAULT_BUNDLE
     from bench.terrain import DATA_ENV, DEFAULT_DATA
-    from vertiakd.experiments.prediction import train_scratch
+    from vertiakd.experiments.workers import run_jobs
     from vertiakd.heap import retain_heap
 
     bundle = Path(os.environ.get(BUNDLE_ENV, DEFAULT_BUNDLE))
@@ -76,7 +76,7 @@ def run() -> dict[str, Any]:
     for _ in range(REPEATS):
         for name, workers in ways.items():
             start = time.perf_counter()
-            done = [result.seconds for _, result in train_scratch(jobs, workers)]
+            done = [result.seconds for _, result in run_jobs(jobs, workers)]
             seconds[name].append(round(time.perf_counter() - start, 2))
             if len(done) != JOBS:
                 raise RuntimeError(f"{name}: {len(done)} of {JOBS} trainings came back")

@@ -25,6 +25,7 @@ PREDICTION = PredictionSettings.from_preset(
     scratch_steps=2,
     minutes=3.0,
     episode_seconds=20.0,
+    workers=1,  # in this process, so that LeastSquares.fits counts the fits
 )
 SETTINGS = FewShotSettings(PREDICTION, seeds=2, trajectories=(3, 12), baselines=("lsq",))
 WORLDS = [WorldSpec.parse("1:low")]
@@ -102,6 +103,24 @@ def test_a_rerun_resumes_from_the_kept_parts(table, tiny_library):
     other = replace(SETTINGS, segment_length=8)
     run_few_shot(bundle, data, [NOVEL], out, other, {"lsq": LeastSquares}, WORLDS)
     assert LeastSquares.fits == before + other.seeds
+
+
+def test_worker_processes_give_the_in_process_numbers(table, tiny_library, tmp_path):
+    out, results = table
+    data, bundle = tiny_library
+    parallel = replace(SETTINGS, prediction=replace(PREDICTION, workers=2))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # one torch thread per worker, as in the fixture's run
+    try:
+        again = run_few_shot(
+            bundle, data, [NOVEL], tmp_path, parallel, {"lsq": LeastSquares}, WORLDS, novel_root=out / "novel"
+        )
+    finally:
+        torch.set_num_threads(threads)
+    rows, kept = again["vehicles"][0]["rows"], results["vehicles"][0]["rows"]
+    lsq = [r["mse"] for r in rows if r["model"] == "lsq"]
+    assert len(lsq) == 2 and lsq == [r["mse"] for r in kept if r["model"] == "lsq"]
+    assert sorted(p.name for p in (tmp_path / "parts").iterdir()) == ["lsq-seed0.json", "lsq-seed1.json"]
 
 
 def test_bad_runs_are_refused(table, tiny_library, tmp_path):

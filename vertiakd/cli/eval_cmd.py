@@ -135,6 +135,9 @@ def navigation(
         0.0, "--control-cost", min=0.0, help="gamma of MPPI's information-theoretic control cost (0: none)"
     ),
     workers: int = MPPI_WORKERS,
+    processes: int = typer.Option(
+        2, "--processes", min=1, help="vehicle and world runs side by side, each in its own process"
+    ),
     study: bool = typer.Option(
         True, "--study/--no-study", help="also the one-step model error with RLS on and off"
     ),
@@ -182,6 +185,7 @@ def navigation(
             horizon=horizon,
             control_cost=control_cost,
             workers=workers,
+            processes=processes,
             seed=seed,
             study=study,
             cautious=tuple(cautious),
@@ -225,7 +229,9 @@ def baselines(
     minutes: float | None = typer.Option(
         None, "--minutes", help="simulated minutes per novel vehicle (default: preset collect.novel_minutes)"
     ),
-    workers: int = typer.Option(2, "--workers", help="parallel collection processes"),
+    workers: int = typer.Option(
+        2, "--workers", min=1, help="parallel processes of the collection and of the baseline fits"
+    ),
     threads: int = typer.Option(1, "--threads", help="torch threads"),
     out: Path = typer.Option(..., "--out", help="folder for report.md, results.json, the PNG and the data"),
 ) -> None:
@@ -289,7 +295,13 @@ def all_tables(
     seeds: int = typer.Option(3, "--seeds", min=1, help="Table II's fleet fits per baseline"),
     trials: int = typer.Option(5, "--trials", min=1, help="Table III's trials per vehicle, world and mode"),
     seed: int = typer.Option(0, "--seed", help="seed of every part"),
-    workers: int = typer.Option(2, "--workers", help="parallel collection and From Scratch processes"),
+    workers: int = typer.Option(
+        2,
+        "--workers",
+        min=1,
+        help="parallel processes of the collections, the From Scratch trainings, Table II's baseline fits "
+        "and Table III's vehicle and world runs",
+    ),
     threads: int = typer.Option(1, "--threads", help="torch threads"),
     out: Path = typer.Option(..., "--out", help="folder of the parts and the combined report.md"),
 ) -> None:
@@ -321,7 +333,7 @@ def all_tables(
         settings = SuiteSettings(
             tuple(VehicleConfig.parse(v) for v in novel),
             PredictionSettings.from_preset(cfg, seed=seed, workers=workers),
-            NavigationSettings(trials=trials, seed=seed),
+            NavigationSettings(trials=trials, seed=seed, processes=workers),
             few_shot_seeds=seeds,
             few_shot_vehicles=min(2, len(novel)),
             navigation_vehicles=min(3, len(novel)),

@@ -4,16 +4,16 @@ rollout and metric score (:func:`vertiakd.experiments.one_step.window_errors`)."
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any, Protocol, runtime_checkable
 
 from torch import Tensor
 
 from vertiakd.fe_training import TrajectorySegments
-from vertiakd.function_encoder import WorldTerrainFn
+from vertiakd.function_encoder import ProgressFn, WorldTerrainFn
 
 # progress(step, total steps, loss) after each optimiser step
-Progress = Callable[[int, int, float], None]
+Progress = ProgressFn
 
 
 @runtime_checkable

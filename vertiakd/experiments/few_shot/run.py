@@ -31,8 +31,10 @@ from vertiakd.experiments.prediction import PreparedVehicle, prepare_vehicle
 from vertiakd.experiments.prediction.run import collect_novel
 from vertiakd.experiments.prediction.settings import timed
 from vertiakd.experiments.statistics import paired_difference
+from vertiakd.experiments.workers import run_jobs
 from vertiakd.experiments.worlds import default_worlds, require_this_simulator
 from vertiakd.fe_training import TrajectorySegments, prediction_errors
+from vertiakd.function_encoder import ProgressFn
 from vertiakd.pipeline import progress_display
 from vertiakd.prior import PriorEngine
 
@@ -136,26 +138,30 @@ def run_few_shot(
                 reference[vid] = _vertiakd_rows(vehicles[vid], engine, settings)
                 progress.advance(task)
         key = _run_key(bundle.version, novel, settings)
-        parts: dict[str, list[dict[str, Any]]] = {}
-        with timed(phases, "baselines"):
-            for name in settings.baselines:
-                parts[name] = []
-                for s in range(settings.seeds):
-                    seed = p.seed + s
-                    progress.update(task, description=f"Table II: {name} seed {seed}")
-                    parts[name].append(
-                        _baseline_part(
-                            out / "parts" / f"{name}-seed{seed}.json",
-                            key,
-                            factories[name](seed),
-                            tasks,
-                            fleet_terrain,
-                            vehicles,
-                            settings,
-                            progress,
-                        )
-                    )
+        parts: dict[str, dict[int, dict[str, Any]]] = {name: {} for name in settings.baselines}
+        scoring = {vid: _Scoring(v.windows, v.adaptation, v.prep.terrain_fn) for vid, v in vehicles.items()}
+        jobs = []
+        for name in settings.baselines:
+            for s in range(settings.seeds):
+                seed = p.seed + s
+                kept = _kept_part(out / "parts" / f"{name}-seed{seed}.json", key)
+                if kept is not None:
+                    parts[name][seed] = kept
                     progress.advance(task)
+                    continue
+                jobs.append(
+                    _BaselinePart(
+                        key, name, seed, factories[name](seed), tasks, fleet_terrain, scoring, p.horizon
+                    )
+                )
+        progress.update(task, description="Table II: the baselines")
+        with timed(phases, "baselines"):
+            # Each (baseline, seed) fits and adapts in its own worker process, p.workers at a time.
+            for job, part in run_jobs(jobs, p.workers, progress):
+                _keep_part(out / "parts" / f"{job.label}-seed{job.seed}.json", part)
+                parts[job.label][job.seed] = part
+                progress.advance(task)
+    ordered = {name: [runs[seed] for seed in sorted(runs)] for name, runs in parts.items()}
     with_plots = time.perf_counter()
     results = {
         "bundle": {
@@ -170,8 +176,10 @@ def run_few_shot(
             vid: {"segments": len(seg), "transitions": len(seg) * seg.horizon} for vid, seg in tasks.items()
         },
         "metric": "64-step pose MSE as in Table I, mean over held-out windows; spread over fit seeds",
-        "vehicles": [_vehicle_record(vid, v, reference[vid], parts, settings) for vid, v in vehicles.items()],
-        "fits": {name: [part["fit"] for part in runs] for name, runs in parts.items()},
+        "vehicles": [
+            _vehicle_record(vid, v, reference[vid], ordered, settings) for vid, v in vehicles.items()
+        ],
+        "fits": {name: [part["fit"] for part in runs] for name, runs in ordered.items()},
         "phases_s": phases,
         "wall_s": {},
     }
@@ -204,48 +212,62 @@ def _run_key(version: str, novel: Sequence[VehicleConfig], settings: FewShotSett
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _baseline_part(
-    path: Path,
-    key: str,
-    baseline: Baseline,
-    tasks: Mapping[str, TrajectorySegments],
-    fleet_terrain: Any,
-    vehicles: Mapping[str, _Vehicle],
-    settings: FewShotSettings,
-    progress: Any,
-) -> dict[str, Any]:
+@dataclass(frozen=True)
+class _Scoring:
+    """What a baseline part needs of one novel vehicle (picklable, for a worker process)."""
+
+    windows: TrajectorySegments  # (E, horizon) Table I's held-out windows
+    adaptation: dict[int, TrajectorySegments]  # trajectories -> the data a baseline adapts on
+    terrain_fn: Any  # the vehicle's worlds, read at predicted poses
+
+
+@dataclass(frozen=True)
+class _BaselinePart:
     """One baseline and seed: its fleet fit, then per vehicle and amount of data its adaptation and the
-    windows' errors; kept in ``path`` (reused when it was made for the same ``key``)."""
+    windows' errors. A picklable job of :func:`~vertiakd.experiments.workers.run_jobs`."""
+
+    key: str
+    label: str  # the baseline's registry name
+    seed: int
+    baseline: Baseline  # unfitted
+    tasks: Mapping[str, TrajectorySegments]
+    fleet_terrain: Any
+    vehicles: Mapping[str, _Scoring]
+    horizon: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.label} seed {self.seed}"
+
+    def run(self, progress: ProgressFn | None = None) -> dict[str, Any]:
+        fit = self.baseline.fit(self.tasks, self.fleet_terrain, progress)
+        scored: dict[str, dict[str, Any]] = {}
+        for vid, vehicle in self.vehicles.items():
+            for n, data in vehicle.adaptation.items():
+                model, record = self.baseline.adapt(data, vehicle.terrain_fn)
+                t0 = time.perf_counter()
+                errors = window_errors(model, vehicle.windows, vehicle.terrain_fn, self.horizon)
+                scored[f"{vid}/{n}"] = {
+                    **record,
+                    "per_window": errors.pose_per_window().tolist(),
+                    "score_s": round(time.perf_counter() - t0, 2),
+                }
+        return {"key": self.key, "baseline": self.baseline.name, "fit": fit, "scored": scored}
+
+
+def _kept_part(path: Path, key: str) -> dict[str, Any] | None:
+    """The part in ``path`` if it was made for ``key``."""
     if path.is_file():
         kept = json.loads(path.read_text())
         if kept.get("key") == key:
             return kept
-    horizon = settings.prediction.horizon
-    fit_task = progress.add_task(f"{baseline.name} fit", total=None)
+    return None
 
-    def on_step(step: int, total: int, loss: float) -> None:
-        progress.update(
-            fit_task, completed=step, total=total, description=f"{baseline.name} fit loss {loss:.4f}"
-        )
 
-    fit = baseline.fit(tasks, fleet_terrain, on_step)
-    progress.remove_task(fit_task)
-    scored: dict[str, dict[str, Any]] = {}
-    for vid, vehicle in vehicles.items():
-        for n, data in vehicle.adaptation.items():
-            model, record = baseline.adapt(data, vehicle.prep.terrain_fn)
-            t0 = time.perf_counter()
-            errors = window_errors(model, vehicle.windows, vehicle.prep.terrain_fn, horizon)
-            scored[f"{vid}/{n}"] = {
-                **record,
-                "per_window": errors.pose_per_window().tolist(),
-                "score_s": round(time.perf_counter() - t0, 2),
-            }
-    part = {"key": key, "baseline": baseline.name, "fit": fit, "scored": scored}
+def _keep_part(path: Path, part: dict[str, Any]) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(part))
     tmp.replace(path)
-    return part
 
 
 def _vehicle_record(

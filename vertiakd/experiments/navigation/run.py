@@ -20,13 +20,13 @@ from vertiakd.experiments import write_report
 from vertiakd.experiments.navigation.plots import plot_paths, plot_study
 from vertiakd.experiments.navigation.report import render_report
 from vertiakd.experiments.navigation.settings import (
-    ROLES,
     NavigationSettings,
     TrialPlan,
     success_definition,
     trial_plans,
 )
-from vertiakd.experiments.navigation.world import WorldRun, navigate_world
+from vertiakd.experiments.navigation.world import WorldJob, WorldRun
+from vertiakd.experiments.workers import run_jobs
 from vertiakd.experiments.worlds import require_this_simulator, trained_on, training_worlds, unseen_world
 from vertiakd.pipeline import progress_display
 from vertiakd.prior import PriorEngine
@@ -95,18 +95,24 @@ def run_navigation(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
-    runs: list[tuple[str, VehicleConfig, dict[str, WorldRun]]] = []
+    jobs = [
+        WorldJob(str(bundle_dir), f"nav-{i}", config, role, spec, settings, out)
+        for i, config in enumerate(vehicles)
+        for role, spec in worlds.items()
+    ]
+    finished: dict[tuple[str, str], WorldRun] = {}
     progress = progress_display(console)
     with progress:
-        total = len(vehicles) * len(ROLES) * len(settings.modes()) * settings.trials
-        task = progress.add_task("trials", total=total)
-        for i, config in enumerate(vehicles):
-            vid = f"nav-{i}"
-            by_role = {
-                role: navigate_world(engine, vid, config, role, w, path, plans, settings, out, progress, task)
-                for role, w in built.items()
-            }
-            runs.append((vid, config, by_role))
+        task = progress.add_task("vehicle and world runs", total=len(jobs))
+        # Each vehicle in each world explores and runs its trials in its own process, settings.processes
+        # at a time.
+        for job, run in run_jobs(jobs, settings.processes, progress):
+            finished[(job.vehicle_id, job.role)] = run
+            progress.advance(task)
+    runs: list[tuple[str, VehicleConfig, dict[str, WorldRun]]] = [
+        (f"nav-{i}", config, {role: finished[(f"nav-{i}", role)] for role in worlds})
+        for i, config in enumerate(vehicles)
+    ]
 
     with_plots = time.perf_counter()
     for vid, config, by_role in runs:

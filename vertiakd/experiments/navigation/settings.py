@@ -45,6 +45,7 @@ class NavigationSettings:
     horizon: int = 20  # MPPI T (steps of 0.1 s)
     control_cost: float = 0.0  # gamma of MPPI's information-theoretic control cost (client.mppi); 0: none
     workers: int = 1  # MPPI rollout threads (client.mppi); the in-process vehicle waits while MPPI plans
+    processes: int = 2  # (vehicle, world) runs side by side, each in its own spawned process
     start_offset_m: float = 0.3  # m, trial starts are moved sideways off the path by up to this
     start_yaw_rad: float = 0.1  # rad, and turned by up to this
     seed: int = 0
@@ -55,7 +56,7 @@ class NavigationSettings:
     cautious: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
-        least = {"trials": 1, "samples": 2, "horizon": 1, "workers": 1, "seed": 0}
+        least = {"trials": 1, "samples": 2, "horizon": 1, "workers": 1, "processes": 1, "seed": 0}
         bad = [f"{n} >= {m}" for n, m in least.items() if getattr(self, n) < m]
         positive = ("path_length_m", "nominal_speed_mps", "explore_s", "study_bin_s")
         bad += [

@@ -3,6 +3,7 @@ trials and Table III's cells of each mode."""
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -12,18 +13,19 @@ from typing import Any
 
 import numpy as np
 from rich.console import Console
-from rich.progress import Progress
 
 from client.costs import ReferencePath
 from client.explore import explore
 from client.vehicle_client import NavigationResult, Navigator
 from sim.collect import job_seed
 from sim.inprocess import InProcessLink
-from sim.terrain import World
+from sim.terrain import World, WorldSpec, generate
+from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
-from vertiakd.experiments.navigation.settings import NavigationSettings, TrialPlan
+from vertiakd.experiments.navigation.settings import NavigationSettings, TrialPlan, trial_plans
 from vertiakd.experiments.navigation.study import one_step_study
 from vertiakd.experiments.statistics import wilson_interval
+from vertiakd.function_encoder import ProgressFn
 from vertiakd.logs import write_log
 from vertiakd.prior import PriorEngine
 
@@ -109,24 +111,18 @@ def navigate_world(
     plans: Sequence[TrialPlan],
     settings: NavigationSettings,
     out: Path,
-    progress: Progress | None = None,
-    task: Any = None,
+    on_trial: ProgressFn | None = None,
 ) -> WorldRun:
     """Explore, prior, then every trial in every mode, for one vehicle in one world; logs under
-    ``out/logs/<vehicle>/<world>/``."""
+    ``out/logs/<vehicle>/<world>/``. ``on_trial(done, total, NaN)`` after each trial."""
     models = engine.models
     modes = settings.modes()
     quiet = Console(quiet=True)  # the progress bar speaks for the runs
     world_id = world.spec.world_id
     logs = out / "logs" / vehicle_id / world_id
 
-    def status(what: str) -> None:
-        if progress is not None and task is not None:
-            progress.update(task, description=f"{vehicle_id} {world_id} ({role}): {what}")
-
     seconds: dict[str, float] = {}
     began = time.perf_counter()
-    status("exploring")
     patch = models.preset.patch
     link = InProcessLink.simulate(config, world, vehicle_id, patch, console=quiet)
     explored = explore(
@@ -140,7 +136,6 @@ def navigate_world(
     )
     write_log(logs / "explore.npz", explored)
     seconds["explore"] = round(time.perf_counter() - began, 2)
-    status("prior")
     began = time.perf_counter()
     prior = engine.prior(explored, config)
     seconds["prior"] = round(time.perf_counter() - began, 2)
@@ -149,7 +144,6 @@ def navigate_world(
     trials: list[Trial] = []
     for plan in plans:
         for mode, spec in modes.items():
-            status(f"{mode} trial {plan.trial + 1}/{settings.trials}")
             navigator = Navigator(
                 link,
                 models,
@@ -165,8 +159,8 @@ def navigate_world(
                 log_file = str(write_log(name, result.log).relative_to(out))
             errors = np.asarray(navigator.adaptation.errors)
             trials.append(Trial(plan, mode, result, errors, log_file))
-            if progress is not None and task is not None:
-                progress.advance(task)
+            if on_trial is not None:
+                on_trial(len(trials), len(plans) * len(modes), math.nan)
     seconds["trials"] = round(time.perf_counter() - began, 2)
 
     records = [_trial_record(t) for t in trials]
@@ -191,8 +185,35 @@ def navigate_world(
         outcomes={m: [t.result.success for t in trials if t.mode == m] for m in modes},
     )
     if settings.study:
-        status("one-step study")
         began = time.perf_counter()
         record["study"] = one_step_study(models, prior.alpha_prior, trials, settings.study_bin_s)
         seconds["study"] = round(time.perf_counter() - began, 2)
     return run
+
+
+@dataclass(frozen=True)
+class WorldJob:
+    """:func:`navigate_world` for one vehicle in one world, from what a spawned worker process can unpickle
+    (a job of :func:`~vertiakd.experiments.workers.run_jobs`): the library is opened from its folder and
+    the world generated from its spec where the job runs. The vehicle waits while MPPI plans, so a trial
+    does not depend on how fast the process that runs it is."""
+
+    bundle_dir: str
+    vehicle_id: str
+    config: VehicleConfig
+    role: str
+    spec: WorldSpec
+    settings: NavigationSettings
+    out: Path
+
+    @property
+    def name(self) -> str:
+        return f"{self.vehicle_id} {self.spec.world_id} ({self.role})"
+
+    def run(self, progress: ProgressFn | None = None) -> WorldRun:
+        engine = PriorEngine.from_bundle(Bundle.open(self.bundle_dir))
+        path = self.settings.reference()
+        plans = trial_plans(path, self.settings)
+        world = generate(self.spec)
+        args = (self.vehicle_id, self.config, self.role, world, path, plans, self.settings, self.out)
+        return navigate_world(engine, *args, progress)

@@ -30,7 +30,8 @@ The run is split by job:
 * :mod:`.settings`: the sizes of a run (:class:`PredictionSettings`), model keys, phase timing;
 * :mod:`.split`: a vehicle's episodes by role (:func:`split_episodes`);
 * :mod:`.prepare`: a collected vehicle up to its From Scratch training (:func:`prepare_vehicle`);
-* :mod:`.scratch`: the From Scratch jobs and their trainings in spawned workers (:func:`train_scratch`);
+* :mod:`.scratch`: the From Scratch jobs (:class:`ScratchJob`), run in spawned workers by
+  :func:`vertiakd.experiments.workers.run_jobs`;
 * :mod:`.score`: a prepared and trained vehicle's coefficients and prediction errors (:func:`score_vehicle`);
 * :mod:`.acceptance`: the acceptance statistics and diagnoses;
 * :mod:`.run`: the whole run (:func:`run_prediction`);
@@ -61,7 +62,7 @@ from vertiakd.experiments.prediction.prepare import PreparedVehicle, prepare_veh
 from vertiakd.experiments.prediction.report import render_report
 from vertiakd.experiments.prediction.run import evaluate_vehicle, library_diagnostics, run_prediction
 from vertiakd.experiments.prediction.score import VehicleRun, score_vehicle
-from vertiakd.experiments.prediction.scratch import ScratchJob, scratch_groups, scratch_seeds, train_scratch
+from vertiakd.experiments.prediction.scratch import ScratchJob, scratch_groups, scratch_seeds
 from vertiakd.experiments.prediction.settings import PredictionSettings, minute_trajectories
 from vertiakd.experiments.prediction.split import ROLES, EpisodeRef, Split, split_episodes
 from vertiakd.experiments.statistics import paired_difference
@@ -95,7 +96,6 @@ __all__ = [
     "scratch_seeds",
     "shorter_horizons",
     "split_episodes",
-    "train_scratch",
     "training_vehicles",
     "trajectory_logs",
 ]

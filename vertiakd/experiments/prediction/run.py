@@ -25,8 +25,8 @@ from vertiakd.experiments.prediction.plots import plot_error_vs_horizon, plot_la
 from vertiakd.experiments.prediction.prepare import PreparedVehicle, prepare_vehicle
 from vertiakd.experiments.prediction.report import render_report
 from vertiakd.experiments.prediction.score import VehicleRun, score_vehicle
-from vertiakd.experiments.prediction.scratch import train_scratch
 from vertiakd.experiments.prediction.settings import PredictionSettings, timed
+from vertiakd.experiments.workers import run_jobs
 from vertiakd.experiments.worlds import default_worlds, require_this_simulator, trained_on
 from vertiakd.fe_training import TrainResult
 from vertiakd.pipeline import progress_display
@@ -44,7 +44,7 @@ def evaluate_vehicle(
     """Split, priors, From Scratch (trained here) and every model's prediction errors for one collected
     novel vehicle."""
     prep = prepare_vehicle(engine, vehicle_id, config, data_dir, settings)
-    runs = {job.key: result for job, result in train_scratch(prep.jobs, 1, progress)}
+    runs = {job.key: result for job, result in run_jobs(prep.jobs, 1, progress)}
     return score_vehicle(engine, prep, runs, settings, progress)
 
 
@@ -120,7 +120,7 @@ def run_prediction(
         scored: dict[str, VehicleRun] = {}
         jobs = [job for p in prepared for job in p.jobs]
         with timed(phases, "scratch_training_and_scoring"):
-            for job, result in train_scratch(jobs, settings.workers, progress):
+            for job, result in run_jobs(jobs, settings.workers, progress):
                 trained[job.vehicle_id][job.key] = result
                 prep = by_id[job.vehicle_id]
                 if len(trained[prep.vehicle_id]) < len(prep.jobs):

@@ -1,32 +1,26 @@
 """From Scratch trainings: the jobs a vehicle needs (:class:`ScratchJob`, one per training seed, its
-training groups by :func:`scratch_groups`) and :func:`train_scratch`, which runs them here or in spawned
-worker processes. What a worker unpickles (:class:`ScratchJob`, :func:`_train_in_worker`) is defined at
-module level here, so that a spawned process imports it by this module's name."""
+training groups by :func:`scratch_groups`), which :func:`vertiakd.experiments.workers.run_jobs` runs here
+or in spawned worker processes. :class:`ScratchJob` is defined at module level here, so that a spawned
+process unpickles it by this module's name."""
 
 from __future__ import annotations
 
-import multiprocessing as mp
-from collections.abc import Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch
-from rich.progress import Progress
 
 from vertiakd.config import FunctionEncoderConfig
 from vertiakd.experiments.prediction.settings import PredictionSettings
 from vertiakd.fe_training import TrainResult, TrajectorySegments, train_function_encoder
 from vertiakd.function_encoder import ProgressFn
-from vertiakd.heap import retain_heap
 from vertiakd.training_data import MapTerrain
 
 
 @dataclass(frozen=True)
 class ScratchJob:
     """One From Scratch training (model ``key`` of vehicle ``vehicle_id``). Picklable, so it runs in a
-    worker process (:func:`train_scratch`) as it does in this one."""
+    worker process (:func:`~vertiakd.experiments.workers.run_jobs`) as it does in this one."""
 
     vehicle_id: str
     key: str
@@ -64,67 +58,3 @@ def scratch_seeds(settings: PredictionSettings) -> dict[str, int]:
     plotted), ``scratch/seed{s}`` for the extra seeds."""
     seeds = [settings.seed + i for i in range(settings.scratch_seeds)]
     return {("scratch" if i == 0 else f"scratch/seed{s}"): s for i, s in enumerate(seeds)}
-
-
-def _progress_sink(progress: Progress | None, job: ScratchJob) -> ProgressFn | None:
-    """A training progress callback that shows ``job`` as its own task of ``progress``."""
-    if progress is None:
-        return None
-    task = progress.add_task(job.name, total=job.cfg.steps)
-
-    def on_step(done: int, total: int, loss: float) -> None:
-        progress.update(task, completed=done, description=f"{job.name} loss {loss:.4f}")
-
-    return on_step
-
-
-def _train_in_worker(job: ScratchJob, threads: int, queue: Any) -> TrainResult:
-    """A worker process's From Scratch training on ``threads`` torch threads, its progress sent to
-    ``queue`` as (vehicle id, model key, steps done, total steps, loss) every 10 steps and at the end."""
-    torch.set_num_threads(threads)
-    retain_heap()
-
-    def on_step(done: int, total: int, loss: float) -> None:
-        if done % 10 == 0 or done == total:
-            queue.put((job.vehicle_id, job.key, done, total, loss))
-
-    return job.run(on_step)
-
-
-def train_scratch(
-    jobs: Sequence[ScratchJob], workers: int, progress: Progress | None = None
-) -> Iterator[tuple[ScratchJob, TrainResult]]:
-    """Train every From Scratch job, yielding each with its result as it completes.
-
-    With ``workers`` > 1 the jobs run in that many spawned processes, the torch threads of this process
-    shared out between them (at least one each): a training step gains little from a second thread, and
-    two trainings side by side took 0.563 of the time of the same two one after the other (``python -m
-    bench scratch``). A job's result does not depend on where it ran, given the same number of threads.
-    With ``workers`` <= 1 they run here one after the other.
-    """
-    if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            yield job, job.run(_progress_sink(progress, job))
-        return
-    threads = max(1, torch.get_num_threads() // workers)
-    sinks = {(j.vehicle_id, j.key): _progress_sink(progress, j) for j in jobs}
-    ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager:
-        queue = manager.Queue()
-
-        def drain() -> None:
-            while not queue.empty():
-                vid, key, done, total, loss = queue.get()
-                sink = sinks[(vid, key)]
-                if sink is not None:
-                    sink(done, total, loss)
-
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-            futures = {pool.submit(_train_in_worker, job, threads, queue): job for job in jobs}
-            pending = set(futures)
-            while pending:
-                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                drain()
-                for future in done:
-                    yield futures[future], future.result()
-            drain()
