@@ -2,6 +2,7 @@
 library, bundle artifacts on disk, prior requests, API keys). ``open_registry`` is the entry point;
 ``fleet_registry.defaults`` holds the environment names and default locations the server shares."""
 
+from fleet_registry.engine import schema_revision
 from fleet_registry.errors import Conflict, CorruptArtifactError, InvalidInput, NotFound, RegistryError
 from fleet_registry.records import (
     ActivationRecord,
@@ -44,4 +45,5 @@ __all__ = [
     "VehicleRecord",
     "migrate",
     "open_registry",
+    "schema_revision",
 ]

@@ -33,7 +33,7 @@ import json
 import math
 import re
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Self
 
@@ -444,6 +444,11 @@ _KIND_NAMES = {
 _ENDPOINT = re.compile(r"[a-z][a-z0-9]*/\S+")
 
 
+def _check_locator(name: str, value: str) -> None:
+    if not _ENDPOINT.fullmatch(value):
+        raise ValueError(f"{name} {value!r} is not a Zenoh locator such as 'tcp/127.0.0.1:7447'")
+
+
 def session_config(endpoint: str | None = None, listen: str | None = None) -> zenoh.Config:
     """A Zenoh peer configuration with multicast scouting off.
 
@@ -456,12 +461,29 @@ def session_config(endpoint: str | None = None, listen: str | None = None) -> ze
     import zenoh
 
     for name, value in (("endpoint", endpoint), ("listen", listen)):
-        if value is not None and not _ENDPOINT.fullmatch(value):
-            raise ValueError(f"{name} {value!r} is not a Zenoh locator such as 'tcp/127.0.0.1:7447'")
+        if value is not None:
+            _check_locator(name, value)
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps([listen or "tcp/127.0.0.1:0"]))
     if endpoint is not None:
         conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return conf
+
+
+def router_config(listen: Sequence[str], multicast: bool = False) -> zenoh.Config:
+    """A Zenoh router configuration: vehicles and clients in different processes or machines connect to
+    one of the ``listen`` locators and the router forwards between them (what the ``eclipse/zenoh``
+    image's ``zenohd`` does in a deployment). Multicast scouting stays off unless ``multicast``."""
+    import zenoh
+
+    if not listen:
+        raise ValueError("listen: give at least one locator, e.g. 'tcp/0.0.0.0:7447'")
+    for value in listen:
+        _check_locator("listen", value)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return conf

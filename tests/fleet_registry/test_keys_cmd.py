@@ -96,3 +96,38 @@ def test_registry_gc_lists_then_removes_what_no_library_refers_to(db_url, tmp_pa
     with open_registry(db_url, artifacts) as registry:
         assert not temp.exists() and not registry.store.has(orphan)
         assert registry.bundle_files(library.version).manifest == library.manifest
+
+
+def test_keys_create_out_writes_an_owner_only_file_and_keeps_it_when_asked(env_registry, tmp_path):
+    runner = CliRunner()
+    secret = tmp_path / "secrets" / "admin.key"
+    args = ["keys", "create", "--name", "ops", "--scope", "admin", "--out", str(secret)]
+    made = runner.invoke(app, args)
+    assert made.exit_code == 0, made.output
+    token = secret.read_text().strip()
+    assert secret.stat().st_mode & 0o777 == 0o600 and token not in made.output
+    with open_registry(*env_registry) as registry:
+        assert registry.authenticate(token).scopes == ("admin",)
+    # An existing file is never overwritten silently...
+    again = runner.invoke(app, args)
+    assert again.exit_code == 2 and "exists" in again.output and secret.read_text().strip() == token
+    # ...and a bootstrap that runs again keeps the key the registry still accepts.
+    kept = runner.invoke(app, [*args, "--if-absent"])
+    assert kept.exit_code == 0 and "kept key" in kept.output and secret.read_text().strip() == token
+    with open_registry(*env_registry) as registry:
+        assert len(registry.list_api_keys()) == 1
+        registry.revoke_api_key(registry.authenticate(token).id)
+    # A revoked key (or one of other scopes) in the file is replaced by a new one.
+    renewed = runner.invoke(app, [*args, "--if-absent"])
+    assert renewed.exit_code == 0 and "created key" in renewed.output
+    assert secret.read_text().strip() != token
+    lonely = runner.invoke(app, ["keys", "create", "--name", "x", "--scope", "admin", "--if-absent"])
+    assert lonely.exit_code == 2 and "--if-absent needs --out" in lonely.output
+
+
+def test_registry_migrate_reports_the_schema_revision(env_registry):
+    result = CliRunner().invoke(app, ["registry", "migrate"])
+    assert result.exit_code == 0, result.output
+    revision = result.output.strip().rsplit(" ", 1)[-1]
+    assert revision not in ("None", "") and env_registry[0].split("///")[1] in result.output
+    assert CliRunner().invoke(app, ["registry", "migrate"]).output == result.output

@@ -34,10 +34,12 @@ def test_publish_then_prior(make_fleet, tmp_path):
     )
     assert published.exit_code == 0, published.output
     assert f"published: library {version}" in published.output and "active: yes" in published.output
-    again = runner.invoke(
-        app, ["publish", str(fleet.bundles[0]), *server], env={"VERTIAKD_API_KEY": fleet.keys["admin"]}
-    )
-    assert "already published" in again.output
+    # The key may come from a file instead (a container's secret).
+    secret = tmp_path / "admin.key"
+    secret.write_text(fleet.keys["admin"] + "\n")
+    from_file = {"VERTIAKD_API_KEY": "", "VERTIAKD_API_KEY_FILE": str(secret)}
+    again = runner.invoke(app, ["publish", str(fleet.bundles[0]), *server], env=from_file)
+    assert again.exit_code == 0 and "already published" in again.output
 
     log = write_log(tmp_path / "novel.npz", make_test_log(128))
     vehicle = {"VERTIAKD_API_KEY": fleet.keys["vehicle"]}
@@ -75,6 +77,9 @@ def test_cli_errors_are_one_line_and_an_exit_status(make_fleet, tmp_path):
     assert forbidden.exit_code == 1 and "403 forbidden" in forbidden.output
     no_key = runner.invoke(app, ["prior", str(bad), "--server", fleet.url], env={"VERTIAKD_API_KEY": ""})
     assert no_key.exit_code == 2 and "set VERTIAKD_API_KEY" in no_key.output
+    missing = {"VERTIAKD_API_KEY": "", "VERTIAKD_API_KEY_FILE": str(tmp_path / "absent.key")}
+    no_file = runner.invoke(app, ["prior", str(bad), "--server", fleet.url], env=missing)
+    assert no_file.exit_code == 2 and "VERTIAKD_API_KEY_FILE: cannot read" in no_file.output
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         closed = f"http://127.0.0.1:{sock.getsockname()[1]}"  # bound, never listening

@@ -75,6 +75,7 @@ from vertiakd.cli import (
     drive_cmd,
     eval_cmd,
     keys_cmd,
+    router_cmd,
     server_cmd,
     sim_cmd,
     study_cmd,

@@ -1,6 +1,7 @@
 """``vertiakd keys``: create, list and revoke API keys of the fleet server and bind vehicle keys to the
-vehicles they act for (``server.deps`` says what each scope may do); ``vertiakd registry gc``:
-remove what failed or killed publishes left in the artifact store. Both work directly in the registry.
+vehicles they act for (``server.deps`` says what each scope may do); ``vertiakd registry migrate``:
+the schema to its newest revision; ``vertiakd registry gc``: remove what failed or killed publishes left
+in the artifact store. All work directly in the registry.
 
 The registry is ``--registry-url`` or ``$VERTIAKD_REGISTRY_URL`` (default ``sqlite:///runs/registry/
 registry.db``), its blobs ``--artifacts`` or ``$VERTIAKD_ARTIFACT_DIR`` (default ``runs/registry/
@@ -9,6 +10,8 @@ artifacts``): the same places the server opens.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import typer
@@ -52,13 +55,36 @@ def keys_create(
     vehicles: list[str] = typer.Option(
         [], "--vehicle", help="a registered vehicle this vehicle key acts for (repeatable)"
     ),
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        dir_okay=False,
+        help="write the key to this file (mode 0600) instead of printing it, e.g. a deployment's secrets "
+        "volume; an existing file is refused unless --if-absent",
+    ),
+    if_absent: bool = typer.Option(
+        False,
+        "--if-absent",
+        help="with --out: keep the key already in the file when the registry accepts it with these "
+        "scopes (a deployment's bootstrap may run again)",
+    ),
     registry_url: str | None = typer.Option(None, "--registry-url", help=_URL_HELP),
     artifacts: str | None = typer.Option(None, "--artifacts", help=_ARTIFACTS_HELP),
 ) -> None:
-    """Create a key and print it once, on the last line: only its hash is stored."""
+    """Create a key and print it once, on the last line (or write it to --out): only its hash is stored."""
     from fleet_registry import InvalidInput, NotFound
 
+    if if_absent and out is None:
+        raise typer.BadParameter("--if-absent needs --out", param_hint="--if-absent")
     with _open(registry_url, artifacts) as registry:
+        if out is not None and out.exists():
+            held = registry.authenticate(out.read_text().strip()) if out.is_file() else None
+            if not if_absent:
+                typer.echo(f"error: {out} exists; remove it or give --if-absent", err=True)
+                raise typer.Exit(2)
+            if held is not None and set(held.scopes) == set(scopes):
+                typer.echo(f"kept key {held.id} for {held.name!r} in {out}: the registry accepts it")
+                return
         try:
             key_id, token = registry.create_api_key(name, scopes, vehicles)
         except (InvalidInput, NotFound) as exc:
@@ -66,8 +92,23 @@ def keys_create(
             raise typer.Exit(2) from exc
     bound = f", bound to {', '.join(sorted(set(vehicles)))}" if vehicles else ""
     typer.echo(f"created key {key_id} for {name!r} with scopes {', '.join(sorted(set(scopes)))}{bound}")
+    if out is not None:
+        _write_secret(out, token)
+        typer.echo(f"written to {out} (mode 0600)")
+        return
     typer.echo("store it now; it cannot be shown again:")
     typer.echo(token)
+
+
+def _write_secret(path: Path, token: str) -> None:
+    """``token`` in ``path``, readable by its owner only from the first byte, replacing it atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+    tmp.replace(path)
 
 
 @keys_app.command("list")
@@ -156,6 +197,21 @@ def keys_unbind(
         typer.echo(f"error: key {key_id} is not bound to vehicle {vehicle_id}", err=True)
         raise typer.Exit(1)
     typer.echo(f"key {key_id} no longer acts for vehicle {vehicle_id}")
+
+
+@registry_app.command("migrate")
+def registry_migrate(
+    registry_url: str | None = typer.Option(None, "--registry-url", help=_URL_HELP),
+    artifacts: str | None = typer.Option(None, "--artifacts", help=_ARTIFACTS_HELP),
+) -> None:
+    """Create or upgrade the registry's schema to the newest revision (a deployment's migration step;
+    safe beside starting servers, which migrate too)."""
+    from fleet_registry import schema_revision
+
+    with _open(registry_url, artifacts) as registry:
+        revision = schema_revision(registry.engine)
+        url = registry.engine.url.render_as_string(hide_password=True)
+    typer.echo(f"registry {url} at schema revision {revision}")
 
 
 @registry_app.command("gc")

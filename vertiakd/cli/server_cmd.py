@@ -1,8 +1,8 @@
 """``vertiakd serve``, ``vertiakd publish``, ``vertiakd prior``: run the fleet server and talk to it.
 
 ``publish`` and ``prior`` go through the HTTP API (the SDK in ``client/sdk.py``) with the key in
-``$VERTIAKD_API_KEY`` (an environment variable, so that it never shows in a process list); the server
-is ``--server`` or ``$VERTIAKD_SERVER_URL`` (default ``http://127.0.0.1:8000``).
+``$VERTIAKD_API_KEY`` (an environment variable, so that it never shows in a process list) or in the file
+that ``$VERTIAKD_API_KEY_FILE`` names; the server is ``--server`` or ``$VERTIAKD_SERVER_URL`` (default ``http://127.0.0.1:8000``).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 API_KEY_ENV = "VERTIAKD_API_KEY"
+API_KEY_FILE_ENV = "VERTIAKD_API_KEY_FILE"
 SERVER_ENV = "VERTIAKD_SERVER_URL"
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 _SERVER_HELP = f"fleet server URL (default: ${SERVER_ENV} or {DEFAULT_SERVER})"
@@ -96,9 +97,22 @@ def serve(
 
 
 def _api_key() -> str:
+    """The key in ``$VERTIAKD_API_KEY``, else in the file ``$VERTIAKD_API_KEY_FILE`` names (a container's
+    secret, e.g. what ``vertiakd keys create --out`` wrote)."""
     key = os.environ.get(API_KEY_ENV)
+    if not key and os.environ.get(API_KEY_FILE_ENV):
+        path = Path(os.environ[API_KEY_FILE_ENV])
+        try:
+            key = path.read_text().strip()
+        except OSError as exc:
+            typer.echo(f"error: {API_KEY_FILE_ENV}: cannot read {path}: {exc.strerror}", err=True)
+            raise typer.Exit(2) from exc
     if not key:
-        typer.echo(f"error: set {API_KEY_ENV} to a key from `vertiakd keys create`", err=True)
+        typer.echo(
+            f"error: set {API_KEY_ENV} to a key from `vertiakd keys create`, or {API_KEY_FILE_ENV} to a "
+            "file that holds one",
+            err=True,
+        )
         raise typer.Exit(2)
     return key
 
