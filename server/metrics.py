@@ -1,46 +1,65 @@
-"""Prometheus metrics of one server process (``GET /metrics``), in a registry of the app's own so that
-several apps in one process (the tests) never share counters. With ``--workers N`` each worker keeps
-its own figures and ``/metrics`` shows the worker that answered."""
+"""Prometheus metrics of the server (``GET /metrics``), in a registry of the app's own so that several
+apps in one process (the tests) never share counters. With ``--workers N``, ``vertiakd serve`` sets
+:data:`MULTIPROC_ENV` to a folder of its own before the workers start: each worker writes its figures to
+memory-mapped files there (prometheus_client's multiprocess mode) and ``/metrics`` answers the sum over
+every worker, whichever worker serves the scrape."""
 
 from __future__ import annotations
 
+import os
 import time
 
-from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client import CollectorRegistry, Counter, Histogram, multiprocess, values
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 _LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 _BYTES_BUCKETS = tuple(float(1 << k) for k in range(10, 31, 2))  # 1 KiB .. 1 GiB
 
 
+MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"
+
+
 class Metrics:
+    """The server's metrics; ``registry`` is what ``/metrics`` exposes: this process's figures, or with
+    :data:`MULTIPROC_ENV` set, those of every process that shares its folder."""
+
     def __init__(self) -> None:
-        self.registry = CollectorRegistry(auto_describe=True)
+        own = CollectorRegistry(auto_describe=True)
+        shared = os.environ.get(MULTIPROC_ENV)
+        if shared:
+            # prometheus_client picks file-backed values once, when it is imported: a process that imported
+            # it before the variable was set would count in memory while /metrics read the files.
+            if not getattr(values.ValueClass, "_multiprocess", False):
+                raise RuntimeError(f"{MULTIPROC_ENV} was set after prometheus_client was imported")
+            self.registry = CollectorRegistry()
+            multiprocess.MultiProcessCollector(self.registry, path=shared)
+        else:
+            self.registry = own
         self.requests = Counter(
             "vertiakd_http_requests",
             "HTTP requests answered, by route template and status",
             ["method", "route", "status"],
-            registry=self.registry,
+            registry=own,
         )
         self.latency = Histogram(
             "vertiakd_http_request_duration_seconds",
             "Time from the request's arrival to the end of its response",
             ["method", "route"],
             buckets=_LATENCY_BUCKETS,
-            registry=self.registry,
+            registry=own,
         )
         self.upload_bytes = Histogram(
             "vertiakd_http_request_body_bytes",
             "Request body bytes received, by route template",
             ["route"],
             buckets=_BYTES_BUCKETS,
-            registry=self.registry,
+            registry=own,
         )
         self.prior_seconds = Histogram(
             "vertiakd_prior_compute_seconds",
             "Time the prior engine took for one log",
             buckets=_LATENCY_BUCKETS,
-            registry=self.registry,
+            registry=own,
         )
         self.prior_phase_seconds = Histogram(
             "vertiakd_prior_phase_seconds",
@@ -49,7 +68,7 @@ class Metrics:
             "slot), record (the registry)",
             ["phase"],
             buckets=_LATENCY_BUCKETS,
-            registry=self.registry,
+            registry=own,
         )
 
 

@@ -35,6 +35,8 @@ def readyz(active: ActiveDep, response: Response) -> api.Ready:
     return api.Ready(status="ready", library_version=loaded.version)
 
 
-@router.get("/metrics", response_class=Response, summary="Prometheus metrics of this process")
+@router.get(
+    "/metrics", response_class=Response, summary="Prometheus metrics of the server, summed over its workers"
+)
 async def metrics(metrics: MetricsDep) -> Response:
     return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -123,3 +123,59 @@ def test_the_cli_loads_torch_only_in_a_command():
     # `vertiakd serve` sets GOMP_SPINCOUNT before torch loads: importing the CLI must not load it.
     code = "import sys, vertiakd.cli; assert 'torch' not in sys.modules, 'vertiakd.cli loaded torch'"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def _serve(tmp_path: Path, port: int, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+    vertiakd = Path(sys.executable).parent / "vertiakd"
+    command = [
+        str(vertiakd), "serve", "--port", str(port), *args,
+        "--registry-url", f"sqlite:///{tmp_path}/registry.db", "--artifacts", str(tmp_path / "artifacts"),
+    ]  # fmt: skip
+    return subprocess.Popen(command, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.slow
+def test_metrics_sum_the_requests_of_every_worker(tmp_path):
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    shared = tmp_path / "metrics"
+    shared.mkdir()
+    env = dict(os.environ) | {"PROMETHEUS_MULTIPROC_DIR": str(shared)}
+    process = _serve(tmp_path, port, "--workers", "2", env=env)
+    base = f"http://127.0.0.1:{port}"
+    healthz = r'vertiakd_http_requests_total\{method="GET",route="/healthz",status="200"\}'
+    line = re.compile(rf"^{healthz} (\S+)$", re.M)
+    try:
+        deadline = time.monotonic() + 90
+        # Both workers have built their app (each writes its metric files under its pid) before counting.
+        while len({f.stem.rsplit("_", 1)[-1] for f in shared.glob("*.db")}) < 2 or not _answers(base):
+            assert process.poll() is None, process.stderr.read()
+            assert time.monotonic() < deadline, "two workers did not start within 90 s"
+            time.sleep(0.2)
+        counted = sum(float(m) for m in line.findall(httpx.get(f"{base}/metrics").text))
+        requests = 40
+        for _ in range(requests):  # a new connection each: the kernel hands them to either worker
+            assert httpx.get(f"{base}/healthz").status_code == 200
+        # Every scrape, whichever worker answers it, counts the requests both workers served.
+        for _ in range(6):
+            text = httpx.get(f"{base}/metrics").text
+            assert [float(m) for m in line.findall(text)] == [counted + requests]
+    finally:
+        process.terminate()
+        process.communicate(timeout=30)
+
+
+def _answers(base: str) -> bool:
+    try:
+        return httpx.get(f"{base}/healthz").status_code == 200
+    except httpx.TransportError:
+        return False
+
+
+def test_metrics_refuse_a_shared_folder_set_after_prometheus_was_imported(monkeypatch, tmp_path):
+    from server.metrics import MULTIPROC_ENV, Metrics
+
+    monkeypatch.setenv(MULTIPROC_ENV, str(tmp_path))
+    with pytest.raises(RuntimeError, match="after prometheus_client was imported"):
+        Metrics()

@@ -8,8 +8,9 @@ that ``$VERTIAKD_API_KEY_FILE`` names; the server is ``--server`` or ``$VERTIAKD
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -64,6 +65,7 @@ def serve(
     from pydantic import ValidationError
     from uvicorn.config import LOGGING_CONFIG
 
+    from server.metrics import MULTIPROC_ENV
     from server.settings import Settings
 
     given = {
@@ -85,15 +87,22 @@ def serve(
         raise typer.Exit(2) from exc
     log_config: dict[str, Any] = {**LOGGING_CONFIG, "loggers": dict(LOGGING_CONFIG["loggers"])}
     log_config["loggers"]["server"] = {"handlers": ["default"], "level": settings.log_level.upper()}
-    uvicorn.run(
-        "server.app:create_app",
-        factory=True,
-        host=settings.host,
-        port=settings.port,
-        workers=settings.workers,
-        log_level=settings.log_level,
-        log_config=log_config,
-    )
+    with ExitStack() as stack:
+        if settings.workers > 1 and MULTIPROC_ENV not in os.environ:
+            # The workers' metric files, summed by /metrics; removed when the server stops, so counters
+            # start from zero with each run as a single process's do.
+            os.environ[MULTIPROC_ENV] = stack.enter_context(
+                tempfile.TemporaryDirectory(prefix="vertiakd-metrics-")
+            )
+        uvicorn.run(
+            "server.app:create_app",
+            factory=True,
+            host=settings.host,
+            port=settings.port,
+            workers=settings.workers,
+            log_level=settings.log_level,
+            log_config=log_config,
+        )
 
 
 def _api_key() -> str:
