@@ -8,7 +8,18 @@ import sys
 
 from bench.common import write
 
-BENCHMARKS = ("sim", "mppi", "server", "server_load", "zenoh", "terrain", "fe_step", "scratch", "drive_load")
+BENCHMARKS = (
+    "sim",
+    "mppi",
+    "server",
+    "server_load",
+    "zenoh",
+    "terrain",
+    "fe_step",
+    "scratch",
+    "drive_load",
+    "train_device",
+)
 
 
 def main(names: list[str]) -> None:

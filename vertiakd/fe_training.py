@@ -76,6 +76,18 @@ class TrajectorySegments:
         c, h, w = self.elev.shape[2:]
         return int(c), int(h), int(w)
 
+    def to(self, device: str | torch.device) -> TrajectorySegments:
+        """The segments with every tensor on ``device`` (these, when they are there already)."""
+        return TrajectorySegments(
+            self.x.to(device),
+            self.u.to(device),
+            self.x_next.to(device),
+            self.poses.to(device),
+            self.world_ids,
+            self.elev.to(device),
+            self.sem.to(device),
+        )
+
     def select(self, rows: Tensor | slice) -> TrajectorySegments:
         idx = torch.arange(len(self))[rows]
         ids = tuple(self.world_ids[i] for i in idx.reshape(-1).tolist())
@@ -131,11 +143,13 @@ class TrainResult:
 
 
 def _bind_worlds(terrain_fn: WorldTerrainFn, world_ids: tuple[str, ...]) -> TerrainFn:
-    """The poses-only terrain function of a batch whose samples live in ``world_ids`` (no gradients)."""
+    """The poses-only terrain function of a batch whose samples live in ``world_ids`` (no gradients). The
+    maps are cropped and encoded on the CPU and handed back on the poses' device."""
 
     def fn(poses: Tensor) -> TerrainMaps:
         with torch.no_grad():
-            return terrain_fn(world_ids, poses)
+            elev, sem = terrain_fn(world_ids, poses.cpu())
+        return elev.to(poses.device), sem.to(poses.device)
 
     return fn
 
@@ -162,6 +176,7 @@ def train_function_encoder(
     seed: int,
     progress: ProgressFn | None = None,
     basis: TerrainConditionedBasis | None = None,
+    device: str | torch.device = "cpu",
 ) -> TrainResult:
     """Train the basis as in the paper (Sec. IV-C).
 
@@ -173,6 +188,8 @@ def train_function_encoder(
     divided by its standard deviation in the data. Adam from ``cfg.lr`` for ``cfg.steps`` steps, with cosine
     decay to ``cfg.lr / 10``.
     ``basis`` continues training a given model; otherwise one is built and its normalisation fitted.
+    ``device``: where the steps run; the segments stay on the CPU, each step's draw is moved there, and
+    the basis is returned on the CPU.
     """
     if not groups:
         raise ValueError("train_function_encoder needs at least one descriptor group")
@@ -209,6 +226,7 @@ def train_function_encoder(
         raise ValueError(
             f"basis expects terrain features {basis.feature_shape}, the data hold {feature_shape}"
         )
+    basis.to(device)
     all_next = torch.cat([seg.x_next.flatten(0, 1) for seg in groups.values()])
     loss_scale = all_next.std(0).clamp_min(1e-4).to(basis.x_mean)  # m, rad per x_{t+1} component
     optimizer = torch.optim.Adam(basis.parameters(), lr=cfg.lr)
@@ -225,7 +243,9 @@ def train_function_encoder(
     for step in range(cfg.steps):
         chosen = [names[i] for i in torch.randperm(len(names), generator=gen)[:n_desc].tolist()]
         batches = [
-            groups[c].select(torch.randperm(len(groups[c]), generator=gen)[: cfg.traj_per_descriptor])
+            groups[c]
+            .select(torch.randperm(len(groups[c]), generator=gen)[: cfg.traj_per_descriptor])
+            .to(device)
             for c in chosen
         ]
         # Example sets of all chosen descriptors in one basis call, then Eqn. 2 batched per descriptor.
@@ -253,7 +273,7 @@ def train_function_encoder(
         if progress is not None:
             progress(step + 1, cfg.steps, losses[-1])
     basis.eval()
-    return TrainResult(basis, losses, time.perf_counter() - start)
+    return TrainResult(basis.cpu(), losses, time.perf_counter() - start)
 
 
 # --- Evaluation -----------------------------------------------------------------------------------

@@ -98,6 +98,7 @@ class _Run:
     dataset: Dataset
     progress: Progress
     prog: Progress | None  # the display when there is a console (stages add tasks to it)
+    device: torch.device  # where the training steps run; every model is handed on on the CPU
     seconds: dict[str, float] = field(default_factory=dict)
     meta: dict[str, dict[str, Any]] = field(default_factory=dict)  # each stage's checkpoint metadata
     # autoencoders
@@ -157,10 +158,22 @@ def _ae_compute(run: _Run) -> Checkpoint:
     elev_patches = np.concatenate([log.elev_patch for log in logs])
     rgb_patches = np.concatenate([log.rgb_patch for log in logs])
     run.elev_ae, elev_hist = train_autoencoder(
-        elev_patches, "elevation", cfg.autoencoder, cfg.patch, seed=cfg.seed, progress=run.prog
+        elev_patches,
+        "elevation",
+        cfg.autoencoder,
+        cfg.patch,
+        seed=cfg.seed,
+        progress=run.prog,
+        device=run.device,
     )
     run.rgb_ae, rgb_hist = train_autoencoder(
-        rgb_patches, "rgb", cfg.autoencoder, cfg.patch, seed=cfg.seed + 1, progress=run.prog
+        rgb_patches,
+        "rgb",
+        cfg.autoencoder,
+        cfg.patch,
+        seed=cfg.seed + 1,
+        progress=run.prog,
+        device=run.device,
     )
     meta = {"elevation_mse": elev_hist[-1], "rgb_mse": rgb_hist[-1]}
     return _autoencoder_tensors(run.elev_ae, run.rgb_ae), meta
@@ -195,6 +208,7 @@ def _encoder_compute(run: _Run) -> Checkpoint:
         seed=run.cfg.seed,
         val=run.val_w,
         progress=run.prog,
+        device=run.device,
     )
     run.encoder = result.model
     meta = {
@@ -285,7 +299,12 @@ def _fe_compute(run: _Run) -> Checkpoint:
             "collect more data"
         )
     trained = train_function_encoder(
-        trainable, _need(run.map_terrain, "map terrain"), cfg, run.cfg.seed + cfg.seed_offset, on_step
+        trainable,
+        _need(run.map_terrain, "map terrain"),
+        cfg,
+        run.cfg.seed + cfg.seed_offset,
+        on_step,
+        device=run.device,
     )
     run.basis = trained.basis
     meta = {
@@ -399,11 +418,15 @@ def train(
     console: Console | None = None,
     extra_provenance: dict[str, Any] | None = None,
     reuse: Bundle | None = None,
+    device: str | torch.device = "cpu",
 ) -> TrainReport:
     """Run every stage of :data:`STAGES` on the dataset at ``data_dir`` and write ``<out_dir>/bundle``.
 
     ``reuse``: an earlier bundle whose autoencoders, mobility encoder and descriptors stand in for those
-    stages (:func:`seed_stages`); the function encoder and the coefficients are trained."""
+    stages (:func:`seed_stages`); the function encoder and the coefficients are trained.
+    ``device``: where the three trainers take their steps (:func:`vertiakd.devices.resolve_device`);
+    encoding, clustering and Eqn. 2 stay on the CPU. It is not part of a stage's checkpoint key: a
+    stage trained on one device is reused on another."""
     dataset = Dataset.load(data_dir)
     if dataset.manifest.patch_size != cfg.patch.size:
         raise ValueError(
@@ -419,7 +442,7 @@ def train(
     reused: list[str] = []
     progress_cm = progress_display(console)
     with progress_cm as progress:
-        run = _Run(cfg, dataset, progress, progress if console is not None else None)
+        run = _Run(cfg, dataset, progress, progress if console is not None else None, torch.device(device))
         for stage in STAGES:
             stage.prepare(run)
             with _timed(run.seconds, stage.name):

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import typer
 
 from vertiakd.cli import app
+from vertiakd.devices import DEVICE_ENV, DEVICE_HELP
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -35,6 +36,7 @@ def train(
         "--set",
         help="override a preset value, SECTION.FIELD=VALUE (JSON value), repeatable",
     ),
+    device: str = typer.Option("cpu", "--device", envvar=DEVICE_ENV, help=DEVICE_HELP),
 ) -> None:
     """Train autoencoders, mobility encoder, descriptors, function encoder and coefficient library."""
 
@@ -43,6 +45,7 @@ def train(
 
     from vertiakd.bundle import Bundle, BundleError
     from vertiakd.config import preset, with_overrides
+    from vertiakd.devices import resolve_device
     from vertiakd.pipeline import train as run_train
 
     console = Console()
@@ -50,11 +53,15 @@ def train(
         cfg = with_overrides(preset(preset_name), [f"seed={seed}", *overrides])
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--set") from exc
+    try:
+        on = resolve_device(device)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--device") from exc
     seconds: dict[str, float] = {}
     collected = ensure_fleet_data(cfg, data, workers, console)
     if collected is not None:
         seconds["collect"] = collected
-    console.rule(f"train ({cfg.name} preset, seed {cfg.seed})")
+    console.rule(f"train ({cfg.name} preset, seed {cfg.seed}, on {on})")
     try:
         earlier = None if reuse is None else Bundle.open(reuse)
         report = run_train(
@@ -64,6 +71,7 @@ def train(
             console=console,
             extra_provenance={"command": "vertiakd train", "overrides": overrides},
             reuse=earlier,
+            device=on,
         )
     except (ValueError, BundleError) as exc:
         raise typer.BadParameter(str(exc)) from exc

@@ -1,0 +1,40 @@
+"""Which torch device computes: one rule for every command that takes ``--device`` (or ``VERTIAKD_DEVICE``).
+
+``auto`` picks the first CUDA device when this torch build sees one and the CPU otherwise; ``cpu``,
+``cuda`` and ``cuda:N`` name one. Asking for a device that is not there is an error that says so, not
+a silent fall back to the CPU.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
+
+DEVICE_ENV = "VERTIAKD_DEVICE"
+DEVICE_HELP = "torch device: auto (cuda when present, else cpu), cpu, cuda or cuda:N"
+_SPEC = re.compile(r"auto|cpu|cuda(:\d+)?")
+
+
+def resolve_device(spec: str) -> torch.device:
+    """The device ``spec`` names (module docstring); ValueError for anything else or a missing GPU."""
+    import torch  # here: the CLI reads DEVICE_ENV and DEVICE_HELP without loading torch
+
+    spec = spec.strip().lower()
+    if not _SPEC.fullmatch(spec):
+        raise ValueError(f"device {spec!r}: expected auto, cpu, cuda or cuda:N")
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(spec)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            build = (
+                "a CPU-only build" if torch.version.cuda is None else f"built for CUDA {torch.version.cuda}"
+            )
+            raise ValueError(f"device {spec!r}: torch {torch.__version__} ({build}) sees no CUDA device")
+        count = torch.cuda.device_count()
+        if device.index is not None and device.index >= count:
+            raise ValueError(f"device {spec!r}: only {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+    return device
