@@ -9,7 +9,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from vertiakd.config import Preset, VehicleConfig, preset
+from vertiakd.config import Preset, VehicleConfig, preset, with_overrides
 
 TINY_VEHICLES = (
     ("tiny-a", VehicleConfig.parse("0.6,0.65,0.8")),
@@ -21,19 +21,23 @@ TINY_MINUTES = 1.0
 TINY_EPISODE_S = 20.0
 
 
+# The quick preset's architecture with a handful of steps per stage, as `vertiakd train --set` takes it.
+TINY_OVERRIDES = (
+    "autoencoder.steps=30",
+    "encoder.max_iters=20",
+    "encoder.eval_every=10",
+    "encoder.pool_refresh=10",
+    "encoder.eval_windows=64",
+    "descriptors.k_max=4",
+    "descriptors.ood_repeats=16",
+    "function_encoder.steps=4",
+    "coefficients.refine_steps=3",
+    "coefficients.refine_trajectories=8",
+)
+
+
 def tiny_preset() -> Preset:
-    q = preset("quick")
-    return q.model_copy(
-        update={
-            "autoencoder": q.autoencoder.model_copy(update={"steps": 30}),
-            "encoder": q.encoder.model_copy(
-                update={"max_iters": 20, "eval_every": 10, "pool_refresh": 10, "eval_windows": 64}
-            ),
-            "descriptors": q.descriptors.model_copy(update={"k_max": 4, "ood_repeats": 16}),
-            "function_encoder": q.function_encoder.model_copy(update={"steps": 4}),
-            "coefficients": q.coefficients.model_copy(update={"refine_steps": 3, "refine_trajectories": 8}),
-        }
-    )
+    return with_overrides(preset("quick"), TINY_OVERRIDES)
 
 
 def build_tiny(root: Path) -> tuple[Path, Path]:

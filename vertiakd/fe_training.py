@@ -12,9 +12,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from vertiakd.config import CONTROL_DIM, NEXT_STATE_DIM, STATE_DIM, FunctionEncoderConfig
+from vertiakd.distributed import mean_over_processes, shard_rows, world, wrap
 from vertiakd.frames import compose, relative_motion, wrap_angle
 from vertiakd.function_encoder import (
     DYAW,
@@ -169,6 +170,44 @@ def _normalization_sample(
     return x, x_next, elev, sem
 
 
+class _RolloutLoss(nn.Module):
+    """One training step's loss on some descriptors' draws (each ``traj_per_descriptor`` segments): Eqn. 2
+    alpha from the first ``example_traj`` of each, then the normalised MSE of the others' rollouts. A
+    module's forward, so that DistributedDataParallel can wrap it."""
+
+    def __init__(
+        self,
+        basis: TerrainConditionedBasis,
+        terrain_fn: WorldTerrainFn,
+        cfg: FunctionEncoderConfig,
+        scale: Tensor,
+    ):
+        super().__init__()
+        self.basis, self.terrain_fn, self.cfg = basis, terrain_fn, cfg
+        self.scale: Tensor
+        self.register_buffer("scale", scale, persistent=False)  # m, rad per x_{t+1} component
+
+    def forward(self, batches: list[TrajectorySegments]) -> Tensor:
+        cfg, basis, n = self.cfg, self.basis, len(batches)
+        n_ex, steps = cfg.example_traj, cfg.rollout_steps
+        n_q = cfg.traj_per_descriptor - n_ex
+        # Example sets of all the descriptors in one basis call, then Eqn. 2 batched per descriptor.
+        examples = [seg.select(slice(0, n_ex)) for seg in batches]
+        G, y = _one_step_outputs(basis, _concat(examples), batch=1 << 30)
+        alphas = ridge_coefficients(G.reshape(n, -1, basis.n_basis), y.reshape(n, -1), cfg.ridge_lambda)
+        q = _concat([seg.select(slice(n_ex, None)) for seg in batches])
+        pred = rollout(
+            basis,
+            alphas.repeat_interleave(n_q, 0),
+            q.x[:, 0],
+            q.poses[:, 0],
+            q.u[:, :steps],
+            _bind_worlds(self.terrain_fn, q.world_ids),
+            (q.elev[:, 0], q.sem[:, 0]),
+        ).x_next
+        return ((pred - q.x_next[:, :steps].to(pred)) / self.scale).square().mean()
+
+
 def train_function_encoder(
     groups: Mapping[str, TrajectorySegments],
     terrain_fn: WorldTerrainFn,
@@ -235,7 +274,11 @@ def train_function_encoder(
         optimizer, T_max=max(1, cfg.steps), eta_min=cfg.lr / 10
     )
     n_desc = min(cfg.descriptors_per_step, len(names))
-    n_ex, n_q, steps = cfg.example_traj, cfg.traj_per_descriptor - cfg.example_traj, cfg.rollout_steps
+    _, processes = world()
+    if n_desc % processes:
+        raise ValueError(f"{n_desc} descriptors per step do not split evenly over {processes} processes")
+    step_loss = _RolloutLoss(basis, terrain_fn, cfg, loss_scale)
+    runner = wrap(step_loss)
 
     losses: list[float] = []
     basis.train()
@@ -243,33 +286,16 @@ def train_function_encoder(
     for step in range(cfg.steps):
         chosen = [names[i] for i in torch.randperm(len(names), generator=gen)[:n_desc].tolist()]
         batches = [
-            groups[c]
-            .select(torch.randperm(len(groups[c]), generator=gen)[: cfg.traj_per_descriptor])
-            .to(device)
+            groups[c].select(torch.randperm(len(groups[c]), generator=gen)[: cfg.traj_per_descriptor])
             for c in chosen
         ]
-        # Example sets of all chosen descriptors in one basis call, then Eqn. 2 batched per descriptor.
-        examples = [seg.select(slice(0, n_ex)) for seg in batches]
-        G, y = _one_step_outputs(basis, _concat(examples), batch=1 << 30)
-        alphas = ridge_coefficients(
-            G.reshape(n_desc, -1, basis.n_basis), y.reshape(n_desc, -1), cfg.ridge_lambda
-        )  # (n_desc, K_b)
-        q = _concat([seg.select(slice(n_ex, None)) for seg in batches])
-        pred = rollout(
-            basis,
-            alphas.repeat_interleave(n_q, 0),
-            q.x[:, 0],
-            q.poses[:, 0],
-            q.u[:, :steps],
-            _bind_worlds(terrain_fn, q.world_ids),
-            (q.elev[:, 0], q.sem[:, 0]),
-        ).x_next
-        loss = ((pred - q.x_next[:, :steps].to(pred)) / loss_scale).square().mean()
+        # Every process drew the same descriptors; each rolls out its share of them (all when alone).
+        loss = runner([seg.to(device) for seg in batches[shard_rows(n_desc)]])
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         schedule.step()
-        losses.append(float(loss.detach()))
+        losses.append(float(mean_over_processes(loss.detach())))
         if progress is not None:
             progress(step + 1, cfg.steps, losses[-1])
     basis.eval()

@@ -47,6 +47,7 @@ from vertiakd.checkpoints import (
 from vertiakd.config import Preset
 from vertiakd.dataset import Dataset, content_sha256
 from vertiakd.descriptors import Descriptors
+from vertiakd.distributed import barrier, is_main, world
 from vertiakd.fe_training import fit_coefficients, train_function_encoder
 from vertiakd.function_encoder import TerrainConditionedBasis
 from vertiakd.library import TrainedModels
@@ -139,6 +140,8 @@ class Stage:
     restore: Callable[[_Run, dict[str, torch.Tensor], dict[str, Any]], None]
     prepare: Callable[[_Run], None] = lambda run: None
     finish: Callable[[_Run], None] = lambda run: None
+    # Under torchrun: every process trains it together (vertiakd.distributed); otherwise process 0 alone.
+    distributed: bool = False
 
 
 def _need(value: Any, what: str) -> Any:
@@ -377,6 +380,7 @@ STAGES = (
         _encoder_restore,
         _encoder_prepare,
         _encoder_finish,
+        distributed=True,
     ),
     Stage(
         "descriptors",
@@ -391,6 +395,7 @@ STAGES = (
         _fe_restore,
         _fe_prepare,
         _fe_finish,
+        distributed=True,
     ),
     Stage(
         "coefficients",
@@ -408,6 +413,42 @@ def stage_keys(cfg: Preset, data_key: str) -> dict[str, str]:
     for stage in STAGES:
         previous = keys[stage.name] = stage.key(cfg, previous, data_key)
     return keys
+
+
+def _load_or_compute(
+    stage: Stage, run: _Run, ckpt: Checkpoints, key: str, save: bool
+) -> tuple[dict[str, Any], bool]:
+    """Restore the stage from its checkpoint, or compute it (saving the checkpoint when ``save``); returns
+    its metadata and whether the checkpoint was used."""
+    hit = ckpt.load(stage.name, key)
+    if hit is not None:
+        stage.restore(run, *hit)
+        return hit[1], True
+    tensors, meta = stage.compute(run)
+    if save:
+        ckpt.save(stage.name, key, tensors, meta)
+    return meta, False
+
+
+def _run_stage(stage: Stage, run: _Run, ckpt: Checkpoints, key: str) -> tuple[dict[str, Any], bool]:
+    """One stage on this process: alone, or on every process for a distributed stage, load or compute it
+    (process 0 saves); otherwise process 0 loads or computes and saves it, and the others wait and restore
+    what it saved (the checkpoint folder must be one they all see)."""
+    rank, size = world()
+    if size == 1 or stage.distributed:
+        return _load_or_compute(stage, run, ckpt, key, save=rank == 0)
+    result = _load_or_compute(stage, run, ckpt, key, save=True) if rank == 0 else None
+    barrier()
+    if result is not None:
+        return result
+    hit = ckpt.load(stage.name, key)
+    if hit is None:
+        raise RuntimeError(
+            f"process {rank} finds no checkpoint of stage {stage.name!r} that process 0 saved under "
+            f"{ckpt.root}: every process must see the same training folder"
+        )
+    stage.restore(run, *hit)
+    return hit[1], True
 
 
 def train(
@@ -437,8 +478,9 @@ def train(
     ckpt = Checkpoints(out / "stages")
     data_key = content_sha256(data_dir)
     keys = stage_keys(cfg, data_key)
-    if reuse is not None:
+    if reuse is not None and is_main():
         seed_stages(ckpt, keys, reuse, cfg, data_key)
+    barrier()
     reused: list[str] = []
     progress_cm = progress_display(console)
     with progress_cm as progress:
@@ -446,14 +488,9 @@ def train(
         for stage in STAGES:
             stage.prepare(run)
             with _timed(run.seconds, stage.name):
-                hit = ckpt.load(stage.name, keys[stage.name])
-                if hit is None:
-                    tensors, meta = stage.compute(run)
-                    ckpt.save(stage.name, keys[stage.name], tensors, meta)
-                else:
-                    tensors, meta = hit
-                    stage.restore(run, tensors, meta)
-                    reused.append(stage.name)
+                meta, hit = _run_stage(stage, run, ckpt, keys[stage.name])
+            if hit:
+                reused.append(stage.name)
             run.meta[stage.name] = meta
             stage.finish(run)
 
@@ -489,5 +526,9 @@ def train(
             "heldout": len(_need(run.val_w, "held-out windows")),
         },
     }
-    manifest = models.write(out / "bundle", provenance, metrics)
+    # Process 0 writes the bundle; under torchrun the others read its manifest once it is there.
+    manifest = models.write(out / "bundle", provenance, metrics) if is_main() else None
+    barrier()
+    if manifest is None:
+        manifest = Bundle.open(out / "bundle").manifest
     return TrainReport(out / "bundle", manifest, run.seconds, reused)

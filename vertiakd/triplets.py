@@ -23,8 +23,10 @@ import numpy as np
 import torch
 from rich.progress import Progress
 from sklearn.metrics import silhouette_score
+from torch import nn
 
 from vertiakd.config import EncoderConfig
+from vertiakd.distributed import gather_rows, shard_rows, world, wrap
 from vertiakd.mobility import MobilityEncoder
 from vertiakd.windows import WindowDataset, encode_windows
 
@@ -283,6 +285,19 @@ class EncoderTraining:
     val: WindowDataset
 
 
+class _PairForward(nn.Module):
+    """:meth:`MobilityEncoder.forward_pair` as a module's forward: the step DistributedDataParallel wraps."""
+
+    def __init__(self, encoder: MobilityEncoder):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(
+        self, tokens: torch.Tensor, terrain: torch.Tensor, config: torch.Tensor, use_null: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.encoder.forward_pair(tokens, terrain, config, use_null)
+
+
 def train_mobility_encoder(
     data: WindowDataset,
     cfg: EncoderConfig,
@@ -309,6 +324,9 @@ def train_mobility_encoder(
         seed: initialisation, split, pool, triplets and null masks.
         progress: optional rich progress display; one task advances per iteration.
         device: where the steps run; windows are gathered on the CPU and the model is returned there.
+
+    Under ``torchrun`` (:mod:`vertiakd.distributed`) each process embeds its share of every batch and
+    the gradients are averaged: the run follows the one-process loss curve with the same ``cfg.batch``.
     """
     if data.config is None:
         raise ValueError("training the mobility encoder needs every window's vehicle configuration")
@@ -324,6 +342,8 @@ def train_mobility_encoder(
     used = np.unique(data.rows(np.arange(len(data))))
     model.fit_normalization(data.tokens[used], data.terrain[used])
     model.to(device)
+    pair = wrap(_PairForward(model))
+    _, processes = world()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sampler = TripletSampler(data, cfg, rng)
     config_all = data.config
@@ -352,13 +372,20 @@ def train_mobility_encoder(
             tokens, terrain, config = data.gather(index)
             assert config is not None  # checked on entry
             use_null = torch.rand(len(index), generator=gen) < cfg.null_p
-            z_u, z_c = model.forward_pair(
-                tokens.to(device), terrain.to(device), config.to(device), use_null.to(device)
+            # Every process drew the same triplets; each embeds its share of the rows (all of them when
+            # alone) and the loss is taken over the whole batch (vertiakd.distributed).
+            mine = shard_rows(len(index))
+            z_u, z_c = pair(
+                tokens[mine].to(device),
+                terrain[mine].to(device),
+                config[mine].to(device),
+                use_null[mine].to(device),
             )
+            z_u, z_c = gather_rows(z_u, len(index)), gather_rows(z_c, len(index))
             margins = None if span is None else triplet_margins(trip, config_all, cfg.margin, span, keep)
             loss, parts = mobility_loss(z_u.view(3, len(keep), -1), z_c.view(3, len(keep), -1), cfg, margins)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            (loss * processes if processes > 1 else loss).backward()
             opt.step()
             history.append({**parts, "valid": len(keep) / cfg.batch})
         if it % cfg.eval_every == 0 or it == cfg.max_iters:

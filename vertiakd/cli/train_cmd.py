@@ -40,12 +40,14 @@ def train(
 ) -> None:
     """Train autoencoders, mobility encoder, descriptors, function encoder and coefficient library."""
 
+    import torch
     from rich.console import Console
     from rich.table import Table
 
     from vertiakd.bundle import Bundle, BundleError
     from vertiakd.config import preset, with_overrides
     from vertiakd.devices import resolve_device
+    from vertiakd.distributed import barrier, process_group
     from vertiakd.pipeline import train as run_train
 
     console = Console()
@@ -57,24 +59,32 @@ def train(
         on = resolve_device(device)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--device") from exc
-    seconds: dict[str, float] = {}
-    collected = ensure_fleet_data(cfg, data, workers, console)
-    if collected is not None:
-        seconds["collect"] = collected
-    console.rule(f"train ({cfg.name} preset, seed {cfg.seed}, on {on})")
-    try:
-        earlier = None if reuse is None else Bundle.open(reuse)
-        report = run_train(
-            data,
-            out,
-            cfg,
-            console=console,
-            extra_provenance={"command": "vertiakd train", "overrides": overrides},
-            reuse=earlier,
-            device=on,
-        )
-    except (ValueError, BundleError) as exc:
-        raise typer.BadParameter(str(exc)) from exc
+    with process_group(on) as (rank, size):
+        if size > 1:
+            on = torch.device(on.type)  # cuda: the device process_group gave this process (LOCAL_RANK)
+        seconds: dict[str, float] = {}
+        # Under torchrun process 0 collects, prints and writes; the others wait for the data and train.
+        collected = ensure_fleet_data(cfg, data, workers, console) if rank == 0 else None
+        barrier()
+        if collected is not None:
+            seconds["collect"] = collected
+        if rank == 0:
+            console.rule(f"train ({cfg.name} preset, seed {cfg.seed}, on {on}, {size} process(es))")
+        try:
+            earlier = None if reuse is None else Bundle.open(reuse)
+            report = run_train(
+                data,
+                out,
+                cfg,
+                console=console if rank == 0 else None,
+                extra_provenance={"command": "vertiakd train", "overrides": overrides},
+                reuse=earlier,
+                device=on,
+            )
+        except (ValueError, BundleError) as exc:
+            raise typer.BadParameter(str(exc)) from exc
+    if rank != 0:
+        return
     seconds |= report.stage_seconds
     table = Table(title="stage wall times (s)")
     table.add_column("stage")
