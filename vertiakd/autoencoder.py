@@ -23,6 +23,7 @@ from rich.progress import Progress
 from torch import nn
 
 from vertiakd.config import AutoencoderConfig, PatchConfig
+from vertiakd.logs import RowsOf
 from vertiakd.patches import normalize_elevation, normalize_rgb
 
 PatchKind = Literal["elevation", "rgb"]
@@ -119,7 +120,7 @@ def reconstruction_loss(model: ConvAutoencoder, x: torch.Tensor) -> torch.Tensor
 
 
 def train_autoencoder(
-    patches: np.ndarray | torch.Tensor,
+    patches: np.ndarray | torch.Tensor | RowsOf,
     kind: PatchKind,
     cfg: AutoencoderConfig,
     patch: PatchConfig,

@@ -106,13 +106,15 @@ def content_sha256(root: str | os.PathLike[str]) -> str:
     digest = hashlib.sha256(manifest.model_dump_json(exclude={"logs": {"__all__": {"wall_s"}}}).encode())
     files = [e.file for e in manifest.logs] + [f for w in manifest.worlds for f in (w.spec_file, w.map_file)]
     for name in files:
-        digest.update(name.encode() + b"\0" + hashlib.sha256((base / name).read_bytes()).digest())
+        with (base / name).open("rb") as fh:  # in chunks: a log at the paper's sizes is gigabytes
+            digest.update(name.encode() + b"\0" + hashlib.file_digest(fh, "sha256").digest())
     return digest.hexdigest()
 
 
 @dataclass
 class Dataset:
-    """A dataset loaded into memory: logs in manifest order and the terrain map of every world."""
+    """A dataset: logs in manifest order and the terrain map of every world, in memory or, loaded with
+    ``mmap``, each log's arrays memory-mapped from its file (:func:`vertiakd.logs.read_log`)."""
 
     root: Path
     manifest: DatasetManifest
@@ -120,7 +122,7 @@ class Dataset:
     maps: dict[str, GridMap]
 
     @classmethod
-    def load(cls, root: str | os.PathLike[str]) -> Dataset:
+    def load(cls, root: str | os.PathLike[str], *, mmap: bool = False) -> Dataset:
         base = Path(root)
         manifest = read_manifest(base)
         maps = {w.world_id: GridMap.load(base / w.map_file) for w in manifest.worlds}
@@ -128,7 +130,7 @@ class Dataset:
         for entry in manifest.logs:
             if entry.world_id not in maps:
                 raise DatasetError(f"{entry.file}: world {entry.world_id!r} is not listed in the manifest")
-            logs.append(read_log(base / entry.file))
+            logs.append(read_log(base / entry.file, mmap=mmap))
         return cls(base, manifest, logs, maps)
 
     def vehicle(self, vehicle_id: str) -> VehicleConfig:

@@ -37,7 +37,7 @@ import tempfile
 import zipfile
 import zlib
 from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import IO, Any
@@ -285,20 +285,90 @@ def read_log(
     source: str | os.PathLike[str] | bytes | IO[bytes],
     *,
     max_uncompressed_bytes: int = DEFAULT_MAX_UNCOMPRESSED,
+    mmap: bool = False,
 ) -> Log:
     """Read and validate a log from a path, bytes or a binary file object. Every member's npy header
     (dtype, shape, rows, and their total bytes against ``max_uncompressed_bytes``) is checked before
     any array but the metadata is decompressed.
 
+    ``mmap`` (a path only): the arrays of stored members, as :func:`write_log` writes them, are
+    memory-mapped read-only from the file instead of read into memory, after the same checks, each
+    member's CRC-32 included (read in chunks); a deflated member is read as usual. Training streams
+    from such logs: the operating system pages in the rows a step reads, and can drop them again.
+
     Raises:
         LogFormatError: the file is not a valid log; ``.field`` names what is wrong.
     """
-    with _archive(source) as zf:
+    mapped = Path(source) if mmap and isinstance(source, str | os.PathLike) else None
+    with _archive(source, in_memory=mapped is None) as zf:
         meta, _ = _declared(zf, max_uncompressed_bytes)
         # zipfile checks a member's CRC-32 once it is read to its end, and _declared made each member
         # exactly its header and the data that declares: corruption is caught without a second pass.
-        arrays = {name: _read_array(zf, name) for name in _ARRAY_SPECS}
+        if mapped is not None:
+            arrays = {name: _mapped_array(zf, mapped, name) for name in _ARRAY_SPECS}
+        else:
+            arrays = {name: _read_array(zf, name) for name in _ARRAY_SPECS}
     return Log(meta=meta, **arrays)
+
+
+_LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # a zip member's local header, before its name and extra field
+_CRC_CHUNK = 16 << 20  # bytes read at a time to check a mapped member's CRC-32
+
+
+def _mapped_array(zf: zipfile.ZipFile, path: Path, name: str) -> np.ndarray:
+    """Member ``name`` of the log at ``path`` memory-mapped read-only (read, when it is deflated)."""
+    info = zf.getinfo(f"{name}.npy")
+    if info.compress_type != zipfile.ZIP_STORED:
+        return _read_array(zf, name)
+    with zf.open(info) as member:
+        version = np.lib.format.read_magic(member)
+        shape, fortran, dtype = _NPY_HEADERS[version](member)
+        start = member.tell()
+        while member.read(_CRC_CHUNK):  # zipfile raises BadZipFile at the end if the CRC-32 differs
+            pass
+    with path.open("rb") as fh:
+        fh.seek(info.header_offset)
+        local = _LOCAL_HEADER.unpack(fh.read(_LOCAL_HEADER.size))
+    if local[0] != b"PK\x03\x04":
+        raise _fail("file", f"member {name}.npy has no local header where the directory says")
+    offset = int(info.header_offset + _LOCAL_HEADER.size + local[-2] + local[-1] + start)
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape, order="F" if fortran else "C")
+
+
+class RowsOf:
+    """The rows of several arrays of one dtype and row shape (e.g. every log's patches) as one (N, ...)
+    array without copying them: ``rows[index]`` (an integer array or a slice) gathers just those rows,
+    from memory-mapped logs only the pages that hold them."""
+
+    def __init__(self, parts: list[np.ndarray]):
+        if not parts:
+            raise ValueError("RowsOf needs at least one array")
+        shapes, dtypes = {p.shape[1:] for p in parts}, {p.dtype for p in parts}
+        if len(shapes) != 1 or len(dtypes) != 1:
+            raise ValueError(
+                f"arrays disagree on their row shape or dtype: {sorted(map(str, shapes | dtypes))}"
+            )
+        self._parts = parts
+        self._ends = np.cumsum([len(p) for p in parts])
+        self.dtype = parts[0].dtype
+        self.shape = (int(self._ends[-1]), *parts[0].shape[1:])
+        self.ndim = len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index: np.ndarray | slice) -> np.ndarray:
+        rows = np.arange(self.shape[0])[index] if isinstance(index, slice) else np.asarray(index).reshape(-1)
+        if len(rows) and (rows.min() < -self.shape[0] or rows.max() >= self.shape[0]):
+            raise IndexError(f"row index out of range for {self.shape[0]} rows")
+        rows = rows % max(self.shape[0], 1)
+        part = np.searchsorted(self._ends, rows, side="right")
+        local = rows - (self._ends - [len(p) for p in self._parts])[part]
+        out = np.empty((len(rows), *self.shape[1:]), dtype=self.dtype)
+        for p in np.unique(part):
+            chosen = part == p
+            out[chosen] = self._parts[p][local[chosen]]
+        return out
 
 
 def declared_transitions(source: IO[bytes]) -> int:
@@ -309,42 +379,46 @@ def declared_transitions(source: IO[bytes]) -> int:
 
 
 @contextmanager
-def _archive(source: str | os.PathLike[str] | bytes | IO[bytes]) -> Iterator[zipfile.ZipFile]:
-    """The log file as a zip archive; whatever makes it unreadable is ``LogFormatError("file", ...)``."""
-    if isinstance(source, bytes | bytearray):
-        if not source:
-            raise _fail("file", "is empty")
-        fh: IO[bytes] = io.BytesIO(source)
-    elif isinstance(source, str | os.PathLike):
-        p = Path(source)
-        if not p.is_file():
-            raise _fail("file", f"{p} does not exist")
-        if p.stat().st_size == 0:
-            raise _fail("file", f"{p} is empty")
-        fh = io.BytesIO(p.read_bytes())
-    else:
-        fh = source
-        if fh.seek(0, io.SEEK_END) == 0:
-            raise _fail("file", "is empty")
-    _check_directory(fh)
-    fh.seek(0)
-    try:
-        with zipfile.ZipFile(fh) as zf:
-            yield zf
-    except LogFormatError:
-        raise
-    # RuntimeError: an encrypted member; NotImplementedError: a compression zipfile lacks; ValueError:
-    # data that ends before its header's shape does.
-    except (
-        zipfile.BadZipFile,
-        zlib.error,
-        EOFError,
-        OSError,
-        RuntimeError,
-        NotImplementedError,
-        ValueError,
-    ) as exc:
-        raise _fail("file", f"is not a readable .npz archive (truncated or not a log): {exc}") from exc
+def _archive(
+    source: str | os.PathLike[str] | bytes | IO[bytes], in_memory: bool = True
+) -> Iterator[zipfile.ZipFile]:
+    """The log file as a zip archive; whatever makes it unreadable is ``LogFormatError("file", ...)``.
+    A path is read into memory whole unless ``in_memory`` is False (then it is read from the file)."""
+    with ExitStack() as stack:
+        if isinstance(source, bytes | bytearray):
+            if not source:
+                raise _fail("file", "is empty")
+            fh: IO[bytes] = io.BytesIO(source)
+        elif isinstance(source, str | os.PathLike):
+            p = Path(source)
+            if not p.is_file():
+                raise _fail("file", f"{p} does not exist")
+            if p.stat().st_size == 0:
+                raise _fail("file", f"{p} is empty")
+            fh = io.BytesIO(p.read_bytes()) if in_memory else stack.enter_context(p.open("rb"))
+        else:
+            fh = source
+            if fh.seek(0, io.SEEK_END) == 0:
+                raise _fail("file", "is empty")
+        _check_directory(fh)
+        fh.seek(0)
+        try:
+            with zipfile.ZipFile(fh) as zf:
+                yield zf
+        except LogFormatError:
+            raise
+        # RuntimeError: an encrypted member; NotImplementedError: a compression zipfile lacks; ValueError:
+        # data that ends before its header's shape does.
+        except (
+            zipfile.BadZipFile,
+            zlib.error,
+            EOFError,
+            OSError,
+            RuntimeError,
+            NotImplementedError,
+            ValueError,
+        ) as exc:
+            raise _fail("file", f"is not a readable .npz archive (truncated or not a log): {exc}") from exc
 
 
 def _check_directory(fh: IO[bytes]) -> None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +30,16 @@ import torch
 import torch.nn.functional as F
 
 
+def _as_tensor(a: torch.Tensor | np.ndarray) -> torch.Tensor:
+    """``a`` as a tensor, sharing its memory. A read-only array (a memory-mapped log) is only read and
+    copied by the callers, so torch's warning that writing to such a tensor is undefined does not apply."""
+    if isinstance(a, np.ndarray) and not a.flags.writeable:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "The given NumPy array is not writable", UserWarning)
+            return torch.as_tensor(a)
+    return torch.as_tensor(a)
+
+
 def normalize_elevation(relative_m: torch.Tensor | np.ndarray, scale: float) -> torch.Tensor:
     """Paper, Sec. IV-A: elevation globally normalised to [-1, 1].
 
@@ -36,7 +47,7 @@ def normalize_elevation(relative_m: torch.Tensor | np.ndarray, scale: float) -> 
     (``PatchConfig.elevation_scale``, metres) maps to +-1 and larger offsets are clipped.
     """
     # One float copy, scaled and clipped in place (the caller's array is never written).
-    t = torch.as_tensor(relative_m).to(torch.float32, copy=True)
+    t = _as_tensor(relative_m).to(torch.float32, copy=True)
     return t.div_(scale).clamp_(-1.0, 1.0)
 
 
@@ -45,7 +56,7 @@ def normalize_rgb(rgb: torch.Tensor | np.ndarray) -> torch.Tensor:
 
     ``rgb`` (..., S, S, 3) in 0..255 (uint8 or float) -> (..., 3, S, S) float32, channels first.
     """
-    t = torch.as_tensor(rgb)
+    t = _as_tensor(rgb)
     if t.shape[-1] != 3:
         raise ValueError(f"RGB patches must end in 3 channels, got shape {tuple(t.shape)}")
     # Channels first in memory too: a channels-last view sends the encoder's convolutions down a slower

@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -51,6 +50,7 @@ from vertiakd.distributed import barrier, is_main, world
 from vertiakd.fe_training import fit_coefficients, train_function_encoder
 from vertiakd.function_encoder import TerrainConditionedBasis
 from vertiakd.library import TrainedModels
+from vertiakd.logs import RowsOf
 from vertiakd.mobility import MobilityEncoder
 from vertiakd.training_data import (
     MapTerrain,
@@ -158,8 +158,9 @@ def _ae_prepare(run: _Run) -> None:
 
 def _ae_compute(run: _Run) -> Checkpoint:
     cfg, logs = run.cfg, run.dataset.logs
-    elev_patches = np.concatenate([log.elev_patch for log in logs])
-    rgb_patches = np.concatenate([log.rgb_patch for log in logs])
+    # Every log's patches as one array, without a copy: each step gathers only its batch's rows.
+    elev_patches = RowsOf([log.elev_patch for log in logs])
+    rgb_patches = RowsOf([log.rgb_patch for log in logs])
     run.elev_ae, elev_hist = train_autoencoder(
         elev_patches,
         "elevation",
@@ -468,7 +469,7 @@ def train(
     ``device``: where the three trainers take their steps (:func:`vertiakd.devices.resolve_device`);
     encoding, clustering and Eqn. 2 stay on the CPU. It is not part of a stage's checkpoint key: a
     stage trained on one device is reused on another."""
-    dataset = Dataset.load(data_dir)
+    dataset = Dataset.load(data_dir, mmap=True)  # streamed from the files: datasets larger than memory
     if dataset.manifest.patch_size != cfg.patch.size:
         raise ValueError(
             f"dataset patches are {dataset.manifest.patch_size} px but preset {cfg.name!r} uses "

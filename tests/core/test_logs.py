@@ -12,6 +12,7 @@ from vertiakd.logs import (
     MAX_METADATA_BYTES,
     LogFormatError,
     LogMeta,
+    RowsOf,
     declared_transitions,
     log_bytes,
     make_log,
@@ -183,6 +184,8 @@ def test_reader_refuses_bad_files_naming_the_problem(kind, tmp_path):
         read_log(path)
     with pytest.raises(LogFormatError, match=pattern):  # a file object, as the server passes its upload
         read_log(io.BytesIO(data))
+    with pytest.raises(LogFormatError, match=pattern):  # memory-mapped: the same checks
+        read_log(path, mmap=True)
 
 
 def test_corrupted_member_is_refused():
@@ -191,6 +194,50 @@ def test_corrupted_member_is_refused():
         data[offset] ^= 0xFF
     with pytest.raises(LogFormatError, match="file: "):
         read_log(bytes(data))
+
+
+def test_a_mapped_log_reads_the_same_arrays_from_the_file(tmp_path):
+    log = make_log(_meta(), **_arrays(n=40))
+    path = write_log(tmp_path / "a.npz", log)
+    mapped = read_log(path, mmap=True)
+    for name, arr in log.arrays().items():
+        got = getattr(mapped, name)
+        assert isinstance(got, np.memmap) and not got.flags.writeable, name
+        np.testing.assert_array_equal(got, arr)
+        assert got.dtype == arr.dtype
+    assert mapped.meta == log.meta
+    # A deflated log has nothing to map: its arrays are read, the same values.
+    deflated = tmp_path / "deflated.npz"
+    deflated.write_bytes(_raw_file(log.arrays(), json.loads(log.meta.model_dump_json())))
+    back = read_log(deflated, mmap=True)
+    assert not isinstance(back.elev_patch, np.memmap)
+    np.testing.assert_array_equal(back.elev_patch, log.elev_patch)
+
+
+def test_a_mapped_log_with_a_corrupted_patch_is_refused(tmp_path):
+    log = make_log(_meta(), **_arrays(n=40))
+    data = bytearray(log_bytes(log))
+    with zipfile.ZipFile(io.BytesIO(bytes(data))) as zf:
+        info = zf.getinfo("elev_patch.npy")
+    data[info.header_offset + 200] ^= 0xFF  # inside the member's data, past its local and npy headers
+    path = tmp_path / "bad.npz"
+    path.write_bytes(bytes(data))
+    with pytest.raises(LogFormatError, match="Bad CRC-32 for file 'elev_patch.npy'"):
+        read_log(path, mmap=True)
+
+
+def test_rows_of_several_arrays_gather_as_their_concatenation():
+    rng = np.random.default_rng(0)
+    parts = [rng.normal(size=(n, 3, 2)).astype(np.float32) for n in (5, 1, 7)]
+    whole, rows = np.concatenate(parts), RowsOf(parts)
+    assert rows.shape == whole.shape and len(rows) == 13 and rows.dtype == np.float32
+    index = np.array([12, 0, 5, 6, 5, 4, -1])
+    np.testing.assert_array_equal(rows[index], whole[index])
+    np.testing.assert_array_equal(rows[2:9], whole[2:9])
+    with pytest.raises(IndexError, match="out of range for 13 rows"):
+        rows[np.array([13])]
+    with pytest.raises(ValueError, match="disagree"):
+        RowsOf([parts[0], parts[0][:, :2]])
 
 
 def test_archive_that_expands_too_far_is_refused():
