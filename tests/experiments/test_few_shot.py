@@ -11,8 +11,11 @@ import torch
 from sim.terrain import WorldSpec
 from tests.experiments.lsq_baseline import LeastSquares
 from tests.tiny import tiny_preset
+from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
+from vertiakd.dataset import read_manifest
 from vertiakd.experiments.few_shot import FewShotSettings, episode_chunks, render_report, run_few_shot
+from vertiakd.experiments.few_shot.run import require_same_recipe
 from vertiakd.experiments.prediction import PredictionSettings
 
 NOVEL = VehicleConfig.parse("2.4,0.7,1.0")
@@ -132,10 +135,31 @@ def test_bad_runs_are_refused(table, tiny_library, tmp_path):
     with pytest.raises(ValueError, match="not a dataset"):
         run_few_shot(bundle, tmp_path / "elsewhere", [NOVEL], tmp_path, SETTINGS, factories, WORLDS)
     # A real dataset, but the novel vehicle's, not the fleet's the bundle was trained on.
-    with pytest.raises(ValueError, match="not the dataset bundle"):
+    with pytest.raises(ValueError, match="not the dataset bundle .* --recollected-fleet"):
         run_few_shot(bundle, out / "novel" / "novel-0", [NOVEL], tmp_path, SETTINGS, factories, WORLDS)
+    # Accepting a recollected dataset still needs the bundle's recipe: the novel vehicle's is not.
+    with pytest.raises(ValueError, match="fleet dataset's vehicles .* are not the bundle's"):
+        run_few_shot(
+            bundle,
+            out / "novel" / "novel-0",
+            [NOVEL],
+            tmp_path,
+            SETTINGS,
+            factories,
+            WORLDS,
+            recollected_fleet=True,
+        )
     with pytest.raises(ValueError, match="trajectories"):
         FewShotSettings(PREDICTION, trajectories=())
+
+
+def test_a_dataset_of_the_bundles_recipe_passes_and_another_is_named(tiny_library):
+    data, bundle_dir = tiny_library
+    bundle, manifest = Bundle.open(bundle_dir), read_manifest(data)
+    require_same_recipe(manifest, bundle)  # the tiny library's own data
+    other = manifest.model_copy(update={"worlds": manifest.worlds[:0]})
+    with pytest.raises(ValueError, match="fleet dataset's worlds"):
+        require_same_recipe(other, bundle)
 
 
 def test_episode_chunks_stay_inside_episodes():

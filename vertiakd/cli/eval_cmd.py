@@ -233,6 +233,12 @@ def baselines(
         2, "--workers", min=1, help="parallel processes of the collection and of the baseline fits"
     ),
     threads: int = typer.Option(1, "--threads", help="torch threads"),
+    recollected_fleet: bool = typer.Option(
+        False,
+        "--recollected-fleet",
+        help="train the baselines on a fleet dataset of the bundle's recipe whose bytes differ from the "
+        "bundle's (collected on another CPU); the report says so",
+    ),
     out: Path = typer.Option(..., "--out", help="folder for report.md, results.json, the PNG and the data"),
 ) -> None:
     """Table II: VertiAKD's three-trajectory prior against MAML, AnyCar and AnyCar-Terrain trained on the
@@ -261,7 +267,17 @@ def baselines(
             trajectories=tuple(trajectories),
             baselines=tuple(baseline) or tuple(BASELINES),
         )
-        results = run_few_shot(bundle, data, configs, out, settings, BASELINES, specs or None, console)
+        results = run_few_shot(
+            bundle,
+            data,
+            configs,
+            out,
+            settings,
+            BASELINES,
+            specs or None,
+            console,
+            recollected_fleet=recollected_fleet,
+        )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     for vehicle in results["vehicles"]:
@@ -303,6 +319,12 @@ def all_tables(
         "and Table III's vehicle and world runs",
     ),
     threads: int = typer.Option(1, "--threads", help="torch threads"),
+    recollected_fleet: bool = typer.Option(
+        False,
+        "--recollected-fleet",
+        help="train the baselines on a fleet dataset of the bundle's recipe whose bytes differ from the "
+        "bundle's (collected on another CPU); the report says so",
+    ),
     out: Path = typer.Option(..., "--out", help="folder of the parts and the combined report.md"),
 ) -> None:
     """Tables I, II and III in one run; a part finished earlier on the same bundle and settings is kept."""
@@ -338,7 +360,9 @@ def all_tables(
             few_shot_vehicles=min(2, len(novel)),
             navigation_vehicles=min(3, len(novel)),
         )
-        doc = run_suite(bundle, data, out, settings, tuple(part) or PARTS, console)
+        doc = run_suite(
+            bundle, data, out, settings, tuple(part) or PARTS, console, recollected_fleet=recollected_fleet
+        )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     times = ", ".join(f"{p} {d['wall_s']:.0f} s" for p, d in doc["parts"].items())

@@ -87,9 +87,11 @@ def run_suite(
     parts: Sequence[str] = PARTS,
     console: Console | None = None,
     baselines: Mapping[str, BaselineFactory] = BASELINES,
+    recollected_fleet: bool = False,
 ) -> dict[str, Any]:
     """Run ``parts`` in order into ``out_dir/<part>`` (a finished part of the same key is kept), then write
-    ``out_dir/report.md`` and ``out_dir/results.json``. ``data_dir``: the bundle's fleet dataset;
+    ``out_dir/report.md`` and ``out_dir/results.json``. ``data_dir``: the bundle's fleet dataset (or,
+    with ``recollected_fleet``, one of its recipe: :func:`vertiakd.experiments.few_shot.run_few_shot`);
     ``baselines``: Table II's, by name."""
     unknown = [p for p in parts if p not in PARTS]
     if unknown or not parts:
@@ -115,6 +117,7 @@ def run_suite(
             None,
             console,
             out / "table1" / "novel",
+            recollected_fleet,
         ),
         "table3": lambda folder: run_navigation(
             bundle_dir,

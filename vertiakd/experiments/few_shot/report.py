@@ -52,6 +52,15 @@ def render_report(results: dict[str, Any]) -> str:
         "interval] per seed.",
         "",
     ]
+    fleet = results.get("fleet_dataset", {})
+    if fleet.get("recollected"):
+        lines += [
+            f"**The baselines trained on a fleet dataset recollected by the bundle's recipe** (content "
+            f"`{fleet['sha256'][:12]}`; the bundle was trained on `{str(results['dataset_sha256'])[:12]}`): "
+            "the same simulator, training vehicles, worlds and seeds, whose bytes differ because MuJoCo's "
+            "floating-point results differ between CPUs.",
+            "",
+        ]
     for v in results["vehicles"]:
         lines += [
             f"## {v['config']}",

@@ -19,7 +19,7 @@ from rich.console import Console
 from sim.terrain import WorldSpec
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
-from vertiakd.dataset import Dataset, content_sha256, read_manifest
+from vertiakd.dataset import Dataset, DatasetManifest, content_sha256, read_manifest
 from vertiakd.experiments import write_report
 from vertiakd.experiments.baselines import Baseline
 from vertiakd.experiments.few_shot.ablations import vertiakd_alphas
@@ -90,9 +90,13 @@ def run_few_shot(
     worlds: Sequence[WorldSpec] | None = None,
     console: Console | None = None,
     novel_root: str | Path | None = None,
+    recollected_fleet: bool = False,
 ) -> dict[str, Any]:
     """Table II for every ``novel`` configuration; ``data_dir`` is the fleet dataset the bundle was trained
-    on (checked by its content hash). The novel vehicles' data go to ``novel_root`` (default
+    on (checked by its content hash), or with ``recollected_fleet`` one collected by the same recipe
+    (simulator, training vehicles and worlds) whose bytes differ: MuJoCo collects different bytes on
+    different CPUs, and the report then says the baselines trained on such a dataset. The novel
+    vehicles' data go to ``novel_root`` (default
     ``out_dir/novel``) as ``novel-<i>``, and data already there are used (a Table I run's, with the same
     collection settings, give Table I's windows). Writes ``report.md``, ``results.json`` and
     ``few_shot.png`` to ``out_dir`` and returns the results document."""
@@ -107,8 +111,15 @@ def run_few_shot(
     novel_dir = Path(novel_root) if novel_root is not None else out / "novel"
     bundle = Bundle.open(bundle_dir)
     simulator = require_this_simulator(bundle)
-    if content_sha256(data_dir) != bundle.manifest.provenance.get("dataset_sha256"):
-        raise ValueError(f"{data_dir} is not the dataset bundle {bundle.version} was trained on")
+    data_key, trained_on = content_sha256(data_dir), bundle.manifest.provenance.get("dataset_sha256")
+    if data_key != trained_on:
+        if not recollected_fleet:
+            raise ValueError(
+                f"{data_dir} is not the dataset bundle {bundle.version[:12]} was trained on (its content "
+                f"{data_key[:12]}, the bundle's {str(trained_on)[:12]}); a dataset recollected on another "
+                "CPU differs in its bytes: --recollected-fleet trains the baselines on it"
+            )
+        require_same_recipe(read_manifest(data_dir), bundle)
     engine = PriorEngine.from_bundle(bundle)
     models = engine.models
     p = settings.prediction
@@ -137,7 +148,7 @@ def run_few_shot(
                 vehicles[vid] = _Vehicle(prep, windows, adaptation)
                 reference[vid] = _vertiakd_rows(vehicles[vid], engine, settings)
                 progress.advance(task)
-        key = _run_key(bundle.version, novel, settings)
+        key = _run_key(bundle.version, data_key, novel, settings)
         parts: dict[str, dict[int, dict[str, Any]]] = {name: {} for name in settings.baselines}
         scoring = {vid: _Scoring(v.windows, v.adaptation, v.prep.terrain_fn) for vid, v in vehicles.items()}
         jobs = []
@@ -170,7 +181,8 @@ def run_few_shot(
             "preset": models.preset.name,
             "simulator": simulator,
         },
-        "dataset_sha256": bundle.manifest.provenance.get("dataset_sha256"),
+        "dataset_sha256": trained_on,
+        "fleet_dataset": {"sha256": data_key, "recollected": data_key != trained_on},
         "settings": asdict(settings),
         "fleet": {
             vid: {"segments": len(seg), "transitions": len(seg) * seg.horizon} for vid, seg in tasks.items()
@@ -204,11 +216,27 @@ def _vertiakd_rows(vehicle: _Vehicle, engine: PriorEngine, settings: FewShotSett
     return rows
 
 
-def _run_key(version: str, novel: Sequence[VehicleConfig], settings: FewShotSettings) -> str:
-    """What a kept part must have been computed for: the bundle, the vehicles and the settings."""
+def require_same_recipe(manifest: DatasetManifest, bundle: Bundle) -> None:
+    """Refuse a fleet dataset not collected by the recipe of the bundle's own: the same simulator,
+    training vehicles (id and configuration) and worlds."""
+    prov = bundle.manifest.provenance
+    vehicles = {v.vehicle_id: v.config.label() for v in manifest.vehicles}
+    worlds = [w.world_id for w in manifest.worlds]
+    for what, ours, theirs in (
+        ("simulator", manifest.simulator, prov.get("simulator")),
+        ("vehicles", vehicles, prov.get("vehicles")),
+        ("worlds", worlds, prov.get("worlds")),
+    ):
+        if ours != theirs:
+            raise ValueError(f"the fleet dataset's {what} {ours} are not the bundle's {theirs}")
+
+
+def _run_key(version: str, data_key: str, novel: Sequence[VehicleConfig], settings: FewShotSettings) -> str:
+    """What a kept part must have been computed for: the bundle, the fleet data, the vehicles and the
+    settings."""
     # Which other baselines run beside it does not change a part.
     kept = {k: v for k, v in asdict(settings).items() if k != "baselines"}
-    doc = {"bundle": version, "novel": [c.label() for c in novel], "settings": kept}
+    doc = {"bundle": version, "data": data_key, "novel": [c.label() for c in novel], "settings": kept}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
