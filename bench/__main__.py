@@ -19,6 +19,8 @@ BENCHMARKS = (
     "scratch",
     "drive_load",
     "train_device",
+    "server_scale",
+    "train_memory",
 )
 
 

@@ -112,18 +112,22 @@ def served(
     tree: Path | None = None,
     keys: dict[str, tuple[str, ...]] = BENCH_KEYS,
     env: dict[str, str] | None = None,
+    registry_url: str | None = None,
+    workers: int = 1,
 ) -> Iterator[Served]:
     """A fleet server deployed as a user would (`vertiakd keys create`, `vertiakd serve`, a publish over
     the API) from ``tree``'s code (None: this checkout), on a free loopback port over its own SQLite
-    registry under ``tmp``, with ``bundle_path`` active. ``keys``: name -> scopes of each key to create
-    (the first with the admin scope publishes); ``env``: variables added to the server's environment."""
+    registry under ``tmp`` (or ``registry_url``), with ``workers`` processes and ``bundle_path`` active.
+    ``keys``: name -> scopes of each key to create (the first with the admin scope publishes); ``env``:
+    variables added to the server's environment."""
     if tree is None:
         command, base = [str(Path(sys.executable).parent / "vertiakd")], dict(os.environ)
     else:  # -P: the current folder must not shadow the other tree's packages
         command = [sys.executable, "-P", "-c", "from vertiakd.cli import main; main()"]
         base = {**os.environ, "PYTHONPATH": str(tree.resolve())}
     environment = {**base, **(env or {})}
-    registry = ["--registry-url", f"sqlite:///{tmp}/registry.db", "--artifacts", f"{tmp}/artifacts"]
+    db = registry_url or f"sqlite:///{tmp}/registry.db"
+    registry = ["--registry-url", db, "--artifacts", f"{tmp}/artifacts"]
 
     def create(name: str, scopes: tuple[str, ...]) -> str:
         flags = [arg for scope in scopes for arg in ("--scope", scope)]
@@ -138,7 +142,17 @@ def served(
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     server = subprocess.Popen(
-        [*command, "serve", "--port", str(port), *registry, "--log-level", "warning"],
+        [
+            *command,
+            "serve",
+            "--port",
+            str(port),
+            "--workers",
+            str(workers),
+            *registry,
+            "--log-level",
+            "warning",
+        ],
         env=environment,
         cwd=tmp,
     )

@@ -4,55 +4,23 @@ the server is unreachable; ``VERTIAKD_TEST_PG_URL`` points them elsewhere."""
 
 from __future__ import annotations
 
-import functools
-import os
-import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 import torch
-from sqlalchemy import create_engine, text
 from sqlalchemy.orm import Session
 
 from fleet_registry import DESCRIPTOR_DOCUMENT, Registry, open_registry
 from fleet_registry import models as m
+from tests.pg import registry_url
 from vertiakd.bundle import BundleManifest, BundleWriter, FileEntry, content_version
-
-PG_URL = os.environ.get("VERTIAKD_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
-
-
-@functools.cache
-def _pg_unreachable() -> str | None:
-    engine = create_engine(PG_URL, connect_args={"connect_timeout": 3})
-    try:
-        with engine.connect() as connection:
-            connection.execute(text("SELECT 1"))
-    except Exception as exc:
-        return f"PostgreSQL unreachable at {PG_URL}: {type(exc).__name__}: {str(exc).splitlines()[0]}"
-    finally:
-        engine.dispose()
-    return None
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
 def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path}/registry.db"
-        return
-    reason = _pg_unreachable()
-    if reason:
-        pytest.skip(reason)
-    schema = f"test_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as connection:
-        connection.execute(text(f'CREATE SCHEMA "{schema}"'))
-    try:
-        yield f"{PG_URL}?options=-csearch_path%3D{schema}"
-    finally:
-        with admin.connect() as connection:
-            connection.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
-        admin.dispose()
+    with registry_url(request.param, tmp_path) as url:
+        yield url
 
 
 @pytest.fixture

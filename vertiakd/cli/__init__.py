@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
@@ -64,6 +66,24 @@ def log_info(
         raise typer.Exit(1)
 
 
+@contextmanager
+def interruptible() -> Iterator[None]:
+    """Inside the block Ctrl-C and SIGTERM both raise KeyboardInterrupt, so that the cleanups that stop
+    a command's child processes run: SIGTERM would end Python without them, and a shell without job
+    control starts background jobs with SIGINT ignored. The handlers are restored when it exits."""
+    import signal
+
+    def interrupt(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def main() -> None:
     app()
 
@@ -74,6 +94,7 @@ from vertiakd.cli import (
     demo_cmd,
     drive_cmd,
     eval_cmd,
+    fleet_cmd,
     keys_cmd,
     router_cmd,
     server_cmd,

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from client.outcome import ExitCode
-from vertiakd.cli import app, use_cores
+from vertiakd.cli import app, interruptible, use_cores
 
 
 @app.command(epilog=ExitCode.help())
@@ -36,8 +36,6 @@ def demo(
     The defaults (a minute of exploration, then 12 m at 10 Hz) take about a minute and a half on 2 CPU
     cores. Every process it starts is stopped when it ends, also on Ctrl-C (or SIGTERM) and on errors.
     It exits 0 only when the vehicle reached the goal (the exit codes are below)."""
-    import signal
-
     from rich.console import Console
 
     from client.sdk import ApiError
@@ -61,18 +59,13 @@ def demo(
         raise typer.BadParameter(str(exc)) from exc
     use_cores(1)  # the vehicle process and the server share the cores with the client
 
-    def interrupt(signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt(signal.Signals(signum).name)
-
     def logs() -> str:
         written = [str(p) for p in (out / "server.log", out / "vehicle.log") if p.is_file()]
         return f" (logs: {', '.join(written)})" if written else ""
 
-    # SIGTERM would end Python without running the cleanups that stop the children, and a shell without
-    # job control starts background jobs with SIGINT ignored: Ctrl-C and SIGTERM both interrupt the demo.
-    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        result = run_demo(settings, console)
+        with interruptible():
+            result = run_demo(settings, console)
     except KeyboardInterrupt as exc:
         console.print("[yellow]interrupted: every process the demo started is stopped[/yellow]")
         raise typer.Exit(ExitCode.INTERRUPTED) from exc
@@ -82,7 +75,4 @@ def demo(
         refused = "the fleet server refused: " if isinstance(exc, ApiError) else ""
         console.print(f"error: {refused}{exc}{logs()}", markup=False)
         raise typer.Exit(code) from exc
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     raise typer.Exit(ExitCode.for_end(result["client"]["end"]))

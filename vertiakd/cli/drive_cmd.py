@@ -53,8 +53,8 @@ def drive(
     """Explore for a minute, get a prior from the fleet server, then follow a path with MPPI and RLS.
 
     Progress and the prior go to stderr; the run's JSON summary is the one line on stdout (and
-    summary.json). The API key comes from $VERTIAKD_API_KEY. It exits 0 only when the vehicle reached
-    the goal (the exit codes are below)."""
+    summary.json). The API key comes from $VERTIAKD_API_KEY or the file $VERTIAKD_API_KEY_FILE names.
+    It exits 0 only when the vehicle reached the goal (the exit codes are below)."""
     import json
 
     from rich.console import Console

@@ -160,7 +160,7 @@ def publish(
     server: str = typer.Option(DEFAULT_SERVER, "--server", envvar=SERVER_ENV, help=_SERVER_HELP),
     activate: bool = typer.Option(False, "--activate", help="make it the active library"),
 ) -> None:
-    """Publish a bundle to the fleet server (an admin key in $VERTIAKD_API_KEY)."""
+    """Publish a bundle to the fleet server (an admin key in $VERTIAKD_API_KEY or $VERTIAKD_API_KEY_FILE)."""
     published = _call(server, lambda fleet: fleet.publish(bundle_dir, activate=activate))
     library = published.library
     state = "published" if published.created else "already published"
@@ -178,7 +178,7 @@ def prior(
     vehicle_id: str | None = typer.Option(None, "--vehicle-id", help="a registered vehicle"),
     as_json: bool = typer.Option(False, "--json", help="print the response as JSON"),
 ) -> None:
-    """Request alpha_prior for a log from the fleet server (a vehicle key in $VERTIAKD_API_KEY)."""
+    """Request alpha_prior for a log from the fleet server (a vehicle key, as for publish)."""
     response = _call(server, lambda fleet: fleet.request_prior(log, config=config, vehicle_id=vehicle_id))
     if as_json:
         typer.echo(response.model_dump_json(indent=2))
