@@ -2,7 +2,8 @@
 
 Requests read one immutable :class:`Loaded` (a single attribute read, so a request never mixes two
 libraries). A switch through this process's API is served by this process from its response on; a
-switch made by another worker or process is noticed within ``check_s`` seconds by the next request.
+switch made by another worker or process is noticed within ``check_s`` seconds by the next request (the
+first activation within :data:`NO_LIBRARY_CHECK_S`).
 During those seconds other workers still serve the library active before the switch, never one that
 was not active at some point. Concurrent switches through one process end with it serving the
 registry's last word (:meth:`ActiveLibrary.install` reads it back).
@@ -22,6 +23,9 @@ from vertiakd.prior import PriorEngine
 
 log = logging.getLogger("server")
 LOAD_PREFIX = "vertiakd-library-"  # temp folders of library loads (a killed process's: removed on start)
+# s between registry reads of a worker with no library: one indexed read per request at most this often,
+# only until the first activation (in a 64-client load, 12 of 3012 priors answered 409 for up to check_s).
+NO_LIBRARY_CHECK_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -63,8 +67,11 @@ class ActiveLibrary:
 
     @property
     def stale(self) -> bool:
-        """Whether the last check is older than ``check_s`` (:meth:`current` then reads the registry)."""
-        return time.monotonic() - self._checked >= self._check_s
+        """Whether the last check is older than ``check_s``, or than :data:`NO_LIBRARY_CHECK_S` while no
+        library is loaded (:meth:`current` then reads the registry): a worker that started before the
+        first activation serves that library as soon as another worker made it active."""
+        limit = self._check_s if self._loaded is not None else min(self._check_s, NO_LIBRARY_CHECK_S)
+        return time.monotonic() - self._checked >= limit
 
     @property
     def loaded(self) -> Loaded | None:

@@ -1,8 +1,10 @@
+
 """/v1/libraries over HTTP: publish (validated, atomic, optional activation), list and read,
 switch and roll back the active library (the engine follows), download a bundle."""
 
 import io
 import tarfile
+import time
 
 import pytest
 
@@ -84,6 +86,17 @@ def test_switch_and_roll_back_the_active_library(fleet):
 def test_a_switch_by_another_process_is_picked_up(fleet):
     fleet.registry.publish_library(fleet.bundles[1], activate=True)  # as another worker would
     assert _served_version(fleet) == Bundle.open(fleet.bundles[1]).version
+
+
+def test_a_worker_without_a_library_serves_the_first_activation_at_once(make_fleet):
+    from server.active import NO_LIBRARY_CHECK_S
+
+    fleet = make_fleet(active=False, active_check_s=3600.0)  # a switch would wait an hour to be seen
+    with fleet.client("vehicle") as vehicle:
+        assert vehicle.get("/readyz").status_code == 503
+        fleet.registry.publish_library(fleet.bundles[0], activate=True)  # as another worker would
+        time.sleep(NO_LIBRARY_CHECK_S)
+        assert vehicle.get("/readyz").json()["library_version"] == Bundle.open(fleet.bundles[0]).version
 
 
 def test_invalid_bundles_are_refused_and_leave_nothing(fleet, tmp_path):
