@@ -54,9 +54,20 @@ def _registry(tmp: Path) -> Iterator[str]:
 
 
 def _workers(supervisor: int) -> list[int]:
-    """The pids of the uvicorn supervisor's worker processes."""
+    """The pids of the uvicorn supervisor's live worker processes (spawned children; not its
+    multiprocessing resource tracker, and not a killed worker that is not yet reaped)."""
     with open(f"/proc/{supervisor}/task/{supervisor}/children") as fh:
-        return [int(pid) for pid in fh.read().split()]
+        children = [int(pid) for pid in fh.read().split()]
+    workers = []
+    for pid in children:
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if b"spawn_main" in cmdline and state != "Z":
+            workers.append(pid)
+    return workers
 
 
 def _phase(
@@ -105,6 +116,7 @@ def _phase(
         thread.join()
     wall = time.monotonic() - start
     if kill:
+        time.sleep(2.0)  # the supervisor reaps the killed worker and starts another
         killed["workers_after"] = _workers(supervisor)
         killed["replaced"] = (
             before[0] not in killed["workers_after"] and len(killed["workers_after"]) == WORKERS
