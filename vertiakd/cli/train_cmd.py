@@ -121,5 +121,15 @@ def ensure_fleet_data(cfg: Preset, data: Path, workers: int, console: Console) -
     start = time.perf_counter()
     fleet = [(f"train-{i}", c) for i, c in enumerate(sample_fleet(cfg.collect.fleet_size, cfg.seed))]
     worlds = [WorldSpec.parse(w) for w in cfg.collect.worlds]
-    collect(fleet, worlds, data, preset_name=cfg.name, seed=cfg.seed, workers=workers)
+    # The preset's collect section as given, --set overrides included (not the named preset's defaults).
+    collect(
+        fleet,
+        worlds,
+        data,
+        preset_name=cfg.name,
+        minutes=cfg.collect.minutes,
+        episode_seconds=cfg.collect.episode_seconds,
+        seed=cfg.seed,
+        workers=workers,
+    )
     return round(time.perf_counter() - start, 2)
