@@ -1,4 +1,3 @@
-
 """/v1/libraries over HTTP: publish (validated, atomic, optional activation), list and read,
 switch and roll back the active library (the engine follows), download a bundle."""
 
