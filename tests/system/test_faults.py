@@ -7,10 +7,14 @@
   Needs root and iproute2 (``ip netns``); skipped, saying why, without them.
 * The router of a routed deployment dies while a vehicle and its client drive, and the control loop
   goes on: Zenoh peers that found each other through the router connect directly (gossip).
+* The fleet server restarts while clients drive: they drive on their coefficients (the run needs no
+  server once it has its prior), and the restarted server, on the same registry, serves their next
+  request and holds every prior it acknowledged before.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -20,7 +24,7 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +34,10 @@ import torch
 from client.costs import ReferencePath
 from client.link import VehicleLink
 from client.mppi import MPPIConfig
+from client.outcome import ExitCode
+from client.sdk import FleetClient
 from client.vehicle_client import NavigationConfig, NavigationResult, Navigator
+from fleet_registry import open_registry
 from sim.process import watchdog_events
 from tests.system.test_drive import wait
 from vertiakd.bundle import Bundle
@@ -213,3 +220,81 @@ def test_the_router_can_die_once_the_vehicle_and_its_client_have_met(
                 runner.join(timeout=90)
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.mark.system
+@pytest.mark.slow
+def test_a_server_restarted_while_clients_drive(tiny_library: tuple[Path, Path], tmp_path: Path) -> None:
+    data, bundle = tiny_library
+    url = f"sqlite:///{tmp_path}/registry.db"
+    with open_registry(url, tmp_path / "artifacts") as registry:
+        _, admin_key = registry.create_api_key("admin", ["admin"])
+        _, vehicle_key = registry.create_api_key("vehicles", ["vehicle"])
+    port = free_port()
+    serve = [
+        *VERTIAKD,
+        "serve",
+        "--port",
+        str(port),
+        "--registry-url",
+        url,
+        "--artifacts",
+        str(tmp_path / "artifacts"),
+    ]
+    server = f"http://127.0.0.1:{port}"
+    sims, drives = [], []
+    with ExitStack() as stack:
+        proc = stack.enter_context(child_process(serve, tmp_path / "server.log"))
+        wait_listening(proc, port, tmp_path / "server.log", 60)
+        with FleetClient(server, admin_key) as admin:
+            admin.publish(bundle, activate=True)
+        for i, config in enumerate(("0.9,0.8,1.1", "1.5,0.65,0.8")):
+            sim_port = free_port()
+            command = [*VERTIAKD, "sim", "--vehicle", config, "--world", "1:low", "--id", f"restart-{i}"]
+            command += ["--listen", f"tcp/127.0.0.1:{sim_port}"]
+            sim = stack.enter_context(child_process(command, tmp_path / f"sim-{i}.log"))
+            wait_listening(sim, sim_port, tmp_path / f"sim-{i}.log", 60)
+            sims.append(sim)
+            command = [
+                *VERTIAKD,
+                "drive",
+                "--vehicle-id",
+                f"restart-{i}",
+                "--config",
+                config,
+                "--server",
+                server,
+            ]
+            command += ["--zenoh", f"tcp/127.0.0.1:{sim_port}", "--path", "straight", "--path-length", "16"]
+            command += ["--explore-s", "8", "--time-limit", "30", "--samples", "32", "--horizon", "15"]
+            command += ["--out", str(tmp_path / f"drive-{i}"), "--cache", str(tmp_path / f"cache-{i}")]
+            env = os.environ | {"VERTIAKD_API_KEY": vehicle_key}
+            log = (tmp_path / f"drive-{i}.log").open("wb")
+            stack.callback(log.close)
+            drives.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env))
+            stack.callback(lambda p=drives[-1]: p.poll() is None and p.kill())
+        # Both have their priors and drive: then the server goes down for 2 s and comes back.
+        wait(lambda: all("navigating" in (tmp_path / f"drive-{i}.log").read_text() for i in range(2)), 120)
+        proc.terminate()
+        proc.wait(30)
+        assert all(d.poll() is None for d in drives), "a drive ended before the server went down"
+        time.sleep(2.0)
+        proc = stack.enter_context(child_process(serve, tmp_path / "server-2.log"))
+        wait_listening(proc, port, tmp_path / "server-2.log", 60)
+        ends = [d.wait(timeout=120) for d in drives]
+        summaries = [json.loads((tmp_path / f"drive-{i}" / "summary.json").read_text()) for i in range(2)]
+        for code, summary in zip(ends, summaries, strict=True):
+            assert summary["prior"]["source"] == "server", summary["prior"]
+            assert code == ExitCode.for_end(summary["end"]) and code not in (ExitCode.ERROR, 7), (
+                code,
+                summary,
+            )
+            assert summary["control"]["steps"] >= 20, summary["control"]
+        # The restarted server holds both acknowledged priors and serves the next request.
+        with FleetClient(server, admin_key) as admin:
+            held = {p.request_id for p in admin.list_priors()}
+        assert {s["prior"]["request_id"] for s in summaries} <= held
+        with FleetClient(server, vehicle_key) as fleet:
+            log = next((data / "logs").glob("*.npz"))
+            again = fleet.request_prior(log, config="0.9,0.8,1.1", vehicle_id="restart-0")
+        assert again.request_id not in held
