@@ -275,6 +275,7 @@ def _fe_prepare(run: _Run) -> None:
     run.rows = Rows.build(
         run.dataset.logs, _need(run.feats, "terrain features"), cfg.function_encoder.history
     )
+    run.feats = None  # the rows hold their own copy; the per-log features are read by no later stage
     run.groups = descriptor_groups(
         run.rows,
         _need(run.train_w, "training windows").starts,
