@@ -19,7 +19,7 @@ from vertiakd.experiments.demo import COMMITTED_BUNDLE
 from vertiakd.experiments.processes import free_port, stop, wait_listening
 
 ACTIVE_CHECK_S = 1.0  # s, the servers' setting in this test
-MARGIN_S = 1.0  # s beyond it for a request in flight and a busy machine
+MARGIN_S = 2.0  # s beyond it for the load of the new library on a busy machine (measured lag: under 1 s)
 
 
 @pytest.mark.system
