@@ -133,7 +133,9 @@ class MPPI:
     """Sampling-based model predictive control around a warm-started nominal control sequence.
 
     ``command(state (n,)) -> u (m,)``. Deterministic for ``config.seed``: the controller owns its
-    random generator, and :meth:`reset` restores the state right after construction.
+    random generator, and :meth:`reset` restores the state right after construction. It computes on the
+    state's device and dtype (the plan and :attr:`last` live there), so a state on a GPU plans on it;
+    the callables must accept tensors there.
     """
 
     def __init__(
@@ -206,14 +208,15 @@ class MPPI:
         if not bool(torch.isfinite(state).all()):
             raise ValueError(f"state must be finite, got {state.tolist()}")
         horizon, m = self.config.horizon, self.config.control_dim
-        dtype = state.dtype
-        nominal = self._nominal.to(dtype)
-        u_min, u_max = self._u_min.to(dtype), self._u_max.to(dtype)
+        nominal = self._nominal.to(state)
+        u_min, u_max = self._u_min.to(state), self._u_max.to(state)
 
-        noise = torch.randn(k, horizon, m, generator=self._generator, dtype=dtype)
+        # Drawn on the CPU from the controller's own generator, then moved: the same seed gives the same
+        # samples on every device the state may live on.
+        noise = torch.randn(k, horizon, m, generator=self._generator, dtype=state.dtype).to(state.device)
         if self.config.noise_smoothing > 0:
-            noise = torch.einsum("ts,ksm->ktm", self._filter.to(dtype), noise)
-        noise = noise * self._sigma.to(dtype)
+            noise = torch.einsum("ts,ksm->ktm", self._filter.to(state), noise)
+        noise = noise * self._sigma.to(state)
         noise[0] = 0.0  # the current plan always competes, so an update never discards it for worse
         noise[:, :committed] = 0.0
         controls = (nominal + noise).clamp(u_min, u_max)
@@ -237,13 +240,13 @@ class MPPI:
 
         if self.config.control_cost > 0:
             # eps after clamping: the perturbation the sample really applied; sample 0 pays nothing.
-            precision = self._sigma.to(dtype) ** -2
+            precision = self._sigma.to(state) ** -2
             eps = controls - nominal
             costs += (
                 self.config.control_cost * self.config.temperature * (nominal * precision * eps).sum((1, 2))
             )
         if self.control_cost is not None:
-            c = self.control_cost(controls, self._previous.to(dtype))
+            c = self.control_cost(controls, self._previous.to(state))
             if c.shape != (k,):
                 raise ValueError(f"control_cost must return ({k},), got {tuple(c.shape)}")
             costs += c
