@@ -69,12 +69,15 @@ def wrap(module: nn.Module) -> nn.Module:
     return nn.parallel.DistributedDataParallel(module)
 
 
-def shard_rows(n: int) -> slice:
-    """This process's contiguous share of ``n`` rows (``torch.tensor_split``'s: sizes differ by at most 1)."""
-    rank, size = world()
+def _share(n: int, rank: int, size: int) -> slice:
     base, extra = divmod(n, size)
     start = rank * base + min(rank, extra)
     return slice(start, start + base + (rank < extra))
+
+
+def shard_rows(n: int) -> slice:
+    """This process's contiguous share of ``n`` rows (``torch.tensor_split``'s: sizes differ by at most 1)."""
+    return _share(n, *world())
 
 
 def gather_rows(local: Tensor, n: int) -> Tensor:
@@ -86,7 +89,7 @@ def gather_rows(local: Tensor, n: int) -> Tensor:
     rank, size = world()
     if size == 1:
         return local
-    sizes = [n // size + (r < n % size) for r in range(size)]
+    sizes = [len(range(n)[_share(n, r, size)]) for r in range(size)]
     if local.shape[0] != sizes[rank]:
         raise ValueError(f"process {rank} holds {local.shape[0]} rows, its share of {n} is {sizes[rank]}")
     # Equal sizes on the wire (gloo gathers no uneven tensors): padded to the largest share, then cut.

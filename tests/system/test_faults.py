@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -108,18 +107,6 @@ def _watch(link: VehicleLink) -> tuple[dict[int, float], list[int]]:
     return state_t, commanded
 
 
-def _wait_accepting(address: str, port: int, proc: subprocess.Popen[bytes], log: Path) -> None:
-    deadline = time.monotonic() + 60
-    while True:
-        assert proc.poll() is None, log.read_text()
-        with socket.socket() as s:
-            s.settimeout(0.5)
-            if s.connect_ex((address, port)) == 0:
-                return
-        assert time.monotonic() < deadline, f"the vehicle never listened:\n{log.read_text()}"
-        time.sleep(0.2)
-
-
 def _navigator(models: TrainedModels, link: VehicleLink) -> Navigator:
     config = NavigationConfig(mppi=MPPIConfig(samples=32, horizon=10), lost_after_s=20.0, time_limit_s=30.0)
     return Navigator(link, models, models.fleet_alpha, config=config)
@@ -142,7 +129,7 @@ def test_a_link_cut_for_two_seconds_brakes_the_vehicle_and_the_client_resumes(
             sim_cmd += ["--vehicle", "1.1,0.75,0.9", "--world", "2:low", "--id", vehicle, "--preset", "quick"]
             sim_cmd += ["--listen", f"tcp/{ns_ip}:{port}"]
             with child_process(sim_cmd, log) as sim:
-                _wait_accepting(ns_ip, port, sim, log)
+                wait_listening(sim, port, log, 60, host=ns_ip)
                 with VehicleLink(vehicle, f"tcp/{ns_ip}:{port}") as link:
                     link.wait_for_vehicle(timeout=60)
                     state_t, commanded = _watch(link)

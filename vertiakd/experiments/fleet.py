@@ -37,7 +37,14 @@ from fleet_registry import open_registry, schema_revision
 from sim.terrain import WorldSpec
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
-from vertiakd.experiments.processes import VERTIAKD, child_process, free_port, stop, wait_listening
+from vertiakd.experiments.processes import (
+    VERTIAKD,
+    child_process,
+    config_arg,
+    free_port,
+    stop,
+    wait_listening,
+)
 
 START_TIMEOUT_S = 90.0  # s for the router or the server (several workers importing torch) to listen
 CLIENT_MARGIN_S = 180.0  # s a client may take beyond its exploration and time limit (imports, prior)
@@ -81,10 +88,6 @@ class FleetSettings:
 
     def world(self, i: int) -> str:
         return self.worlds[i % len(self.worlds)]
-
-
-def _config_arg(config: VehicleConfig) -> str:
-    return ",".join(repr(float(v)) for v in config.as_array())
 
 
 def _registry(settings: FleetSettings, console: Console) -> tuple[str, Path, dict[str, str]]:
@@ -136,7 +139,7 @@ def run_fleet(settings: FleetSettings, console: Console) -> dict[str, Any]:
         )
 
         for i, config in enumerate(settings.vehicles):
-            command = [*VERTIAKD, "sim", "--vehicle", _config_arg(config), "--world", settings.world(i)]
+            command = [*VERTIAKD, "sim", "--vehicle", config_arg(config), "--world", settings.world(i)]
             command += ["--id", settings.vehicle_id(i), "--connect", router, "--preset", manifest.preset]
             proc = stack.enter_context(child_process(command, out / f"{settings.vehicle_id(i)}.sim.log", env))
             console.print(
@@ -187,7 +190,7 @@ def _drive_all(
     client_env = env | {"VERTIAKD_API_KEY": key}
     for i, config in enumerate(settings.vehicles):
         vid = settings.vehicle_id(i)
-        command = [*VERTIAKD, "drive", "--vehicle-id", vid, "--config", _config_arg(config)]
+        command = [*VERTIAKD, "drive", "--vehicle-id", vid, "--config", config_arg(config)]
         command += ["--path", settings.path, "--path-length", str(settings.path_length_m)]
         command += ["--zenoh", router, "--server", server, "--bundle", str(settings.bundle)]
         command += ["--out", str(settings.out / vid), "--cache", str(settings.out / f"cache-{vid}")]

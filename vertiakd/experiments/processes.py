@@ -24,9 +24,16 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def wait_listening(proc: subprocess.Popen[bytes], port: int, log: Path, timeout: float) -> None:
-    """Wait until ``proc`` accepts TCP connections on ``port`` (a Zenoh connector would otherwise retry
-    with a back-off of seconds); raise with its output if it exits or the timeout passes."""
+def config_arg(vehicle: VehicleConfig) -> str:
+    """``vehicle`` as the ``--vehicle`` / ``--config`` option of ``vertiakd sim`` and ``drive`` take it."""
+    return ",".join(repr(float(v)) for v in vehicle.as_array())
+
+
+def wait_listening(
+    proc: subprocess.Popen[bytes], port: int, log: Path, timeout: float, host: str = "127.0.0.1"
+) -> None:
+    """Wait until ``proc`` accepts TCP connections on ``host:port`` (a Zenoh connector would otherwise
+    retry with a back-off of seconds); raise with its output if it exits or the timeout passes."""
     deadline = time.monotonic() + timeout
     while True:
         if proc.poll() is not None:
@@ -34,7 +41,7 @@ def wait_listening(proc: subprocess.Popen[bytes], port: int, log: Path, timeout:
         if time.monotonic() > deadline:
             raise RuntimeError(f"process never listened on port {port}:\n{log.read_text()}")
         with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
+            if s.connect_ex((host, port)) == 0:
                 return
         time.sleep(0.1)
 
@@ -83,8 +90,7 @@ def vehicle_process(
     process and the Zenoh locator to connect to, once it listens. Stopped when the block exits."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    config = ",".join(repr(float(v)) for v in vehicle.as_array())
-    command = [*VERTIAKD, "sim", "--vehicle", config, "--world", world, "--id", vehicle_id]
+    command = [*VERTIAKD, "sim", "--vehicle", config_arg(vehicle), "--world", world, "--id", vehicle_id]
     command += ["--listen", endpoint, "--preset", preset_name]
     with child_process(command, log) as proc:
         wait_listening(proc, port, log, timeout)
