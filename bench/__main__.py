@@ -21,6 +21,7 @@ BENCHMARKS = (
     "train_device",
     "server_scale",
     "train_memory",
+    "infer_device",
 )
 
 

@@ -181,14 +181,17 @@ class EncoderDynamics:
         return _advance(pose, x, initial_state(x) + G @ self.alpha)
 
 
-def client_dynamics(seed: int = 0) -> tuple[FunctionEncoderDynamics, Callable[[], None]]:
-    """The client's dynamics at the quick preset's sizes (random weights) and its per-map step."""
+def client_dynamics(
+    seed: int = 0, preset_name: str = "quick", device: torch.device | str = "cpu"
+) -> tuple[FunctionEncoderDynamics, Callable[[], None]]:
+    """The client's dynamics at a preset's sizes (random weights) on ``device``, and its per-map step."""
     torch.manual_seed(seed)
-    cfg = preset("quick")
+    cfg = preset(preset_name)
     basis = TerrainConditionedBasis.from_config(cfg.function_encoder, cfg.autoencoder.feature_shape)
     elev, rgb = (ConvAutoencoder(kind, cfg.patch.size, cfg.autoencoder) for kind in ("elevation", "rgb"))
     terrain = TerrainEncoder(elev, rgb, cfg.patch.elevation_scale)
-    dynamics = FunctionEncoderDynamics(basis, terrain, cfg.patch, torch.rand(basis.n_basis) / basis.n_basis)
+    alpha = torch.rand(basis.n_basis) / basis.n_basis
+    dynamics = FunctionEncoderDynamics(basis, terrain, cfg.patch, alpha, device=device)
     n = cfg.patch.local_map_size
     half = n * cfg.patch.resolution / 2
     local_map = GridMap(

@@ -54,7 +54,7 @@ class ReferencePath:
         if not bool(torch.isfinite(pts).all()):
             raise ValueError("waypoints must be finite")
         if pts.shape[0] > 1:
-            keep = torch.ones(pts.shape[0], dtype=torch.bool)
+            keep = torch.ones(pts.shape[0], dtype=torch.bool, device=pts.device)
             keep[1:] = (pts[1:] - pts[:-1]).norm(dim=1) > 1e-9
             pts = pts[keep]
         if pts.shape[0] < 2:
@@ -64,6 +64,10 @@ class ReferencePath:
         self._delta = pts[1:] - pts[:-1]  # (S, 2) segment vectors
         self._seg_len = self._delta.norm(dim=1)  # (S,) m
         self.arc_length = torch.cat([pts.new_zeros(1), self._seg_len.cumsum(0)])  # (M,) m at each waypoint
+
+    def to(self, device: torch.device | str) -> ReferencePath:
+        """The same path with its tensors on ``device`` (queries then take points there)."""
+        return ReferencePath(self.waypoints.to(device))
 
     @property
     def length(self) -> float:
@@ -85,13 +89,13 @@ class ReferencePath:
         """Indices of the segments overlapping ``window``; on a closed path the window wraps around."""
         n_seg = self._seg_len.shape[0]
         if window is None:
-            return torch.arange(n_seg)
+            return torch.arange(n_seg, device=self.waypoints.device)
         s_min, s_max = window
         if not s_min <= s_max:
             raise ValueError(f"window must have s_min <= s_max, got {window}")
         a, b = self.arc_length[:-1], self.arc_length[1:]  # (S,) arc length at each segment's ends
         if self.closed:
-            shifts = torch.tensor([-self.length, 0.0, self.length])[:, None]
+            shifts = torch.tensor([-self.length, 0.0, self.length], device=self.waypoints.device)[:, None]
             hit = ((a <= s_max + shifts) & (b >= s_min + shifts)).any(0)
         else:
             # Clamped into [0, length], a window always overlaps at least one segment.
@@ -135,7 +139,7 @@ class ReferencePath:
 
     def point_at(self, s: Tensor) -> Tensor:
         """Path points (..., 2) (m) at arc lengths ``s`` (...) (m), clamped to [0, length]."""
-        s = torch.as_tensor(s, dtype=self.waypoints.dtype).clamp(0.0, self.length)
+        s = torch.as_tensor(s).to(self.waypoints).clamp(0.0, self.length)
         idx = (torch.searchsorted(self.arc_length, s, right=True) - 1).clamp(0, self._seg_len.shape[0] - 1)
         frac = ((s - self.arc_length[idx]) / self._seg_len[idx]).unsqueeze(-1)
         return self._start[idx] + frac * self._delta[idx]
@@ -232,7 +236,7 @@ class ControlRateCost:
     def __call__(self, controls: Tensor, previous: Tensor) -> Tensor:
         k, _, m = controls.shape
         du = torch.diff(controls, dim=1, prepend=previous.expand(k, 1, m))
-        return (du.square() * self.weight.to(controls.dtype)).sum((1, 2))
+        return (du.square() * self.weight.to(controls)).sum((1, 2))
 
 
 class NavigationCostConfig(BaseModel):
@@ -293,7 +297,8 @@ class NavigationCost:
     advances the vehicle's progress along the path (from 0, the path start; see :meth:`reset`), which
     bounds every closest-point search to ``[progress - lookbehind, progress + lookahead]``.
     ``uncertainty(state, u, t) -> (K,)``, if given, adds ``uncertainty_weight`` times its value per
-    step, to keep the vehicle away from where the model is unsure.
+    step, to keep the vehicle away from where the model is unsure. ``device``: where the states to score
+    live (the path is copied there; default: the path's own).
     """
 
     def __init__(
@@ -301,8 +306,9 @@ class NavigationCost:
         path: ReferencePath,
         config: NavigationCostConfig | None = None,
         uncertainty: UncertaintyFn | None = None,
+        device: torch.device | str | None = None,
     ) -> None:
-        self.path = path
+        self.path = path if device is None else path.to(device)
         self.config = config or NavigationCostConfig()
         self.uncertainty = uncertainty
         self._progress = 0.0

@@ -38,6 +38,7 @@ from torch import Tensor, nn
 
 from vertiakd.autoencoder import TerrainEncoder
 from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, PatchConfig
+from vertiakd.devices import on_device
 from vertiakd.frames import compose
 from vertiakd.function_encoder import FoldedWeights, TerrainConditionedBasis, advance, initial_state
 from vertiakd.patches import GridMap, normalize_elevation, normalize_rgb, patch_offsets
@@ -108,6 +109,9 @@ class TerrainField:
         yaw_bins: orientations encoded (4: every 90 degrees, exact resampling of an axis-aligned map).
         size: lattice side in pixels, a multiple of patch size / feature side; default: the map's side
             rounded up to one.
+
+    The map is resampled on the CPU (where the vehicle's map arrives) and encoded on the device of
+    ``basis`` and ``terrain``, where the atlas, centre and offsets then live.
     """
 
     def __init__(
@@ -128,15 +132,17 @@ class TerrainField:
             )
         if yaw_bins < 1:
             raise ValueError(f"yaw_bins must be >= 1, got {yaw_bins}")
-        centre = torch.as_tensor(centre, dtype=torch.float32)
+        centre = torch.as_tensor(centre, dtype=torch.float32).cpu()
         _check(centre, (2,), "centre")
+        device = next(basis.parameters()).device
         stride = patch.size // h  # map pixels per feature cell
         size = size or stride * math.ceil(max(local_map.shape) / stride)
         if size % stride:
             raise ValueError(f"size must be a multiple of {stride} (patch size / feature side), got {size}")
-        self.basis, self.yaw_bins, self.centre = basis, yaw_bins, centre
+        self.basis, self.yaw_bins, self.centre = basis, yaw_bins, centre.to(device)
         self.cell_m = stride * patch.resolution  # m per feature cell
-        self.offsets = torch.stack(patch_offsets(h, self.cell_m), -1)  # (h, w, 2) token (forward, left), m
+        # (h, w, 2) token (forward, left), m
+        self.offsets = torch.stack(patch_offsets(h, self.cell_m), -1).to(device)
         forward, left = patch_offsets(size, patch.resolution)  # (size, size) lattice offsets, m
         headings = torch.arange(yaw_bins, dtype=torch.float32) * (2 * math.pi / yaw_bins)
         cos, sin = torch.cos(headings)[:, None, None], torch.sin(headings)[:, None, None]
@@ -144,8 +150,8 @@ class TerrainField:
         wy = centre[1] + sin * forward + cos * left
         values = local_map.sample(wx, wy)  # (B, size, size, 4)
         ground = local_map.sample(centre[:1], centre[1:])[0, 0]  # m, terrain under the centre
-        elev = normalize_elevation(values[..., 0] - ground, terrain.elevation_scale)[:, None]
-        rgb = normalize_rgb(values[..., 1:4])
+        elev = normalize_elevation(values[..., 0] - ground, terrain.elevation_scale)[:, None].to(device)
+        rgb = normalize_rgb(values[..., 1:4]).to(device)
         with torch.no_grad():
             feats = torch.cat([terrain.elev(elev), terrain.sem(rgb)], 1)  # (B, 2C, cells, cells)
         cells = size // stride
@@ -158,7 +164,7 @@ class TerrainField:
         """Elevation then semantic features (N, 2C, h, w) at world poses (N, 6)."""
         _check(poses, (None, POSE_DIM), "poses")
         return read_features(
-            self.atlas, self.centre, poses.to(torch.float32), self.offsets, self.cell_m, self.yaw_bins
+            self.atlas, self.centre, poses.to(self.atlas), self.offsets, self.cell_m, self.yaw_bins
         )
 
 
@@ -203,6 +209,10 @@ class FunctionEncoderDynamics:
 
     ``trace=True`` runs the step through ``torch.jit.trace`` (traced on the first call for each sample
     count and map size; 10-20% faster than eager on the CPU: Python overhead).
+
+    ``device``: where the rollouts compute. Off the CPU the dynamics hold their own copies of the basis
+    and the terrain encoders there (the library's stay where they are, for RLS on the CPU); alpha, the
+    covariance, :meth:`pack`'s states and the terrain field live there too.
     """
 
     def __init__(
@@ -215,8 +225,14 @@ class FunctionEncoderDynamics:
         variance: bool = False,
         yaw_bins: int = 4,
         trace: bool = True,
+        device: torch.device | str = "cpu",
     ) -> None:
-        self.basis, self.terrain, self.patch = basis.eval(), terrain.eval(), patch
+        self.device = torch.device(device)
+        self.basis, self.terrain = (
+            on_device(basis, self.device).eval(),
+            on_device(terrain, self.device).eval(),
+        )
+        self.patch = patch
         self.variance, self.yaw_bins, self.trace = variance, yaw_bins, trace
         self.packed_dim = POSE_DIM + basis.state_dim  # [world pose (6), x_in (8 + 2H)]
         self.state_dim = self.packed_dim + (VARIANCE_DIM if variance else 0)
@@ -230,12 +246,12 @@ class FunctionEncoderDynamics:
 
     @property
     def alpha(self) -> Tensor:
-        """Coefficients (K_b,) float32."""
+        """Coefficients (K_b,) float32, on :attr:`device`."""
         return self._alpha
 
     @alpha.setter
     def alpha(self, value: Tensor) -> None:
-        a = torch.as_tensor(value).to(torch.float32)
+        a = torch.as_tensor(value).to(self.device, torch.float32)
         _check(a, (self.basis.n_basis,), "alpha")
         if not bool(torch.isfinite(a).all()):
             raise ValueError("alpha must be finite")
@@ -243,12 +259,12 @@ class FunctionEncoderDynamics:
 
     @property
     def covariance(self) -> Tensor:
-        """P (K_b, K_b) float32 of alpha (zeros until set), used with ``variance=True``."""
+        """P (K_b, K_b) float32 of alpha (zeros until set), used with ``variance=True``; on :attr:`device`."""
         return self._covariance
 
     @covariance.setter
     def covariance(self, value: Tensor) -> None:
-        p = torch.as_tensor(value).to(torch.float32)
+        p = torch.as_tensor(value).to(self.device, torch.float32)
         _check(p, (self.basis.n_basis, self.basis.n_basis), "covariance")
         if not bool(torch.isfinite(p).all()):
             raise ValueError("covariance must be finite")
@@ -264,11 +280,11 @@ class FunctionEncoderDynamics:
 
     def pack(self, pose: Tensor, x: Tensor) -> Tensor:
         """The packed state (n,) of a vehicle at world pose (6,) with the basis' state input x (8 + 2H,)
-        (:func:`vertiakd.function_encoder.with_history`; zero variance)."""
+        (:func:`vertiakd.function_encoder.with_history`; zero variance), on :attr:`device`."""
         pose, x = torch.as_tensor(pose, dtype=torch.float32), torch.as_tensor(x, dtype=torch.float32)
         _check(pose, (POSE_DIM,), "pose")
         _check(x, (self.basis.state_dim,), "x")
-        return torch.cat([pose, x, pose.new_zeros(self.state_dim - self.packed_dim)])
+        return torch.cat([pose, x, pose.new_zeros(self.state_dim - self.packed_dim)]).to(self.device)
 
     @torch.no_grad()
     def __call__(self, state: Tensor, u: Tensor, t: int = 0) -> Tensor:

@@ -62,7 +62,7 @@ class Plan:
 
 @dataclass(frozen=True)
 class PlanRequest:
-    state: Tensor  # (n,) packed state (client.dynamics)
+    state: Tensor  # (n,) packed state (client.dynamics), on the dynamics' device
     t: float  # its vehicle time (s)
     alpha: Tensor  # (K_b,) the coefficients to plan with, and their covariance (K_b, K_b)
     covariance: Tensor
@@ -208,7 +208,7 @@ class Planner:
         if self._thread is not None and self.latest is not None and self.plan_s[-1] > (self.wait_s or 0.0):
             committed = math.ceil(self.plan_s[-1] / DT)
         planning = time.perf_counter()
-        controls = self.controller.plan(request.state, k, committed).numpy()
+        controls = self.controller.plan(request.state, k, committed).cpu().numpy()
         done = time.perf_counter()
         if self.budget is not None:
             self.budget.record(done - planning)  # K changes the MPPI update's time only

@@ -121,6 +121,7 @@ class Navigator:
         models: the library.
         alpha_prior: (K_b,) starting coefficients.
         adapt: False keeps alpha at the prior (``--no-adapt``).
+        device: where MPPI's rollouts and costs compute (``drive --device``); RLS stays on the CPU.
 
     RLS goes on from run to run of one navigator; a new one starts again from ``alpha_prior``. On a
     machine whose cores the vehicle shares, run with ``torch.set_num_threads(1)``: with every core
@@ -136,8 +137,10 @@ class Navigator:
         adapt: bool = True,
         config: NavigationConfig | None = None,
         console: Console | None = None,
+        device: torch.device | str = "cpu",
     ):
         self.link, self.models, self.config = link, models, config or NavigationConfig()
+        self.device = torch.device(device)
         self.console = console or Console(stderr=True)
         self.adaptation = OnlineAdaptation.from_models(models, alpha_prior, enabled=adapt)
         self.dynamics = FunctionEncoderDynamics(
@@ -147,6 +150,7 @@ class Navigator:
             torch.from_numpy(self.adaptation.alpha),
             variance=self.config.cautious,
             yaw_bins=self.config.yaw_bins,
+            device=self.device,
         )
         # P_0 of Algorithm 1 from the first step: a cautious plan before RLS's first update weighs the
         # prior's uncertainty, not none at all. Later plans get RLS's alpha and covariance with their
@@ -165,7 +169,8 @@ class Navigator:
         """Drive ``path`` until the goal or another end of the run; when ``reset``, from ``start``
         (x m, y m, yaw rad; default :func:`path_start`), else from wherever the vehicle is."""
         cfg, link = self.config, self.link
-        cost = NavigationCost(path, cfg.cost, uncertainty=planar_variance if cfg.cautious else None)
+        uncertainty = planar_variance if cfg.cautious else None
+        cost = NavigationCost(path, cfg.cost, uncertainty=uncertainty, device=self.device)
         progress = NavigationCost(path, cfg.cost)  # the loop's own, for the end of the run
         # The navigation cost is the same at every step of the horizon: one call scores a whole rollout.
         mppi = cfg.mppi.model_copy(update={"time_invariant_cost": True})
@@ -230,7 +235,7 @@ class Navigator:
                 newest = received[-1]
                 x_in = state_input(received, self.models.basis.history)
                 packed = self.dynamics.pack(torch.tensor(newest.pose), torch.from_numpy(x_in))
-                progress.anchor(packed)
+                progress.anchor(packed.cpu())
                 end = end or self._end(newest, first, progress, history)
                 local_map = link.local_map
                 if end or local_map is None:
@@ -415,13 +420,15 @@ def drive(
     navigation: NavigationConfig | None = None,
     console: Console | None = None,
     on_prior: Callable[[PriorChoice], None] | None = None,
+    device: torch.device | str = "cpu",
 ) -> dict[str, Any]:
     """``vertiakd drive``: find the vehicle, get a prior (exploring ``explore_s`` unless ``log`` is
     given; ``on_prior`` is called with it before the run), drive ``path``; writes ``out/explore.npz``
     (when explored), ``out/run.npz`` and ``out/summary.json``, and returns the summary.
 
     The exploration log's patches follow the given bundle's preset, else the preset ``preset_name``
-    (they must match the server's library, which refuses other patch sizes).
+    (they must match the server's library, which refuses other patch sizes). MPPI computes on
+    ``device``.
     """
     console = console or Console(stderr=True)
     models = TrainedModels.from_bundle(Bundle.open(bundle_dir)) if bundle_dir is not None else None
@@ -453,7 +460,9 @@ def drive(
         console.print(f"prior: {choice.source} (library {choice.library_version[:12]})")
         if on_prior is not None:
             on_prior(choice)
-        navigator = Navigator(link, models, choice.alpha, adapt=adapt, config=navigation, console=console)
+        navigator = Navigator(
+            link, models, choice.alpha, adapt=adapt, config=navigation, console=console, device=device
+        )
         result = navigator.run(path)
     if result.log is not None:
         files["run"] = str(write_log(out / "run.npz", result.log))

@@ -16,6 +16,8 @@ import threading
 import time
 from dataclasses import dataclass
 
+import torch
+
 from fleet_registry import Registry
 from fleet_registry.scratch import locked_temp_dir
 from vertiakd.bundle import Bundle
@@ -35,9 +37,12 @@ class Loaded:
 
 
 class ActiveLibrary:
-    def __init__(self, registry: Registry, check_s: float):
+    """The engine this process serves, on ``device`` (``VERTIAKD_DEVICE``; see :class:`PriorEngine`)."""
+
+    def __init__(self, registry: Registry, check_s: float, device: torch.device | str = "cpu"):
         self._registry = registry
         self._check_s = check_s
+        self.device = torch.device(device)
         self._lock = threading.Lock()  # one refresh at a time
         self._loaded: Loaded | None = None
         self._checked = float("-inf")
@@ -47,7 +52,11 @@ class ActiveLibrary:
         """An engine for a published library, from its verified files (BundleError if unusable)."""
         with locked_temp_dir(LOAD_PREFIX) as tmp:
             path = self._registry.export_bundle(version, tmp / "bundle")
-            return PriorEngine.from_bundle(Bundle.open(path))
+            return self.engine(Bundle.open(path))
+
+    def engine(self, bundle: Bundle) -> PriorEngine:
+        """An engine for an opened bundle, on this process's device (the bundle's errors propagate)."""
+        return PriorEngine.from_bundle(bundle, self.device)
 
     def install(self, version: str, engine: PriorEngine) -> None:
         """Serve ``engine`` for ``version``, just made active in the registry by this process, unless a

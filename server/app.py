@@ -62,7 +62,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.info("retain_heap: malloc is not glibc's, left as it is")
         registry = await run_in_threadpool(open_registry, settings.registry_url, settings.artifact_dir)
         await run_in_threadpool(_remove_what_killed_processes_left, registry)
-        active = ActiveLibrary(registry, settings.active_check_s)
+        active = ActiveLibrary(registry, settings.active_check_s, settings.torch_device)
         await run_in_threadpool(active.refresh)
         app.state.registry = registry
         app.state.active = active

@@ -9,10 +9,12 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+import torch
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from fleet_registry.defaults import DEFAULT_ARTIFACT_DIR, DEFAULT_REGISTRY_URL
+from vertiakd.devices import resolve_device
 
 MiB = 1 << 20
 
@@ -38,6 +40,9 @@ class Settings(BaseSettings):
         ge=1,
         description="default: cores // torch_threads",
     )
+    # Where the priors' encoders compute (vertiakd.devices): auto, cpu, cuda or cuda:N. A GPU that is not
+    # there fails the settings, not the first request.
+    device: str = "cpu"
     # Keep freed memory in the heap for the next prior instead of returning it to the kernel after each
     # request (glibc only; see vertiakd.heap): POST /v1/priors p50 50.7 -> 38.9 ms, two servers side by side.
     retain_heap: bool = True
@@ -61,6 +66,16 @@ class Settings(BaseSettings):
     # A configuration outside the training ranges (CONFIG_RANGES): "warn" serves the prior (the
     # conditional embedding extrapolates) with a warning in the response; "reject" answers 422.
     out_of_range_config: Literal["warn", "reject"] = "warn"
+
+    @field_validator("device")
+    @classmethod
+    def _device_exists(cls, spec: str) -> str:
+        resolve_device(spec)
+        return spec
+
+    @property
+    def torch_device(self) -> torch.device:
+        return resolve_device(self.device)
 
     @model_validator(mode="after")
     def _transition_bounds(self) -> Settings:

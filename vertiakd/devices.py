@@ -8,10 +8,13 @@ a silent fall back to the CPU.
 from __future__ import annotations
 
 import re
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 if TYPE_CHECKING:
     import torch
+    from torch import nn
+
+M = TypeVar("M", bound="nn.Module")
 
 DEVICE_ENV = "VERTIAKD_DEVICE"
 DEVICE_HELP = "torch device: auto (cuda when present, else cpu), cpu, cuda or cuda:N"
@@ -38,3 +41,14 @@ def resolve_device(spec: str) -> torch.device:
         if device.index is not None and device.index >= count:
             raise ValueError(f"device {spec!r}: only {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
     return device
+
+
+def on_device(module: M, device: torch.device) -> M:
+    """``module`` when its parameters are on ``device`` already, else a copy there: a model shared with
+    CPU work (RLS, the descriptors) is never moved under it."""
+    import copy
+
+    at = next(module.parameters()).device
+    if at.type == device.type and (device.index is None or at.index == device.index):
+        return module
+    return copy.deepcopy(module).to(device)

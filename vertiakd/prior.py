@@ -19,6 +19,7 @@ import torch
 
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
+from vertiakd.devices import on_device
 from vertiakd.function_encoder import alpha_prior
 from vertiakd.library import TrainedModels
 from vertiakd.logs import Log
@@ -115,19 +116,27 @@ class TracedEncoder:
 
 
 class PriorEngine:
-    """A loaded library that answers prior requests; thread-safe (torch modules are used read-only)."""
+    """A loaded library that answers prior requests; thread-safe (torch modules are used read-only).
 
-    def __init__(self, models: TrainedModels):
+    ``device``: where the terrain autoencoders and the mobility encoder compute (the served path's
+    tensor work). Off the CPU the engine holds its own copies of them there; :attr:`models` stays on the
+    CPU, and the descriptors' PCA, SWD and weights are computed there, from the embeddings.
+    """
+
+    def __init__(self, models: TrainedModels, device: torch.device | str = "cpu"):
         self.models = models
+        self.device = torch.device(device)
         self.version = models.version
         self.window = models.preset.encoder.window
         self.stride = models.preset.descriptors.window_stride
         self._lock = threading.Lock()  # guards the descriptors' lazily filled OOD calibration cache
-        self._encoder = TracedEncoder(models.encoder)
+        self._terrain = on_device(models.terrain, self.device)
+        self._mobility = on_device(models.encoder, self.device)
+        self._encoder = TracedEncoder(self._mobility)
 
     @classmethod
-    def from_bundle(cls, bundle: Bundle) -> PriorEngine:
-        return cls(TrainedModels.from_bundle(bundle))
+    def from_bundle(cls, bundle: Bundle, device: torch.device | str = "cpu") -> PriorEngine:
+        return cls(TrainedModels.from_bundle(bundle), device)
 
     def windows(self, logs: Log | Sequence[Log], config: VehicleConfig | None) -> WindowDataset:
         """The embedding windows (stride from the preset) of a log, or of one log per world the vehicle
@@ -165,8 +174,8 @@ class PriorEngine:
         the patch encoders are most of a prior's time, and a one-minute log with early episode ends holds
         ~20% such rows."""
         if used.all():
-            return self.models.terrain.embed_raw(log.elev_patch, log.rgb_patch).vector()
-        features = self.models.terrain.embed_raw(log.elev_patch[used], log.rgb_patch[used]).vector()
+            return self._terrain.embed_raw(log.elev_patch, log.rgb_patch).vector()
+        features = self._terrain.embed_raw(log.elev_patch[used], log.rgb_patch[used]).vector()
         vectors = features.new_zeros(len(log), features.shape[1])
         return vectors.index_copy_(0, torch.from_numpy(np.flatnonzero(used)), features)
 
@@ -174,7 +183,7 @@ class PriorEngine:
         """Mobility embeddings (n_windows, d) of the log(s): z^c with a configuration, z^u without."""
         data = self.windows(logs, config)
         with torch.inference_mode():
-            z = encode_windows(self.models.encoder, data, config is not None, forward=self._encoder)
+            z = encode_windows(self._mobility, data, config is not None, forward=self._encoder)
         return z.numpy()
 
     def prior(self, logs: Log | Sequence[Log], config: VehicleConfig | None = None) -> PriorResult:

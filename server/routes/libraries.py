@@ -32,9 +32,9 @@ TAR_MEDIA_TYPE = "application/x-tar"
 PUBLISH_PREFIX = "vertiakd-publish-"  # temp folders of uploads (a killed process's: removed on start)
 
 
-def _engine_for(bundle: Bundle) -> PriorEngine:
+def _engine_for(active: ActiveLibrary, bundle: Bundle) -> PriorEngine:
     try:
-        return PriorEngine.from_bundle(bundle)
+        return active.engine(bundle)
     except Exception as exc:  # whatever the bundle's content makes the engine raise, it is the bundle's fault
         log.warning("library %s cannot serve priors", bundle.version, exc_info=exc)
         raise ApiProblem(
@@ -75,7 +75,7 @@ def publish_library(
             )
         except BundleError as exc:
             raise ApiProblem(422, "invalid_bundle", str(exc), field="bundle") from exc
-        engine = _engine_for(opened)
+        engine = _engine_for(active, opened)
         published = registry.publish_library(opened.directory, activate=activate, actor=key.name)
     if activate:
         active.install(published.library.version, engine)

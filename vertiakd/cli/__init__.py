@@ -6,8 +6,14 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
+
+from vertiakd.devices import DEVICE_ENV, DEVICE_HELP
+
+if TYPE_CHECKING:
+    import torch
 
 app = typer.Typer(help="VertiAKD fleet adaptation service.", no_args_is_help=True, add_completion=False)
 log_app = typer.Typer(help="Inspect log files.", no_args_is_help=True)
@@ -20,6 +26,20 @@ MPPI_WORKERS = typer.Option(
     help="MPPI rollout threads over chunks of the samples; with --threads 1, one per free core "
     "(on idle cores this beats as many torch threads: python -m bench mppi)",
 )
+
+
+# The torch device, an option of every command that computes with the models (train, drive, eval).
+DEVICE = typer.Option("cpu", "--device", envvar=DEVICE_ENV, help=DEVICE_HELP)
+
+
+def device_arg(spec: str) -> torch.device:
+    """The device ``--device`` names (vertiakd.devices), or a usage error that says why not."""
+    from vertiakd.devices import resolve_device
+
+    try:
+        return resolve_device(spec)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--device") from exc
 
 
 def use_cores(threads: int) -> None:

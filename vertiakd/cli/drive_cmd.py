@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from client.outcome import ExitCode
-from vertiakd.cli import MPPI_WORKERS, app, use_cores
+from vertiakd.cli import DEVICE, MPPI_WORKERS, app, device_arg, use_cores
 from vertiakd.cli.server_cmd import (
     _SERVER_HELP,
     API_KEY_ENV,
@@ -49,6 +49,7 @@ def drive(
     cautious: bool = typer.Option(False, "--cautious", help="penalise the model's predictive variance"),
     threads: int = typer.Option(1, "--threads", help="torch threads (the vehicle may share the cores)"),
     preset_name: str = typer.Option("quick", "--preset", help="patch size of the exploration log"),
+    device: str = DEVICE,
 ) -> None:
     """Explore for a minute, get a prior from the fleet server, then follow a path with MPPI and RLS.
 
@@ -69,6 +70,7 @@ def drive(
     from vertiakd.wire import DEFAULT_ENDPOINT, check_vehicle_id
 
     console = Console(stderr=True)
+    on = device_arg(device)
     key = _api_key()
     try:
         check_vehicle_id(vehicle_id)
@@ -105,6 +107,7 @@ def drive(
             navigation=navigation,
             console=console,
             on_prior=show_prior,
+            device=on,
         )
     except Exception as exc:
         if (code := ExitCode.for_error(exc)) is None:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from vertiakd.cli import MPPI_WORKERS, app, use_cores
+from vertiakd.cli import DEVICE, MPPI_WORKERS, app, device_arg, use_cores
 
 eval_app = typer.Typer(help="Evaluate a trained library (the paper's experiments).", no_args_is_help=True)
 app.add_typer(eval_app, name="eval")
@@ -153,6 +153,7 @@ def navigation(
         1, "--threads", help="torch threads (one avoids contention on a shared 2-core machine)"
     ),
     out: Path = typer.Option(..., "--out", help="folder for report.md, results.json, PNGs and logs"),
+    device: str = DEVICE,
 ) -> None:
     """Table III: closed-loop MPPI navigation with the adapted (RLS) and the fixed prior, in a seen and an
     unseen world, on novel vehicles run in this process."""
@@ -189,6 +190,7 @@ def navigation(
             seed=seed,
             study=study,
             cautious=tuple(cautious),
+            device=str(device_arg(device)),
         )
         settings.reference()  # a bad path fails here, before any driving
         results = run_navigation(bundle, configs, out, settings, seen, unseen, console)

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import typer
 
 from vertiakd.cli import app
+from vertiakd.devices import DEVICE_HELP
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -50,6 +51,7 @@ def serve(
         None, "--artifacts", help="artifact folder (default: runs/registry/artifacts)"
     ),
     log_level: str | None = typer.Option(None, "--log-level", help="critical, error, warning, info, debug"),
+    device: str | None = typer.Option(None, "--device", help=f"{DEVICE_HELP} (default cpu; VERTIAKD_DEVICE)"),
     omp_spincount: int = typer.Option(
         OMP_SPINCOUNT,
         "--omp-spincount",
@@ -75,6 +77,7 @@ def serve(
         "registry_url": registry_url,
         "artifact_dir": artifacts,
         "log_level": log_level,
+        "device": device,
     }
     # Each worker process builds its settings from the environment: the options travel through it.
     for name, value in given.items():

@@ -7,8 +7,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from vertiakd.cli import app
-from vertiakd.devices import DEVICE_ENV, DEVICE_HELP
+from vertiakd.cli import DEVICE, app, device_arg
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -36,7 +35,7 @@ def train(
         "--set",
         help="override a preset value, SECTION.FIELD=VALUE (JSON value), repeatable",
     ),
-    device: str = typer.Option("cpu", "--device", envvar=DEVICE_ENV, help=DEVICE_HELP),
+    device: str = DEVICE,
 ) -> None:
     """Train autoencoders, mobility encoder, descriptors, function encoder and coefficient library."""
 
@@ -46,7 +45,6 @@ def train(
 
     from vertiakd.bundle import Bundle, BundleError
     from vertiakd.config import preset, with_overrides
-    from vertiakd.devices import resolve_device
     from vertiakd.distributed import barrier, process_group
     from vertiakd.pipeline import train as run_train
 
@@ -55,10 +53,7 @@ def train(
         cfg = with_overrides(preset(preset_name), [f"seed={seed}", *overrides])
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--set") from exc
-    try:
-        on = resolve_device(device)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--device") from exc
+    on = device_arg(device)
     with process_group(on) as (rank, size):
         if size > 1:
             on = torch.device(on.type)  # cuda: the device process_group gave this process (LOCAL_RANK)

@@ -12,6 +12,7 @@ from client.costs import NAMED_PATHS, NavigationCostConfig, ReferencePath
 from client.explore import EXPLORE_S
 from client.mppi import MPPIConfig
 from client.vehicle_client import NavigationConfig, path_start
+from vertiakd.devices import resolve_device
 
 
 @dataclass(frozen=True)
@@ -54,8 +55,10 @@ class NavigationSettings:
     # Weights of the cost's uncertainty term (client.costs, per m^2 of predicted planar variance per
     # step); each adds a cautious mode: RLS on, and MPPI charged for where the model is unsure.
     cautious: tuple[float, ...] = ()
+    device: str = "cpu"  # where MPPI and the prior compute (vertiakd.devices); RLS stays on the CPU
 
     def __post_init__(self) -> None:
+        resolve_device(self.device)  # a missing GPU fails here, not in a spawned process
         least = {"trials": 1, "samples": 2, "horizon": 1, "workers": 1, "processes": 1, "seed": 0}
         bad = [f"{n} >= {m}" for n, m in least.items() if getattr(self, n) < m]
         positive = ("path_length_m", "nominal_speed_mps", "explore_s", "study_bin_s")

@@ -151,6 +151,7 @@ def navigate_world(
                 adapt=spec.adapt,
                 config=settings.navigation(path, plan.mppi_seed, spec),
                 console=quiet,
+                device=settings.device,
             )
             result = navigator.run(path, start=plan.start, world_id=world_id)
             log_file = None
@@ -211,7 +212,7 @@ class WorldJob:
         return f"{self.vehicle_id} {self.spec.world_id} ({self.role})"
 
     def run(self, progress: ProgressFn | None = None) -> WorldRun:
-        engine = PriorEngine.from_bundle(Bundle.open(self.bundle_dir))
+        engine = PriorEngine.from_bundle(Bundle.open(self.bundle_dir), self.settings.device)
         path = self.settings.reference()
         plans = trial_plans(path, self.settings)
         world = generate(self.spec)
