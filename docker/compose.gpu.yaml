@@ -5,7 +5,7 @@ services:
     build:
       args:
         TORCH_INDEX: https://download.pytorch.org/whl/cu128
-    command: ["train", "--preset", "paper", "--data", "/data/train/data", "--out", "/data/train"]
+    command: ["train", "--preset", "paper", "--device", "cuda", "--data", "/data/train/data", "--out", "/data/train"]
     deploy:
       resources:
         reservations:

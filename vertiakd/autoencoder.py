@@ -23,6 +23,7 @@ from rich.progress import Progress
 from torch import nn
 
 from vertiakd.config import AutoencoderConfig, PatchConfig
+from vertiakd.devices import autocast, check_precision
 from vertiakd.logs import RowsOf
 from vertiakd.patches import normalize_elevation, normalize_rgb
 
@@ -128,6 +129,7 @@ def train_autoencoder(
     seed: int,
     progress: Progress | None = None,
     device: str | torch.device = "cpu",
+    precision: str = "fp32",
 ) -> tuple[ConvAutoencoder, list[float]]:
     """Train one autoencoder with Adam (``cfg.lr``), batches of ``cfg.batch`` for ``cfg.steps`` steps.
 
@@ -138,6 +140,7 @@ def train_autoencoder(
         seed: initialisation and batch sampling.
         progress: optional rich progress display; one task advances per step.
         device: where the steps run; patches stay on the CPU and the model is returned there.
+        precision: ``fp32`` or ``bf16`` (:func:`vertiakd.devices.autocast`).
 
     Returns:
         the trained model (eval mode, on the CPU) and the training loss (MSE) of every step.
@@ -149,6 +152,7 @@ def train_autoencoder(
     if size != patch.size:
         raise ValueError(f"patches are {size}x{size} but the preset's patch size is {patch.size}")
     normalize_patches(patches[:1], kind, patch.elevation_scale)  # shape check before any work
+    check_precision(precision)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = ConvAutoencoder(kind, size, cfg).to(device)
@@ -160,7 +164,8 @@ def train_autoencoder(
     for _ in range(cfg.steps):
         idx = torch.randint(n, (min(cfg.batch, n),), generator=gen).numpy()
         x = normalize_patches(patches[idx], kind, patch.elevation_scale).to(device)
-        loss = reconstruction_loss(model, x)
+        with autocast(device, precision):
+            loss = reconstruction_loss(model, x)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -8,6 +8,7 @@ a silent fall back to the CPU.
 from __future__ import annotations
 
 import re
+from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, TypeVar
 
 if TYPE_CHECKING:
@@ -52,3 +53,28 @@ def on_device(module: M, device: torch.device) -> M:
     if at.type == device.type and (device.index is None or at.index == device.index):
         return module
     return copy.deepcopy(module).to(device)
+
+
+PRECISIONS = ("fp32", "bf16")
+PRECISION_ENV = "VERTIAKD_PRECISION"
+PRECISION_HELP = (
+    "training precision: fp32, or bf16 (mixed: the trainers' forward passes under torch.autocast in "
+    "bfloat16, weights, optimiser and Eqn. 2 in float32/64)"
+)
+
+
+def check_precision(precision: str) -> str:
+    """``precision`` when it is one of :data:`PRECISIONS`; ValueError naming them otherwise."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    return precision
+
+
+def autocast(device: torch.device | str, precision: str) -> AbstractContextManager[object]:
+    """The context a training step's forward pass and loss run in: bfloat16 autocast for ``bf16`` (no
+    loss scaling needed: bfloat16 has float32's exponent range), nothing for ``fp32``. The backward pass
+    runs outside it, as torch recommends."""
+    import torch
+
+    check_precision(precision)
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=precision == "bf16")

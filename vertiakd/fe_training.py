@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from vertiakd.config import CONTROL_DIM, NEXT_STATE_DIM, STATE_DIM, FunctionEncoderConfig
+from vertiakd.devices import autocast, check_precision
 from vertiakd.distributed import mean_over_processes, shard_rows, world, wrap
 from vertiakd.frames import compose, relative_motion, wrap_angle
 from vertiakd.function_encoder import (
@@ -216,6 +217,7 @@ def train_function_encoder(
     progress: ProgressFn | None = None,
     basis: TerrainConditionedBasis | None = None,
     device: str | torch.device = "cpu",
+    precision: str = "fp32",
 ) -> TrainResult:
     """Train the basis as in the paper (Sec. IV-C).
 
@@ -228,8 +230,10 @@ def train_function_encoder(
     decay to ``cfg.lr / 10``.
     ``basis`` continues training a given model; otherwise one is built and its normalisation fitted.
     ``device``: where the steps run; the segments stay on the CPU, each step's draw is moved there, and
-    the basis is returned on the CPU.
+    the basis is returned on the CPU. ``precision``: ``fp32`` or ``bf16``, the rollout under
+    :func:`vertiakd.devices.autocast` (Eqn. 2 is solved in float64 either way).
     """
+    check_precision(precision)
     if not groups:
         raise ValueError("train_function_encoder needs at least one descriptor group")
     for name, seg in groups.items():
@@ -290,7 +294,8 @@ def train_function_encoder(
             for c in chosen
         ]
         # Every process drew the same descriptors; each rolls out its share of them (all when alone).
-        loss = runner([seg.to(device) for seg in batches[shard_rows(n_desc)]])
+        with autocast(device, precision):
+            loss = runner([seg.to(device) for seg in batches[shard_rows(n_desc)]]).float()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -46,6 +46,7 @@ from vertiakd.checkpoints import (
 from vertiakd.config import Preset
 from vertiakd.dataset import Dataset, content_sha256
 from vertiakd.descriptors import Descriptors
+from vertiakd.devices import check_precision
 from vertiakd.distributed import barrier, is_main, world
 from vertiakd.fe_training import fit_coefficients, train_function_encoder
 from vertiakd.function_encoder import TerrainConditionedBasis
@@ -100,6 +101,7 @@ class _Run:
     progress: Progress
     prog: Progress | None  # the display when there is a console (stages add tasks to it)
     device: torch.device  # where the training steps run; every model is handed on on the CPU
+    precision: str  # fp32 or bf16 (vertiakd.devices.autocast)
     seconds: dict[str, float] = field(default_factory=dict)
     meta: dict[str, dict[str, Any]] = field(default_factory=dict)  # each stage's checkpoint metadata
     # autoencoders
@@ -169,6 +171,7 @@ def _ae_compute(run: _Run) -> Checkpoint:
         seed=cfg.seed,
         progress=run.prog,
         device=run.device,
+        precision=run.precision,
     )
     run.rgb_ae, rgb_hist = train_autoencoder(
         rgb_patches,
@@ -178,6 +181,7 @@ def _ae_compute(run: _Run) -> Checkpoint:
         seed=cfg.seed + 1,
         progress=run.prog,
         device=run.device,
+        precision=run.precision,
     )
     meta = {"elevation_mse": elev_hist[-1], "rgb_mse": rgb_hist[-1]}
     return _autoencoder_tensors(run.elev_ae, run.rgb_ae), meta
@@ -213,6 +217,7 @@ def _encoder_compute(run: _Run) -> Checkpoint:
         val=run.val_w,
         progress=run.prog,
         device=run.device,
+        precision=run.precision,
     )
     run.encoder = result.model
     meta = {
@@ -310,6 +315,7 @@ def _fe_compute(run: _Run) -> Checkpoint:
         run.cfg.seed + cfg.seed_offset,
         on_step,
         device=run.device,
+        precision=run.precision,
     )
     run.basis = trained.basis
     meta = {
@@ -408,8 +414,12 @@ STAGES = (
 )
 
 
-def stage_keys(cfg: Preset, data_key: str) -> dict[str, str]:
-    """Every stage's checkpoint key, chained: a change to a stage's inputs reruns it and all after it."""
+def stage_keys(cfg: Preset, data_key: str, precision: str = "fp32") -> dict[str, str]:
+    """Every stage's checkpoint key, chained: a change to a stage's inputs reruns it and all after it.
+    A precision other than fp32 changes the results, so it salts the data key (fp32 keys stay as they
+    were before the option existed)."""
+    if precision != "fp32":
+        data_key = f"{data_key}/{check_precision(precision)}"
     keys: dict[str, str] = {}
     previous = ""
     for stage in STAGES:
@@ -462,6 +472,7 @@ def train(
     extra_provenance: dict[str, Any] | None = None,
     reuse: Bundle | None = None,
     device: str | torch.device = "cpu",
+    precision: str = "fp32",
 ) -> TrainReport:
     """Run every stage of :data:`STAGES` on the dataset at ``data_dir`` and write ``<out_dir>/bundle``.
 
@@ -469,7 +480,8 @@ def train(
     stages (:func:`seed_stages`); the function encoder and the coefficients are trained.
     ``device``: where the three trainers take their steps (:func:`vertiakd.devices.resolve_device`);
     encoding, clustering and Eqn. 2 stay on the CPU. It is not part of a stage's checkpoint key: a
-    stage trained on one device is reused on another."""
+    stage trained on one device is reused on another. ``precision``: fp32, or bf16 for the trainers'
+    forward passes (:func:`vertiakd.devices.autocast`); it is part of the keys (:func:`stage_keys`)."""
     dataset = Dataset.load(data_dir, mmap=True)  # streamed from the files: datasets larger than memory
     if dataset.manifest.patch_size != cfg.patch.size:
         raise ValueError(
@@ -479,14 +491,16 @@ def train(
     out = Path(out_dir)
     ckpt = Checkpoints(out / "stages")
     data_key = content_sha256(data_dir)
-    keys = stage_keys(cfg, data_key)
+    keys = stage_keys(cfg, data_key, precision)
     if reuse is not None and is_main():
         seed_stages(ckpt, keys, reuse, cfg, data_key)
     barrier()
     reused: list[str] = []
     progress_cm = progress_display(console)
     with progress_cm as progress:
-        run = _Run(cfg, dataset, progress, progress if console is not None else None, torch.device(device))
+        run = _Run(
+            cfg, dataset, progress, progress if console is not None else None, torch.device(device), precision
+        )
         for stage in STAGES:
             stage.prepare(run)
             with _timed(run.seconds, stage.name):
@@ -513,6 +527,7 @@ def train(
         "seed": cfg.seed,
         "config_digest": cfg.digest,
         "dataset_sha256": data_key,
+        **({"precision": precision} if precision != "fp32" else {}),  # fp32 provenance as before
         "simulator": dataset.manifest.simulator,
         "vehicles": {v.vehicle_id: v.config.label() for v in dataset.manifest.vehicles},
         "worlds": [w.world_id for w in dataset.manifest.worlds],

@@ -26,6 +26,7 @@ from sklearn.metrics import silhouette_score
 from torch import nn
 
 from vertiakd.config import EncoderConfig
+from vertiakd.devices import autocast, check_precision
 from vertiakd.distributed import gather_rows, shard_rows, world, wrap
 from vertiakd.mobility import MobilityEncoder
 from vertiakd.windows import WindowDataset, encode_windows
@@ -306,6 +307,7 @@ def train_mobility_encoder(
     val: WindowDataset | None = None,
     progress: Progress | None = None,
     device: str | torch.device = "cpu",
+    precision: str = "fp32",
 ) -> EncoderTraining:
     """Train E_psi with the terrain-aware triplet objective (paper, Secs. III-B and IV-B).
 
@@ -324,12 +326,15 @@ def train_mobility_encoder(
         seed: initialisation, split, pool, triplets and null masks.
         progress: optional rich progress display; one task advances per iteration.
         device: where the steps run; windows are gathered on the CPU and the model is returned there.
+        precision: ``fp32`` or ``bf16``: the embeddings under :func:`vertiakd.devices.autocast`, the
+            loss in float32; the held-out separation is measured in float32 either way.
 
     Under ``torchrun`` (:mod:`vertiakd.distributed`) each process embeds its share of every batch and
     the gradients are averaged: the run follows the one-process loss curve with the same ``cfg.batch``.
     """
     if data.config is None:
         raise ValueError("training the mobility encoder needs every window's vehicle configuration")
+    check_precision(precision)
     if val is None:
         data, val = data.split(cfg.val_fraction, seed)
     if val.config is None or val.terrain_dim != data.terrain_dim:
@@ -375,13 +380,15 @@ def train_mobility_encoder(
             # Every process drew the same triplets; each embeds its share of the rows (all of them when
             # alone) and the loss is taken over the whole batch (vertiakd.distributed).
             mine = shard_rows(len(index))
-            z_u, z_c = pair(
-                tokens[mine].to(device),
-                terrain[mine].to(device),
-                config[mine].to(device),
-                use_null[mine].to(device),
-            )
-            z_u, z_c = gather_rows(z_u, len(index)), gather_rows(z_c, len(index))
+            with autocast(device, precision):
+                z_u, z_c = pair(
+                    tokens[mine].to(device),
+                    terrain[mine].to(device),
+                    config[mine].to(device),
+                    use_null[mine].to(device),
+                )
+            # The loss in float32: its distances and margins are small differences of embeddings.
+            z_u, z_c = gather_rows(z_u.float(), len(index)), gather_rows(z_c.float(), len(index))
             margins = None if span is None else triplet_margins(trip, config_all, cfg.margin, span, keep)
             loss, parts = mobility_loss(z_u.view(3, len(keep), -1), z_c.view(3, len(keep), -1), cfg, margins)
             opt.zero_grad(set_to_none=True)

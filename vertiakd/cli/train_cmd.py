@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import typer
 
 from vertiakd.cli import DEVICE, app, device_arg
+from vertiakd.devices import PRECISION_ENV, PRECISION_HELP, check_precision
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -36,6 +37,7 @@ def train(
         help="override a preset value, SECTION.FIELD=VALUE (JSON value), repeatable",
     ),
     device: str = DEVICE,
+    precision: str = typer.Option("fp32", "--precision", envvar=PRECISION_ENV, help=PRECISION_HELP),
 ) -> None:
     """Train autoencoders, mobility encoder, descriptors, function encoder and coefficient library."""
 
@@ -54,6 +56,10 @@ def train(
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--set") from exc
     on = device_arg(device)
+    try:
+        check_precision(precision)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--precision") from exc
     with process_group(on) as (rank, size):
         if size > 1:
             on = torch.device(on.type)  # cuda: the device process_group gave this process (LOCAL_RANK)
@@ -64,7 +70,9 @@ def train(
         if collected is not None:
             seconds["collect"] = collected
         if rank == 0:
-            console.rule(f"train ({cfg.name} preset, seed {cfg.seed}, on {on}, {size} process(es))")
+            console.rule(
+                f"train ({cfg.name} preset, seed {cfg.seed}, on {on}, {precision}, {size} process(es))"
+            )
         try:
             earlier = None if reuse is None else Bundle.open(reuse)
             report = run_train(
@@ -75,6 +83,7 @@ def train(
                 extra_provenance={"command": "vertiakd train", "overrides": overrides},
                 reuse=earlier,
                 device=on,
+                precision=precision,
             )
         except (ValueError, BundleError) as exc:
             raise typer.BadParameter(str(exc)) from exc
