@@ -3,7 +3,7 @@ serialised across writers) and the history of its switches."""
 
 from __future__ import annotations
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from fleet_registry import models as m
@@ -55,12 +55,19 @@ class ActiveLibraryMixin(RegistryBase):
             pointer.activation_id = row.id
             return activation_record(row)
 
-    def activation_history(self, *, limit: int = 100) -> list[ActivationRecord]:
+    def activation_history(self, *, limit: int = 100, offset: int = 0) -> list[ActivationRecord]:
         """Switches of the active library, newest first."""
-        check_page(limit, 0)
-        query = select(m.LibraryActivation).order_by(m.LibraryActivation.id.desc()).limit(limit)
+        check_page(limit, offset)
+        query = (
+            select(m.LibraryActivation).order_by(m.LibraryActivation.id.desc()).limit(limit).offset(offset)
+        )
         with self._read() as session:
             return [activation_record(row) for row in session.scalars(query)]
+
+    def count_activations(self) -> int:
+        """How many switches of the active library there were (the total of :meth:`activation_history`)."""
+        with self._read() as session:
+            return int(session.scalar(select(func.count()).select_from(m.LibraryActivation)) or 0)
 
     def _active_version(self, session: Session) -> str | None:
         query = (

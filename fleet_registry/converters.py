@@ -73,4 +73,7 @@ def prior_record(row: m.PriorRequest) -> PriorRecord:
         ood=row.ood,
         api_key_id=row.api_key_id,
         requested_by=row.requested_by,
+        ood_score=row.ood_score,
+        ood_threshold=row.ood_threshold,
+        phases_ms=row.phases_ms,
     )

@@ -190,3 +190,9 @@ class PriorRequest(Base):
     latency_ms: Mapped[float] = mapped_column(Float)  # ms, server-side compute time of the prior
     warnings: Mapped[list[Any]]
     ood: Mapped[bool]  # the new vehicle's embeddings lie far from every descriptor
+    # Since revision 0003 (None in older rows): the OOD score against its threshold, the request's
+    # phases (ms) and the log's window embeddings in the library's first two PCA coordinates.
+    ood_score: Mapped[float | None] = mapped_column(Float)
+    ood_threshold: Mapped[float | None] = mapped_column(Float)
+    phases_ms: Mapped[dict[str, Any] | None]
+    latent: Mapped[list[Any] | None] = mapped_column(deferred=True)  # read by Registry.prior_latent only

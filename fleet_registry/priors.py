@@ -4,28 +4,33 @@ them (those it made and those for the vehicles bound to it)."""
 from __future__ import annotations
 
 import uuid
+from collections.abc import Sequence
 
 from sqlalchemy import or_, select
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 
 from fleet_registry import models as m
 from fleet_registry.converters import prior_record
 from fleet_registry.errors import NotFound
 from fleet_registry.inputs import check_page, storable
 from fleet_registry.keys import bound_ids, has_binding
-from fleet_registry.records import NewPrior, PriorRecord
+from fleet_registry.records import NewPrior, PriorRecord, latent_points
 from fleet_registry.sessions import RegistryBase
 
 
 class PriorsMixin(RegistryBase):
     """The registry's prior requests."""
 
-    def record_prior(self, prior: NewPrior) -> PriorRecord:
-        """Store a served prior; its library, vehicle and API key (when given) must exist.
+    def record_prior(self, prior: NewPrior, latent: Sequence[Sequence[float]] | None = None) -> PriorRecord:
+        """Store a served prior; its library, vehicle and API key (when given) must exist. ``latent``:
+        its window embeddings in the library's first two PCA coordinates (:func:`latent_points`), read
+        back by :meth:`prior_latent`.
 
         The foreign keys check them in the insert itself; the references are looked up only when it
         fails, to name the missing one (looking them up first doubled the cost of every request's record).
         """
+        points = None if latent is None else latent_points(latent)  # refused before anything is written
         row = m.PriorRequest(
             id=uuid.uuid4().hex,
             api_key_id=prior.api_key_id,
@@ -42,6 +47,10 @@ class PriorsMixin(RegistryBase):
             latency_ms=prior.latency_ms,
             warnings=list(prior.warnings),
             ood=prior.ood,
+            ood_score=prior.ood_score,
+            ood_threshold=prior.ood_threshold,
+            phases_ms=prior.phases_ms,
+            latent=points,
         )
         try:
             with self._write.begin() as session:
@@ -68,14 +77,17 @@ class PriorsMixin(RegistryBase):
         """A prior request; with ``visible_to`` (a key id), NotFound unless that key made it or it is
         for a vehicle bound to that key, as if it did not exist."""
         with self._read() as session:
-            row = session.get(m.PriorRequest, storable("request_id", request_id))
-            if row is None or not (
-                visible_to is None
-                or row.api_key_id == visible_to
-                or (row.vehicle_id is not None and has_binding(session, visible_to, row.vehicle_id))
-            ):
-                raise NotFound("prior request", request_id)
-            return prior_record(row)
+            return prior_record(_visible(session, request_id, visible_to))
+
+    def prior_latent(
+        self, request_id: str, *, visible_to: str | None = None, limit: int = 100, offset: int = 0
+    ) -> tuple[int, list[list[float]]]:
+        """(total, page) of a prior's window embeddings in the library's first two PCA coordinates, in
+        time order (total 0 for a prior recorded before they were kept); visible as for :meth:`get_prior`."""
+        check_page(limit, offset)
+        with self._read() as session:
+            points = _visible(session, request_id, visible_to).latent or []
+            return len(points), points[offset : offset + limit]
 
     def list_priors(
         self,
@@ -111,3 +123,15 @@ class PriorsMixin(RegistryBase):
                 .offset(offset)
             )
             return [prior_record(row) for row in session.scalars(query)]
+
+
+def _visible(session: Session, request_id: str, visible_to: str | None) -> m.PriorRequest:
+    """The prior request's row, or NotFound when there is none or ``visible_to`` may not see it."""
+    row = session.get(m.PriorRequest, storable("request_id", request_id))
+    if row is None or not (
+        visible_to is None
+        or row.api_key_id == visible_to
+        or (row.vehicle_id is not None and has_binding(session, visible_to, row.vehicle_id))
+    ):
+        raise NotFound("prior request", request_id)
+    return row

@@ -70,6 +70,20 @@ class ApiKeyRecord:
         return scope in self.scopes or "admin" in self.scopes
 
 
+MAX_LATENT_POINTS = 2000  # window embeddings kept per prior: a one-hour log at stride 5 has 7200
+
+
+def latent_points(points: Sequence[Sequence[float]]) -> list[list[float]]:
+    """A prior's window embeddings in the library's first two PCA coordinates, (n, 2) with n at most
+    :data:`MAX_LATENT_POINTS`, as stored; InvalidInput names what is wrong."""
+    out = [list(_finite_floats("latent", p)) for p in points]
+    if any(len(p) != 2 for p in out):
+        raise InvalidInput("latent", "every point must be two coordinates")
+    if len(out) > MAX_LATENT_POINTS:
+        raise InvalidInput("latent", f"holds {len(out)} points, more than {MAX_LATENT_POINTS}")
+    return out
+
+
 def _finite_floats(name: str, values: Sequence[float]) -> tuple[float, ...]:
     out = tuple(float(v) for v in values)
     bad = [i for i, v in enumerate(out) if not math.isfinite(v)]
@@ -98,9 +112,20 @@ class NewPrior:
     ood: bool = False
     api_key_id: str | None = None
     requested_by: str | None = None
+    ood_score: float | None = None  # nearest-descriptor SWD over the fleet's threshold (> 1: OOD)
+    ood_threshold: float | None = None
+    phases_ms: dict[str, float] | None = None  # ms per request phase (upload, read, queue, engine)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: normalise sequences to tuples once, here
+        for name in ("ood_score", "ood_threshold"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise InvalidInput(name, f"{value} must be a finite number >= 0")
+        if self.phases_ms is not None:
+            values = _finite_floats("phases_ms", list(self.phases_ms.values()))
+            set_(self, "phases_ms", {str(k): v for k, v in zip(self.phases_ms, values, strict=True)})
+
         set_(self, "descriptor_ids", tuple(int(i) for i in self.descriptor_ids))
         set_(self, "retained", tuple(int(i) for i in self.retained))
         set_(self, "swd", _finite_floats("swd", self.swd))

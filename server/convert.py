@@ -25,6 +25,9 @@ def prior_out(record: PriorRecord) -> api.Prior:
         warnings=list(record.warnings),
         latency_ms=record.latency_ms,
         requested_by=record.requested_by,
+        ood_score=record.ood_score,
+        ood_threshold=record.ood_threshold,
+        phases_ms=record.phases_ms,
     )
 
 

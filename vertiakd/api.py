@@ -60,6 +60,17 @@ class Prior(_Model):
     warnings: list[str]
     latency_ms: float = Field(description="server time to compute the prior")
     requested_by: str | None = Field(description="name of the API key that asked")
+    ood_score: float | None = Field(
+        description="nearest-descriptor SWD over the fleet's threshold; > 1 is OOD (null: recorded before "
+        "the registry kept it)"
+    )
+    ood_threshold: float | None = Field(
+        description="nearest-descriptor SWD that the fleet's held-out windows stay below (its OOD quantile)"
+    )
+    phases_ms: dict[str, float] | None = Field(
+        description="ms the request spent in each phase: upload, read (the log), queue (for a prior "
+        "slot), engine (null: recorded before the registry kept them)"
+    )
 
 
 class PriorResponse(Prior):
@@ -67,10 +78,6 @@ class PriorResponse(Prior):
 
     transitions: int = Field(description="transitions in the uploaded log")
     windows: int = Field(description="embedding windows the prior was computed from")
-    ood_score: float = Field(description="nearest-descriptor SWD over the fleet's threshold; > 1 is OOD")
-    ood_threshold: float = Field(
-        description="nearest-descriptor SWD that the fleet's held-out windows stay below (its OOD quantile)"
-    )
     config_source: Literal["request", "vehicle"] | None = Field(
         description="where the configuration came from: the request's config field, the registered "
         "vehicle, or none (unconditional)"
@@ -127,6 +134,47 @@ class Activation(_Model):
     action: Literal["activate", "rollback"]
     actor: str | None
     activated_at: datetime
+
+
+class Page(_Model):
+    """Where a page of a paginated list lies in the whole."""
+
+    total: int = Field(description="items in the whole list")
+    offset: int = Field(description="index of this page's first item in the whole list")
+
+
+class ActivationPage(Page):
+    """``GET /v1/libraries/activations``: switches of the active library, newest first."""
+
+    items: list[Activation]
+
+
+class LatentPoint(_Model):
+    x: float = Field(description="first PCA coordinate of the library's latent space")
+    y: float = Field(description="second PCA coordinate")
+
+
+class DescriptorPoint(LatentPoint):
+    descriptor: int = Field(description="the descriptor (cluster) this training window belongs to")
+    vehicle: str = Field(description="the training vehicle that drove it")
+    world: str = Field(description="the world it was driven in")
+
+
+class DescriptorEmbeddings(Page):
+    """``GET /v1/descriptors/embeddings``: the fleet's training windows in the library's latent space."""
+
+    library_version: str
+    mode: Literal["conditional", "unconditional"]
+    items: list[DescriptorPoint]
+
+
+class PriorEmbeddings(Page):
+    """``GET /v1/priors/{id}/embeddings``: a prior's log windows in its library's latent space, in time
+    order (at most 2000, evenly spaced over longer logs; none for priors recorded before they were kept)."""
+
+    request_id: str
+    library_version: str
+    items: list[LatentPoint]
 
 
 class Descriptors(_Model):

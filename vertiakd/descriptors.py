@@ -326,6 +326,21 @@ class Descriptors:
             raise ValueError("embeddings contain NaN or Inf")
         return (z - self.arrays["pca_mean"]) @ self.arrays["pca_components"].T
 
+    def plane(self, coords: np.ndarray, max_points: int | None = None) -> np.ndarray:
+        """The first two of PCA coordinates (n, p) -> (m, 2), what a scatter plot of the latent space
+        shows (a second coordinate of 0 when p is 1); with ``max_points``, at most that many rows, evenly
+        spaced over the n in order."""
+        coords = np.asarray(coords, dtype=np.float64)
+        if coords.ndim != 2 or coords.shape[1] != self.arrays["pca_components"].shape[0]:
+            raise ValueError(
+                f"coordinates must be (n, {self.arrays['pca_components'].shape[0]}), got {coords.shape}"
+            )
+        if max_points is not None and len(coords) > max_points:
+            coords = coords[np.unique(np.linspace(0, len(coords) - 1, max_points).round().astype(np.int64))]
+        flat = np.zeros((len(coords), 2))
+        flat[:, : min(2, coords.shape[1])] = coords[:, :2]
+        return flat
+
     def swd_to_descriptors(self, coords: np.ndarray, conditional: bool) -> np.ndarray:
         """Fast SWD (K,) from PCA coordinates (n, p) to every descriptor's members."""
         xs = sorted_projections(coords, self.arrays["projections"])

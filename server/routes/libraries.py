@@ -42,7 +42,7 @@ def _engine_for(active: ActiveLibrary, bundle: Bundle) -> PriorEngine:
         ) from exc
 
 
-def _engine_for_version(active: ActiveLibrary, version: str) -> PriorEngine:
+def engine_for_version(active: ActiveLibrary, version: str) -> PriorEngine:
     try:
         return active.load(version)
     except Exception as exc:  # as above: a stored library the engine refuses is that library's fault
@@ -112,7 +112,7 @@ def set_active(
     version = registry.get_library(body.version).version
     loaded = active.current()
     # Load before switching: a library the engine refuses never becomes active.
-    engine = loaded.engine if loaded and loaded.version == version else _engine_for_version(active, version)
+    engine = loaded.engine if loaded and loaded.version == version else engine_for_version(active, version)
     record = registry.set_active(version, actor=key.name)
     active.install(version, engine)
     return activation_out(record)
@@ -123,6 +123,18 @@ def rollback_active(key: AdminKeyDep, registry: RegistryDep, active: ActiveDep) 
     record = registry.rollback_active(actor=key.name)
     active.refresh()
     return activation_out(record)
+
+
+@router.get("/activations", responses=ERROR_RESPONSES, summary="Switches of the active library, newest first")
+def list_activations(
+    registry: RegistryDep, _key: ReaderDep, limit: Limit = 100, offset: Offset = 0
+) -> api.ActivationPage:
+    """Every activation and rollback, with who made it and when (before ``/{version}``: not a version)."""
+    return api.ActivationPage(
+        total=registry.count_activations(),
+        offset=offset,
+        items=[activation_out(r) for r in registry.activation_history(limit=limit, offset=offset)],
+    )
 
 
 @router.get("/{version}", responses=ERROR_RESPONSES, summary="One library version (or a unique prefix)")

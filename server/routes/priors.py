@@ -10,6 +10,7 @@ from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
 from pydantic import ValidationError
 
 from fleet_registry import NewPrior
+from fleet_registry.records import MAX_LATENT_POINTS
 from server.convert import prior_out
 from server.deps import (
     EngineDep,
@@ -174,7 +175,9 @@ def request_prior(
 
     if not outcome.commit():  # the timeout answered meanwhile: a prior its client never got is not kept
         raise _timed_out()
-    ranked = result.descriptors
+    ranked, descriptors = result.descriptors, loaded.engine.models.descriptors
+    z = result.embeddings
+    latent = None if z is None else descriptors.plane(descriptors.project(z), MAX_LATENT_POINTS).tolist()
     record = registry.record_prior(
         NewPrior(
             library_version=loaded.version,
@@ -191,7 +194,11 @@ def request_prior(
             ood=result.out_of_distribution,
             api_key_id=key.id,
             requested_by=key.name,
-        )
+            ood_score=result.ood_score,
+            ood_threshold=result.ood_threshold,
+            phases_ms={k: round(v * 1e3, 3) for k, v in phases.items()},
+        ),
+        latent=latent,
     )
     phases["record"] = time.perf_counter() - computed
     for phase in ("upload", "read", "queue", "record"):
@@ -201,8 +208,6 @@ def request_prior(
         **dict(prior_out(record)),
         transitions=transitions,
         windows=result.windows,
-        ood_score=result.ood_score,
-        ood_threshold=result.ood_threshold,
         config_source=source if result.conditional else None,
     )
 
@@ -227,3 +232,23 @@ def get_prior(registry: RegistryDep, viewer: ViewerDep, request_id: str) -> api.
     """Any prior for an operator or admin key; for a vehicle key, one it requested or for a vehicle
     bound to it (404 otherwise, as for an unknown id). Always needs a key."""
     return prior_out(registry.get_prior(request_id, visible_to=viewer))
+
+
+@router.get(
+    "/{request_id}/embeddings",
+    responses=ERROR_RESPONSES,
+    summary="A past prior's log windows in its library's latent space",
+)
+def get_prior_embeddings(
+    registry: RegistryDep, viewer: ViewerDep, request_id: str, limit: Limit = 100, offset: Offset = 0
+) -> api.PriorEmbeddings:
+    """Visible as the prior itself (``GET /v1/priors/{request_id}``); the points are in time order."""
+    prior = registry.get_prior(request_id, visible_to=viewer)
+    total, points = registry.prior_latent(request_id, visible_to=viewer, limit=limit, offset=offset)
+    return api.PriorEmbeddings(
+        request_id=prior.id,
+        library_version=prior.library_version,
+        total=total,
+        offset=offset,
+        items=[api.LatentPoint(x=x, y=y) for x, y in points],
+    )

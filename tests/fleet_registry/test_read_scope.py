@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 from fleet_registry import InvalidInput, NotFound, Registry, open_registry
 from fleet_registry.repository import alembic_config, create_registry_engine
 from fleet_registry.store import ArtifactStore
+from tests.fleet_registry.old_revisions import insert_prior_before_0003
 from tests.fleet_registry.test_registry import _prior
 from tests.fleet_server_fixtures import assert_error, make_test_log, post_prior
 from vertiakd.cli import app
@@ -81,6 +82,7 @@ def test_bindings_survive_reopening(db_url, tmp_path):
 
 
 def test_the_migration_upgrades_a_registry_made_at_revision_0001(db_url, tmp_path, make_bundle):
+    """Its vehicle keys keep working, with no binding inferred, and its priors stay readable."""
     engine = create_registry_engine(db_url)
     config = alembic_config()
     with engine.begin() as connection:
@@ -92,15 +94,15 @@ def test_the_migration_upgrades_a_registry_made_at_revision_0001(db_url, tmp_pat
     version = old.publish_library(make_bundle(0)).library.version
     old.create_vehicle("v1", "one")
     key_id, token = old.create_api_key("rover", ["vehicle"])
-    prior = old.record_prior(_prior(version, "v1", api_key_id=key_id))
     old.close()
+    prior_id = insert_prior_before_0003(engine, _prior(version, "v1", api_key_id=key_id))
 
     with open_registry(db_url, tmp_path / "artifacts") as registry:
         assert registry.authenticate(token) is not None
         # No binding is inferred from the history: before 0002 a key could name any vehicle.
         assert registry.bound_vehicles(key_id) == []
         assert registry.list_vehicles(visible_to=key_id) == []
-        assert registry.get_prior(prior.id, visible_to=key_id) == prior  # it made it
+        assert registry.get_prior(prior_id, visible_to=key_id).api_key_id == key_id  # it made it
         registry.bind_vehicle(key_id, "v1")
         assert [v.id for v in registry.list_vehicles(visible_to=key_id)] == ["v1"]
 

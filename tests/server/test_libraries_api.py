@@ -80,6 +80,17 @@ def test_switch_and_roll_back_the_active_library(fleet):
         )
         assert_error(admin.put("/v1/libraries/active", json={}), 422, "invalid_request", "version")
     assert fleet.active_version == old
+    with fleet.client("operator") as operator:
+        history = operator.get("/v1/libraries/activations").json()
+        page = operator.get("/v1/libraries/activations", params={"limit": 1, "offset": 1}).json()
+    # Newest first: the rollback, the switch, the first activation (the fleet's set-up).
+    assert [(a["action"], a["library_version"]) for a in history["items"]] == [
+        ("rollback", old),
+        ("activate", new),
+        ("activate", old),
+    ]
+    assert (history["total"], history["offset"], page["total"], page["offset"]) == (3, 0, 3, 1)
+    assert page["items"] == history["items"][1:2]
 
 
 def test_a_switch_by_another_process_is_picked_up(fleet):

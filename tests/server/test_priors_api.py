@@ -51,10 +51,35 @@ def test_prior_equals_the_engine_in_process_and_is_recorded(fleet):
     assert body["ood_score"] == local.ood_score
     assert body["requested_by"] == "test-vehicle"
 
+    assert body["ood_threshold"] == local.ood_threshold
+    assert set(body["phases_ms"]) == {"upload", "queue", "read", "engine"}
+
     assert stored.status_code == 200
     assert stored.json() == {k: v for k, v in body.items() if k in stored.json()}
     record = fleet.registry.get_prior(body["request_id"])
     assert record.api_key_id == fleet.key_ids["vehicle"] and record.alpha_prior == tuple(body["alpha_prior"])
+
+
+def test_a_priors_window_embeddings_in_the_latent_plane(fleet):
+    log = make_test_log(600, seed=3)
+    with fleet.client() as client:
+        body = post_prior(client, log, config="1.2,0.7,1.1").json()
+        url = f"/v1/priors/{body['request_id']}/embeddings"
+        first = client.get(url, params={"limit": 5}).json()
+        rest = client.get(url, params={"offset": 5, "limit": 1000}).json()
+    with fleet.client("operator") as operator:
+        assert operator.get(url).status_code == 200  # operators read every prior
+    engine = PriorEngine.from_bundle(Bundle.open(fleet.bundles[0]))
+    local = engine.prior(read_log(log_bytes(log)), VehicleConfig.parse("1.2,0.7,1.1"))
+    plane = engine.models.descriptors.project(local.embeddings)[:, :2]
+    assert first["total"] == rest["total"] == body["windows"] == len(plane)
+    assert (first["offset"], rest["offset"], first["library_version"]) == (0, 5, fleet.active_version)
+    points = [[p["x"], p["y"]] for p in first["items"] + rest["items"]]
+    np.testing.assert_allclose(points, plane, rtol=1e-12)
+    with fleet.client(None) as anonymous:
+        assert_error(anonymous.get(url), 401, "unauthorized", "X-API-Key")
+    with fleet.client() as client:
+        assert_error(client.get(f"/v1/priors/{'0' * 32}/embeddings"), 404, "not_found", "request_id")
 
 
 def test_a_prior_says_where_its_time_went_in_server_timing(fleet):
