@@ -26,7 +26,7 @@ from server.active import LOAD_PREFIX, ActiveLibrary
 from server.errors import install_error_handlers
 from server.limits import BodyLimit, RequestLimits
 from server.metrics import Metrics, MetricsMiddleware
-from server.routes import descriptors, health, libraries, priors, vehicles
+from server.routes import console, descriptors, health, libraries, priors, vehicles
 from server.routes.libraries import PUBLISH_PREFIX
 from server.settings import Settings
 from server.slots import PriorSlots
@@ -90,6 +90,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Each router carries its full prefix, so a route's template (a metrics label) is its whole path.
     for resource in (health, priors, vehicles, libraries, descriptors):
         app.include_router(resource.router)
+    console.install(app)
     # The last added is the outermost: metrics count the limits' 413s and timeouts too.
     app.add_middleware(
         RequestLimits,
