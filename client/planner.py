@@ -35,6 +35,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from torch import Tensor
 
 from client.costs import NavigationCost
@@ -135,6 +136,8 @@ class Planner:
         self.field_refresh_m, self.wait_s = field_refresh_m, wait_s
         self.latest: Plan | None = None
         self.plan_s: list[float] = []  # wall time of every plan
+        # (t, (T, 2) world x, y): each plan's MPPI-weighted mean rollout, what a drive log shows as planned
+        self.rollouts: list[tuple[float, np.ndarray]] = []
         self.samples: list[int] = []  # and its K
         self._previous_t: float | None = None
         self._request: PlanRequest | None = None
@@ -216,4 +219,8 @@ class Planner:
         self.plan_s.append(seconds)
         self.samples.append(k)
         self._previous_t = request.t
+        last = self.controller.last
+        if last is not None:
+            xy = torch.einsum("k,ktd->td", last.weights, last.states[:, :, :2])
+            self.rollouts.append((request.t, xy.cpu().numpy()))
         self.latest = Plan(request.t, controls)

@@ -48,6 +48,7 @@ from client.planner import Planner, PlanRequest, SampleBudget
 from client.prior import PriorCache, PriorChoice, acquire_prior
 from vertiakd.bundle import Bundle
 from vertiakd.config import DT, MAX_SPEED_MPS, StuckRule, VehicleConfig, preset
+from vertiakd.foxglove import PLAN_FILE, DrivePlan
 from vertiakd.library import TrainedModels
 from vertiakd.logs import Log, LogMeta, read_log, write_log
 from vertiakd.wire import DEFAULT_ENDPOINT, StateMsg
@@ -98,6 +99,7 @@ class NavigationResult:
     summary: dict[str, Any]  # JSON-able (see Navigator.run)
     log: Log | None  # the run's transitions (None when none were recorded)
     poses: np.ndarray  # (N, 6) world pose of every state received, in order
+    plan: DrivePlan | None = None  # the reference path and MPPI's plans (None when nothing was planned)
 
 
 def path_start(path: ReferencePath) -> tuple[float, float, float]:
@@ -279,7 +281,14 @@ class Navigator:
             },
         )
         log = recorder.log(meta) if len(recorder) else None
-        return NavigationResult(end == "goal", end, summary, log, poses)
+        drive_plan = None
+        if planner.rollouts:
+            drive_plan = DrivePlan(
+                path.waypoints.cpu().numpy().astype(np.float64),
+                np.array([t for t, _ in planner.rollouts], dtype=np.float64),
+                np.stack([xy for _, xy in planner.rollouts]).astype(np.float32),
+            )
+        return NavigationResult(end == "goal", end, summary, log, poses, drive_plan)
 
     def _warm_up(self, controller: MPPI, samples: list[int]) -> None:
         """One plan on the current state with each K of ``samples``, not sent, so that no real one is the
@@ -424,7 +433,8 @@ def drive(
 ) -> dict[str, Any]:
     """``vertiakd drive``: find the vehicle, get a prior (exploring ``explore_s`` unless ``log`` is
     given; ``on_prior`` is called with it before the run), drive ``path``; writes ``out/explore.npz``
-    (when explored), ``out/run.npz`` and ``out/summary.json``, and returns the summary.
+    (when explored), ``out/run.npz``, ``out/plan.npz`` (:class:`vertiakd.foxglove.DrivePlan`) and
+    ``out/summary.json``, and returns the summary.
 
     The exploration log's patches follow the given bundle's preset, else the preset ``preset_name``
     (they must match the server's library, which refuses other patch sizes). MPPI computes on
@@ -466,6 +476,9 @@ def drive(
         result = navigator.run(path)
     if result.log is not None:
         files["run"] = str(write_log(out / "run.npz", result.log))
+    if result.plan is not None:  # beside run.npz, where `vertiakd log export` finds it
+        out.mkdir(parents=True, exist_ok=True)
+        files["plan"] = str(result.plan.save(out / PLAN_FILE))
     summary = {"vehicle_id": vehicle_id, **result.summary, "prior": choice.summary(), "files": files}
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")

@@ -250,19 +250,27 @@ def make_log(meta: LogMeta, **arrays: np.ndarray) -> Log:
     return Log(meta=meta, **cast)
 
 
-def write_log(path: str | os.PathLike[str], log: Log) -> Path:
-    """Write atomically (temp file + rename) so a reader never sees half a log."""
+@contextmanager
+def atomic_output(path: str | os.PathLike[str]) -> Iterator[IO[bytes]]:
+    """A binary file that becomes ``path`` (its folder made) only when the block succeeds: written to a
+    temp file beside it, then renamed, so a reader never sees half a file and a failure leaves none."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(log_bytes(log))
+            yield fh
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return path
+
+
+def write_log(path: str | os.PathLike[str], log: Log) -> Path:
+    """Write atomically (:func:`atomic_output`) so a reader never sees half a log."""
+    with atomic_output(path) as fh:
+        fh.write(log_bytes(log))
+    return Path(path)
 
 
 def log_bytes(log: Log) -> bytes:

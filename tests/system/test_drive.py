@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 
@@ -31,6 +32,7 @@ from vertiakd.bundle import Bundle
 from vertiakd.config import MAX_SPEED_MPS
 from vertiakd.experiments.demo import COMMITTED_BUNDLE
 from vertiakd.experiments.processes import free_port, wait_listening
+from vertiakd.foxglove import DrivePlan, export_mcap
 from vertiakd.library import TrainedModels
 from vertiakd.logs import read_log
 
@@ -121,6 +123,20 @@ def test_explores_gets_a_prior_and_drives_a_path_to_its_end(
     assert summary["rls"]["enabled"] and summary["rls"]["updates"] >= 1
     assert summary["control"]["steps"] >= 5 and summary["control"]["command_latency_ms"] is not None
     assert json.loads((out / "summary.json").read_text()) == summary
+    # Beside the run: its reference path and every plan's weighted mean rollout, starting where the
+    # vehicle was when it planned; `vertiakd log export` finds it there.
+    plan = DrivePlan.load(summary["files"]["plan"])
+    torch.testing.assert_close(
+        torch.from_numpy(plan.reference).float(), ReferencePath.load("straight", PATH_M).waypoints
+    )
+    assert len(plan.planned_t) >= summary["control"]["steps"] - 1 and plan.planned_xy.shape[1:] == (15, 2)
+    inside = [
+        (i, abs(run.t - t).argmin()) for i, t in enumerate(plan.planned_t) if run.t[0] <= t <= run.t[-1]
+    ]
+    plans, rows = (list(c) for c in zip(*inside, strict=True))
+    assert np.hypot(*(plan.planned_xy[plans, 0] - run.pose[rows, :2]).T).max() < 1.0
+    exported = export_mcap(run, tmp_path / "run.mcap", plan)
+    assert exported.messages["/path/reference"] == 1 and exported.messages["/mppi/planned"] >= len(inside)
 
 
 @pytest.mark.system

@@ -16,7 +16,9 @@ if TYPE_CHECKING:
     import torch
 
 app = typer.Typer(help="VertiAKD fleet adaptation service.", no_args_is_help=True, add_completion=False)
-log_app = typer.Typer(help="Inspect log files.", no_args_is_help=True)
+log_app = typer.Typer(
+    help="Inspect log files, import robot logs, export them for Foxglove.", no_args_is_help=True
+)
 app.add_typer(log_app, name="log")
 
 # MPPI rollout workers, an option of every command that drives with the client (drive, eval navigation).
@@ -116,6 +118,7 @@ from vertiakd.cli import (
     eval_cmd,
     fleet_cmd,
     keys_cmd,
+    log_cmd,
     router_cmd,
     server_cmd,
     sim_cmd,
