@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import uuid
 from collections.abc import Sequence
+from typing import Any
 
 from sqlalchemy import or_, select
 from sqlalchemy.exc import IntegrityError
@@ -19,6 +20,30 @@ from fleet_registry.records import NewPrior, PriorRecord, latent_points
 from fleet_registry.sessions import RegistryBase
 
 
+def prior_columns(prior: NewPrior) -> dict[str, Any]:
+    """The ``prior_requests`` columns of ``prior`` (all but the id, the creation time and the latent
+    points), as the ORM stores them."""
+    return dict(
+        api_key_id=prior.api_key_id,
+        requested_by=prior.requested_by,
+        vehicle_id=prior.vehicle_id,
+        library_version=prior.library_version,
+        conditional=prior.conditional,
+        configuration=None if prior.configuration is None else prior.configuration.as_array().tolist(),
+        descriptor_ids=list(prior.descriptor_ids),
+        swd=list(prior.swd),
+        weights=list(prior.weights),
+        retained=list(prior.retained),
+        alpha_prior=list(prior.alpha_prior),
+        latency_ms=prior.latency_ms,
+        warnings=list(prior.warnings),
+        ood=prior.ood,
+        ood_score=prior.ood_score,
+        ood_threshold=prior.ood_threshold,
+        phases_ms=prior.phases_ms,
+    )
+
+
 class PriorsMixin(RegistryBase):
     """The registry's prior requests."""
 
@@ -31,27 +56,7 @@ class PriorsMixin(RegistryBase):
         fails, to name the missing one (looking them up first doubled the cost of every request's record).
         """
         points = None if latent is None else latent_points(latent)  # refused before anything is written
-        row = m.PriorRequest(
-            id=uuid.uuid4().hex,
-            api_key_id=prior.api_key_id,
-            requested_by=prior.requested_by,
-            vehicle_id=prior.vehicle_id,
-            library_version=prior.library_version,
-            conditional=prior.conditional,
-            configuration=None if prior.configuration is None else prior.configuration.as_array().tolist(),
-            descriptor_ids=list(prior.descriptor_ids),
-            swd=list(prior.swd),
-            weights=list(prior.weights),
-            retained=list(prior.retained),
-            alpha_prior=list(prior.alpha_prior),
-            latency_ms=prior.latency_ms,
-            warnings=list(prior.warnings),
-            ood=prior.ood,
-            ood_score=prior.ood_score,
-            ood_threshold=prior.ood_threshold,
-            phases_ms=prior.phases_ms,
-            latent=points,
-        )
+        row = m.PriorRequest(id=uuid.uuid4().hex, **prior_columns(prior), latent=points)
         try:
             with self._write.begin() as session:
                 session.add(row)

@@ -198,30 +198,30 @@ def _recorded_ns(t: float) -> int:
     return round((T0 + t + 0.003) * 1e9)  # recorded 3 ms after its header time
 
 
+def _write_bag(writer: Any, store: Any, rec: Recording, ros1: bool) -> None:
+    """The recording through a rosbags writer (ROS 1 or ROS 2), one connection per topic."""
+    serialize = store.serialize_ros1 if ros1 else store.serialize_cdr
+    connections: dict[str, Any] = {}
+    for topic, msgtype, t, msg in _messages(store, rec, ros1=ros1):
+        if topic not in connections:
+            connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
+        writer.write(connections[topic], _recorded_ns(t), serialize(msg, msgtype))
+
+
 def write_ros2_bag(path: Path, rec: Recording = Recording(), storage: str = "sqlite3") -> Path:
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    store = _store(ros1=False)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Writer(path, version=9, storage_plugin=plugin) as writer:
-        connections: dict[str, Any] = {}
-        for topic, msgtype, t, msg in _messages(store, rec, ros1=False):
-            if topic not in connections:
-                connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(connections[topic], _recorded_ns(t), store.serialize_cdr(msg, msgtype))
+        _write_bag(writer, _store(ros1=False), rec, ros1=False)
     return path
 
 
 def write_ros1_bag(path: Path, rec: Recording = Recording()) -> Path:
     from rosbags.rosbag1 import Writer
 
-    store = _store(ros1=True)
     with Writer(path) as writer:
-        connections: dict[str, Any] = {}
-        for topic, msgtype, t, msg in _messages(store, rec, ros1=True):
-            if topic not in connections:
-                connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(connections[topic], _recorded_ns(t), store.serialize_ros1(msg, msgtype))
+        _write_bag(writer, _store(ros1=True), rec, ros1=True)
     return path
 
 
