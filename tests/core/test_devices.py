@@ -79,6 +79,8 @@ def test_every_command_and_the_server_refuse_a_missing_gpu_before_working(tmp_pa
     with pytest.raises(ValueError, match="sees no CUDA device"):
         NavigationSettings(device="cuda:0")
     runner = CliRunner()
+    # serve hands its options to its workers through the environment: monkeypatch restores it after.
+    monkeypatch.setenv("VERTIAKD_DEVICE", "cpu")
     result = runner.invoke(app, ["serve", "--device", "cuda"], env={"VERTIAKD_REGISTRY_URL": "sqlite://"})
     assert result.exit_code == 2 and "sees no CUDA device" in result.output
     # Before it looks for an API key or a vehicle: the user learns of the device first.
