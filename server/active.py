@@ -46,6 +46,7 @@ class ActiveLibrary:
         self._lock = threading.Lock()  # one refresh at a time
         self._loaded: Loaded | None = None
         self._checked = float("-inf")
+        self._loading = False  # a refresh is loading a library (seconds: the bundle, the engine)
         self.error: str | None = None  # why the active library could not be loaded, if it could not
 
     def load(self, version: str) -> PriorEngine:
@@ -79,6 +80,8 @@ class ActiveLibrary:
         """Whether the last check is older than ``check_s``, or than :data:`NO_LIBRARY_CHECK_S` while no
         library is loaded (:meth:`current` then reads the registry): a worker that started before the
         first activation serves that library as soon as another worker made it active."""
+        if self._loaded is None and self._loading:
+            return True  # wait for the first library, not answer 409 while another request loads it
         limit = self._check_s if self._loaded is not None else min(self._check_s, NO_LIBRARY_CHECK_S)
         return time.monotonic() - self._checked >= limit
 
@@ -104,6 +107,7 @@ class ActiveLibrary:
             if active is None:
                 self._loaded, self.error = None, None
             elif self._loaded is None or self._loaded.version != active.version:
+                self._loading = True
                 try:
                     self._loaded = Loaded(active.version, self.load(active.version))
                     self.error = None
@@ -112,5 +116,7 @@ class ActiveLibrary:
                     self._loaded = None
                     self.error = f"library {active.version} cannot serve priors: {exc}"
                     log.exception("%s", self.error)
+                finally:
+                    self._loading = False
         finally:
             self._lock.release()

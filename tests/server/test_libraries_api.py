@@ -3,7 +3,9 @@ switch and roll back the active library (the engine follows), download a bundle.
 
 import io
 import tarfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -107,6 +109,32 @@ def test_a_worker_without_a_library_serves_the_first_activation_at_once(make_fle
         fleet.registry.publish_library(fleet.bundles[0], activate=True)  # as another worker would
         time.sleep(NO_LIBRARY_CHECK_S)
         assert vehicle.get("/readyz").json()["library_version"] == Bundle.open(fleet.bundles[0]).version
+
+
+def test_requests_during_a_workers_first_library_load_wait_for_it(make_fleet, monkeypatch):
+    """Two vehicles asking at once: the second request arrives while the first loads the library (seconds
+    on a busy machine); it waits for that load instead of answering 409 (fleet runs saw it)."""
+    from server.active import ActiveLibrary
+
+    fleet = make_fleet(active=False, active_check_s=3600.0, socket=True)
+    loading, release = threading.Event(), threading.Event()
+    load = ActiveLibrary.load
+
+    def slow_load(self, version):
+        loading.set()
+        assert release.wait(30)
+        return load(self, version)
+
+    monkeypatch.setattr(ActiveLibrary, "load", slow_load)
+    fleet.registry.publish_library(fleet.bundles[0], activate=True)
+    log = make_test_log(600, seed=1)
+    with fleet.client("vehicle") as first, fleet.client("vehicle") as second, ThreadPoolExecutor(2) as pool:
+        ahead = pool.submit(post_prior, first, log)
+        assert loading.wait(30)
+        behind = pool.submit(post_prior, second, log)  # within NO_LIBRARY_CHECK_S of the first's check
+        time.sleep(0.05)
+        release.set()
+        assert ahead.result().status_code == behind.result().status_code == 201, behind.result().text
 
 
 def test_invalid_bundles_are_refused_and_leave_nothing(fleet, tmp_path):
