@@ -24,7 +24,6 @@ from typing import Any
 
 import torch
 
-from bench.common import machine
 from bench.mppi import client_dynamics
 from bench.server import NOVEL_VEHICLE, novel_log
 from client.costs import NavigationCost, ReferencePath
@@ -88,5 +87,4 @@ def run() -> dict[str, Any]:
         "threads": torch.get_num_threads(),
         "devices": [torch.cuda.get_device_name(0) if d.type == "cuda" else "cpu" for d in devices],
         "rows": rows,
-        **machine(),
     }

@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from bench.common import machine
 from vertiakd.autoencoder import train_autoencoder
 from vertiakd.config import Preset, preset
 from vertiakd.fe_training import TrajectorySegments, train_function_encoder
@@ -150,5 +149,4 @@ def run() -> dict[str, Any]:
         "threads": torch.get_num_threads(),
         "devices": [torch.cuda.get_device_name(0) if d.type == "cuda" else "cpu" for d in devices],
         "rows": rows,
-        **machine(),
     }
