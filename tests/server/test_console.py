@@ -168,6 +168,8 @@ def test_the_fleet_page_lists_each_vehicle_with_its_priors(tab):
     assert rows.count() == 2
     first = rows.nth(0).inner_text()
     assert "rover-1" in first and "1.3" in first and "\t2\t" in first  # two priors
+    assert rows.nth(0).locator("svg.sparkline circle").count() == 2  # on the fleet's time axis
+    assert rows.nth(1).locator("svg.sparkline circle").count() == 1
     tab.shot("fleet")
     rows.nth(0).locator("a").first.click()
     tab.page.wait_for_selector("#vehicle-priors tbody tr")

@@ -269,13 +269,35 @@ async function fleetPage() {
     byVehicle.get(p.vehicle_id).push(p); // newest first, as the API lists them
   }
   const capped = priors.length === PAGE_LIMIT ? "≥" : "";
+  const times = priors.map((p) => Date.parse(p.created_at));
+  const span = [Math.min(...times), Math.max(...times)];
   table($("vehicles"), ["vehicle", "name", "mass scale", "tire friction", "spring scale", "priors",
-    "latest prior", "latest OOD"], vehicles.map((v) => {
+    "OOD score / threshold over time", "latest prior", "latest OOD"], vehicles.map((v) => {
     const own = byVehicle.get(v.id) || [], c = v.configuration;
     return [vehicleLink(v.id), v.name, c ? c.mass_scale : "–", c ? c.tire_friction : "–",
-      c ? c.spring_scale : "–", own.length ? capped + own.length : 0,
+      c ? c.spring_scale : "–", own.length ? capped + own.length : 0, sparkline(own, span),
       own.length ? priorLink(own[0].request_id) : "none", own.length ? oodCell(own[0]) : "–"];
   }), "no vehicles registered");
+}
+
+// One vehicle's priors on the fleet's time axis ``span`` (ms): a dot per scored prior at its OOD score
+// over its threshold (clipped at 2), red above the line at 1; every row shares the axis.
+function sparkline(priors, span) {
+  const width = 180, height = 28, pad = 4, top = 2;
+  const root = svg("svg", { width, height, viewBox: `0 0 ${width} ${height}`, class: "sparkline", role: "img",
+    "aria-label": "OOD score over threshold of each prior" });
+  const y = (r) => height - pad - (Math.min(r, top) / top) * (height - 2 * pad);
+  root.append(svg("line", { x1: pad, x2: width - pad, y1: y(1), y2: y(1), stroke: "#b3261e",
+    "stroke-dasharray": "3 3" }));
+  const scale = span[1] > span[0] ? (width - 2 * pad) / (span[1] - span[0]) : 0;
+  for (const p of priors) {
+    if (p.ood_score === null || !(p.ood_threshold > 0)) continue;
+    const ratio = p.ood_score / p.ood_threshold;
+    const x = scale ? pad + (Date.parse(p.created_at) - span[0]) * scale : width / 2;
+    root.append(titled(svg("circle", { cx: x.toFixed(1), cy: y(ratio).toFixed(1), r: 3,
+      fill: ratio > 1 ? "#b3261e" : "#2458c6" }), `${when(p.created_at)}: ${fmt(ratio)}`));
+  }
+  return root;
 }
 
 async function vehiclePage(id) {
