@@ -28,6 +28,7 @@ from sim.vehicle import (
     VehicleParams,
     build_model,
     default_config,
+    drive_actuators,
     rolling_torque,
     wheel_offsets,
 )
@@ -71,7 +72,7 @@ class VehicleSim:
         self._wheel_bodies = ids(mujoco.mjtObj.mjOBJ_BODY, [f"wheel_{n}" for n in WHEELS])
         self._ground = self.model.body_mocapid[ids(mujoco.mjtObj.mjOBJ_BODY, [f"ground_{n}" for n in WHEELS])]
         self._tyres = ids(mujoco.mjtObj.mjOBJ_PAIR, [f"tyre_{n}" for n in WHEELS])
-        self._drive = ids(mujoco.mjtObj.mjOBJ_ACTUATOR, [f"drive_{n}" for n in WHEELS])
+        self._drive = ids(mujoco.mjtObj.mjOBJ_ACTUATOR, drive_actuators(self._params))
         self._steer = ids(mujoco.mjtObj.mjOBJ_ACTUATOR, [f"steer_{n}" for n in FRONT])
         susp_joints = ids(mujoco.mjtObj.mjOBJ_JOINT, [f"susp_{n}" for n in WHEELS])
         self._susp_qpos = self.model.jnt_qposadr[susp_joints]

@@ -21,6 +21,14 @@ speed ``omega_0``), capped at the stall torque (the ESC's current limit); MuJoCo
 affine actuator, so it is exact at every physics step. Rolling resistance (``rolling_resistance *
 normal load * radius``) and the brake act as Coulomb friction on the wheel hinges.
 
+``drivetrain`` (:data:`DRIVETRAINS`) chooses how the motor torque reaches the wheels. ``independent``
+(the default, the physics above): a motor per wheel. ``open``: one motor per axle drives a fixed tendon
+``0.5 (omega_left + omega_right)``, the differential's carrier, so both wheels of the axle always get
+the same torque, and a wheel that loses its load spins up while the other one stops pulling.
+``locked``: the same axle motor, and a joint equality that makes both wheels of the axle turn at one
+speed (a locked differential: traction as long as one wheel grips, scrub in turns). The axle motor is
+the two wheel motors in one: at equal wheel speeds each wheel gets the torque a wheel motor would.
+
 How the configuration ``c = [mass_scale, tire_friction, spring_scale]`` enters:
 
 * ``mass_scale`` scales the vehicle's total mass as a payload would: the sprung chassis carries the
@@ -50,6 +58,8 @@ the geom placed at the lowest point.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import mujoco
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -69,6 +79,8 @@ STEER_RANGE_MARGIN = 1.2  # steering hinge range / servo range
 # rear-right.
 WHEELS = ("fl", "fr", "rl", "rr")
 FRONT = ("fl", "fr")
+AXLES = {"f": ("fl", "fr"), "r": ("rl", "rr")}
+DRIVETRAINS = ("independent", "open", "locked")
 
 
 class VehicleParams(BaseModel):
@@ -96,6 +108,7 @@ class VehicleParams(BaseModel):
     no_load_speed_factor: float = Field(default=1.15, gt=1)  # unloaded rim speed / MAX_SPEED_MPS at duty 1
     wheel_armature: float = Field(default=3e-4, ge=0)  # kg m^2, motor and gearbox inertia at the wheel
     wheel_damping: float = Field(default=2e-4, ge=0)  # N m s/rad, viscous drivetrain losses
+    drivetrain: Literal["independent", "open", "locked"] = "independent"  # see the module docstring
     rolling_resistance: float = Field(default=0.03, ge=0)  # rolling resistance coefficient (force / load)
     brake_torque: float = Field(default=0.12, ge=0)  # N m per wheel at zero throttle
     brake_band: float = Field(default=0.08, gt=0)  # the brake fades out linearly up to this |throttle|
@@ -199,6 +212,47 @@ def _corner(name: str, pos: tuple[float, float, float], params: VehicleParams, v
       </body>"""
 
 
+def drive_actuators(params: VehicleParams) -> list[str]:
+    """Names of the motor actuators, each taking the throttle duty: one per wheel, or per axle."""
+    if params.drivetrain == "independent":
+        return [f"drive_{n}" for n in WHEELS]
+    return [f"drive_{a}" for a in AXLES]
+
+
+def _drivetrain(p: VehicleParams, omega_0: float) -> tuple[str, str]:
+    """(actuator MJCF, tendon and equality MJCF) of the drivetrain (module docstring)."""
+    # DC motor: torque = stall * duty - (stall / omega_0) * omega, capped at the stall torque.
+    if p.drivetrain == "independent":
+        motors = "".join(
+            f'<general name="drive_{n}" joint="wheel_{n}" gainprm="{p.stall_torque}" biastype="affine" '
+            f'biasprm="0 0 {-p.stall_torque / omega_0}" ctrlrange="-1 1" '
+            f'forcerange="{-p.stall_torque} {p.stall_torque}"/>'
+            for n in WHEELS
+        )
+        return motors, ""
+    # Tendon force F puts 0.5 F on each wheel and the tendon moves at the wheels' mean speed: F of two
+    # wheel motors, 2 stall (duty - mean omega / omega_0), gives each wheel one motor's torque.
+    stall = 2 * p.stall_torque
+    motors = "".join(
+        f'<general name="drive_{a}" tendon="axle_{a}" gainprm="{stall}" biastype="affine" '
+        f'biasprm="0 0 {-stall / omega_0}" ctrlrange="-1 1" forcerange="{-stall} {stall}"/>'
+        for a in AXLES
+    )
+    tendons = "".join(
+        f'<fixed name="axle_{a}"><joint joint="wheel_{left}" coef="0.5"/>'
+        f'<joint joint="wheel_{right}" coef="0.5"/></fixed>'
+        for a, (left, right) in AXLES.items()
+    )
+    locks = "".join(
+        f'<joint name="lock_{a}" joint1="wheel_{left}" joint2="wheel_{right}" polycoef="0 1 0 0 0"/>'
+        for a, (left, right) in AXLES.items()
+    )
+    extra = f"\n  <tendon>{tendons}</tendon>"
+    if p.drivetrain == "locked":
+        extra += f"\n  <equality>{locks}</equality>"
+    return motors, extra
+
+
 def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | None = None) -> str:
     """MJCF of the vehicle of configuration ``vehicle`` on ``world``'s heightfield (grid only, no data)."""
     p = params or default_config()
@@ -219,13 +273,7 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
         f'forcerange="{-p.steer_torque_limit} {p.steer_torque_limit}"/>'
         for n in FRONT
     )
-    # DC motor: torque = stall * duty - (stall / omega_0) * omega, capped at the stall torque.
-    drive = "".join(
-        f'<general name="drive_{n}" joint="wheel_{n}" gainprm="{p.stall_torque}" biastype="affine" '
-        f'biasprm="0 0 {-p.stall_torque / omega_0}" ctrlrange="-1 1" '
-        f'forcerange="{-p.stall_torque} {p.stall_torque}"/>'
-        for n in WHEELS
-    )
+    drive, axles = _drivetrain(p, omega_0)
     # The belly collides through spheres: sphere-heightfield collisions are cheap, a box's are not.
     skid_r = p.skid_radius
     skids = "".join(
@@ -267,7 +315,7 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
   </worldbody>
   <contact>
     {tyres}
-  </contact>
+  </contact>{axles}
   <actuator>
     {steer}
     {drive}

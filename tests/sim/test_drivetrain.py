@@ -1,0 +1,69 @@
+"""The drivetrains of sim/vehicle.py (issue 35's first platforms): wheel motors, an open and a locked
+differential, each showing its signature with one wheel lifted off the ground."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.env import VehicleSim
+from sim.terrain import WorldSpec, generate
+from sim.vehicle import VehicleParams, build_mjcf, drive_actuators
+from vertiakd.config import VehicleConfig, preset
+
+VEHICLE = VehicleConfig.parse("1.2,0.75,1.1")
+LIFT_M = 0.3  # m the front-left tyre's ground sinks: the wheel hangs in the air
+
+
+@pytest.fixture(scope="module")
+def flat():
+    return generate(WorldSpec.parse("0:flat"))
+
+
+class LiftedFrontLeft(VehicleSim):
+    """A vehicle whose front-left wheel has no ground under it (as on a rock or a ditch edge)."""
+
+    def _place_ground(self) -> np.ndarray:
+        touching = super()._place_ground()
+        self.data.mocap_pos[self._ground[0], 2] -= LIFT_M
+        touching[0] = False
+        return touching
+
+
+def drive(sim: VehicleSim, throttle: float = 0.6, steps: int = 10) -> tuple[np.ndarray, float]:
+    """(4,) wheel rim speeds (m/s) after ``steps`` control steps of straight throttle, and the metres
+    driven."""
+    sim.reset(0.0, 0.0, 0.0)
+    for _ in range(steps):
+        sim.step(np.array([0.0, throttle]))
+    return sim.wheel_speeds(), float(np.hypot(*sim.pose()[:2]))
+
+
+def build(kind: str, world, lifted: bool = False) -> VehicleSim:
+    cls = LiftedFrontLeft if lifted else VehicleSim
+    return cls(VEHICLE, world, preset("quick").patch, VehicleParams(drivetrain=kind))
+
+
+def test_wheel_motors_stay_the_default_and_the_axle_motors_equal_them_on_even_ground(flat):
+    assert VehicleParams().drivetrain == "independent"
+    default = build_mjcf(VEHICLE, flat)
+    assert "<tendon>" not in default and "<equality>" not in default
+    assert drive_actuators(VehicleParams(drivetrain="open")) == ["drive_f", "drive_r"]
+    driven = {kind: drive(build(kind, flat))[1] for kind in ("independent", "open", "locked")}
+    # Straight on flat ground every wheel turns alike: the same car whatever the differential.
+    assert driven["open"] == pytest.approx(driven["independent"], rel=0.03)
+    assert driven["locked"] == pytest.approx(driven["independent"], rel=0.03)
+    assert driven["independent"] > 1.0
+
+
+def test_an_open_differential_spins_the_lifted_wheel_and_a_locked_one_keeps_both_turning(flat):
+    open_speeds, open_m = drive(build("open", flat, lifted=True))
+    locked_speeds, locked_m = drive(build("locked", flat, lifted=True))
+    wheel_speeds, wheel_m = drive(build("independent", flat, lifted=True))
+    # Open: the same torque on both front wheels, which the unloaded one spends spinning up.
+    assert open_speeds[0] > 2.0 * open_speeds[1]
+    # Locked: both front wheels at one speed, the grounded one still pulling.
+    assert locked_speeds[0] == pytest.approx(locked_speeds[1], rel=1e-3)
+    assert locked_m > open_m
+    # Wheel motors: the lifted wheel spins free on its own motor; the others pull as before.
+    assert wheel_speeds[0] > wheel_speeds[1] and wheel_m > open_m
