@@ -109,6 +109,10 @@ class VehicleParams(BaseModel):
     wheel_armature: float = Field(default=3e-4, ge=0)  # kg m^2, motor and gearbox inertia at the wheel
     wheel_damping: float = Field(default=2e-4, ge=0)  # N m s/rad, viscous drivetrain losses
     drivetrain: Literal["independent", "open", "locked"] = "independent"  # see the module docstring
+    # A payload rigidly on the chassis, on top of the configuration's mass (none by default)
+    payload_mass: float = Field(default=0.0, ge=0)  # kg
+    payload_height: float = Field(default=0.0, ge=0)  # m, its centre above the chassis centre
+    payload_size: tuple[float, float, float] = (0.20, 0.14, 0.06)  # m, box length, width, height
     rolling_resistance: float = Field(default=0.03, ge=0)  # rolling resistance coefficient (force / load)
     brake_torque: float = Field(default=0.12, ge=0)  # N m per wheel at zero throttle
     brake_band: float = Field(default=0.08, gt=0)  # the brake fades out linearly up to this |throttle|
@@ -140,6 +144,23 @@ class VehicleParams(BaseModel):
     rollover_up_z: float = Field(default=0.3)  # rolled over when the chassis up-axis z falls below this
 
 
+# The platforms, by name: the paper's second fleet's four-wheelers (its tracked platform and the trailer
+# are still to come, issue 35). The default four-wheeler is the first fleet's, a motor per wheel.
+PLATFORMS: dict[str, VehicleParams] = {
+    "four-wheeler": VehicleParams(),
+    "open-diff": VehicleParams(drivetrain="open"),
+    "locked-diff": VehicleParams(drivetrain="locked"),
+    "heavy-payload": VehicleParams(drivetrain="locked", payload_mass=1.5, payload_height=0.10),
+}
+
+
+def platform(name: str) -> VehicleParams:
+    """The physical constants of a named platform (:data:`PLATFORMS`); ValueError naming the known."""
+    if name not in PLATFORMS:
+        raise ValueError(f"unknown platform {name!r}; known: {', '.join(PLATFORMS)}")
+    return PLATFORMS[name]
+
+
 def default_config() -> VehicleParams:
     """The nominal vehicle."""
     return VehicleParams()
@@ -152,12 +173,13 @@ def unsprung_mass(params: VehicleParams) -> float:
 
 def total_mass(vehicle: VehicleConfig, params: VehicleParams) -> float:
     """kg of the whole vehicle: ``mass_scale`` times the nominal total."""
-    return vehicle.mass_scale * (params.chassis_mass + unsprung_mass(params))
+    return vehicle.mass_scale * (params.chassis_mass + unsprung_mass(params)) + params.payload_mass
 
 
 def sprung_mass(vehicle: VehicleConfig, params: VehicleParams) -> float:
-    """kg of the chassis with its payload: the total less the fixed unsprung mass."""
-    mass = total_mass(vehicle, params) - unsprung_mass(params)
+    """kg of the chassis box (the configuration's payload): the total less the fixed unsprung mass and
+    the raised payload (``payload_mass``, a body of its own)."""
+    mass = total_mass(vehicle, params) - unsprung_mass(params) - params.payload_mass
     if mass <= 0:
         raise ValueError(
             f"mass_scale {vehicle.mass_scale} leaves no sprung mass: the unsprung parts alone weigh "
@@ -210,6 +232,18 @@ def _corner(name: str, pos: tuple[float, float, float], params: VehicleParams, v
         <inertial pos="0 0 0" mass="{params.carrier_mass}" diaginertia="2e-5 2e-5 2e-5"/>
         {wheel}
       </body>"""
+
+
+def _payload(p: VehicleParams) -> str:
+    """MJCF of the raised payload, a box geom on the chassis (none without a payload mass)."""
+    if p.payload_mass == 0:
+        return ""
+    length, width, height = p.payload_size
+    return (
+        f'\n      <geom name="payload" type="box" size="{length / 2} {width / 2} {height / 2}" '
+        f'pos="0 0 {p.payload_height}" mass="{p.payload_mass}" contype="0" conaffinity="0" '
+        f'rgba="0.2 0.4 0.8 1"/>'
+    )
 
 
 def drive_actuators(params: VehicleParams) -> list[str]:
@@ -309,7 +343,7 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
       <freejoint name="chassis"/>
       <geom name="chassis" type="box" size="{length / 2} {width / 2} {height / 2}"
             mass="{sprung_mass(vehicle, p)}" contype="0" conaffinity="0" rgba="0.8 0.3 0.1 1"/>
-      {skids}
+      {skids}{_payload(p)}
       {bodies}
     </body>
   </worldbody>

@@ -1,5 +1,5 @@
-"""The drivetrains of sim/vehicle.py (issue 35's first platforms): wheel motors, an open and a locked
-differential, each showing its signature with one wheel lifted off the ground."""
+"""The platforms of sim/vehicle.py (issue 35, first part): wheel motors, an open and a locked
+differential, each showing its signature with one wheel lifted off the ground, and a raised payload."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 from sim.env import VehicleSim
 from sim.terrain import WorldSpec, generate
-from sim.vehicle import VehicleParams, build_mjcf, drive_actuators
+from sim.vehicle import PLATFORMS, VehicleParams, build_mjcf, drive_actuators, platform, total_mass
 from vertiakd.config import VehicleConfig, preset
 
 VEHICLE = VehicleConfig.parse("1.2,0.75,1.1")
@@ -67,3 +67,30 @@ def test_an_open_differential_spins_the_lifted_wheel_and_a_locked_one_keeps_both
     assert locked_m > open_m
     # Wheel motors: the lifted wheel spins free on its own motor; the others pull as before.
     assert wheel_speeds[0] > wheel_speeds[1] and wheel_m > open_m
+
+
+def test_a_raised_payload_rolls_the_vehicle_more_in_a_turn(flat):
+    def turn_roll(height: float) -> float:
+        params = VehicleParams(drivetrain="locked", payload_mass=1.5, payload_height=height)
+        sim = VehicleSim(VEHICLE, flat, preset("quick").patch, params)
+        sim.reset(0.0, 0.0, 0.0)
+        rolls = []
+        for k in range(30):
+            sim.step(np.array([1.0 if k >= 5 else 0.0, 0.5]))  # full left lock after 0.5 s
+            rolls.append(abs(sim.pose()[3]))
+        return float(np.mean(rolls[15:]))  # rad, once the turn is steady
+
+    low, raised = turn_roll(0.0), turn_roll(0.2)
+    assert raised > 1.5 * low > 0  # measured 0.0395 against 0.0197 rad
+    assert total_mass(VEHICLE, platform("heavy-payload")) == pytest.approx(
+        total_mass(VEHICLE, VehicleParams()) + 1.5
+    )
+
+
+def test_platforms_are_named_and_an_unknown_one_is_refused(flat):
+    assert set(PLATFORMS) == {"four-wheeler", "open-diff", "locked-diff", "heavy-payload"}
+    assert platform("four-wheeler") == VehicleParams()
+    for name in PLATFORMS:
+        assert ('name="payload"' in build_mjcf(VEHICLE, flat, platform(name))) == (name == "heavy-payload")
+    with pytest.raises(ValueError, match="unknown platform 'tracked'; known: four-wheeler, open-diff"):
+        platform("tracked")
