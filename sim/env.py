@@ -29,6 +29,7 @@ from sim.vehicle import (
     build_model,
     default_config,
     drive_actuators,
+    ground_wheels,
     rolling_torque,
     wheel_offsets,
 )
@@ -69,9 +70,17 @@ class VehicleSim:
         def ids(kind: mujoco.mjtObj, names: list[str]) -> np.ndarray:
             return np.array([mujoco.mj_name2id(self.model, kind, n) for n in names], dtype=np.intp)
 
-        self._wheel_bodies = ids(mujoco.mjtObj.mjOBJ_BODY, [f"wheel_{n}" for n in WHEELS])
-        self._ground = self.model.body_mocapid[ids(mujoco.mjtObj.mjOBJ_BODY, [f"ground_{n}" for n in WHEELS])]
-        self._tyres = ids(mujoco.mjtObj.mjOBJ_PAIR, [f"tyre_{n}" for n in WHEELS])
+        grounded = ground_wheels(self._params)  # the tractor's wheels, then a trailer's
+        self._wheel_bodies = ids(mujoco.mjtObj.mjOBJ_BODY, [f"wheel_{n}" for n in grounded])
+        self._ground = self.model.body_mocapid[
+            ids(mujoco.mjtObj.mjOBJ_BODY, [f"ground_{n}" for n in grounded])
+        ]
+        self._tyres = ids(mujoco.mjtObj.mjOBJ_PAIR, [f"tyre_{n}" for n in grounded])
+        self._trailer_dofs = self.model.jnt_dofadr[
+            ids(mujoco.mjtObj.mjOBJ_JOINT, [f"wheel_{n}" for n in grounded[len(WHEELS) :]])
+        ]
+        hitch = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, "hitch")
+        self._hitch_qpos = int(self.model.jnt_qposadr[hitch]) if hitch >= 0 else None
         self._drive = ids(mujoco.mjtObj.mjOBJ_ACTUATOR, drive_actuators(self._params))
         self._steer = ids(mujoco.mjtObj.mjOBJ_ACTUATOR, [f"steer_{n}" for n in FRONT])
         susp_joints = ids(mujoco.mjtObj.mjOBJ_JOINT, [f"susp_{n}" for n in WHEELS])
@@ -84,7 +93,7 @@ class VehicleSim:
         self._grid = world.grid_map()
         self._surface = world.wheel_surface(self._params.wheel_radius, self._params.friction_blur_m)
         self._prev_pose: np.ndarray | None = None  # pose at the start of the last control step
-        self._touching = np.zeros(4, dtype=bool)  # which tyres touched their ground in the last step
+        self._touching = np.zeros(len(grounded), dtype=bool)  # tyres on their ground in the last step
         self.physics_steps = 0  # since the last reset (after settling)
         self.contact_changes = (
             0  # physics steps since the last reset at which the set of touching tyres changed
@@ -147,6 +156,7 @@ class VehicleSim:
             forward = self.data.xmat[self._chassis].reshape(3, 3)[:, 0]
             self.data.qvel[:3] += speed * forward
             self.data.qvel[self._wheel_dofs] = speed / p.wheel_radius
+            self.data.qvel[self._trailer_dofs] = speed / p.wheel_radius
             mujoco.mj_forward(self.model, self.data)
         self.data.time = 0.0
         self._prev_pose = None
@@ -189,11 +199,12 @@ class VehicleSim:
 
     def _place_ground(self) -> np.ndarray:
         """Put each wheel's ground plane where a sphere resting at the wheel's (x, y) would touch the
-        terrain (:class:`sim.surface.WheelSurface`), with the surface friction there. Returns (4,) bool:
+        terrain (:class:`sim.surface.WheelSurface`), with the surface friction there (a trailer's wheels
+        too, after the tractor's). Returns (W,) bool:
         which tyres penetrate their plane, i.e. touch in the physics step that follows (a wheel centre
         below its resting height ``Z``)."""
-        centre = self.data.xpos[self._wheel_bodies]  # (4, 3) m
-        surface = self._surface.query(centre[:, :2])  # (4, 4) [Z, dZ/dx, dZ/dy, friction]
+        centre = self.data.xpos[self._wheel_bodies]  # (W, 3) m
+        surface = self._surface.query(centre[:, :2])  # (W, 4) [Z, dZ/dx, dZ/dy, friction]
         self.model.pair_friction[self._tyres, :2] = self._vehicle.tire_friction * surface[:, 3:]
         grad = surface[:, 1:3]
         n_z = 1.0 / np.sqrt(1.0 + grad[:, 0] ** 2 + grad[:, 1] ** 2)  # normal ~ (-dZ/dx, -dZ/dy, 1)
@@ -206,7 +217,7 @@ class VehicleSim:
         self.data.mocap_pos[self._ground] = plane
         # Quaternion turning the plane's z-axis onto n: [1 + n_z, -n_y, n_x, 0] / sqrt(2 (1 + n_z)).
         scale = 1.0 / np.sqrt(2.0 * (1.0 + n_z))
-        quat = np.zeros((4, 4))
+        quat = np.zeros((len(centre), 4))
         quat[:, 0] = (1.0 + n_z) * scale
         quat[:, 1] = grad[:, 1] * n_z * scale
         quat[:, 2] = -grad[:, 0] * n_z * scale
@@ -218,6 +229,14 @@ class VehicleSim:
         """(6,) float64 world pose ``[x, y, z, roll, pitch, yaw]`` of the chassis (m, rad)."""
         rpy = quat_to_rpy(np.asarray(self.data.qpos[3:7], dtype=np.float64))
         return np.concatenate([self.data.qpos[:3], rpy]).astype(np.float64)
+
+    @property
+    def articulation(self) -> float | None:
+        """rad, the trailer's yaw relative to the chassis (positive: it points to the chassis' left);
+        None without a trailer."""
+        if self._hitch_qpos is None:
+            return None
+        return float(quat_to_rpy(np.asarray(self.data.qpos[self._hitch_qpos : self._hitch_qpos + 4]))[2])
 
     def longitudinal_speed(self) -> float:
         """m/s along the chassis forward axis (negative when reversing)."""

@@ -50,6 +50,12 @@ so that sub-millimetre wheel motion does not lift a wheel off for a physics step
 the set of touching tyres change on most physics steps, and every change is a discrete event that
 parts two nearby trajectories).
 
+Trailer (``trailer``, :class:`TrailerParams`). A box on two wheels of the tractor's radius on a rigid
+axle, hanging from a ball joint ``hitch_offset`` behind the chassis centre; its wheels touch the ground
+as the tractor's do (their own planes, after the tractor's in every wheel list) and roll with rolling
+resistance only. The state and the patches stay the tractor's; :attr:`sim.env.VehicleSim.articulation`
+is the hitch angle.
+
 Terrain. The heightfield still carries the belly contacts. MuJoCo rescales a heightfield's own data to
 [0, 1], so the MJCF only declares its grid (``nrow``/``ncol``) and :func:`build_model` writes the
 normalised elevation into ``model.hfield_data``, with the height scale as the heightfield's z size and
@@ -79,8 +85,24 @@ STEER_RANGE_MARGIN = 1.2  # steering hinge range / servo range
 # rear-right.
 WHEELS = ("fl", "fr", "rl", "rr")
 FRONT = ("fl", "fr")
+TRAILER_WHEELS = ("tl", "tr")  # a trailer's left and right wheels, after the tractor's in every list
 AXLES = {"f": ("fl", "fr"), "r": ("rl", "rr")}
 DRIVETRAINS = ("independent", "open", "locked")
+
+
+class TrailerParams(BaseModel):
+    """A two-wheeled trailer on a ball hitch behind the chassis: a rigid axle, no motor, no brake."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    hitch_offset: float = Field(default=0.24, gt=0)  # m, hitch ball behind the chassis centre
+    drawbar: float = Field(default=0.36, gt=0)  # m, hitch to the trailer axle
+    track: float = Field(default=0.26, gt=0)  # m, left to right wheel centres
+    axle_drop: float = Field(default=0.05, ge=0)  # m, axle below the hitch
+    mass: float = Field(default=1.2, gt=0)  # kg, the trailer body (a load on the tractor's hitch too)
+    size: tuple[float, float, float] = (0.30, 0.20, 0.06)  # m, its box: length, width, height
+    wheel_mass: float = Field(default=0.05, gt=0)  # kg each (their radius is the tractor's wheels')
+    hitch_damping: float = Field(default=0.002, ge=0)  # N m s/rad, the ball joint's
 
 
 class VehicleParams(BaseModel):
@@ -113,6 +135,7 @@ class VehicleParams(BaseModel):
     payload_mass: float = Field(default=0.0, ge=0)  # kg
     payload_height: float = Field(default=0.0, ge=0)  # m, its centre above the chassis centre
     payload_size: tuple[float, float, float] = (0.20, 0.14, 0.06)  # m, box length, width, height
+    trailer: TrailerParams | None = None  # towed behind the chassis (none by default)
     rolling_resistance: float = Field(default=0.03, ge=0)  # rolling resistance coefficient (force / load)
     brake_torque: float = Field(default=0.12, ge=0)  # N m per wheel at zero throttle
     brake_band: float = Field(default=0.08, gt=0)  # the brake fades out linearly up to this |throttle|
@@ -144,13 +167,15 @@ class VehicleParams(BaseModel):
     rollover_up_z: float = Field(default=0.3)  # rolled over when the chassis up-axis z falls below this
 
 
-# The platforms, by name: the paper's second fleet's four-wheelers (its tracked platform and the trailer
-# are still to come, issue 35). The default four-wheeler is the first fleet's, a motor per wheel.
+# The platforms, by name: the paper's second fleet's four-wheelers (its tracked platform is still to
+# come, issue 35) and its novel vehicle. The default four-wheeler is the first fleet's, a motor per wheel.
 PLATFORMS: dict[str, VehicleParams] = {
     "four-wheeler": VehicleParams(),
     "open-diff": VehicleParams(drivetrain="open"),
     "locked-diff": VehicleParams(drivetrain="locked"),
     "heavy-payload": VehicleParams(drivetrain="locked", payload_mass=1.5, payload_height=0.10),
+    # The paper's novel vehicle of that experiment: coupled kinodynamics no training platform has.
+    "trailer": VehicleParams(trailer=TrailerParams()),
 }
 
 
@@ -193,6 +218,19 @@ def wheel_offsets(params: VehicleParams) -> np.ndarray:
     return np.array([(fx * params.wheelbase / 2, fy * params.track / 2) for fx in (1, -1) for fy in (1, -1)])
 
 
+def ground_wheels(params: VehicleParams) -> tuple[str, ...]:
+    """Every wheel that touches the ground: the tractor's (:data:`WHEELS`), then a trailer's."""
+    return WHEELS + (TRAILER_WHEELS if params.trailer is not None else ())
+
+
+def trailer_rolling_torque(params: VehicleParams) -> float:
+    """N m of rolling resistance per trailer wheel, at half the trailer's weight (0 without one)."""
+    t = params.trailer
+    if t is None:
+        return 0.0
+    return params.rolling_resistance * (t.mass + 2 * t.wheel_mass) * GRAVITY / 2 * params.wheel_radius
+
+
 def rolling_torque(vehicle: VehicleConfig, params: VehicleParams) -> float:
     """N m of rolling resistance per wheel at the static load (a quarter of the total weight)."""
     return params.rolling_resistance * total_mass(vehicle, params) * GRAVITY / 4 * params.wheel_radius
@@ -231,6 +269,32 @@ def _corner(name: str, pos: tuple[float, float, float], params: VehicleParams, v
                solreflimit="{params.stop_timeconst} 1" solimplimit="{solimp} 0.5 2"/>
         <inertial pos="0 0 0" mass="{params.carrier_mass}" diaginertia="2e-5 2e-5 2e-5"/>
         {wheel}
+      </body>"""
+
+
+def _trailer(p: VehicleParams) -> str:
+    """MJCF of the trailer, a child of the chassis on a ball joint at the hitch (none without one)."""
+    t = p.trailer
+    if t is None:
+        return ""
+    length, width, height = t.size
+    rolling = trailer_rolling_torque(p)
+    wheels = "".join(
+        f"""
+        <body name="wheel_{n}" pos="{-t.drawbar} {side * t.track / 2} {-t.axle_drop}">
+          <joint name="wheel_{n}" type="hinge" axis="0 1 0" damping="{p.wheel_damping}"
+                 frictionloss="{rolling}"/>
+          <geom name="wheel_{n}" type="sphere" size="{p.wheel_radius}" mass="{t.wheel_mass}"
+                contype="0" conaffinity="0" rgba="0.1 0.1 0.1 1"/>
+        </body>"""
+        for n, side in zip(TRAILER_WHEELS, (1, -1), strict=True)
+    )
+    return f"""
+      <body name="trailer" pos="{-t.hitch_offset} 0 0">
+        <joint name="hitch" type="ball" damping="{t.hitch_damping}"/>
+        <geom name="trailer" type="box" size="{length / 2} {width / 2} {height / 2}"
+              pos="{-t.drawbar} 0 {height / 2 - t.axle_drop}" mass="{t.mass}" contype="0" conaffinity="0"
+              rgba="0.3 0.6 0.3 1"/>{wheels}
       </body>"""
 
 
@@ -319,14 +383,14 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
     grounds = "".join(
         f'<body name="ground_{n}" mocap="true"><geom name="ground_{n}" type="plane" size="0 0 1" '
         f'contype="0" conaffinity="0" group="4" rgba="0.5 0.5 0.5 0"/></body>'
-        for n in WHEELS
+        for n in ground_wheels(p)
     )
     mu = vehicle.tire_friction
     solimp = " ".join(f"{v:g}" for v in p.tyre_solimp)
     tyres = "".join(
         f'<pair name="tyre_{n}" geom1="wheel_{n}" geom2="ground_{n}" condim="3" '
         f'friction="{mu} {mu} 0.005 0.0001 0.0001" solref="{p.tyre_timeconst} 1" solimp="{solimp} 0.5 2"/>'
-        for n in WHEELS
+        for n in ground_wheels(p)
     )
     return f"""<mujoco model="vertiakd-four-wheeler">
   <compiler angle="radian" autolimits="true"/>
@@ -344,7 +408,7 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
       <geom name="chassis" type="box" size="{length / 2} {width / 2} {height / 2}"
             mass="{sprung_mass(vehicle, p)}" contype="0" conaffinity="0" rgba="0.8 0.3 0.1 1"/>
       {skids}{_payload(p)}
-      {bodies}
+      {bodies}{_trailer(p)}
     </body>
   </worldbody>
   <contact>

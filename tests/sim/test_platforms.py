@@ -8,7 +8,15 @@ import pytest
 
 from sim.env import VehicleSim
 from sim.terrain import WorldSpec, generate
-from sim.vehicle import PLATFORMS, VehicleParams, build_mjcf, drive_actuators, platform, total_mass
+from sim.vehicle import (
+    PLATFORMS,
+    TrailerParams,
+    VehicleParams,
+    build_mjcf,
+    drive_actuators,
+    platform,
+    total_mass,
+)
 from vertiakd.config import VehicleConfig, preset
 
 VEHICLE = VehicleConfig.parse("1.2,0.75,1.1")
@@ -88,9 +96,27 @@ def test_a_raised_payload_rolls_the_vehicle_more_in_a_turn(flat):
 
 
 def test_platforms_are_named_and_an_unknown_one_is_refused(flat):
-    assert set(PLATFORMS) == {"four-wheeler", "open-diff", "locked-diff", "heavy-payload"}
+    assert set(PLATFORMS) == {"four-wheeler", "open-diff", "locked-diff", "heavy-payload", "trailer"}
     assert platform("four-wheeler") == VehicleParams()
     for name in PLATFORMS:
         assert ('name="payload"' in build_mjcf(VEHICLE, flat, platform(name))) == (name == "heavy-payload")
     with pytest.raises(ValueError, match="unknown platform 'tracked'; known: four-wheeler, open-diff"):
         platform("tracked")
+
+
+def test_a_trailer_articulates_in_a_turn_and_slows_the_tractor(flat):
+    towing = VehicleSim(VEHICLE, flat, preset("quick").patch, platform("trailer"))
+    alone = build("independent", flat)
+    assert alone.articulation is None
+    towing.reset(0.0, 0.0, 0.0)
+    for _ in range(10):
+        towing.step(np.array([0.0, 0.5]))
+    straight = towing.articulation
+    for _ in range(30):
+        towing.step(np.array([1.0, 0.5]))  # 3 s at full left lock
+    # Turning left, the trailer's heading lags the tractor's: it points to the right of it.
+    assert abs(straight) < 0.01 and towing.articulation < -0.2  # measured 2e-4 and -0.46 rad
+    assert not towing.rolled_over
+    # The tractor pulls 1.2 kg more on the same motors: it covers less ground in the same second.
+    assert drive(VehicleSim(VEHICLE, flat, preset("quick").patch, platform("trailer")))[1] < drive(alone)[1]
+    assert platform("trailer").trailer == TrailerParams()
