@@ -11,7 +11,7 @@ import math
 import multiprocessing as mp
 import time
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +21,7 @@ import numpy as np
 
 from sim.env import VehicleSim
 from sim.terrain import World, WorldSpec, generate
-from sim.vehicle import SIMULATOR
+from sim.vehicle import DEFAULT_PLATFORM, SIMULATOR, platform
 from vertiakd.config import (
     CONFIG_FIELDS,
     CONFIG_RANGES,
@@ -61,6 +61,7 @@ class CollectJob:
     minutes: float
     seed: int
     episode_seconds: float
+    platform: str = DEFAULT_PLATFORM  # sim.vehicle.PLATFORMS
 
 
 def job_seed(base_seed: int, vehicle_id: str, world_id: str) -> int:
@@ -153,7 +154,9 @@ def record(
         source="sim",
         simulator=SIMULATOR,
         episode_end=ends,
-        extra={"seed": job.seed, "world_spec": world.spec.model_dump(mode="json")},
+        # Named only when it is not the fleet's four-wheeler, so that those logs stay as they were.
+        extra={"seed": job.seed, "world_spec": world.spec.model_dump(mode="json")}
+        | ({"platform": job.platform} if job.platform != DEFAULT_PLATFORM else {}),
     )
     return transitions_log(meta, rows)
 
@@ -162,7 +165,7 @@ def run_job(job: CollectJob, patch: PatchConfig, out: Path, progress: Any = None
     """Collect one job into ``out/logs`` (worker-process entry point)."""
     start = time.perf_counter()
     world = generate(job.world)
-    sim = VehicleSim(job.vehicle, world, patch)
+    sim = VehicleSim(job.vehicle, world, patch, platform(job.platform))
     report = (
         (lambda n: progress.put((job.vehicle_id, job.world.world_id, n))) if progress is not None else None
     )
@@ -205,8 +208,12 @@ def collect(
     show_progress: bool = True,
     episode_seconds: float | None = None,
     shared_commands: bool = False,
+    platforms: Mapping[str, str] | None = None,
 ) -> DatasetManifest:
     """Collect every vehicle on every world in parallel processes and write a dataset to ``out``.
+
+    ``platforms`` maps a vehicle id to its platform (:data:`sim.vehicle.PLATFORMS`; default the
+    four-wheeler); a log names a platform other than the four-wheeler in its ``extra``.
 
     ``minutes`` and ``episode_seconds`` default to the preset's ``collect`` values. With
     ``shared_commands`` every vehicle draws the same start poses and exploration signals on a world, so
@@ -218,9 +225,13 @@ def collect(
     ids = [v for v, _ in vehicles]
     if len(set(ids)) != len(ids):
         raise ValueError(f"vehicle ids must be unique, got {ids}")
+    platforms = dict(platforms or {})
+    if unknown := set(platforms) - set(ids):
+        raise ValueError(f"platforms given for vehicles not collected: {sorted(unknown)}")
     for vid, config in vehicles:
         try:
             config.require_simulable()
+            platform(platforms.get(vid, DEFAULT_PLATFORM))
         except ValueError as exc:
             raise ValueError(f"vehicle {vid} {config.label()}: {exc}") from None
     root = Path(out)
@@ -232,7 +243,13 @@ def collect(
     episode = cfg.collect.episode_seconds if episode_seconds is None else episode_seconds
     jobs = [
         CollectJob(
-            config, vid, spec, mins, job_seed(seed, "" if shared_commands else vid, spec.world_id), episode
+            config,
+            vid,
+            spec,
+            mins,
+            job_seed(seed, "" if shared_commands else vid, spec.world_id),
+            episode,
+            platforms.get(vid, DEFAULT_PLATFORM),
         )
         for vid, config in vehicles
         for spec in worlds

@@ -169,8 +169,9 @@ class VehicleParams(BaseModel):
 
 # The platforms, by name: the paper's second fleet's four-wheelers (its tracked platform is still to
 # come, issue 35) and its novel vehicle. The default four-wheeler is the first fleet's, a motor per wheel.
+DEFAULT_PLATFORM = "four-wheeler"
 PLATFORMS: dict[str, VehicleParams] = {
-    "four-wheeler": VehicleParams(),
+    DEFAULT_PLATFORM: VehicleParams(),
     "open-diff": VehicleParams(drivetrain="open"),
     "locked-diff": VehicleParams(drivetrain="locked"),
     "heavy-payload": VehicleParams(drivetrain="locked", payload_mass=1.5, payload_height=0.10),

@@ -120,3 +120,46 @@ def test_a_trailer_articulates_in_a_turn_and_slows_the_tractor(flat):
     # The tractor pulls 1.2 kg more on the same motors: it covers less ground in the same second.
     assert drive(VehicleSim(VEHICLE, flat, preset("quick").patch, platform("trailer")))[1] < drive(alone)[1]
     assert platform("trailer").trailer == TrailerParams()
+
+
+def test_one_command_collects_a_fleet_of_platforms(tmp_path):
+    from typer.testing import CliRunner
+
+    from vertiakd.cli import app
+    from vertiakd.dataset import Dataset
+
+    def run(*extra: str):
+        args = ["collect", "--out", str(tmp_path / "fleet"), "--world", "2:low", "--minutes", "0.1"]
+        return CliRunner().invoke(app, [*args, "--workers", "1", *extra], env={"COLUMNS": "250"})
+
+    result = run("--platform", "trailer", "--platform", "four-wheeler")
+    assert result.exit_code == 0, result.output
+    logs = {log.meta.vehicle_id: log for log in Dataset.load(tmp_path / "fleet").logs}
+    assert set(logs) == {"trailer", "four-wheeler"} and all(len(log) == 60 for log in logs.values())
+    # Named in the log when it is not the fleet's four-wheeler (whose logs stay as they were).
+    assert logs["trailer"].meta.extra["platform"] == "trailer"
+    assert "platform" not in logs["four-wheeler"].meta.extra
+    refused = run("--platform", "tracked")
+    assert refused.exit_code == 2 and "unknown platform 'tracked'" in refused.output
+    mismatch = run("--vehicle", "1,1,1", "--vehicle", "1,0.8,1", *("--platform", "trailer") * 3)
+    assert mismatch.exit_code == 2 and "--platform given 3 times for 2 vehicles" in mismatch.output
+
+
+def test_the_same_commands_move_another_platform_otherwise(tmp_path):
+    from sim.collect import collect
+    from vertiakd.dataset import Dataset
+
+    vehicles = [("towing", VEHICLE), ("alone", VEHICLE)]
+    collect(
+        vehicles,
+        [WorldSpec.parse("2:low")],
+        tmp_path,
+        minutes=0.1,
+        workers=1,
+        show_progress=False,
+        shared_commands=True,
+        platforms={"towing": "trailer"},
+    )
+    towing, alone = Dataset.load(tmp_path).logs
+    np.testing.assert_array_equal(towing.u[:10], alone.u[:10])  # the same exploration signal
+    assert not np.allclose(towing.x_next, alone.x_next, atol=1e-3)

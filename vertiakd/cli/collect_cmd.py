@@ -26,6 +26,12 @@ def collect(
     preset_name: str = typer.Option("quick", "--preset", help="quick or paper (patch size, defaults)"),
     seed: int = typer.Option(0, "--seed", help="base seed; the same seeds give identical logs"),
     workers: int = typer.Option(2, "--workers", help="parallel collection processes"),
+    platform: list[str] = typer.Option(
+        [],
+        "--platform",
+        help="the platform of each --vehicle in order, or one for all (sim.vehicle.PLATFORMS); without "
+        "--vehicle, one vehicle per platform, named after it, at the nominal configuration",
+    ),
 ) -> None:
     """Collect a dataset: every vehicle drives every world; one log per pair plus the world maps."""
     from rich.console import Console
@@ -33,6 +39,7 @@ def collect(
 
     from sim.collect import collect as run_collect
     from sim.collect import sample_fleet
+    from sim.study import NOMINAL
     from sim.terrain import WorldSpec
     from vertiakd.config import VehicleConfig, preset
 
@@ -43,12 +50,28 @@ def collect(
             raise ValueError(f"--id given {len(vehicle_id)} times for {len(configs)} --vehicle options")
         ids = list(vehicle_id) or [f"veh-{i}" for i in range(len(configs))]
         pairs = list(zip(ids, configs, strict=True))
-        if fleet or not pairs:
-            n = fleet or cfg.collect.fleet_size
-            pairs += [(f"train-{i}", c) for i, c in enumerate(sample_fleet(n, seed))]
+        platforms: dict[str, str] = {}
+        if platform and not pairs and not fleet:  # a fleet of platforms, one vehicle each
+            pairs = [(name, NOMINAL) for name in platform]
+            platforms = {name: name for name in platform}
+        else:
+            if fleet or not pairs:
+                n = fleet or cfg.collect.fleet_size
+                pairs += [(f"train-{i}", c) for i, c in enumerate(sample_fleet(n, seed))]
+            if platform:
+                if len(platform) not in (1, len(pairs)):
+                    raise ValueError(f"--platform given {len(platform)} times for {len(pairs)} vehicles")
+                platforms = {vid: platform[i % len(platform)] for i, (vid, _) in enumerate(pairs)}
         specs = [WorldSpec.parse(w) for w in (world or cfg.collect.worlds)]
         manifest = run_collect(
-            pairs, specs, out, preset_name=preset_name, minutes=minutes, seed=seed, workers=workers
+            pairs,
+            specs,
+            out,
+            preset_name=preset_name,
+            minutes=minutes,
+            seed=seed,
+            workers=workers,
+            platforms=platforms,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
