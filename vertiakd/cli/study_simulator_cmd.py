@@ -193,3 +193,56 @@ def heterogeneity(
     _write_study(
         console, out, "heterogeneity", doc, lambda path: plot(doc, path), f" and {out / 'report.md'}"
     )
+
+
+def platforms(
+    platform: list[str] = typer.Option(
+        ["four-wheeler", "open-diff", "locked-diff", "heavy-payload", "trailer"],
+        "--platform",
+        help="a platform of sim.vehicle.PLATFORMS; repeat (at least two)",
+    ),
+    world: list[str] = typer.Option(["1:flat", "2:mid"], "--world", help="SEED:DIFFICULTY; repeat"),
+    minutes: float = typer.Option(3.0, "--minutes", help="simulated minutes per platform and world"),
+    episode_seconds: float = typer.Option(20.0, "--episode-seconds", help="longest episode (s)"),
+    lags: int = typer.Option(1, "--lags", min=0, help="previous steps in the models' features"),
+    seed: int = typer.Option(
+        0, "--seed", help="seed of the commands (the same for every platform) and split"
+    ),
+    workers: int = typer.Option(2, "--workers", min=1, help="parallel collection processes"),
+    out: Path = typer.Option(Path("runs/platforms"), "--out", help="folder for platforms.json"),
+) -> None:
+    """Are the platforms different to a 10 Hz model? heterogeneity's ridge models, one per platform at the
+    nominal configuration, every platform driving the same commands: each model's 16-step position error
+    on every platform's held-out episodes over that platform's own model's. Exits 0 either way."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from sim.terrain import WorldSpec
+    from vertiakd.experiments.heterogeneity import platform_study
+
+    console = Console()
+    with _exit_2_on_bad_input(console):
+        doc = platform_study(
+            platform,
+            [WorldSpec.parse(w) for w in world],
+            minutes,
+            seed,
+            lags=lags,
+            episode_seconds=episode_seconds,
+            workers=workers,
+            show_progress=True,
+        )
+    steps = str(doc["horizon"])
+    table = Table(title=f"{steps}-step position error of the model (row) on the data of (column) / its own")
+    table.add_column("model \\ data")
+    for name in doc["platforms"]:
+        table.add_column(name, justify="right")
+    for name, row in zip(doc["platforms"], doc["ratio"][steps], strict=True):
+        table.add_row(name, *(f"{r:.2f}" for r in row))
+    console.print(table)
+    best = ", ".join(f"{k} {v:.2f}" for k, v in doc["own_best"].items())
+    verdict = "[green]every platform's own model is the best on its data[/green]"
+    console.print(
+        f"smallest other model's ratio: {best}; " + (verdict if doc["all_own_best"] else "[red]not all[/red]")
+    )
+    _write_study(console, out, "platforms", doc)

@@ -42,9 +42,10 @@ from typing import Any
 import numpy as np
 
 from sim.collect import collect
+from sim.study import NOMINAL
 from sim.surface import WheelSurface
 from sim.terrain import WorldSpec, generate
-from sim.vehicle import SIMULATOR, VehicleParams, default_config, wheel_offsets
+from sim.vehicle import SIMULATOR, VehicleParams, default_config, platform, wheel_offsets
 from vertiakd.config import CONFIG_FIELDS, DT, VehicleConfig
 from vertiakd.experiments.common import nearest_training_vehicle
 from vertiakd.experiments.history import (
@@ -297,6 +298,71 @@ def heterogeneity_study(
     return doc
 
 
+def platform_study(
+    names: Sequence[str],
+    worlds: Sequence[WorldSpec],
+    minutes: float,
+    seed: int,
+    *,
+    lags: int = 1,
+    episode_seconds: float = 20.0,
+    workers: int = 1,
+    show_progress: bool = False,
+    preset_name: str = "quick",
+) -> dict[str, Any]:
+    """The heterogeneity of physically different platforms (:data:`sim.vehicle.PLATFORMS`, issue 35):
+    one vehicle per platform at the nominal configuration, all driving the same commands, and the same
+    matrices as :func:`heterogeneity_study`. ``own_best[p]``: the smallest ratio of another platform's
+    model on p's data at ``HORIZON`` steps (above 1: p's own model is the best on its data)."""
+    start = time.perf_counter()
+    if len(names) < 2 or len(set(names)) != len(names):
+        raise ValueError(f"name at least two different platforms, got {list(names)}")
+    for name in names:
+        platform(name)
+    roster = [StudyVehicle(name, NOMINAL, "training") for name in names]
+    ids = [w.world_id for w in worlds]
+    logs = collect_logs(
+        roster,
+        worlds,
+        minutes,
+        seed,
+        episode_seconds,
+        workers,
+        show_progress,
+        preset_name,
+        platforms={name: name for name in names},
+    )
+    collected = time.perf_counter()
+    params = default_config()  # every platform rolls on wheels of this radius
+    terrains = [
+        terrain_regressors(generate(w).wheel_surface(params.wheel_radius, params.friction_blur_m), params)
+        for w in worlds
+    ]
+    by_vehicle = [[logs[name, w] for w in ids] for name in names]
+    _, _, error, ratio = _model_errors(list(names), by_vehicle, terrains, lags, seed)
+    steps = STEPS[1]
+    others = ratio[steps] + np.diag(np.full(len(names), np.inf))  # a platform's own model left out
+    own_best = {name: round(float(others[:, j].min()), 4) for j, name in enumerate(names)}
+    now = time.perf_counter()
+    return {
+        "simulator": SIMULATOR,
+        "platforms": list(names),
+        "configuration": NOMINAL.label(),
+        "worlds": ids,
+        "minutes": minutes,
+        "episode_seconds": episode_seconds,
+        "seed": seed,
+        "lags": lags,
+        "horizon": HORIZON,
+        "error_m": {k: _listed(e, 6) for k, e in error.items()},
+        "ratio": {k: _listed(r, 4) for k, r in ratio.items()},
+        "separation": {k: _listed(v, 5) for k, v in _separations(by_vehicle).items()},
+        "own_best": own_best,
+        "all_own_best": all(v > 1.0 for v in own_best.values()),
+        "wall_s": {"collect": round(collected - start, 1), "total": round(now - start, 1)},
+    }
+
+
 def collect_logs(
     roster: Sequence[StudyVehicle],
     worlds: Sequence[WorldSpec],
@@ -306,9 +372,10 @@ def collect_logs(
     workers: int = 1,
     show_progress: bool = False,
     preset_name: str = "quick",
+    platforms: dict[str, str] | None = None,
 ) -> dict[tuple[str, str], Log]:
     """Every vehicle's log in every world by (vehicle_id, world_id), all driven with the same commands
-    (through a temporary dataset)."""
+    (through a temporary dataset); ``platforms``: a vehicle id's platform, when not the four-wheeler."""
     with tempfile.TemporaryDirectory(prefix="heterogeneity-") as tmp:
         manifest = collect(
             [(v.vehicle_id, v.config) for v in roster],
@@ -321,8 +388,45 @@ def collect_logs(
             show_progress=show_progress,
             episode_seconds=episode_seconds,
             shared_commands=True,
+            platforms=platforms,
         )
         return {(e.vehicle_id, e.world_id): read_log(Path(tmp) / e.file) for e in manifest.logs}
+
+
+def _model_errors(
+    ids: Sequence[str],
+    logs: Sequence[Sequence[Log]],
+    terrains: Sequence[PoseRegressors],
+    lags: int,
+    seed: int,
+) -> tuple[
+    dict[str, tuple[_Half, _Half]], list[list[dict[str, Any]]], dict[str, np.ndarray], dict[str, np.ndarray]
+]:
+    """Each vehicle's (fitting, scoring) halves, every model's scores on every vehicle's scoring half
+    (``[model][data]``), and from them the error E and ratio R matrices per step count (module docstring)."""
+    # Every vehicle splits the ids of the longest episode list in each world: episode k is the k-th draw
+    # of start pose and signal for every vehicle (:func:`sim.collect.record`) whatever its length, unless
+    # an earlier one was dropped for rolling over at once.
+    episodes = [
+        np.arange(max(len(by_world[w].meta.episode_end) for by_world in logs)) for w in range(len(logs[0]))
+    ]
+    halves = {
+        vid: _halves(by_world, episodes, terrains, lags, seed)
+        for vid, by_world in zip(ids, logs, strict=True)
+    }
+    for vid, (fit, score) in halves.items():
+        windows = sum(len(s) for _, s, _ in score.windows)
+        n_features = polynomial(fit.F[:1], DEGREE).shape[1]
+        if len(fit.F) <= n_features or not windows:
+            raise ValueError(
+                f"{vid}: {len(fit.F)} fitting transitions for {n_features} regressors and {windows} "
+                f"scoring windows of {HORIZON} steps; collect more minutes or shorter episodes"
+            )
+    models = {vid: fit_ridge(fit.F, fit.y, degree=DEGREE, clip=True) for vid, (fit, _) in halves.items()}
+    scores = [[_errors(models[i], halves[j][1], lags) for j in ids] for i in ids]
+    error = {k: np.array([[s[k] for s in row] for row in scores]) for k in STEPS}
+    ratio = {k: e / np.diag(e)[None, :] for k, e in error.items()}
+    return halves, scores, error, ratio
 
 
 def cross_errors(
@@ -335,28 +439,7 @@ def cross_errors(
     """The study's matrices and targets for the vehicles of ``roster`` from their logs (``logs[v]``: one
     per world, the same worlds in the same order for every vehicle, driven with the same commands;
     ``terrains``: each world's :func:`terrain_regressors`)."""
-    # Every vehicle splits the ids of the longest episode list in each world: episode k is the k-th draw
-    # of start pose and signal for every vehicle (:func:`sim.collect.record`) whatever its length, unless
-    # an earlier one was dropped for rolling over at once.
-    episodes = [
-        np.arange(max(len(by_world[w].meta.episode_end) for by_world in logs)) for w in range(len(logs[0]))
-    ]
-    halves = {
-        v.vehicle_id: _halves(by_world, episodes, terrains, lags, seed)
-        for v, by_world in zip(roster, logs, strict=True)
-    }
-    for vid, (fit, score) in halves.items():
-        windows = sum(len(s) for _, s, _ in score.windows)
-        n_features = polynomial(fit.F[:1], DEGREE).shape[1]
-        if len(fit.F) <= n_features or not windows:
-            raise ValueError(
-                f"{vid}: {len(fit.F)} fitting transitions for {n_features} regressors and {windows} "
-                f"scoring windows of {HORIZON} steps; collect more minutes or shorter episodes"
-            )
-    models = {vid: fit_ridge(fit.F, fit.y, degree=DEGREE, clip=True) for vid, (fit, _) in halves.items()}
-    scores = [[_errors(models[i.vehicle_id], halves[j.vehicle_id][1], lags) for j in roster] for i in roster]
-    error = {k: np.array([[s[k] for s in row] for row in scores]) for k in STEPS}
-    ratio = {k: e / np.diag(e)[None, :] for k, e in error.items()}
+    halves, scores, error, ratio = _model_errors([v.vehicle_id for v in roster], logs, terrains, lags, seed)
     index = {v.vehicle_id: n for n, v in enumerate(roster)}
     apart = _separations(logs)
     return {
