@@ -110,6 +110,7 @@ class DescriptorMatch:
     swd: np.ndarray  # (K,)
     weights: np.ndarray  # (K,), sum 1
     retained: np.ndarray  # (R,) descriptor indices, best first
+    coords: np.ndarray  # (n, p) the set's PCA coordinates, what the distances were measured on
 
 
 @dataclass(frozen=True)
@@ -349,9 +350,10 @@ class Descriptors:
     def match(self, z: np.ndarray, conditional: bool) -> DescriptorMatch:
         """Paper, Sec. III-C for a new set: embeddings z (n, d) (z^c if ``conditional`` else z^u) ->
         SWD to each descriptor, weights, and the retained set."""
-        swd = self.swd_to_descriptors(self.project(z), conditional)
+        coords = self.project(z)
+        swd = self.swd_to_descriptors(coords, conditional)
         weights = swd_weights(swd)
-        return DescriptorMatch(conditional, swd, weights, retain_top(weights, self.retain_weight))
+        return DescriptorMatch(conditional, swd, weights, retain_top(weights, self.retain_weight), coords)
 
     def ood_reference(self, n: int, conditional: bool) -> np.ndarray:
         """(R,) nearest-descriptor SWDs of ``ood_repeats`` held-out fleet subsets of ``n`` windows (a run

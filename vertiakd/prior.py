@@ -56,13 +56,14 @@ class PriorResult:
     out_of_distribution: bool
     warnings: list[str] = field(default_factory=list)
     embeddings: np.ndarray | None = None  # (windows, d) the mobility embeddings, for plots
+    coords: np.ndarray | None = None  # (windows, p) their coordinates in the library's PCA space
 
     @property
     def retained(self) -> list[int]:
         return [d.descriptor for d in self.descriptors if d.retained]
 
     def record(self) -> dict[str, Any]:
-        """JSON-able: everything but the embeddings."""
+        """JSON-able: everything but the embeddings and their coordinates."""
         return {
             "conditional": self.conditional,
             "windows": self.windows,
@@ -224,4 +225,5 @@ class PriorEngine:
             out_of_distribution=bool(ood.out_of_distribution),
             warnings=warnings,
             embeddings=z,
+            coords=match.coords,
         )

@@ -137,11 +137,16 @@ def _ros2_name(name: str) -> str:
     return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
 
 
-def _stamp_s(msg: Any, recorded_ns: int) -> float:
+def _header(msg: Any) -> Any:
+    """A message's std_msgs/Header, or None (ROS 1 grid maps keep theirs in ``info``)."""
     header = getattr(msg, "header", None)
     if header is None and hasattr(msg, "info"):
-        header = getattr(msg.info, "header", None)  # ROS 1 grid maps keep theirs in info
-    stamp = getattr(header, "stamp", None)
+        header = getattr(msg.info, "header", None)
+    return header
+
+
+def _stamp_s(msg: Any, recorded_ns: int) -> float:
+    stamp = getattr(_header(msg), "stamp", None)
     if stamp is not None:
         sec = getattr(stamp, "sec", getattr(stamp, "secs", 0))
         nsec = getattr(stamp, "nanosec", getattr(stamp, "nsecs", 0))
@@ -151,10 +156,7 @@ def _stamp_s(msg: Any, recorded_ns: int) -> float:
 
 
 def _frame(msg: Any) -> str:
-    header = getattr(msg, "header", None)
-    if header is None and hasattr(msg, "info"):
-        header = getattr(msg.info, "header", None)
-    return str(getattr(header, "frame_id", "") or "")
+    return str(getattr(_header(msg), "frame_id", "") or "")
 
 
 def _read(path: Path, wanted: set[str]) -> tuple[dict[str, list[tuple[int, str, Any]]], dict[str, str]]:

@@ -8,6 +8,7 @@ Content-Security-Policy (own scripts and styles only, no inline code, no framing
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -51,24 +52,24 @@ def _page(request: Request, template: str, title: str, page: str, item: str | No
     return response
 
 
-@router.get("")
-def fleet(request: Request) -> Response:
-    return _page(request, "fleet.html", "Fleet", "fleet")
+# The pages that need no id: path -> (page, title); each renders ``<page>.html``.
+LIST_PAGES = {
+    "": ("fleet", "Fleet"),
+    "/descriptors": ("descriptors", "Descriptors"),
+    "/priors": ("priors", "Prior requests"),
+    "/libraries": ("libraries", "Libraries"),
+}
 
 
-@router.get("/descriptors")
-def descriptors(request: Request) -> Response:
-    return _page(request, "descriptors.html", "Descriptors", "descriptors")
+def _list_page(page: str, title: str) -> Callable[[Request], Response]:
+    def render(request: Request) -> Response:
+        return _page(request, f"{page}.html", title, page)
+
+    return render
 
 
-@router.get("/priors")
-def priors(request: Request) -> Response:
-    return _page(request, "priors.html", "Prior requests", "priors")
-
-
-@router.get("/libraries")
-def libraries(request: Request) -> Response:
-    return _page(request, "libraries.html", "Libraries", "libraries")
+for _path, (_name, _title) in LIST_PAGES.items():
+    router.add_api_route(_path, _list_page(_name, _title), methods=["GET"], name=f"console_{_name}")
 
 
 @router.get("/vehicles/{vehicle_id}")

@@ -176,8 +176,8 @@ def request_prior(
     if not outcome.commit():  # the timeout answered meanwhile: a prior its client never got is not kept
         raise _timed_out()
     ranked, descriptors = result.descriptors, loaded.engine.models.descriptors
-    z = result.embeddings
-    latent = None if z is None else descriptors.plane(descriptors.project(z), MAX_LATENT_POINTS).tolist()
+    coords = result.coords
+    latent = None if coords is None else descriptors.plane(coords, MAX_LATENT_POINTS).tolist()
     record = registry.record_prior(
         NewPrior(
             library_version=loaded.version,

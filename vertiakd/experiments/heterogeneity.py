@@ -101,6 +101,16 @@ def terrain_regressors(surface: WheelSurface, params: VehicleParams | None = Non
     return regressors
 
 
+def world_terrains(worlds: Sequence[WorldSpec]) -> list[PoseRegressors]:
+    """:func:`terrain_regressors` of each world, read as the nominal vehicle's wheels (every platform
+    rolls on wheels of its radius) read the terrain."""
+    params = default_config()
+    return [
+        terrain_regressors(generate(w).wheel_surface(params.wheel_radius, params.friction_blur_m), params)
+        for w in worlds
+    ]
+
+
 @dataclass(frozen=True)
 class StudyVehicle:
     vehicle_id: str  # names its logs
@@ -264,7 +274,6 @@ def heterogeneity_study(
         )
     logs = collect_logs(roster, worlds, minutes, seed, episode_seconds, workers, show_progress, preset_name)
     collected = time.perf_counter()
-    params = default_config()
     doc: dict[str, Any] = {
         "simulator": SIMULATOR,
         "vehicles": [
@@ -278,12 +287,7 @@ def heterogeneity_study(
         **cross_errors(
             roster,
             [[logs[v.vehicle_id, w] for w in ids] for v in roster],
-            [
-                terrain_regressors(
-                    generate(w).wheel_surface(params.wheel_radius, params.friction_blur_m), params
-                )
-                for w in worlds
-            ],
+            world_terrains(worlds),
             lags,
             seed,
         ),
@@ -333,13 +337,8 @@ def platform_study(
         platforms={name: name for name in names},
     )
     collected = time.perf_counter()
-    params = default_config()  # every platform rolls on wheels of this radius
-    terrains = [
-        terrain_regressors(generate(w).wheel_surface(params.wheel_radius, params.friction_blur_m), params)
-        for w in worlds
-    ]
     by_vehicle = [[logs[name, w] for w in ids] for name in names]
-    _, _, error, ratio = _model_errors(list(names), by_vehicle, terrains, lags, seed)
+    _, _, error, ratio = _model_errors(list(names), by_vehicle, world_terrains(worlds), lags, seed)
     steps = STEPS[1]
     others = ratio[steps] + np.diag(np.full(len(names), np.inf))  # a platform's own model left out
     own_best = {name: round(float(others[:, j].min()), 4) for j, name in enumerate(names)}

@@ -192,11 +192,7 @@ def score_vehicle(
                 progress.advance(eval_task)
 
     paths = _paths(candidates, windows.select(slice(0, settings.path_windows)), terrain_fn, split, priors)
-    latent = {
-        key.replace("/", "_"): models.descriptors.project(res.embeddings)
-        for key, res in priors.items()
-        if res.embeddings is not None
-    }
+    latent = {key.replace("/", "_"): res.coords for key, res in priors.items() if res.coords is not None}
 
     record = {
         "vehicle_id": vehicle_id,
