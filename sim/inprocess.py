@@ -22,6 +22,7 @@ from rich.console import Console
 from sim.env import VehicleSim
 from sim.node import VehicleNode
 from sim.terrain import World
+from sim.vehicle import VehicleParams
 from vertiakd.config import DT, PatchConfig, VehicleConfig
 from vertiakd.wire import WATCHDOG_S, CommandMsg, LocalMapMsg, ResetReply, StateMsg
 
@@ -53,10 +54,11 @@ class InProcessLink:
         patch: PatchConfig,
         start: tuple[float, float, float] = (0.0, 0.0, 0.0),
         console: Console | None = None,
+        params: VehicleParams | None = None,
     ) -> InProcessLink:
-        """A fresh simulated vehicle of configuration ``vehicle`` at ``start`` (x m, y m, yaw rad) on
-        ``world``, also the pose of resets without one."""
-        sim = VehicleSim(vehicle, world, patch)
+        """A fresh simulated vehicle of configuration ``vehicle`` (on the platform ``params``, default the
+        four-wheeler) at ``start`` (x m, y m, yaw rad) on ``world``, also the pose of resets without one."""
+        sim = VehicleSim(vehicle, world, patch, params)
         sim.reset(*start)
         return cls(VehicleNode(sim, vehicle_id, patch, start, console))
 

@@ -133,6 +133,20 @@ class Dataset:
             logs.append(read_log(base / entry.file, mmap=mmap))
         return cls(base, manifest, logs, maps)
 
+    def platforms(self) -> dict[str, str]:
+        """vehicle id -> the platform its logs name (``meta.extra["platform"]``, written by the simulator
+        for any platform but the fleet's four-wheeler); vehicles whose logs name none are left out.
+        DatasetError when one vehicle's logs name two platforms."""
+        found: dict[str, str] = {}
+        for log in self.logs:
+            name = log.meta.extra.get("platform")
+            if name is None:
+                continue
+            vid = str(log.meta.vehicle_id)
+            if found.setdefault(vid, str(name)) != name:
+                raise DatasetError(f"vehicle {vid!r}: its logs name platforms {found[vid]!r} and {name!r}")
+        return found
+
     def vehicle(self, vehicle_id: str) -> VehicleConfig:
         for v in self.manifest.vehicles:
             if v.vehicle_id == vehicle_id:

@@ -530,6 +530,8 @@ def train(
         **({"precision": precision} if precision != "fp32" else {}),  # fp32 provenance as before
         "simulator": dataset.manifest.simulator,
         "vehicles": {v.vehicle_id: v.config.label() for v in dataset.manifest.vehicles},
+        # The platform of each vehicle whose logs name one (issue 35): a fleet of four-wheelers names none.
+        **({"platforms": platforms} if (platforms := dataset.platforms()) else {}),
         "worlds": [w.world_id for w in dataset.manifest.worlds],
         **({"stages_from": {stage: reuse.version for stage in REUSABLE_STAGES}} if reuse else {}),
         **(extra_provenance or {}),

@@ -67,6 +67,30 @@ def test_unknown_parts_and_settings_are_refused(tiny_library, tmp_path):
         SuiteSettings((NOVEL,), PREDICTION, NavigationSettings(), few_shot_vehicles=2)
 
 
+def test_table4_runs_on_the_platform_library_with_the_trailer_and_titles_its_section(tiny_library, tmp_path):
+    data, bundle = tiny_library
+    with pytest.raises(ValueError, match="table4, table5 need a library trained on a fleet of platforms"):
+        run_suite(bundle, data, tmp_path, SETTINGS, ("table4", "table5"))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        # The tiny library stands in for a platform library: what is checked is the wiring.
+        doc = run_suite(bundle, data, tmp_path, SETTINGS, ("table4",), platform_bundle=bundle)
+    finally:
+        torch.set_num_threads(threads)
+    assert list(doc["parts"]) == ["table4"]
+    assert doc["platform_bundle"]["dir"] == str(bundle)
+    (vehicle,) = json.loads((tmp_path / "table4" / "results.json").read_text())["vehicles"]
+    assert (vehicle["platform"], vehicle["configuration"], list(vehicle["acceptance"])) == (
+        "trailer",
+        None,
+        ["u"],
+    )
+    report = (tmp_path / "report.md").read_text()
+    assert "## Prediction on a novel platform without a configuration (paper Table IV" in report
+    assert "Platform `trailer`" in report and "Tables IV and V: platform library" in report
+
+
 def test_software_names_the_packages_behind_the_numbers():
     found = software()
     assert {"python", "torch", "numpy", "scipy", "mujoco"} <= found.keys()

@@ -4,20 +4,43 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from vertiakd.cli import DEVICE, MPPI_WORKERS, app, device_arg, use_cores
 
+if TYPE_CHECKING:
+    from vertiakd.experiments.common import NovelVehicle
+
 eval_app = typer.Typer(help="Evaluate a trained library (the paper's experiments).", no_args_is_help=True)
 app.add_typer(eval_app, name="eval")
+
+
+def novel_vehicles(configs: list[str], platforms: list[str]) -> list[NovelVehicle]:
+    """The vehicles of ``--novel``/``--vehicle`` (the fleet's four-wheeler at each configuration), then
+    each ``--novel-platform`` without a configuration; at least one in all."""
+    from vertiakd.config import VehicleConfig
+    from vertiakd.experiments.common import NovelVehicle
+
+    if not configs and not platforms:
+        raise ValueError("name a novel vehicle: a configuration or --novel-platform")
+    return [NovelVehicle(VehicleConfig.parse(v)) for v in configs] + [
+        NovelVehicle.of_platform(name) for name in platforms
+    ]
 
 
 @eval_app.command("prediction")
 def prediction(
     bundle: Path = typer.Option(..., "--bundle", help="bundle directory (vertiakd train's OUT/bundle)"),
     novel: list[str] = typer.Option(
-        ..., "--novel", help="novel vehicle mass_scale,tire_friction,spring_scale; repeat for several"
+        [], "--novel", help="novel vehicle mass_scale,tire_friction,spring_scale; repeat for several"
+    ),
+    novel_platform: list[str] = typer.Option(
+        [],
+        "--novel-platform",
+        help="a platform of sim.vehicle.PLATFORMS (e.g. trailer) as a novel vehicle, its configuration "
+        "absent (scored without one); repeatable, after the --novel vehicles",
     ),
     world: list[str] = typer.Option(
         [],
@@ -63,18 +86,18 @@ def prediction(
     out: Path = typer.Option(..., "--out", help="folder for report.md, results.json, PNGs and the data"),
 ) -> None:
     """Table I: 64-step prediction error of VertiAKD, each retained descriptor and From Scratch on novel
-    vehicles, with and without their configuration."""
+    vehicles, with and without their configuration (Table IV: a platform without one)."""
     from rich.console import Console
 
     from sim.terrain import WorldSpec
     from vertiakd.bundle import Bundle
-    from vertiakd.config import VehicleConfig, preset
+    from vertiakd.config import preset
     from vertiakd.experiments.prediction import PredictionSettings, run_prediction
 
     use_cores(threads)
     console = Console()
     try:
-        configs = [VehicleConfig.parse(v) for v in novel]
+        configs = novel_vehicles(novel, novel_platform)
         specs = [WorldSpec.parse(w) for w in world]
         # Experiment sizes come from this code's preset of the bundle's name; model sizes from the bundle.
         cfg = preset(Bundle.open(bundle).manifest.preset)
@@ -110,7 +133,13 @@ def prediction(
 def navigation(
     bundle: Path = typer.Option(..., "--bundle", help="bundle directory (vertiakd train's OUT/bundle)"),
     vehicle: list[str] = typer.Option(
-        ..., "--vehicle", help="vehicle mass_scale,tire_friction,spring_scale; repeat for several"
+        [], "--vehicle", help="vehicle mass_scale,tire_friction,spring_scale; repeat for several"
+    ),
+    novel_platform: list[str] = typer.Option(
+        [],
+        "--novel-platform",
+        help="a platform of sim.vehicle.PLATFORMS (e.g. trailer) as a vehicle, its configuration absent "
+        "(the unconditional prior); repeatable, after the --vehicle ones",
     ),
     world: str | None = typer.Option(
         None, "--world", help="seen world SEED:DIFFICULTY (default: the bundle's first training world)"
@@ -160,7 +189,6 @@ def navigation(
     from rich.console import Console
 
     from sim.terrain import WorldSpec
-    from vertiakd.config import VehicleConfig
     from vertiakd.experiments.navigation import ROLES, NavigationSettings, run_navigation
 
     use_cores(threads)
@@ -168,7 +196,7 @@ def navigation(
 
     option = "--vehicle"  # the option being parsed, named in its error
     try:
-        configs = [VehicleConfig.parse(v) for v in vehicle]
+        configs = novel_vehicles(vehicle, novel_platform)
         option = "--world"
         seen = WorldSpec.parse(world) if world is not None else None
         option = "--unseen-world"
@@ -309,7 +337,22 @@ def all_tables(
         help="novel vehicles for Table I; Tables II and III take the first ones (default: the paper's three, "
         "1.2,0.65,1.0 and 2.4,0.95,0.5)",
     ),
-    part: list[str] = typer.Option([], "--part", help="table1, table2 or table3; repeat (default: all)"),
+    part: list[str] = typer.Option(
+        [],
+        "--part",
+        help="table1 ... table5; repeat (default: all, Tables IV and V when there is a platform library)",
+    ),
+    platform_bundle: Path | None = typer.Option(
+        None,
+        "--platform-bundle",
+        help="the library trained on a fleet of platforms, for Tables IV and V (default: "
+        "bundles/PRESET-platforms when it exists)",
+    ),
+    novel_platform: list[str] = typer.Option(
+        ["trailer"],
+        "--novel-platform",
+        help="Tables IV and V's novel vehicle, a platform of sim.vehicle.PLATFORMS; repeatable",
+    ),
     seeds: int = typer.Option(3, "--seeds", min=1, help="Table II's fleet fits per baseline"),
     trials: int = typer.Option(5, "--trials", min=1, help="Table III's trials per vehicle, world and mode"),
     seed: int = typer.Option(0, "--seed", help="seed of every part"),
@@ -329,20 +372,27 @@ def all_tables(
     ),
     out: Path = typer.Option(..., "--out", help="folder of the parts and the combined report.md"),
 ) -> None:
-    """Tables I, II and III in one run; a part finished earlier on the same bundle and settings is kept."""
+    """Tables I to V in one run; a part finished earlier on the same bundle and settings is kept. Tables
+    IV and V run on the platform library with a novel platform, its configuration absent."""
     from rich.console import Console
 
     from vertiakd.bundle import Bundle
     from vertiakd.cli.train_cmd import ensure_fleet_data
     from vertiakd.config import VehicleConfig, preset
+    from vertiakd.experiments.common import NovelVehicle
     from vertiakd.experiments.navigation import NavigationSettings
     from vertiakd.experiments.prediction import PredictionSettings
-    from vertiakd.experiments.suite import PARTS, SuiteSettings, run_suite
+    from vertiakd.experiments.suite import PARTS, PLATFORM_PARTS, SuiteSettings, run_suite
 
     use_cores(threads)
     console = Console()
     bundle = bundle or Path("bundles") / preset_name
     data = data or Path("runs") / preset_name / "data"
+    if platform_bundle is None and (Path("bundles") / f"{preset_name}-platforms").is_dir():
+        platform_bundle = Path("bundles") / f"{preset_name}-platforms"
+    parts = tuple(part) or tuple(p for p in PARTS if platform_bundle is not None or p not in PLATFORM_PARTS)
+    if platform_bundle is None and not part:
+        console.print("Tables IV and V skipped: no platform library (--platform-bundle)")
     try:
         library = Bundle.open(bundle)
         if library.manifest.preset != preset_name:
@@ -361,9 +411,23 @@ def all_tables(
             few_shot_seeds=seeds,
             few_shot_vehicles=min(2, len(novel)),
             navigation_vehicles=min(3, len(novel)),
+            platform_novel=tuple(NovelVehicle.of_platform(name) for name in novel_platform),
         )
+        if platform_bundle is not None and any(p in PLATFORM_PARTS for p in parts):
+            platforms = Bundle.open(platform_bundle)
+            if platforms.manifest.preset != preset_name:
+                raise ValueError(
+                    f"{platform_bundle} is a {platforms.manifest.preset} library, not {preset_name}"
+                )
         doc = run_suite(
-            bundle, data, out, settings, tuple(part) or PARTS, console, recollected_fleet=recollected_fleet
+            bundle,
+            data,
+            out,
+            settings,
+            parts,
+            console,
+            recollected_fleet=recollected_fleet,
+            platform_bundle=platform_bundle,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from sim.study import NOMINAL
+from sim.vehicle import DEFAULT_PLATFORM, platform
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.experiments.statistics import paired_difference as paired_difference
@@ -23,6 +25,55 @@ from vertiakd.function_encoder import TerrainConditionedBasis, combine, incremen
 from vertiakd.logs import Log
 
 MODES = {"c": "config given", "u": "no config"}
+
+
+@dataclass(frozen=True)
+class NovelVehicle:
+    """A vehicle an experiment evaluates: what the simulator builds (``config`` on ``platform``,
+    :data:`sim.vehicle.PLATFORMS`) and whether the experiment may tell the library its configuration.
+    A named platform has no configuration of the paper's kind (issue 35): it is driven at the nominal
+    configuration, which no prior ever sees, so only the unconditional path ("u") is scored."""
+
+    config: VehicleConfig
+    platform: str = DEFAULT_PLATFORM
+    config_known: bool = True
+
+    def __post_init__(self) -> None:
+        platform(self.platform)  # names the known platforms when this one is not
+
+    @classmethod
+    def of_platform(cls, name: str) -> NovelVehicle:
+        """The platform ``name`` at the nominal configuration, its configuration absent."""
+        return cls(NOMINAL, name, config_known=False)
+
+    @property
+    def modes(self) -> tuple[str, ...]:
+        """The prior modes (:data:`MODES` keys) scored for this vehicle."""
+        return tuple(MODES) if self.config_known else ("u",)
+
+    @property
+    def given_config(self) -> VehicleConfig | None:
+        """The configuration a conditional prior may use, or None when the experiment withholds it."""
+        return self.config if self.config_known else None
+
+    def label(self) -> str:
+        if not self.config_known:
+            return self.platform
+        suffix = "" if self.platform == DEFAULT_PLATFORM else f" {self.platform}"
+        return self.config.label() + suffix
+
+    def describe(self) -> dict[str, Any]:
+        """What a results document records: the platform, and the configuration or that it is absent."""
+        return {
+            "platform": self.platform,
+            "configuration": self.config.label() if self.config_known else None,
+            "simulated_configuration": self.config.label(),
+        }
+
+
+def novel_vehicle(vehicle: VehicleConfig | NovelVehicle) -> NovelVehicle:
+    """A bare configuration is the fleet's four-wheeler with its configuration known."""
+    return vehicle if isinstance(vehicle, NovelVehicle) else NovelVehicle(vehicle)
 
 
 def training_vehicles(bundle: Bundle) -> dict[str, VehicleConfig]:

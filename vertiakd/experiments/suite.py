@@ -5,7 +5,10 @@ and skipped when a finished run of the same bundle and settings is already there
 * ``table2``: :func:`vertiakd.experiments.few_shot.run_few_shot` on the first ``few_shot_vehicles`` of
   them, on Table I's collected data, so its windows are Table I's;
 * ``table3``: :func:`vertiakd.experiments.navigation.run_navigation` on the first
-  ``navigation_vehicles``, a seen and an unseen world.
+  ``navigation_vehicles``, a seen and an unseen world;
+* ``table4`` and ``table5``, the paper's physical experiment in simulation (issue 35): Table I's and
+  Table III's runs on a second library, trained on a fleet of platforms, with a platform none of them is
+  (the trailer) as the novel vehicle, its configuration absent.
 
 ``OUT/report.md`` holds the software, the seeds, each part's wall time and every part's own report;
 ``OUT/results.json`` the same as data, each part's full results staying in its folder."""
@@ -20,19 +23,27 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from rich.console import Console
 
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.experiments.baselines import BASELINES
+from vertiakd.experiments.common import NovelVehicle
 from vertiakd.experiments.few_shot import FewShotSettings, run_few_shot
 from vertiakd.experiments.few_shot.run import BaselineFactory
 from vertiakd.experiments.navigation import NavigationSettings, run_navigation
 from vertiakd.experiments.prediction import PredictionSettings, run_prediction
 
-PARTS = ("table1", "table2", "table3")
+T = TypeVar("T")
+PARTS = ("table1", "table2", "table3", "table4", "table5")
+PLATFORM_PARTS = ("table4", "table5")  # on the platform library
+# Each part's heading in the suite's report (the part's own report heading for the first three).
+TITLES = {
+    "table4": "Prediction on a novel platform without a configuration (paper Table IV, in simulation)",
+    "table5": "Navigation on a novel platform without a configuration (paper Table V, in simulation)",
+}
 SOFTWARE = ("torch", "numpy", "scipy", "mujoco", "pot", "scikit-learn")
 
 
@@ -47,10 +58,14 @@ class SuiteSettings:
     few_shot_trajectories: tuple[int, ...] = (3, 400)
     few_shot_vehicles: int = 2
     navigation_vehicles: int = 3
+    # Tables IV and V's novel vehicles: platforms the platform library never saw, without a configuration.
+    platform_novel: tuple[NovelVehicle, ...] = (NovelVehicle.of_platform("trailer"),)
 
     def __post_init__(self) -> None:
         if not self.novel:
             raise ValueError("suite settings: name at least one novel vehicle")
+        if not self.platform_novel:
+            raise ValueError("suite settings: name at least one novel platform for Tables IV and V")
         for name in ("few_shot_vehicles", "navigation_vehicles"):
             if not 1 <= getattr(self, name) <= len(self.novel):
                 raise ValueError(
@@ -88,17 +103,25 @@ def run_suite(
     console: Console | None = None,
     baselines: Mapping[str, BaselineFactory] = BASELINES,
     recollected_fleet: bool = False,
+    platform_bundle: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run ``parts`` in order into ``out_dir/<part>`` (a finished part of the same key is kept), then write
     ``out_dir/report.md`` and ``out_dir/results.json``. ``data_dir``: the bundle's fleet dataset (or,
     with ``recollected_fleet``, one of its recipe: :func:`vertiakd.experiments.few_shot.run_few_shot`);
-    ``baselines``: Table II's, by name."""
+    ``baselines``: Table II's, by name; ``platform_bundle``: the library trained on a fleet of platforms
+    that Tables IV and V run on (needed only for them)."""
     unknown = [p for p in parts if p not in PARTS]
     if unknown or not parts:
         raise ValueError(f"unknown or no parts {unknown}; the parts are {list(PARTS)}")
+    if platform_bundle is None and (asked := [p for p in parts if p in PLATFORM_PARTS]):
+        raise ValueError(
+            f"{', '.join(asked)} need a library trained on a fleet of platforms: vertiakd collect "
+            "--platform NAME ... then vertiakd train (README, 'The platform experiment')"
+        )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bundle = Bundle.open(bundle_dir)
+    platforms = Bundle.open(platform_bundle) if platform_bundle is not None else None
     p = settings.prediction
     runs: dict[str, Callable[[Path], dict[str, Any]]] = {
         "table1": lambda folder: run_prediction(bundle_dir, settings.novel, folder, p, None, console),
@@ -126,12 +149,19 @@ def run_suite(
             settings.navigation,
             console=console,
         ),
+        "table4": lambda folder: run_prediction(
+            _need(platform_bundle), settings.platform_novel, folder, p, None, console
+        ),
+        "table5": lambda folder: run_navigation(
+            _need(platform_bundle), settings.platform_novel, folder, settings.navigation, console=console
+        ),
     }
     done: dict[str, dict[str, Any]] = {}
     for part in parts:
         folder = out / part
         marker = folder / "suite.json"
-        key = _key(bundle, part, settings, list(baselines))
+        library = _need(platforms) if part in PLATFORM_PARTS else bundle
+        key = _key(library, part, settings, list(baselines))
         if marker.is_file() and json.loads(marker.read_text()).get("key") == key:
             done[part] = json.loads(marker.read_text())
             if console is not None:
@@ -149,6 +179,13 @@ def run_suite(
             "version": bundle.version,
             "preset": bundle.manifest.preset,
             "simulator": bundle.manifest.provenance.get("simulator"),
+        },
+        "platform_bundle": None
+        if platforms is None
+        else {
+            "dir": str(platform_bundle),
+            "version": platforms.version,
+            "platforms": platforms.manifest.provenance.get("platforms", {}),
         },
         "software": software(),
         "settings": asdict(settings),
@@ -178,7 +215,20 @@ def render_suite(doc: dict[str, Any], reports: dict[str, str]) -> str:
         *(f"| {part} | `{d['folder']}/` | {d['wall_s']:.0f} |" for part, d in doc["parts"].items()),
         "",
     ]
-    for text in reports.values():
-        lines += [("#" + line) if line.startswith("#") else line for line in text.splitlines()]
+    if (pb := doc.get("platform_bundle")) is not None:
+        fleet = ", ".join(f"{vid} ({name})" for vid, name in pb["platforms"].items()) or "not recorded"
+        lines += [f"Tables IV and V: platform library `{pb['version'][:12]}`, trained on {fleet}.", ""]
+    for part, text in reports.items():
+        body = text.splitlines()
+        if part in TITLES and body and body[0].startswith("# "):
+            body[0] = f"# {TITLES[part]}"
+        lines += [("#" + line) if line.startswith("#") else line for line in body]
         lines.append("")
     return "\n".join(lines)
+
+
+def _need(value: T | None) -> T:
+    """``value``, which :func:`run_suite` checked is there for the parts that use it."""
+    if value is None:
+        raise ValueError("Tables IV and V need the platform library")
+    return value

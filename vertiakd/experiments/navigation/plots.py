@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from client.costs import ReferencePath
-from vertiakd.config import VehicleConfig
+from vertiakd.experiments.common import NovelVehicle
 from vertiakd.experiments.navigation.settings import ROLES
 from vertiakd.experiments.navigation.study import SERIES
 from vertiakd.experiments.navigation.world import WorldRun
@@ -24,7 +24,7 @@ _COLOURS = {"adapted": "tab:blue", "fixed": "tab:orange"}
 _CAUTIOUS_COLOURS = ("tab:green", "tab:purple", "tab:red", "tab:brown")
 
 
-def plot_paths(run: WorldRun, path: ReferencePath, vehicle_id: str, config: VehicleConfig, out: Path) -> None:
+def plot_paths(run: WorldRun, path: ReferencePath, vehicle_id: str, vehicle: NovelVehicle, out: Path) -> None:
     """The reference path and the executed paths of every mode of one vehicle and world."""
     spare = itertools.cycle(_CAUTIOUS_COLOURS)
     colours = {mode: _COLOURS.get(mode) or next(spare) for mode in run.paths}
@@ -34,11 +34,11 @@ def plot_paths(run: WorldRun, path: ReferencePath, vehicle_id: str, config: Vehi
         for j, (xy, ok) in enumerate(zip(run.paths[mode], run.outcomes[mode], strict=True))
     ]
     record = run.record
-    title = f"{config.label()} ({vehicle_id}) in {record['world_id']} ({record['role']})"
+    title = f"{vehicle.label()} ({vehicle_id}) in {record['world_id']} ({record['role']})"
     plot_executed_paths(path, paths, title, out)
 
 
-def plot_study(runs: Sequence[tuple[str, VehicleConfig, dict[str, WorldRun]]], out: Path) -> None:
+def plot_study(runs: Sequence[tuple[str, NovelVehicle, dict[str, WorldRun]]], out: Path) -> None:
     """Binned one-step position error over run time: fixed prior, RLS alpha and hindsight ridge alpha;
     one panel per vehicle (rows) and world (columns)."""
     fig, axes = plt.subplots(len(runs), len(ROLES), figsize=(5 * len(ROLES), 3.6 * len(runs)), squeeze=False)

@@ -76,6 +76,12 @@ def render_report(results: dict[str, Any]) -> str:
         lines += [f"## {v['label']} ({v['vehicle_id']})", ""]
         if v["out_of_training_range"]:
             lines += ["Outside the training ranges: " + "; ".join(v["out_of_training_range"]), ""]
+        if v.get("configuration", "") is None:
+            lines += [
+                f"Platform `{v['platform']}`, driven at {v['simulated_configuration']}; its configuration is "
+                "absent: the prior is the unconditional one and the client never sees a configuration.",
+                "",
+            ]
         lines += [
             "| | " + " | ".join(spec["label"] for spec in modes.values()) + " |",
             "|---" * (len(modes) + 1) + "|",

@@ -17,6 +17,7 @@ from sim.terrain import World, WorldSpec, generate
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.experiments import write_report
+from vertiakd.experiments.common import NovelVehicle, novel_vehicle
 from vertiakd.experiments.navigation.plots import plot_paths, plot_study
 from vertiakd.experiments.navigation.report import render_report
 from vertiakd.experiments.navigation.settings import (
@@ -63,23 +64,25 @@ def check_fits(world: World, path: ReferencePath, plans: Sequence[TrialPlan]) ->
 
 def run_navigation(
     bundle_dir: str | Path,
-    vehicles: Sequence[VehicleConfig],
+    vehicles: Sequence[VehicleConfig | NovelVehicle],
     out_dir: str | Path,
     settings: NavigationSettings,
     seen: WorldSpec | None = None,
     unseen: WorldSpec | None = None,
     console: Console | None = None,
 ) -> dict[str, Any]:
-    """Table III (and the study) for every vehicle configuration; writes ``report.md``, ``results.json``,
-    one ``paths_<vehicle>_<role>.png`` per vehicle and world, ``study.png`` and the logs to ``out_dir``.
-    Returns the results document."""
+    """Table III (and the study) for every vehicle (a configuration of the fleet's four-wheeler, or a
+    :class:`~vertiakd.experiments.common.NovelVehicle`: Table V's trailer, its prior unconditional);
+    writes ``report.md``, ``results.json``, one ``paths_<vehicle>_<role>.png`` per vehicle and world,
+    ``study.png`` and the logs to ``out_dir``. Returns the results document."""
     if not vehicles:
-        raise ValueError("vehicle: name at least one vehicle configuration")
-    for config in vehicles:
+        raise ValueError("vehicle: name at least one vehicle")
+    novel = [novel_vehicle(v) for v in vehicles]
+    for vehicle in novel:
         try:
-            config.require_simulable()
+            vehicle.config.require_simulable()
         except ValueError as exc:
-            raise ValueError(f"vehicle {config.label()}: the simulator cannot build it: {exc}") from exc
+            raise ValueError(f"vehicle {vehicle.label()}: the simulator cannot build it: {exc}") from exc
     start = time.perf_counter()
     bundle = Bundle.open(bundle_dir)
     simulator = require_this_simulator(bundle)
@@ -96,8 +99,8 @@ def run_navigation(
     out.mkdir(parents=True, exist_ok=True)
 
     jobs = [
-        WorldJob(str(bundle_dir), f"nav-{i}", config, role, spec, settings, out)
-        for i, config in enumerate(vehicles)
+        WorldJob(str(bundle_dir), f"nav-{i}", vehicle, role, spec, settings, out)
+        for i, vehicle in enumerate(novel)
         for role, spec in worlds.items()
     ]
     finished: dict[tuple[str, str], WorldRun] = {}
@@ -109,15 +112,15 @@ def run_navigation(
         for job, run in run_jobs(jobs, settings.processes, progress):
             finished[(job.vehicle_id, job.role)] = run
             progress.advance(task)
-    runs: list[tuple[str, VehicleConfig, dict[str, WorldRun]]] = [
-        (f"nav-{i}", config, {role: finished[(f"nav-{i}", role)] for role in worlds})
-        for i, config in enumerate(vehicles)
+    runs: list[tuple[str, NovelVehicle, dict[str, WorldRun]]] = [
+        (f"nav-{i}", vehicle, {role: finished[(f"nav-{i}", role)] for role in worlds})
+        for i, vehicle in enumerate(novel)
     ]
 
     with_plots = time.perf_counter()
-    for vid, config, by_role in runs:
+    for vid, vehicle, by_role in runs:
         for role, run in by_role.items():
-            plot_paths(run, path, vid, config, out / f"paths_{vid}_{role}.png")
+            plot_paths(run, path, vid, vehicle, out / f"paths_{vid}_{role}.png")
     if settings.study:
         plot_study(runs, out / "study.png")
     results: dict[str, Any] = {
@@ -146,12 +149,13 @@ def run_navigation(
         "vehicles": [
             {
                 "vehicle_id": vid,
-                "config": config.as_array().tolist(),
-                "label": config.label(),
-                "out_of_training_range": config.out_of_range(),
+                "config": vehicle.config.as_array().tolist() if vehicle.config_known else None,
+                "label": vehicle.label(),
+                "out_of_training_range": vehicle.config.out_of_range() if vehicle.config_known else [],
+                **vehicle.describe(),
                 "worlds": {role: run.record for role, run in by_role.items()},
             }
-            for vid, config, by_role in runs
+            for vid, vehicle, by_role in runs
         ],
         "wall_s": {},
     }

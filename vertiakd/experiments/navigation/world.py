@@ -20,8 +20,9 @@ from client.vehicle_client import NavigationResult, Navigator
 from sim.collect import job_seed
 from sim.inprocess import InProcessLink
 from sim.terrain import World, WorldSpec, generate
+from sim.vehicle import platform
 from vertiakd.bundle import Bundle
-from vertiakd.config import VehicleConfig
+from vertiakd.experiments.common import NovelVehicle
 from vertiakd.experiments.navigation.settings import NavigationSettings, TrialPlan, trial_plans
 from vertiakd.experiments.navigation.study import one_step_study
 from vertiakd.experiments.statistics import wilson_interval
@@ -104,7 +105,7 @@ def _trial_record(t: Trial) -> dict[str, Any]:
 def navigate_world(
     engine: PriorEngine,
     vehicle_id: str,
-    config: VehicleConfig,
+    vehicle: NovelVehicle,
     role: str,
     world: World,
     path: ReferencePath,
@@ -124,20 +125,22 @@ def navigate_world(
     seconds: dict[str, float] = {}
     began = time.perf_counter()
     patch = models.preset.patch
-    link = InProcessLink.simulate(config, world, vehicle_id, patch, console=quiet)
+    link = InProcessLink.simulate(
+        vehicle.config, world, vehicle_id, patch, console=quiet, params=platform(vehicle.platform)
+    )
     explored = explore(
         link,
         patch,
         settings.explore_s,
         seed=job_seed(settings.seed, vehicle_id, world_id),
         world_id=world_id,
-        vehicle_config=config,
+        vehicle_config=vehicle.given_config,
         console=quiet,
     )
     write_log(logs / "explore.npz", explored)
     seconds["explore"] = round(time.perf_counter() - began, 2)
     began = time.perf_counter()
-    prior = engine.prior(explored, config)
+    prior = engine.prior(explored, vehicle.given_config)
     seconds["prior"] = round(time.perf_counter() - began, 2)
 
     began = time.perf_counter()
@@ -201,7 +204,7 @@ class WorldJob:
 
     bundle_dir: str
     vehicle_id: str
-    config: VehicleConfig
+    vehicle: NovelVehicle
     role: str
     spec: WorldSpec
     settings: NavigationSettings
@@ -216,5 +219,5 @@ class WorldJob:
         path = self.settings.reference()
         plans = trial_plans(path, self.settings)
         world = generate(self.spec)
-        args = (self.vehicle_id, self.config, self.role, world, path, plans, self.settings, self.out)
+        args = (self.vehicle_id, self.vehicle, self.role, world, path, plans, self.settings, self.out)
         return navigate_world(engine, *args, progress)

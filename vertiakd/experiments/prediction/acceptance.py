@@ -109,8 +109,12 @@ def vehicle_acceptance(
     seeds = [k for k in per_window if k == "scratch" or k.startswith("scratch/")]
     scratch_windows = np.mean([per_window[k] for k in seeds], axis=0)
     scratch = float(scratch_windows.mean())
-    every = [mse(model_key(f"descriptor{k}")) for k in range(len(priors["trajectories/c"].descriptors))]
-    for mode in MODES:
+    # The modes whose priors were computed: both, or "u" alone for a vehicle without a configuration.
+    modes = [mode for mode in MODES if f"trajectories/{mode}" in priors]
+    every = [
+        mse(model_key(f"descriptor{k}")) for k in range(len(priors[f"trajectories/{modes[0]}"].descriptors))
+    ]
+    for mode in modes:
         key = model_key("vertiakd", mode, "trajectories")
         ours = mse(key)
         retained = priors[f"trajectories/{mode}"].retained

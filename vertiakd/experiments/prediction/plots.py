@@ -19,10 +19,10 @@ from vertiakd.prior import PriorEngine
 
 
 def _curve_keys(run: VehicleRun) -> list[str]:
-    retained = run.record["priors"]["trajectories/c"]["retained"]
+    modes = list(run.record["acceptance"])  # both, or "u" alone without a configuration
+    retained = run.record["priors"][f"trajectories/{modes[0]}"]["retained"]
     return [
-        model_key("vertiakd", "c", "trajectories"),
-        model_key("vertiakd", "u", "trajectories"),
+        *(model_key("vertiakd", mode, "trajectories") for mode in modes),
         *(model_key(f"descriptor{k}") for k in retained),
         "scratch",
         "zero_motion",
@@ -78,7 +78,11 @@ def plot_latent(engine: PriorEngine, runs: Sequence[VehicleRun], path: Path) -> 
     fig, axes = plt.subplots(2, len(runs), figsize=(4.5 * len(runs), 8), squeeze=False)
     cmap = plt.get_cmap("tab10")
     for col, run in enumerate(runs):
+        drawn = [mode for mode in MODES if f"trajectories_{mode}" in run.latent]  # "u" only without a config
         for row, mode in enumerate(MODES):
+            if mode not in drawn:
+                axes[row][col].set_axis_off()
+                continue
             ax = axes[row][col]
             coords = arrays[f"coords_{mode}"]
             for k in range(engine.models.descriptors.k):
@@ -90,7 +94,7 @@ def plot_latent(engine: PriorEngine, runs: Sequence[VehicleRun], path: Path) -> 
             ax.set_title(f"{run.record['label']} ({MODES[mode]})", fontsize=9)
             ax.set_xlabel("PC 1")
             ax.set_ylabel("PC 2")
-        axes[0][col].legend(fontsize=6, markerscale=2)
+        axes[list(MODES).index(drawn[0])][col].legend(fontsize=6, markerscale=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

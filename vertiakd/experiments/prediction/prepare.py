@@ -10,7 +10,7 @@ import numpy as np
 
 from vertiakd.config import VehicleConfig
 from vertiakd.dataset import Dataset
-from vertiakd.experiments.common import MODES, trajectory_logs
+from vertiakd.experiments.common import NovelVehicle, novel_vehicle, trajectory_logs
 from vertiakd.experiments.prediction.scratch import ScratchJob, scratch_groups, scratch_seeds
 from vertiakd.experiments.prediction.settings import PredictionSettings, minute_trajectories, timed
 from vertiakd.experiments.prediction.split import Split, split_episodes
@@ -27,7 +27,7 @@ class PreparedVehicle:
     split, priors and the From Scratch trainings it needs (:attr:`jobs`)."""
 
     vehicle_id: str
-    config: VehicleConfig
+    vehicle: NovelVehicle
     data_dir: Path
     logs: list[Log]
     rows: Rows
@@ -40,16 +40,27 @@ class PreparedVehicle:
     jobs: list[ScratchJob]
     seconds: dict[str, float]  # phase -> wall time (s)
 
+    @property
+    def config(self) -> VehicleConfig:
+        """The configuration the vehicle was simulated at (given to a prior only in mode "c")."""
+        return self.vehicle.config
+
+    @property
+    def main_mode(self) -> str:
+        """The prior mode the paths and the centred ridge use: config given where it is known."""
+        return self.vehicle.modes[0]
+
 
 def prepare_vehicle(
     engine: PriorEngine,
     vehicle_id: str,
-    config: VehicleConfig,
+    vehicle: VehicleConfig | NovelVehicle,
     data_dir: Path,
     settings: PredictionSettings,
 ) -> PreparedVehicle:
-    """Load a collected novel vehicle, split its episodes, compute its priors and set up its From Scratch
-    trainings."""
+    """Load a collected novel vehicle, split its episodes, compute its priors (in each of its modes) and
+    set up its From Scratch trainings."""
+    vehicle = novel_vehicle(vehicle)
     models: TrainedModels = engine.models
     cfg = models.preset
     seconds: dict[str, float] = {}
@@ -80,12 +91,14 @@ def prepare_vehicle(
     )
     adaptation = {name: trajectory_logs(logs, split.adapt_starts[:n], window) for name, n in sizes.items()}
 
-    # VertiAKD: the served prior from each adaptation subset, with and without the configuration.
+    # VertiAKD: the served prior from each adaptation subset, with and without the configuration (only
+    # without for a vehicle whose configuration the experiment withholds).
     priors: dict[str, PriorResult] = {}
     with timed(seconds, "priors"):
         for subset, subset_logs in adaptation.items():
-            for mode in MODES:
-                priors[f"{subset}/{mode}"] = engine.prior(subset_logs, config if mode == "c" else None)
+            for mode in vehicle.modes:
+                given = vehicle.given_config if mode == "c" else None
+                priors[f"{subset}/{mode}"] = engine.prior(subset_logs, given)
 
     # From Scratch: the vehicle's own basis, trained as the fleet's is, on its trajectories alone, once per
     # training seed (same data and split).
@@ -99,7 +112,7 @@ def prepare_vehicle(
     ]
     return PreparedVehicle(
         vehicle_id,
-        config,
+        vehicle,
         data_dir,
         logs,
         rows,

@@ -60,11 +60,18 @@ def render_report(results: dict[str, Any]) -> str:
         ]
         if v["out_of_training_range"]:
             lines += ["Outside the training ranges: " + "; ".join(v["out_of_training_range"]), ""]
+        if v.get("configuration", "") is None:
+            lines += [
+                f"Platform `{v['platform']}`, driven at {v['simulated_configuration']}; its configuration is "
+                "absent: no prior sees one, so only the unconditional (no config) path is scored.",
+                "",
+            ]
         lines += [
             "| Configuration | Model | SWD | Weight | Pose MSE ± std | x_{t+1} MSE ± std |",
             "|---|---|---|---|---|---|",
         ]
-        for mode, mode_label in MODES.items():
+        for mode in v["acceptance"]:
+            mode_label = MODES[mode]
             prior = priors[f"trajectories/{mode}"]
             main = models[model_key("vertiakd", mode, "trajectories")]
             lines.append(

@@ -19,7 +19,12 @@ from sim.terrain import WorldSpec
 from vertiakd.bundle import Bundle
 from vertiakd.config import VehicleConfig
 from vertiakd.experiments import write_report
-from vertiakd.experiments.common import nearest_training_vehicle, training_vehicles
+from vertiakd.experiments.common import (
+    NovelVehicle,
+    nearest_training_vehicle,
+    novel_vehicle,
+    training_vehicles,
+)
 from vertiakd.experiments.prediction.acceptance import overall_acceptance, shorter_horizons
 from vertiakd.experiments.prediction.plots import plot_error_vs_horizon, plot_latent, plot_paths
 from vertiakd.experiments.prediction.prepare import PreparedVehicle, prepare_vehicle
@@ -36,30 +41,32 @@ from vertiakd.prior import PriorEngine
 def evaluate_vehicle(
     engine: PriorEngine,
     vehicle_id: str,
-    config: VehicleConfig,
+    vehicle: VehicleConfig | NovelVehicle,
     data_dir: Path,
     settings: PredictionSettings,
     progress: Progress | None = None,
 ) -> VehicleRun:
     """Split, priors, From Scratch (trained here) and every model's prediction errors for one collected
     novel vehicle."""
-    prep = prepare_vehicle(engine, vehicle_id, config, data_dir, settings)
+    prep = prepare_vehicle(engine, vehicle_id, vehicle, data_dir, settings)
     runs = {job.key: result for job, result in run_jobs(prep.jobs, 1, progress)}
     return score_vehicle(engine, prep, runs, settings, progress)
 
 
 def collect_novel(
     vehicle_id: str,
-    config: VehicleConfig,
+    vehicle: VehicleConfig | NovelVehicle,
     worlds: Sequence[WorldSpec],
     folder: Path,
     preset_name: str,
     settings: PredictionSettings,
 ) -> None:
     """A novel vehicle's exploration as Table I collects it: ``settings.minutes`` spread over ``worlds``,
-    seeded by ``settings.seed``. Table II collects through it too, so that its split is Table I's."""
+    seeded by ``settings.seed``, on the vehicle's platform. Table II collects through it too, so that its
+    split is Table I's."""
+    vehicle = novel_vehicle(vehicle)
     collect(
-        [(vehicle_id, config)],
+        [(vehicle_id, vehicle.config)],
         worlds,
         folder,
         preset_name=preset_name,
@@ -68,23 +75,27 @@ def collect_novel(
         workers=settings.workers,
         show_progress=False,
         episode_seconds=settings.episode_seconds,
+        platforms={vehicle_id: vehicle.platform},
     )
 
 
 def run_prediction(
     bundle_dir: str | Path,
-    novel: Sequence[VehicleConfig],
+    novel: Sequence[VehicleConfig | NovelVehicle],
     out_dir: str | Path,
     settings: PredictionSettings,
     worlds: Sequence[WorldSpec] | None = None,
     console: Console | None = None,
 ) -> dict[str, Any]:
-    """Table I for every ``novel`` configuration: collect (under ``out_dir/novel``), evaluate, then write
-    ``report.md``, ``results.json`` and the PNG plots to ``out_dir``. Returns the results document.
-    ``worlds`` default to :func:`vertiakd.experiments.worlds.default_worlds`.
+    """Table I for every ``novel`` vehicle (a configuration of the fleet's four-wheeler, or a
+    :class:`NovelVehicle`, e.g. a platform without a configuration: Table IV's trailer): collect (under
+    ``out_dir/novel``), evaluate, then write ``report.md``, ``results.json`` and the PNG plots to
+    ``out_dir``. Returns the results document. ``worlds`` default to
+    :func:`vertiakd.experiments.worlds.default_worlds`.
     """
     if not novel:
-        raise ValueError("name at least one novel vehicle configuration")
+        raise ValueError("name at least one novel vehicle")
+    vehicles = [novel_vehicle(v) for v in novel]
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -94,22 +105,26 @@ def run_prediction(
     cfg = engine.models.preset
     worlds = list(worlds) if worlds else default_worlds(bundle)
     fleet = training_vehicles(bundle)
-    nearest = {f"novel-{i}": nearest_training_vehicle(c, fleet) for i, c in enumerate(novel)}
+    # A vehicle without a configuration has no nearest training vehicle to name.
+    nearest = {
+        f"novel-{i}": nearest_training_vehicle(v.config, fleet) if v.config_known else {}
+        for i, v in enumerate(vehicles)
+    }
     training = trained_on(bundle)
 
     phases: dict[str, float] = {}
     prepared: list[PreparedVehicle] = []
     progress = progress_display(console)
     with progress:
-        overall = progress.add_task("novel vehicles", total=len(novel))
+        overall = progress.add_task("novel vehicles", total=len(vehicles))
         with timed(phases, "collect_and_prepare"):
-            for i, config in enumerate(novel):
+            for i, vehicle in enumerate(vehicles):
                 vid = f"novel-{i}"
-                progress.update(overall, description=f"novel vehicles: collecting {vid} {config.label()}")
+                progress.update(overall, description=f"novel vehicles: collecting {vid} {vehicle.label()}")
                 t0 = time.perf_counter()
-                collect_novel(vid, config, worlds, out / "novel" / vid, cfg.name, settings)
+                collect_novel(vid, vehicle, worlds, out / "novel" / vid, cfg.name, settings)
                 collect_s = round(time.perf_counter() - t0, 2)
-                prep = prepare_vehicle(engine, vid, config, out / "novel" / vid, settings)
+                prep = prepare_vehicle(engine, vid, vehicle, out / "novel" / vid, settings)
                 prep.seconds = {"collect": collect_s, **prep.seconds}
                 prepared.append(prep)
         # Every vehicle's From Scratch trainings in parallel processes; a vehicle is scored here as soon as

@@ -16,7 +16,6 @@ from vertiakd.experiments.common import MODES, OneStep
 from vertiakd.experiments.prediction.acceptance import shorter_horizons, vehicle_acceptance
 from vertiakd.experiments.prediction.prepare import PreparedVehicle
 from vertiakd.experiments.prediction.settings import PredictionSettings, model_key, timed
-from vertiakd.experiments.prediction.split import Split
 from vertiakd.fe_training import TrainResult, TrajectorySegments, fit_coefficients, prediction_errors
 from vertiakd.frames import compose, relative_motion
 from vertiakd.function_encoder import TerrainConditionedBasis, alpha_prior, rollout
@@ -144,7 +143,7 @@ def score_vehicle(
                 alpha_prior(counts, models.alphas),
             )
     adapt_segments = rows.segments(split.adapt_starts[: sizes["trajectories"]], cfg.encoder.window)
-    prior_c = torch.from_numpy(priors["trajectories/c"].alpha_prior).to(models.fleet_alpha)
+    prior_main = torch.from_numpy(priors[f"trajectories/{prep.main_mode}"].alpha_prior).to(models.fleet_alpha)
     candidates["adapt_eqn2"] = (
         "Eqn. 2 on the adaptation trajectories",
         models.basis,
@@ -153,7 +152,7 @@ def score_vehicle(
     candidates["adapt_eqn2_centred"] = (
         "Eqn. 2 on the adaptation trajectories, ridge centred on alpha_prior",
         models.basis,
-        fit_coefficients(models.basis, adapt_segments, lam, centre=prior_c),
+        fit_coefficients(models.basis, adapt_segments, lam, centre=prior_main),
     )
     candidates["zero_motion"] = (
         "Zero motion (alpha = 0)",
@@ -191,14 +190,17 @@ def score_vehicle(
             if progress is not None and eval_task is not None:
                 progress.advance(eval_task)
 
-    paths = _paths(candidates, windows.select(slice(0, settings.path_windows)), terrain_fn, split, priors)
+    paths = _paths(
+        candidates, windows.select(slice(0, settings.path_windows)), terrain_fn, priors, prep.main_mode
+    )
     latent = {key.replace("/", "_"): res.coords for key, res in priors.items() if res.coords is not None}
 
     record = {
         "vehicle_id": vehicle_id,
-        "config": config.as_array().tolist(),
-        "label": config.label(),
-        "out_of_training_range": config.out_of_range(),
+        "config": config.as_array().tolist() if prep.vehicle.config_known else None,
+        "label": prep.vehicle.label(),
+        "out_of_training_range": config.out_of_range() if prep.vehicle.config_known else None,
+        **prep.vehicle.describe(),
         "data": {
             "dir": str(data_dir),
             "logs": [
@@ -241,13 +243,13 @@ def _paths(
     candidates: dict[str, tuple[str, TerrainConditionedBasis, torch.Tensor]],
     windows: TrajectorySegments,
     terrain_fn: MapTerrain,
-    split: Split,
     priors: dict[str, PriorResult],
+    mode: str,
 ) -> dict[str, np.ndarray]:
-    """Planar paths (P, T + 1, 2) in each window's start frame: the truth, VertiAKD (config given, main
-    prior), its best-weighted descriptor and From Scratch."""
-    best = priors["trajectories/c"].retained[0]
-    keys = [model_key("vertiakd", "c", "trajectories"), model_key(f"descriptor{best}"), "scratch"]
+    """Planar paths (P, T + 1, 2) in each window's start frame: the truth, VertiAKD (main prior in
+    ``mode``), its best-weighted descriptor and From Scratch."""
+    best = priors[f"trajectories/{mode}"].retained[0]
+    keys = [model_key("vertiakd", mode, "trajectories"), model_key(f"descriptor{best}"), "scratch"]
     start = windows.poses[:, :1].double()
     # The pose after the last step is the last recorded pose composed with its x_{t+1}.
     last = compose(windows.poses[:, -1:].double(), windows.x_next[:, -1:].double())
