@@ -19,7 +19,13 @@ from vertiakd.config import VehicleConfig
 def vehicle_record(row: m.Vehicle) -> VehicleRecord:
     values = (row.mass_scale, row.tire_friction, row.spring_scale)  # all set or all NULL (a check)
     configuration = None if values[0] is None else VehicleConfig.from_array(np.array(values, dtype=float))
-    return VehicleRecord(id=row.id, name=row.name, configuration=configuration, created_at=row.created_at)
+    return VehicleRecord(
+        id=row.id,
+        name=row.name,
+        configuration=configuration,
+        created_at=row.created_at,
+        platform=row.platform,
+    )
 
 
 def library_record(row: m.Library, active_version: str | None) -> LibraryRecord:
@@ -76,4 +82,5 @@ def prior_record(row: m.PriorRequest) -> PriorRecord:
         ood_score=row.ood_score,
         ood_threshold=row.ood_threshold,
         phases_ms=row.phases_ms,
+        platform=row.platform,
     )

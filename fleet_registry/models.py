@@ -90,6 +90,8 @@ class Vehicle(Base):
     tire_friction: Mapped[float | None] = mapped_column(Float)
     spring_scale: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    # Since revision 0004: its platform (e.g. "trailer"), where it has a name; None for the fleet's kind.
+    platform: Mapped[str | None] = mapped_column(String(VEHICLE_ID_LEN))
 
 
 class Library(Base):
@@ -196,3 +198,5 @@ class PriorRequest(Base):
     ood_threshold: Mapped[float | None] = mapped_column(Float)
     phases_ms: Mapped[dict[str, Any] | None]
     latent: Mapped[list[Any] | None] = mapped_column(deferred=True)  # read by Registry.prior_latent only
+    # Since revision 0004: the platform the log or the registered vehicle names.
+    platform: Mapped[str | None] = mapped_column(String(VEHICLE_ID_LEN))

@@ -41,6 +41,7 @@ def prior_columns(prior: NewPrior) -> dict[str, Any]:
         ood_score=prior.ood_score,
         ood_threshold=prior.ood_threshold,
         phases_ms=prior.phases_ms,
+        platform=prior.platform,
     )
 
 

@@ -11,7 +11,7 @@ from typing import Any
 
 from fleet_registry.errors import InvalidInput
 from vertiakd.bundle import BundleManifest
-from vertiakd.config import VehicleConfig
+from vertiakd.config import VEHICLE_ID_RULE, VehicleConfig, is_vehicle_id
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -20,6 +20,7 @@ class VehicleRecord:
     name: str
     configuration: VehicleConfig | None
     created_at: datetime
+    platform: str | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -115,6 +116,7 @@ class NewPrior:
     ood_score: float | None = None  # nearest-descriptor SWD over the fleet's threshold (> 1: OOD)
     ood_threshold: float | None = None
     phases_ms: dict[str, float] | None = None  # ms per request phase (upload, read, queue, engine)
+    platform: str | None = None  # the platform the log or the vehicle names
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: normalise sequences to tuples once, here
@@ -122,6 +124,8 @@ class NewPrior:
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value >= 0):
                 raise InvalidInput(name, f"{value} must be a finite number >= 0")
+        if self.platform is not None and not is_vehicle_id(self.platform):
+            raise InvalidInput("platform", f"{self.platform!r} must be {VEHICLE_ID_RULE}")
         if self.phases_ms is not None:
             values = _finite_floats("phases_ms", list(self.phases_ms.values()))
             set_(self, "phases_ms", {str(k): v for k, v in zip(self.phases_ms, values, strict=True)})

@@ -12,7 +12,7 @@ from fleet_registry.inputs import check_page, storable, text_field
 from fleet_registry.keys import bind, bound_ids, has_binding
 from fleet_registry.records import VehicleRecord
 from fleet_registry.sessions import RegistryBase
-from vertiakd.config import CONFIG_FIELDS, VehicleConfig, is_vehicle_id
+from vertiakd.config import CONFIG_FIELDS, VEHICLE_ID_RULE, VehicleConfig, is_vehicle_id
 
 
 class VehiclesMixin(RegistryBase):
@@ -25,15 +25,16 @@ class VehiclesMixin(RegistryBase):
         configuration: VehicleConfig | None = None,
         *,
         bind_key: str | None = None,
+        platform: str | None = None,
     ) -> VehicleRecord:
         """Register a vehicle (bound to the vehicle key ``bind_key`` in the same transaction, when given);
-        ``vehicle_id`` is URL-safe: letters, digits, '.', '_', '-' (64 at most)."""
-        if not is_vehicle_id(vehicle_id):
-            raise InvalidInput(
-                "vehicle_id", f"{vehicle_id!r} must be 1-64 of A-Z a-z 0-9 . _ - starting alphanumeric"
-            )
+        ``vehicle_id`` and ``platform`` (its kind, e.g. "trailer"; None: the fleet's) are URL-safe:
+        letters, digits, '.', '_', '-' (64 at most)."""
+        for field, value in (("vehicle_id", vehicle_id), ("platform", platform)):
+            if value is not None and not is_vehicle_id(value):
+                raise InvalidInput(field, f"{value!r} must be {VEHICLE_ID_RULE}")
         values = dict.fromkeys(CONFIG_FIELDS) if configuration is None else configuration.model_dump()
-        row = m.Vehicle(id=vehicle_id, name=text_field("name", name), **values)
+        row = m.Vehicle(id=vehicle_id, name=text_field("name", name), platform=platform, **values)
         duplicate = f"vehicle {vehicle_id!r} already exists"
         with self._writing(duplicate) as session:
             if session.get(m.Vehicle, vehicle_id) is not None:

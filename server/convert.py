@@ -28,12 +28,17 @@ def prior_out(record: PriorRecord) -> api.Prior:
         ood_score=record.ood_score,
         ood_threshold=record.ood_threshold,
         phases_ms=record.phases_ms,
+        platform=record.platform,
     )
 
 
 def vehicle_out(record: VehicleRecord) -> api.Vehicle:
     return api.Vehicle(
-        id=record.id, name=record.name, configuration=record.configuration, created_at=record.created_at
+        id=record.id,
+        name=record.name,
+        configuration=record.configuration,
+        created_at=record.created_at,
+        platform=record.platform,
     )
 
 

@@ -71,6 +71,10 @@ class Prior(_Model):
         description="ms the request spent in each phase: upload, read (the log), queue (for a prior "
         "slot), engine (null: recorded before the registry kept them)"
     )
+    platform: str | None = Field(
+        description="the vehicle's platform, as its log (metadata extra.platform) or its registration "
+        "names it; null: neither names one"
+    )
 
 
 class PriorResponse(Prior):
@@ -91,6 +95,12 @@ class VehicleCreate(_Model):
     id: str = Field(pattern=VEHICLE_ID_PATTERN, description="URL-safe id, 1-64 characters")
     name: str = Field(min_length=1, max_length=200)
     configuration: VehicleConfig | None = None
+    platform: str | None = Field(
+        default=None,
+        pattern=VEHICLE_ID_PATTERN,
+        description="its platform (e.g. trailer), 1-64 URL-safe characters; a platform without the "
+        "paper's configuration registers none, and its priors are unconditional",
+    )
 
 
 class Vehicle(_Model):
@@ -98,6 +108,7 @@ class Vehicle(_Model):
     name: str
     configuration: VehicleConfig | None
     created_at: datetime
+    platform: str | None
 
 
 class VehicleDetail(Vehicle):

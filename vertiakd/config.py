@@ -49,6 +49,7 @@ SIM_RANGES: dict[str, tuple[float, float]] = {
 # digits, '.', '_' or '-', starting with a letter or digit (so never "." or ".."), with no "/", "*", "$",
 # "?", "#" or "@": safe in a URL path, as one key-expression chunk and as a file name.
 VEHICLE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"  # for OpenAPI; use is_vehicle_id in code
+VEHICLE_ID_RULE = "1-64 of A-Z a-z 0-9 . _ - starting alphanumeric"  # what is_vehicle_id takes, in words
 _VEHICLE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 

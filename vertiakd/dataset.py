@@ -134,16 +134,16 @@ class Dataset:
         return cls(base, manifest, logs, maps)
 
     def platforms(self) -> dict[str, str]:
-        """vehicle id -> the platform its logs name (``meta.extra["platform"]``, written by the simulator
-        for any platform but the fleet's four-wheeler); vehicles whose logs name none are left out.
+        """vehicle id -> the platform its logs name (:attr:`vertiakd.logs.LogMeta.platform`); vehicles
+        whose logs name none are left out.
         DatasetError when one vehicle's logs name two platforms."""
         found: dict[str, str] = {}
         for log in self.logs:
-            name = log.meta.extra.get("platform")
+            name = log.meta.platform
             if name is None:
                 continue
             vid = str(log.meta.vehicle_id)
-            if found.setdefault(vid, str(name)) != name:
+            if found.setdefault(vid, name) != name:
                 raise DatasetError(f"vehicle {vid!r}: its logs name platforms {found[vid]!r} and {name!r}")
         return found
 

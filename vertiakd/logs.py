@@ -43,9 +43,17 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from vertiakd.config import CONTROL_DIM, DT, NEXT_STATE_DIM, STATE_DIM, VehicleConfig
+from vertiakd.config import (
+    CONTROL_DIM,
+    DT,
+    NEXT_STATE_DIM,
+    STATE_DIM,
+    VEHICLE_ID_RULE,
+    VehicleConfig,
+    is_vehicle_id,
+)
 
 LOG_FORMAT = "vertiakd-log"
 LOG_FORMAT_VERSION = 1
@@ -56,6 +64,9 @@ MAX_DIRECTORY_BYTES = 64 << 10  # a log file's zip central directory, which list
 # length.
 _END_RECORD = struct.Struct("<4s4H2LH")
 _ZERO_STATE_COLUMNS = (0, 1, 2, 5)  # x, y, z and yaw are reset to zero in the body frame
+
+
+PLATFORM_KEY = "platform"  # the key of LogMeta.extra that names the vehicle's platform
 
 
 class LogFormatError(ValueError):
@@ -86,7 +97,23 @@ class LogMeta(BaseModel):
     simulator: str | None = None
     # Why each episode ended, by episode id ("time_limit", "rollover", "stuck", ...).
     episode_end: dict[str, str] = Field(default_factory=dict)
+    # Free-form; ``platform`` in it, when there, names the vehicle's platform (see :attr:`platform`).
     extra: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("extra")
+    @classmethod
+    def _platform_is_a_name(cls, extra: dict[str, Any]) -> dict[str, Any]:
+        name = extra.get(PLATFORM_KEY)
+        if name is not None and not is_vehicle_id(name):
+            raise ValueError(f"{PLATFORM_KEY} {name!r} must be {VEHICLE_ID_RULE}")
+        return extra
+
+    @property
+    def platform(self) -> str | None:
+        """The vehicle's platform as the log names it (``extra["platform"]``: the simulator writes it for
+        every platform but the fleet's four-wheeler, ``sim.vehicle.PLATFORMS``); None when it names none."""
+        name = self.extra.get(PLATFORM_KEY)
+        return None if name is None else str(name)
 
 
 # name -> (dtype kind check, stored dtype, trailing shape builder from patch size)

@@ -63,6 +63,19 @@ def parse_config(text: str) -> VehicleConfig:
         ) from exc
 
 
+def _platform(logged: str | None, registered: str | None, vehicle_id: str | None) -> str | None:
+    """The prior's platform: the log's, else the registered vehicle's; 422 when the two differ (a log of
+    another vehicle, or a vehicle registered as another platform)."""
+    if logged is not None and registered is not None and logged != registered:
+        raise ApiProblem(
+            422,
+            "platform_mismatch",
+            f"the log names platform {logged!r}; vehicle {vehicle_id!r} is registered as {registered!r}",
+            field="log",
+        )
+    return logged or registered
+
+
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
@@ -109,6 +122,7 @@ def request_prior(
     phases = {"upload": handled - getattr(request.state, ARRIVAL, handled)}
     configuration = parse_config(config) if config is not None else None
     source: Literal["request", "vehicle"] | None = "request" if configuration is not None else None
+    registered_platform: str | None = None
     if vehicle_id is not None:
         # 404 for an unknown id (the client then registers it, which binds it) before 403 for one not
         # bound: registration's 409 tells any vehicle key which ids exist anyway.
@@ -123,6 +137,7 @@ def request_prior(
             )
         if configuration is None and vehicle.configuration is not None:
             configuration, source = vehicle.configuration, "vehicle"
+        registered_platform = vehicle.platform
 
     # "warn": the engine serves it and says so in its warnings.
     if (
@@ -156,7 +171,7 @@ def request_prior(
     # VERTIAKD_UPLOAD_SPOOL_BYTES, read in place: no copy).
     outcome: Outcome = request.state.outcome
 
-    def compute() -> PriorResult:
+    def compute() -> tuple[PriorResult, str | None]:
         if outcome.abandoned:  # queued past the timeout: its client already has its 503
             raise _timed_out()
         start = time.perf_counter()
@@ -164,11 +179,12 @@ def request_prior(
         parsed = read_log(log.file, max_uncompressed_bytes=max_bytes)
         read = time.perf_counter()
         phases["read"] = read - start + queued - headers  # the headers, then the arrays
+        platform = _platform(parsed.meta.platform, registered_platform, vehicle_id)
         out = loaded.engine.prior(parsed, configuration)
         phases["engine"] = time.perf_counter() - read
-        return out
+        return out, platform
 
-    result = pool.submit(compute, size=transitions).result()
+    result, platform = pool.submit(compute, size=transitions).result()
     latency_s = phases["engine"]
     computed = time.perf_counter()
     metrics.prior_seconds.observe(latency_s)
@@ -197,6 +213,7 @@ def request_prior(
             ood_score=result.ood_score,
             ood_threshold=result.ood_threshold,
             phases_ms={k: round(v * 1e3, 3) for k, v in phases.items()},
+            platform=platform,
         ),
         latent=latent,
     )

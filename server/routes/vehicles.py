@@ -22,7 +22,11 @@ def create_vehicle(registry: RegistryDep, key: VehicleKeyDep, body: api.VehicleC
     request priors for it and read it."""
     # An admin key acts for every vehicle already; a binding would mean nothing.
     bind_key = None if key.has_scope("admin") else key.id
-    return vehicle_out(registry.create_vehicle(body.id, body.name, body.configuration, bind_key=bind_key))
+    return vehicle_out(
+        registry.create_vehicle(
+            body.id, body.name, body.configuration, bind_key=bind_key, platform=body.platform
+        )
+    )
 
 
 @router.get("", responses=ERROR_RESPONSES, summary="Vehicles in order of registration")

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 from fleet_registry import InvalidInput, NotFound, Registry, open_registry
 from fleet_registry.repository import alembic_config, create_registry_engine
 from fleet_registry.store import ArtifactStore
-from tests.fleet_registry.old_revisions import insert_prior_before_0003
+from tests.fleet_registry.old_revisions import insert_prior_before_0003, insert_vehicle_before_0004
 from tests.fleet_registry.test_registry import _prior
 from tests.fleet_server_fixtures import assert_error, make_test_log, post_prior
 from vertiakd.cli import app
@@ -92,9 +92,9 @@ def test_the_migration_upgrades_a_registry_made_at_revision_0001(db_url, tmp_pat
     # What a registry of that revision held: a vehicle key, its vehicle and a prior for it.
     old = Registry(engine, ArtifactStore(tmp_path / "artifacts"))
     version = old.publish_library(make_bundle(0)).library.version
-    old.create_vehicle("v1", "one")
     key_id, token = old.create_api_key("rover", ["vehicle"])
     old.close()
+    insert_vehicle_before_0004(engine, "v1", "one")
     prior_id = insert_prior_before_0003(engine, _prior(version, "v1", api_key_id=key_id))
 
     with open_registry(db_url, tmp_path / "artifacts") as registry:
