@@ -1,4 +1,5 @@
 """Data collection: sinusoidal exploration recorded at 10 Hz into the log format, for one vehicle or a fleet.
+Each platform explores as its steering suits (:func:`vertiakd.exploration.exploration_for`).
 
 Each (vehicle, world) job runs in its own process with its own seed, derived from the base seed, the
 vehicle id and the world id (the world id alone with ``shared_commands``), so the same seeds give
@@ -40,7 +41,7 @@ from vertiakd.dataset import (
     log_filename,
     write_manifest,
 )
-from vertiakd.exploration import SinusoidalExploration, steer_home
+from vertiakd.exploration import exploration_for, steer_home
 from vertiakd.frames import relative_motion
 from vertiakd.logs import Log, LogMeta, write_log
 from vertiakd.recording import Transition, transitions_log
@@ -90,12 +91,13 @@ def record(
     patch: PatchConfig,
     on_step: Callable[[int], None] | None = None,
 ) -> Log:
-    """Drive episodes of sinusoidal exploration until ``job.minutes`` of transitions are recorded.
+    """Drive episodes of the platform's exploration until ``job.minutes`` of transitions are recorded.
 
     An episode ends at ``job.episode_seconds``, on rollover, when stuck or when it leaves the map; the
     reason is kept in the log metadata. Transitions that end rolled over are not recorded.
     """
     rng = np.random.default_rng(job.seed)
+    exploration = exploration_for(sim.params.steering)
     world = sim.world
     half = world.spec.size_m / 2
     target = round(job.minutes * 60 / DT)
@@ -106,7 +108,7 @@ def record(
     while len(rows) < target:
         r, a = START_RADIUS_M * math.sqrt(rng.uniform()), rng.uniform(0, 2 * math.pi)
         sim.reset(x=r * math.cos(a), y=r * math.sin(a), yaw=float(rng.uniform(-math.pi, math.pi)))
-        signal = SinusoidalExploration.sample(rng)
+        signal = exploration.sample(rng)
         ep_rows: list[Transition] = []
         planar: list[np.ndarray] = []
         commanded: list[float] = []

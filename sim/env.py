@@ -2,9 +2,10 @@
 
 Inside each 0.1 s control period (``vertiakd.config.DT``) the command is held. The ESC is open loop,
 as on a hobby car: the motors get duty ``speed`` and the wheel hinges a brake torque that fades out
-linearly from ``brake_torque`` at zero throttle to none at ``|speed| = brake_band`` (on top of rolling
+linearly from ``brake_torque`` at zero duty to none at ``|duty| = brake_band`` (on top of rolling
 resistance). No hidden loop restores a commanded speed, so the vehicle's mass shows in how it
-accelerates, climbs and stops.
+accelerates, climbs and stops. A skid-steered vehicle's sides get the duties ``speed -+ skid_gain *
+steer`` (left, right, clipped to [-1, 1]) and each wheel brakes on its side's duty (:mod:`sim.vehicle`).
 
 Before every physics step, for each wheel (one vectorised :meth:`sim.surface.WheelSurface.query`):
 
@@ -24,13 +25,13 @@ import numpy as np
 from sim.terrain import World
 from sim.vehicle import (
     FRONT,
-    WHEELS,
     VehicleParams,
     build_model,
     default_config,
     drive_actuators,
     ground_wheels,
     rolling_torque,
+    wheel_names,
     wheel_offsets,
 )
 from vertiakd.config import CONTROL_DIM, DT, MAX_SPEED_MPS, MAX_STEER_RAD, PatchConfig, VehicleConfig
@@ -70,6 +71,7 @@ class VehicleSim:
         def ids(kind: mujoco.mjtObj, names: list[str]) -> np.ndarray:
             return np.array([mujoco.mj_name2id(self.model, kind, n) for n in names], dtype=np.intp)
 
+        wheels = wheel_names(self._params)  # the tractor's
         grounded = ground_wheels(self._params)  # the tractor's wheels, then a trailer's
         self._wheel_bodies = ids(mujoco.mjtObj.mjOBJ_BODY, [f"wheel_{n}" for n in grounded])
         self._ground = self.model.body_mocapid[
@@ -77,16 +79,19 @@ class VehicleSim:
         ]
         self._tyres = ids(mujoco.mjtObj.mjOBJ_PAIR, [f"tyre_{n}" for n in grounded])
         self._trailer_dofs = self.model.jnt_dofadr[
-            ids(mujoco.mjtObj.mjOBJ_JOINT, [f"wheel_{n}" for n in grounded[len(WHEELS) :]])
+            ids(mujoco.mjtObj.mjOBJ_JOINT, [f"wheel_{n}" for n in grounded[len(wheels) :]])
         ]
         hitch = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, "hitch")
         self._hitch_qpos = int(self.model.jnt_qposadr[hitch]) if hitch >= 0 else None
         self._drive = ids(mujoco.mjtObj.mjOBJ_ACTUATOR, drive_actuators(self._params))
-        self._steer = ids(mujoco.mjtObj.mjOBJ_ACTUATOR, [f"steer_{n}" for n in FRONT])
-        susp_joints = ids(mujoco.mjtObj.mjOBJ_JOINT, [f"susp_{n}" for n in WHEELS])
+        knuckles = FRONT if self._params.steering == "ackermann" else ()
+        self._steer = ids(mujoco.mjtObj.mjOBJ_ACTUATOR, [f"steer_{n}" for n in knuckles])
+        # (N,) 0 for a left wheel, 1 for a right one: its side's duty when skid-steered.
+        self._wheel_side = (wheel_offsets(self._params)[:, 1] < 0).astype(np.intp)
+        susp_joints = ids(mujoco.mjtObj.mjOBJ_JOINT, [f"susp_{n}" for n in wheels])
         self._susp_qpos = self.model.jnt_qposadr[susp_joints]
         self._wheel_dofs = self.model.jnt_dofadr[
-            ids(mujoco.mjtObj.mjOBJ_JOINT, [f"wheel_{n}" for n in WHEELS])
+            ids(mujoco.mjtObj.mjOBJ_JOINT, [f"wheel_{n}" for n in wheels])
         ]
         self._chassis = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "chassis")
         self._rolling = rolling_torque(vehicle, self._params)  # N m per wheel
@@ -176,11 +181,19 @@ class VehicleSim:
         self._run(self._steps, count=True)
 
     def _command(self, steer: float, speed: float) -> None:
-        """The steering servo target, and the ESC: motor duty ``speed``, brake fading out with |speed|."""
+        """The steering servo target and motor duty ``speed``, or a skid-steered vehicle's side duties;
+        each wheel's brake fading out with its duty's magnitude."""
         p = self._params
-        self.data.ctrl[self._steer] = steer * MAX_STEER_RAD
-        self.data.ctrl[self._drive] = speed
-        brake = p.brake_torque * max(0.0, 1.0 - abs(speed) / p.brake_band)
+        if p.steering == "skid":
+            turn = p.skid_gain * steer
+            sides = np.clip([speed - turn, speed + turn], -1.0, 1.0)  # (2,) left, right duty
+            self.data.ctrl[self._drive] = sides
+            duty = sides[self._wheel_side]  # (N,) per wheel
+        else:
+            self.data.ctrl[self._steer] = steer * MAX_STEER_RAD
+            self.data.ctrl[self._drive] = speed
+            duty = np.full(len(self._wheel_dofs), speed)
+        brake = p.brake_torque * np.maximum(0.0, 1.0 - np.abs(duty) / p.brake_band)  # (N,) N m
         self.model.dof_frictionloss[self._wheel_dofs] = self._rolling + brake
 
     def _run(self, steps: int, count: bool = False) -> None:
@@ -272,10 +285,10 @@ class VehicleSim:
         return elevation[0].numpy().astype(np.float16), rgb_u8
 
     def wheel_speeds(self) -> np.ndarray:
-        """(4,) wheel rim speeds ``omega * radius`` in m/s, WHEELS order (compare with the ground speed
-        for slip)."""
+        """(N,) wheel rim speeds ``omega * radius`` in m/s, :func:`sim.vehicle.wheel_names` order (compare
+        with the ground speed for slip)."""
         return np.array(self.data.qvel[self._wheel_dofs], dtype=np.float64) * self._params.wheel_radius
 
     def suspension(self) -> np.ndarray:
-        """(4,) spring compression in m (0 at full droop), WHEELS order."""
+        """(N,) spring compression in m (0 at full droop), :func:`sim.vehicle.wheel_names` order."""
         return np.array(self.data.qpos[self._susp_qpos], dtype=np.float64)

@@ -9,11 +9,11 @@ drive by a brushed DC motor). The ESC that turns ``speed`` into motor duty and b
 :mod:`sim.env`.
 
 Controls (``vertiakd.config``): ``u = [steer, speed]`` in [-1, 1]; ``steer * MAX_STEER_RAD`` (0.45 rad)
-is the front wheel angle (positive steers left). ``speed`` is the throttle, as on a hobby ESC: the
-motors get duty ``speed``, so with no load the wheel rims would run at ``speed * no_load_speed_factor *
-MAX_SPEED_MPS`` (1.15 x 5 m/s at full throttle). There is no speed loop: the speed a car reaches is
-where motor torque meets rolling resistance, slope and drag, so it depends on the car (negative drives
-backwards; near zero throttle the ESC brakes).
+is the front wheel angle (positive steers left; a skid-steered vehicle's steering: see Tracked).
+``speed`` is the throttle, as on a hobby ESC: the motors get duty ``speed``, so with no load the wheel
+rims would run at ``speed * no_load_speed_factor * MAX_SPEED_MPS`` (1.15 x 5 m/s at full throttle).
+There is no speed loop: the speed a car reaches is where motor torque meets rolling resistance, slope
+and drag, so it depends on the car (negative drives backwards; near zero throttle the ESC brakes).
 
 Drivetrain (since :data:`SIM_VERSION` 2). Each wheel's motor, reduced to the wheel, gives the torque
 ``stall * (duty - omega / omega_0)`` (back-EMF: the torque falls linearly to zero at the no-load
@@ -50,6 +50,20 @@ so that sub-millimetre wheel motion does not lift a wheel off for a physics step
 the set of touching tyres change on most physics steps, and every change is a discrete event that
 parts two nearby trajectories).
 
+Tracked (``steering="skid"``, ``drivetrain="tracks"``; platform ``tracked``). An approximation of a
+tracked vehicle without track links: ``road_wheels`` wheels per side, spread evenly from the front to
+the rear axle position, each on its own suspension carrier and touching its own ground plane through
+its own tyre pair, as the four-wheeler's wheels do, and no steering knuckles. The track shows in two
+ways: a joint equality makes every road wheel of a side turn with the side's front one, and one motor
+per side drives them through a fixed tendon ``mean(omega)`` of the side's wheels (the side's two wheel
+motors of the four-wheeler in one, so at equal wheel speeds the whole vehicle gets the four-wheeler's
+drive torque). Skid steering: :mod:`sim.env` turns ``u = [steer, speed]`` into the side duties
+``speed -+ skid_gain * steer`` (left, right; clipped to [-1, 1]; positive steer turns left) and brakes
+each wheel on its side's duty. The vehicle turns by scrubbing its road wheels sideways, so its yaw rate
+stays below the kinematic ``(v_right - v_left) / track`` of its rim speeds; the road wheels' sideways
+friction is the tyres', so the scrub is that of rubber rollers, not of track pads. The track's own
+mass, inertia, sag between the road wheels and the grip of its ends are left out.
+
 Trailer (``trailer``, :class:`TrailerParams`). A box on two wheels of the tractor's radius on a rigid
 axle, hanging from a ball joint ``hitch_offset`` behind the chassis centre; its wheels touch the ground
 as the tractor's do (their own planes, after the tractor's in every wheel list) and roll with rolling
@@ -68,7 +82,7 @@ from typing import Literal
 
 import mujoco
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sim.terrain import World
 from vertiakd.config import MAX_SPEED_MPS, MAX_STEER_RAD, VehicleConfig
@@ -81,13 +95,14 @@ SIMULATOR = f"vertiakd-mujoco-four-wheeler/{SIM_VERSION}"
 GRAVITY = 9.81  # m/s^2
 STEER_RANGE_MARGIN = 1.2  # steering hinge range / servo range
 
-# Wheel order used everywhere (suspension(), actuators, tyre pairs): front-left, front-right, rear-left,
-# rear-right.
+# The four-wheeler's wheel order used everywhere (suspension(), actuators, tyre pairs): front-left,
+# front-right, rear-left, rear-right (:func:`wheel_names` for any vehicle).
 WHEELS = ("fl", "fr", "rl", "rr")
 FRONT = ("fl", "fr")
 TRAILER_WHEELS = ("tl", "tr")  # a trailer's left and right wheels, after the tractor's in every list
 AXLES = {"f": ("fl", "fr"), "r": ("rl", "rr")}
-DRIVETRAINS = ("independent", "open", "locked")
+DRIVETRAINS = ("independent", "open", "locked", "tracks")
+SIDES = {"left": "l", "right": "r"}  # a skid-steered vehicle's sides, and its wheel names' prefixes
 
 
 class TrailerParams(BaseModel):
@@ -130,7 +145,15 @@ class VehicleParams(BaseModel):
     no_load_speed_factor: float = Field(default=1.15, gt=1)  # unloaded rim speed / MAX_SPEED_MPS at duty 1
     wheel_armature: float = Field(default=3e-4, ge=0)  # kg m^2, motor and gearbox inertia at the wheel
     wheel_damping: float = Field(default=2e-4, ge=0)  # N m s/rad, viscous drivetrain losses
-    drivetrain: Literal["independent", "open", "locked"] = "independent"  # see the module docstring
+    drivetrain: Literal["independent", "open", "locked", "tracks"] = "independent"  # see the module docstring
+    # Wheels per side, spread evenly over the wheelbase: 2 is the four-wheeler; more need the tracks.
+    road_wheels: int = Field(default=2, ge=2)
+    steering: Literal["ackermann", "skid"] = "ackermann"  # front knuckles, or side duties (tracks only)
+    # Skid steering: side duty per unit of steer (dimensionless): left = speed - gain * steer. At 0.5 full
+    # steer at standstill counter-rotates the sides at half duty, which pivots the nominal tracked vehicle
+    # at about 1.5 rad/s on flat ground at tire_friction 0.75; at 0.3 the road wheels' scrub takes most
+    # of the side torque and it pivots at about 0.3 rad/s.
+    skid_gain: float = Field(default=0.5, gt=0)
     # A payload rigidly on the chassis, on top of the configuration's mass (none by default)
     payload_mass: float = Field(default=0.0, ge=0)  # kg
     payload_height: float = Field(default=0.0, ge=0)  # m, its centre above the chassis centre
@@ -166,15 +189,57 @@ class VehicleParams(BaseModel):
     settle_s: float = Field(default=0.5, ge=0)  # s, simulated after a reset before time starts
     rollover_up_z: float = Field(default=0.3)  # rolled over when the chassis up-axis z falls below this
 
+    @model_validator(mode="after")
+    def _tracks_skid_steer(self) -> VehicleParams:
+        # Tracks have no knuckles to steer with, and side duties need one motor per side.
+        if (self.drivetrain == "tracks") != (self.steering == "skid"):
+            raise ValueError(
+                f"drivetrain 'tracks' and steering 'skid' go together, got drivetrain {self.drivetrain!r} "
+                f"with steering {self.steering!r}"
+            )
+        if self.road_wheels != 2 and self.drivetrain != "tracks":
+            raise ValueError(
+                f"road_wheels {self.road_wheels} needs drivetrain 'tracks' (axles and knuckles are the "
+                f"four-wheeler's), got {self.drivetrain!r}"
+            )
+        return self
 
-# The platforms, by name: the paper's second fleet's four-wheelers (its tracked platform is still to
-# come, issue 35) and its novel vehicle. The default four-wheeler is the first fleet's, a motor per wheel.
+
+def tracked(road_wheels: int = 4) -> VehicleParams:
+    """The tracked vehicle (module docstring) on ``road_wheels`` wheels per side, with the four-wheeler's
+    totals: each per-wheel mass, spring, damper, brake and drivetrain inertia is the four-wheeler's
+    shared out over the road wheels (2 / road_wheels of a corner's), so the vehicle weighs, sags, brakes
+    and accelerates as the four-wheeler does (less its knuckles' 0.06 kg), and the platforms differ in
+    how they steer and spread their load. Four road wheels carry the load at both ends and between them
+    as a track's bogies do; 0.11 m apart, the 0.12 m wheels overlap, but wheels never collide with one
+    another."""
+    if road_wheels < 2:
+        raise ValueError(f"a track needs at least 2 road wheels per side, got road_wheels={road_wheels}")
+    base = VehicleParams()
+    share = 2 / road_wheels
+    return VehicleParams(
+        road_wheels=road_wheels,
+        steering="skid",
+        drivetrain="tracks",
+        wheel_mass=base.wheel_mass * share,
+        carrier_mass=base.carrier_mass * share,
+        spring_stiffness=base.spring_stiffness * share,
+        spring_damping=base.spring_damping * share,
+        brake_torque=base.brake_torque * share,
+        wheel_armature=base.wheel_armature * share,
+        wheel_damping=base.wheel_damping * share,
+    )
+
+
+# The platforms, by name: the paper's second fleet's four-wheelers and tracked vehicle, and its novel
+# vehicle. The default four-wheeler is the first fleet's, a motor per wheel.
 DEFAULT_PLATFORM = "four-wheeler"
 PLATFORMS: dict[str, VehicleParams] = {
     DEFAULT_PLATFORM: VehicleParams(),
     "open-diff": VehicleParams(drivetrain="open"),
     "locked-diff": VehicleParams(drivetrain="locked"),
     "heavy-payload": VehicleParams(drivetrain="locked", payload_mass=1.5, payload_height=0.10),
+    "tracked": tracked(),
     # The paper's novel vehicle of that experiment: coupled kinodynamics no training platform has.
     "trailer": VehicleParams(trailer=TrailerParams()),
 }
@@ -192,9 +257,18 @@ def default_config() -> VehicleParams:
     return VehicleParams()
 
 
+def wheel_names(params: VehicleParams) -> tuple[str, ...]:
+    """The tractor's wheels, front to rear and left before right: :data:`WHEELS` for two road wheels per
+    side, else ``l0, r0, l1, r1, ...``."""
+    if params.road_wheels == 2:
+        return WHEELS
+    return tuple(f"{side}{i}" for i in range(params.road_wheels) for side in SIDES.values())
+
+
 def unsprung_mass(params: VehicleParams) -> float:
     """kg of wheels, carriers and knuckles (not scaled by ``mass_scale``)."""
-    return 4 * (params.wheel_mass + params.carrier_mass) + 2 * params.knuckle_mass
+    knuckles = 2 * params.knuckle_mass if params.steering == "ackermann" else 0.0
+    return len(wheel_names(params)) * (params.wheel_mass + params.carrier_mass) + knuckles
 
 
 def total_mass(vehicle: VehicleConfig, params: VehicleParams) -> float:
@@ -215,13 +289,15 @@ def sprung_mass(vehicle: VehicleConfig, params: VehicleParams) -> float:
 
 
 def wheel_offsets(params: VehicleParams) -> np.ndarray:
-    """(4, 2) body-frame (forward, left) positions of the wheel centres in m, :data:`WHEELS` order."""
-    return np.array([(fx * params.wheelbase / 2, fy * params.track / 2) for fx in (1, -1) for fy in (1, -1)])
+    """(N, 2) body-frame (forward, left) positions of the tractor's wheel centres in m, N =
+    ``2 * road_wheels``, :func:`wheel_names` order."""
+    forward = np.linspace(params.wheelbase / 2, -params.wheelbase / 2, params.road_wheels)
+    return np.array([(fx, fy * params.track / 2) for fx in forward for fy in (1, -1)])
 
 
 def ground_wheels(params: VehicleParams) -> tuple[str, ...]:
-    """Every wheel that touches the ground: the tractor's (:data:`WHEELS`), then a trailer's."""
-    return WHEELS + (TRAILER_WHEELS if params.trailer is not None else ())
+    """Every wheel that touches the ground: the tractor's (:func:`wheel_names`), then a trailer's."""
+    return wheel_names(params) + (TRAILER_WHEELS if params.trailer is not None else ())
 
 
 def trailer_rolling_torque(params: VehicleParams) -> float:
@@ -233,8 +309,9 @@ def trailer_rolling_torque(params: VehicleParams) -> float:
 
 
 def rolling_torque(vehicle: VehicleConfig, params: VehicleParams) -> float:
-    """N m of rolling resistance per wheel at the static load (a quarter of the total weight)."""
-    return params.rolling_resistance * total_mass(vehicle, params) * GRAVITY / 4 * params.wheel_radius
+    """N m of rolling resistance per tractor wheel at the static load (its 1/N share of the weight)."""
+    share = len(wheel_names(params))
+    return params.rolling_resistance * total_mass(vehicle, params) * GRAVITY / share * params.wheel_radius
 
 
 def _wheel_body(name: str, params: VehicleParams, rolling: float) -> str:
@@ -249,13 +326,13 @@ def _wheel_body(name: str, params: VehicleParams, rolling: float) -> str:
 
 
 def _corner(name: str, pos: tuple[float, float, float], params: VehicleParams, vehicle: VehicleConfig) -> str:
-    """MJCF of one corner: suspension carrier, (front) steering knuckle, wheel."""
+    """MJCF of one corner: suspension carrier, (front, Ackermann) steering knuckle, wheel."""
     stiffness = params.spring_stiffness * vehicle.spring_scale
     solimp = " ".join(f"{v:g}" for v in params.stop_solimp)
     # The hinge's range lies past the servo's: a servo holding full lock never sits on a joint limit.
     lock = STEER_RANGE_MARGIN * MAX_STEER_RAD
     wheel = _wheel_body(name, params, rolling_torque(vehicle, params))
-    if name in FRONT:
+    if params.steering == "ackermann" and name in FRONT:
         wheel = f"""
         <body name="knuckle_{name}">
           <joint name="steer_{name}" type="hinge" axis="0 0 1" range="{-lock} {lock}"
@@ -312,15 +389,48 @@ def _payload(p: VehicleParams) -> str:
 
 
 def drive_actuators(params: VehicleParams) -> list[str]:
-    """Names of the motor actuators, each taking the throttle duty: one per wheel, or per axle."""
+    """Names of the motor actuators, each taking a duty: one per wheel, per axle, or per side (tracks:
+    left, right)."""
     if params.drivetrain == "independent":
         return [f"drive_{n}" for n in WHEELS]
+    if params.drivetrain == "tracks":
+        return [f"drive_{side}" for side in SIDES]
     return [f"drive_{a}" for a in AXLES]
+
+
+def _tracks(p: VehicleParams, omega_0: float) -> tuple[str, str]:
+    """(actuator MJCF, tendon and equality MJCF) of the tracks: a side motor on the mean speed of the
+    side's road wheels, and every road wheel locked to the side's front one."""
+    # Tendon force F puts F / n on each of the side's n wheels and moves at their mean speed: the
+    # four-wheeler's two wheel motors of a side, F = 2 stall (duty - omega / omega_0), so the vehicle
+    # gets the four-wheeler's drive torque at equal wheel speeds whatever n.
+    stall = 2 * p.stall_torque
+    n = p.road_wheels
+    motors = "".join(
+        f'<general name="drive_{side}" tendon="track_{side}" gainprm="{stall}" biastype="affine" '
+        f'biasprm="0 0 {-stall / omega_0}" ctrlrange="-1 1" forcerange="{-stall} {stall}"/>'
+        for side in SIDES
+    )
+    wheels = wheel_names(p)
+    tendons = "".join(
+        f'<fixed name="track_{side}">'
+        + "".join(f'<joint joint="wheel_{w}" coef="{1 / n}"/>' for w in wheels[k::2])
+        + "</fixed>"
+        for k, side in enumerate(SIDES)
+    )
+    locks = "".join(
+        f'<joint name="track_{w}" joint1="wheel_{w}" joint2="wheel_{wheels[k]}" polycoef="0 1 0 0 0"/>'
+        for k in range(2)
+        for w in wheels[k + 2 :: 2]
+    )
+    return motors, f"\n  <tendon>{tendons}</tendon>\n  <equality>{locks}</equality>"
 
 
 def _drivetrain(p: VehicleParams, omega_0: float) -> tuple[str, str]:
     """(actuator MJCF, tendon and equality MJCF) of the drivetrain (module docstring)."""
     # DC motor: torque = stall * duty - (stall / omega_0) * omega, capped at the stall torque.
+    if p.drivetrain == "tracks":
+        return _tracks(p, omega_0)
     if p.drivetrain == "independent":
         motors = "".join(
             f'<general name="drive_{n}" joint="wheel_{n}" gainprm="{p.stall_torque}" biastype="affine" '
@@ -362,15 +472,15 @@ def build_mjcf(vehicle: VehicleConfig, world: World, params: VehicleParams | Non
     length, width, height = p.chassis_size
     corners = {
         name: (float(fx), float(fy), -p.wheel_drop)
-        for name, (fx, fy) in zip(WHEELS, wheel_offsets(p), strict=True)
+        for name, (fx, fy) in zip(wheel_names(p), wheel_offsets(p), strict=True)
     }
-    bodies = "".join(_corner(name, corners[name], p, vehicle) for name in WHEELS)
+    bodies = "".join(_corner(name, pos, p, vehicle) for name, pos in corners.items())
     omega_0 = p.no_load_speed_factor * MAX_SPEED_MPS / p.wheel_radius  # rad/s, motor no-load speed
     steer = "".join(
         f'<position name="steer_{n}" joint="steer_{n}" kp="{p.steer_kp}" '
         f'ctrlrange="{-MAX_STEER_RAD} {MAX_STEER_RAD}" '
         f'forcerange="{-p.steer_torque_limit} {p.steer_torque_limit}"/>'
-        for n in FRONT
+        for n in (FRONT if p.steering == "ackermann" else ())
     )
     drive, axles = _drivetrain(p, omega_0)
     # The belly collides through spheres: sphere-heightfield collisions are cheap, a box's are not.

@@ -6,6 +6,11 @@ Steering is ``sin(2 pi f_s t + phase)`` with ``f_s ~ U[0.1, 0.5]`` Hz and speed 
 the frequencies in Hz, so the angular rate is ``2 pi f``. A random phase per episode keeps episodes from
 all starting straight ahead at the same speed.
 
+A skid-steered vehicle (:class:`SkidSteerExploration`) explores the same sinusoids at slower speeds,
+``v_min ~ U[0, 0.5]`` m/s and ``v_max ~ U[1.5, 2.5]`` m/s: its steering is a duty difference between its
+sides, so near the slowest speeds it pivots on the spot, which the paper's 1-4 m/s would never show.
+:data:`EXPLORATIONS` names both; :func:`exploration_for` picks one by a vehicle's steering.
+
 Near the map edge the steering is overridden towards the map centre (the recorded control is always the
 one applied), so long collections stay on the terrain without teleporting the vehicle. Pure math, shared
 by the simulator's data collection and the vehicle client's one-minute adaptation drive (which keeps
@@ -16,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar, Self
 
 import numpy as np
 
@@ -26,11 +32,19 @@ STEER_HZ = (0.1, 0.5)
 SPEED_HZ = (0.1, 2.5)
 V_MIN_MPS = (1.0, 2.0)
 V_MAX_MPS = (3.0, 4.0)
+SKID_V_MIN_MPS = (0.0, 0.5)
+SKID_V_MAX_MPS = (1.5, 2.5)
 
 
 @dataclass(frozen=True)
 class SinusoidalExploration:
     """One episode's exploration signal; :meth:`sample` draws it as the paper does."""
+
+    # The ranges :meth:`sample` draws from (Hz, Hz, m/s, m/s).
+    STEER_HZ: ClassVar[tuple[float, float]] = STEER_HZ
+    SPEED_HZ: ClassVar[tuple[float, float]] = SPEED_HZ
+    V_MIN_MPS: ClassVar[tuple[float, float]] = V_MIN_MPS
+    V_MAX_MPS: ClassVar[tuple[float, float]] = V_MAX_MPS
 
     steer_hz: float
     speed_hz: float
@@ -40,12 +54,12 @@ class SinusoidalExploration:
     speed_phase: float  # rad
 
     @classmethod
-    def sample(cls, rng: np.random.Generator) -> SinusoidalExploration:
+    def sample(cls, rng: np.random.Generator) -> Self:
         return cls(
-            steer_hz=float(rng.uniform(*STEER_HZ)),
-            speed_hz=float(rng.uniform(*SPEED_HZ)),
-            v_min=float(rng.uniform(*V_MIN_MPS)),
-            v_max=float(rng.uniform(*V_MAX_MPS)),
+            steer_hz=float(rng.uniform(*cls.STEER_HZ)),
+            speed_hz=float(rng.uniform(*cls.SPEED_HZ)),
+            v_min=float(rng.uniform(*cls.V_MIN_MPS)),
+            v_max=float(rng.uniform(*cls.V_MAX_MPS)),
             steer_phase=float(rng.uniform(0, 2 * math.pi)),
             speed_phase=float(rng.uniform(0, 2 * math.pi)),
         )
@@ -63,6 +77,29 @@ class SinusoidalExploration:
     def command(self, t: float) -> np.ndarray:
         """(2,) normalised control ``[steer, speed]`` at episode time ``t``."""
         return np.array([self.steer(t), self.speed(t) / MAX_SPEED_MPS], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class SkidSteerExploration(SinusoidalExploration):
+    """The sinusoids at a skid-steered vehicle's slower speeds, down to pivots (module docstring)."""
+
+    V_MIN_MPS: ClassVar[tuple[float, float]] = SKID_V_MIN_MPS
+    V_MAX_MPS: ClassVar[tuple[float, float]] = SKID_V_MAX_MPS
+
+
+EXPLORATIONS: dict[str, type[SinusoidalExploration]] = {
+    "sinusoidal": SinusoidalExploration,
+    "skid": SkidSteerExploration,
+}
+# The exploration that suits a steering mode (sim.vehicle.VehicleParams.steering).
+STEERING_EXPLORATION = {"ackermann": "sinusoidal", "skid": "skid"}
+
+
+def exploration_for(steering: str) -> type[SinusoidalExploration]:
+    """The exploration of a vehicle steered by ``steering`` (a key of :data:`STEERING_EXPLORATION`)."""
+    if steering not in STEERING_EXPLORATION:
+        raise ValueError(f"unknown steering {steering!r}; known: {', '.join(STEERING_EXPLORATION)}")
+    return EXPLORATIONS[STEERING_EXPLORATION[steering]]
 
 
 def steer_home(pose: np.ndarray, half_extent: float, margin: float, u: np.ndarray) -> np.ndarray:
