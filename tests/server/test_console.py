@@ -43,18 +43,22 @@ def browser() -> Iterator[Any]:
 
 @pytest.fixture
 def console(make_fleet: Any) -> Fleet:
-    """A fleet on a socket with two vehicles (one bound to the vehicle key), three priors and a second,
-    inactive library."""
+    """A fleet on a socket with two vehicles (one bound to the vehicle key, the other a named platform),
+    three priors and a second, inactive library."""
     fleet = make_fleet(socket=True)
     fleet.registry.publish_library(fleet.bundles[1], activate=False)
     with fleet.client("vehicle") as client:
-        for vehicle, config in (("rover-1", [1.3, 0.7, 1.2]), ("rover-2", [0.8, 0.9, 0.9])):
+        for vehicle, config, platform in (
+            ("rover-1", [1.3, 0.7, 1.2], None),
+            ("rover-2", [0.8, 0.9, 0.9], "trailer"),
+        ):
             body = {
                 "id": vehicle,
                 "name": f"Rover {vehicle[-1]}",
                 "configuration": dict(
                     zip(("mass_scale", "tire_friction", "spring_scale"), config, strict=True)
                 ),
+                "platform": platform,
             }
             assert client.post("/v1/vehicles", json=body).status_code == 201
         for seed, vehicle in ((1, "rover-1"), (2, "rover-1"), (3, "rover-2")):
@@ -170,6 +174,7 @@ def test_the_fleet_page_lists_each_vehicle_with_its_priors(tab):
     assert "rover-1" in first and "1.3" in first and "\t2\t" in first  # two priors
     assert rows.nth(0).locator("svg.sparkline circle").count() == 2  # on the fleet's time axis
     assert rows.nth(1).locator("svg.sparkline circle").count() == 1
+    assert "\ttrailer\t" in rows.nth(1).inner_text() and "\t–\t" in first  # platforms, where named
     tab.shot("fleet")
     rows.nth(0).locator("a").first.click()
     tab.page.wait_for_selector("#vehicle-priors tbody tr")

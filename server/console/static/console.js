@@ -271,10 +271,10 @@ async function fleetPage() {
   const capped = priors.length === PAGE_LIMIT ? "≥" : "";
   const times = priors.map((p) => Date.parse(p.created_at));
   const span = [Math.min(...times), Math.max(...times)];
-  table($("vehicles"), ["vehicle", "name", "mass scale", "tire friction", "spring scale", "priors",
+  table($("vehicles"), ["vehicle", "name", "platform", "mass scale", "tire friction", "spring scale", "priors",
     "OOD score / threshold over time", "latest prior", "latest OOD"], vehicles.map((v) => {
     const own = byVehicle.get(v.id) || [], c = v.configuration;
-    return [vehicleLink(v.id), v.name, c ? c.mass_scale : "–", c ? c.tire_friction : "–",
+    return [vehicleLink(v.id), v.name, v.platform || "–", c ? c.mass_scale : "–", c ? c.tire_friction : "–",
       c ? c.spring_scale : "–", own.length ? capped + own.length : 0, sparkline(own, span),
       own.length ? priorLink(own[0].request_id) : "none", own.length ? oodCell(own[0]) : "–"];
   }), "no vehicles registered");
@@ -303,7 +303,7 @@ function sparkline(priors, span) {
 async function vehiclePage(id) {
   const v = await api("/v1/vehicles/" + encodeURIComponent(id));
   $("vehicle-name").textContent = `${v.name} (${v.id})`;
-  facts($("vehicle-facts"), [["configuration", configText(v.configuration)],
+  facts($("vehicle-facts"), [["platform", v.platform || "–"], ["configuration", configText(v.configuration)],
     ["registered", when(v.created_at)], ["priors", v.priors.length]]);
   const scored = v.priors.filter((p) => p.ood_score !== null && p.ood_threshold > 0).reverse();
   if (scored.length) {
@@ -367,7 +367,7 @@ async function priorPage(id) {
   const p = await api("/v1/priors/" + encodeURIComponent(id));
   const phases = p.phases_ms ? Object.entries(p.phases_ms).map(([k, v]) => `${k} ${fmt(v)}`).join(", ") : "–";
   facts($("prior-facts"), [["request", p.request_id], ["when", when(p.created_at)],
-    ["vehicle", vehicleLink(p.vehicle_id)], ["library", p.library_version],
+    ["vehicle", vehicleLink(p.vehicle_id)], ["platform", p.platform || "–"], ["library", p.library_version],
     ["configuration", configText(p.configuration)], ["conditional", p.conditional ? "yes" : "no"],
     ["out of distribution", oodCell(p)], ["retained", p.retained.join(", ")],
     ["warnings", p.warnings.length ? p.warnings.join("; ") : "none"],
