@@ -42,7 +42,7 @@ from vertiakd.dataset import (
     write_manifest,
 )
 from vertiakd.exploration import exploration_for, steer_home
-from vertiakd.frames import relative_motion
+from vertiakd.frames import relative_motion, wrap_angle
 from vertiakd.logs import Log, LogMeta, write_log
 from vertiakd.recording import Transition, transitions_log
 
@@ -98,6 +98,7 @@ def record(
     """
     rng = np.random.default_rng(job.seed)
     exploration = exploration_for(sim.params.steering)
+    pivots = sim.params.steering == "skid"
     world = sim.world
     half = world.spec.size_m / 2
     target = round(job.minutes * 60 / DT)
@@ -111,6 +112,7 @@ def record(
         signal = exploration.sample(rng)
         ep_rows: list[Transition] = []
         planar: list[np.ndarray] = []
+        turns: list[float] = []  # rad, |yaw change| of each step
         commanded: list[float] = []
         reason = "time_limit"
         for k in range(round(job.episode_seconds / DT)):
@@ -129,13 +131,17 @@ def record(
             pose_next = sim.pose()
             ep_rows.append(Transition(x, u, relative_motion(pose, pose_next), pose, elev, rgb, episode, t))
             planar.append(pose_next[:2])
+            turns.append(abs(float(wrap_angle(pose_next[5] - pose[5]))))
             commanded.append(float(u[1]) * MAX_SPEED_MPS)
             if not world.contains(pose_next[0], pose_next[1], margin=0.5):
                 reason = "off_map"
                 break
             if len(planar) > stuck_steps:
                 moved = float(np.linalg.norm(planar[-1] - planar[-1 - stuck_steps]))
-                if STUCK.is_stuck(moved, float(np.mean(commanded[-stuck_steps:]))):
+                # Only a skid-steered vehicle makes progress by turning on the spot; a car's rule (and so
+                # its logs) stays as it was.
+                turned = float(np.sum(turns[-stuck_steps:])) if pivots else 0.0
+                if STUCK.is_stuck(moved, float(np.mean(commanded[-stuck_steps:])), turned):
                     reason = "stuck"
                     break
         n = len(ep_rows)

@@ -70,19 +70,25 @@ class ConfigRangeError(ValueError):
 
 class StuckRule(BaseModel):
     """When a vehicle is stuck: over the last ``window_s`` it moved less than ``distance_m`` while
-    commanded at least ``command_mps`` on average. Data collection ends such an episode
-    (:func:`sim.collect.record`) and the vehicle client such a run."""
+    commanded at least ``command_mps`` on average (and, for a vehicle that turns on the spot, turned less
+    than ``turn_rad``). Data collection ends such an episode (:func:`sim.collect.record`) and the vehicle
+    client such a run."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     window_s: float = Field(default=3.0, gt=0)  # s
     distance_m: float = Field(default=0.2, ge=0)  # m, planar
     command_mps: float = Field(default=0.5, ge=0)  # m/s, mean commanded speed over the window
+    # rad of summed |yaw change| over the window: a skid-steered vehicle pivoting is not stuck
+    turn_rad: float = Field(default=0.5, ge=0)
 
-    def is_stuck(self, moved_m: float, mean_command_mps: float) -> bool:
-        """Whether ``moved_m`` m of planar motion over ``window_s`` at a mean commanded
-        ``mean_command_mps`` m/s means stuck."""
-        return moved_m < self.distance_m and mean_command_mps >= self.command_mps
+    def is_stuck(self, moved_m: float, mean_command_mps: float, turned_rad: float = 0.0) -> bool:
+        """Whether ``moved_m`` m of planar motion and ``turned_rad`` rad of summed |yaw change| over
+        ``window_s`` at a mean commanded ``mean_command_mps`` m/s mean stuck (``turned_rad`` 0: the
+        rotation is not counted, as for a car that cannot turn on the spot)."""
+        return (
+            moved_m < self.distance_m and turned_rad < self.turn_rad and mean_command_mps >= self.command_mps
+        )
 
 
 class VehicleConfig(BaseModel):

@@ -89,3 +89,5 @@ def test_the_stuck_rule_needs_both_too_little_motion_and_a_command_to_move():
     assert not rule.is_stuck(0.3, 1.0)  # moved enough
     assert not rule.is_stuck(0.1, 0.2)  # told to stand still
     assert rule.is_stuck(0.0, rule.command_mps) and not rule.is_stuck(rule.distance_m, 5.0)
+    # A vehicle pivoting on the spot turns: it is not stuck (a car passes no rotation and is).
+    assert not rule.is_stuck(0.05, 1.0, turned_rad=1.0) and rule.is_stuck(0.05, 1.0, turned_rad=0.1)

@@ -28,7 +28,7 @@ def test_the_matrices_compare_every_platform_with_every_other(tmp_path):
     ("args", "problem"),
     [
         (["--platform", "trailer"], "name at least two different platforms"),
-        (["--platform", "trailer", "--platform", "tracked"], "unknown platform 'tracked'"),
+        (["--platform", "trailer", "--platform", "hovercraft"], "unknown platform 'hovercraft'"),
     ],
 )
 def test_bad_platforms_are_refused(tmp_path, args, problem):
