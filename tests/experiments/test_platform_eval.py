@@ -121,6 +121,9 @@ def test_navigation_drives_the_platform_with_the_unconditional_prior(tiny_librar
     for world in vehicle["worlds"].values():
         assert world["prior"]["conditional"] is False
         assert {t["mode"] for t in world["trials"]} == {"adapted", "fixed"}
+        # The client's exploration log, the prior's input, names the platform and no configuration.
+        explored = read_log(tmp_path / world["exploration"]["log"]).meta
+        assert (explored.platform, explored.vehicle_config) == ("trailer", None)
     assert "Platform `trailer`" in (tmp_path / "report.md").read_text()
 
 

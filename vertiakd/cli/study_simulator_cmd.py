@@ -197,7 +197,7 @@ def heterogeneity(
 
 def platforms(
     platform: list[str] = typer.Option(
-        ["four-wheeler", "open-diff", "locked-diff", "heavy-payload", "trailer"],
+        ["four-wheeler", "open-diff", "locked-diff", "heavy-payload", "tracked", "trailer"],
         "--platform",
         help="a platform of sim.vehicle.PLATFORMS; repeat (at least two)",
     ),

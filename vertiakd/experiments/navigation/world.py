@@ -20,12 +20,13 @@ from client.vehicle_client import NavigationResult, Navigator
 from sim.collect import job_seed
 from sim.inprocess import InProcessLink
 from sim.terrain import World, WorldSpec, generate
-from sim.vehicle import platform
+from sim.vehicle import DEFAULT_PLATFORM, platform
 from vertiakd.bundle import Bundle
 from vertiakd.experiments.common import NovelVehicle
 from vertiakd.experiments.navigation.settings import NavigationSettings, TrialPlan, trial_plans
 from vertiakd.experiments.navigation.study import one_step_study
 from vertiakd.experiments.statistics import wilson_interval
+from vertiakd.exploration import exploration_for
 from vertiakd.function_encoder import ProgressFn
 from vertiakd.logs import write_log
 from vertiakd.prior import PriorEngine
@@ -125,9 +126,8 @@ def navigate_world(
     seconds: dict[str, float] = {}
     began = time.perf_counter()
     patch = models.preset.patch
-    link = InProcessLink.simulate(
-        vehicle.config, world, vehicle_id, patch, console=quiet, params=platform(vehicle.platform)
-    )
+    params = platform(vehicle.platform)
+    link = InProcessLink.simulate(vehicle.config, world, vehicle_id, patch, console=quiet, params=params)
     explored = explore(
         link,
         patch,
@@ -136,6 +136,8 @@ def navigate_world(
         world_id=world_id,
         vehicle_config=vehicle.given_config,
         console=quiet,
+        exploration=exploration_for(params.steering),
+        platform=None if vehicle.platform == DEFAULT_PLATFORM else vehicle.platform,
     )
     write_log(logs / "explore.npz", explored)
     seconds["explore"] = round(time.perf_counter() - began, 2)
