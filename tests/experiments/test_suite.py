@@ -89,6 +89,16 @@ def test_table4_runs_on_the_platform_library_with_the_trailer_and_titles_its_sec
     report = (tmp_path / "report.md").read_text()
     assert "## Prediction on a novel platform without a configuration (paper Table IV" in report
     assert "Platform `trailer`" in report and "Tables IV and V: platform library" in report
+    # A part an earlier run finished in the folder stays in the report beside this run's, marked so.
+    (tmp_path / "table1").mkdir()
+    (tmp_path / "table1" / "report.md").write_text("# Table I of an earlier run\n\nits text\n")
+    (tmp_path / "table1" / "suite.json").write_text('{"key": "old", "wall_s": 12.0, "finished": 0}')
+    again = run_suite(bundle, data, tmp_path, SETTINGS, ("table4",), platform_bundle=bundle)
+    assert list(again["parts"]) == ["table1", "table4"]
+    assert [p["requested"] for p in again["parts"].values()] == [False, True]
+    report = (tmp_path / "report.md").read_text()
+    assert "| table1 | `table1/` | 12 | 1970-01-01 00:00 | an earlier one |" in report
+    assert report.index("## Table I of an earlier run") < report.index("## Prediction on a novel platform")
 
 
 def test_software_names_the_packages_behind_the_numbers():

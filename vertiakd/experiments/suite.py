@@ -10,8 +10,9 @@ and skipped when a finished run of the same bundle and settings is already there
   Table III's runs on a second library, trained on a fleet of platforms, with a platform none of them is
   (the trailer) as the novel vehicle, its configuration absent.
 
-``OUT/report.md`` holds the software, the seeds, each part's wall time and every part's own report;
-``OUT/results.json`` the same as data, each part's full results staying in its folder."""
+``OUT/report.md`` holds the software, the seeds, each part's wall time and every part's own report (a
+part an earlier run finished in ``OUT`` too, marked so); ``OUT/results.json`` the same as data, each
+part's full results staying in its folder."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import platform
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 from typing import Any, TypeVar
@@ -173,6 +175,14 @@ def run_suite(
         runs[part](folder)
         done[part] = {"key": key, "wall_s": round(time.perf_counter() - t0, 1), "finished": time.time()}
         marker.write_text(json.dumps(done[part]))
+    # Parts an earlier run finished in this folder stay in the report beside this run's, marked so and
+    # with when they finished (their own reports name the bundle and settings they ran on).
+    earlier = {
+        part: json.loads((out / part / "suite.json").read_text())
+        for part in PARTS
+        if part not in done and (out / part / "suite.json").is_file() and (out / part / "report.md").is_file()
+    }
+    shown = {part: done.get(part) or earlier[part] for part in PARTS if part in done or part in earlier}
     doc = {
         "bundle": {
             "dir": str(bundle_dir),
@@ -189,11 +199,19 @@ def run_suite(
         },
         "software": software(),
         "settings": asdict(settings),
-        "parts": {part: {"wall_s": d["wall_s"], "folder": part} for part, d in done.items()},
+        "parts": {
+            part: {
+                "wall_s": d["wall_s"],
+                "folder": part,
+                "finished": d.get("finished"),
+                "requested": part in done,
+            }
+            for part, d in shown.items()
+        },
     }
     (out / "results.json").write_text(json.dumps(doc, indent=1, default=str))
     (out / "report.md").write_text(
-        render_suite(doc, {part: (out / part / "report.md").read_text() for part in done})
+        render_suite(doc, {part: (out / part / "report.md").read_text() for part in shown})
     )
     return doc
 
@@ -210,9 +228,13 @@ def render_suite(doc: dict[str, Any], reports: dict[str, str]) -> str:
         + ", ".join(f"{k} {v}" for k, v in doc["software"].items())
         + ".",
         "",
-        "| part | folder | wall time (s) |",
-        "|---|---|---|",
-        *(f"| {part} | `{d['folder']}/` | {d['wall_s']:.0f} |" for part, d in doc["parts"].items()),
+        "| part | folder | wall time (s) | finished (UTC) | run |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {part} | `{d['folder']}/` | {d['wall_s']:.0f} | {_when(d.get('finished'))} | "
+            f"{'this one' if d.get('requested', True) else 'an earlier one'} |"
+            for part, d in doc["parts"].items()
+        ),
         "",
     ]
     if (pb := doc.get("platform_bundle")) is not None:
@@ -225,6 +247,13 @@ def render_suite(doc: dict[str, Any], reports: dict[str, str]) -> str:
         lines += [("#" + line) if line.startswith("#") else line for line in body]
         lines.append("")
     return "\n".join(lines)
+
+
+def _when(finished: float | None) -> str:
+    """A part's finish time (s since the epoch) as a UTC date and minute."""
+    if finished is None:
+        return "–"
+    return datetime.fromtimestamp(finished, UTC).strftime("%Y-%m-%d %H:%M")
 
 
 def _need(value: T | None) -> T:
