@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from sim.vehicle import SIMULATOR
 from vertiakd.bundle import Bundle
@@ -7,9 +8,19 @@ from vertiakd.dataset import Dataset
 from vertiakd.experiments.demo import COMMITTED_BUNDLE
 from vertiakd.prior import PriorEngine
 
+# The fleet library the demo serves, and the platform library of Tables IV and V (`vertiakd eval all`).
+PLATFORM_BUNDLE = COMMITTED_BUNDLE.with_name("quick-platforms")
+PLATFORM_FLEET = {name: name for name in ("locked-diff", "open-diff", "heavy-payload", "tracked")}
 
-def test_committed_quick_bundle_loads_and_serves_a_prior(tiny_library):
-    bundle = Bundle.open(COMMITTED_BUNDLE)  # verifies every file's hash
+
+def test_the_platform_library_names_its_four_platforms():
+    prov = Bundle.open(PLATFORM_BUNDLE).manifest.provenance
+    assert prov["platforms"] == PLATFORM_FLEET and set(prov["vehicles"]) == set(PLATFORM_FLEET)
+
+
+@pytest.mark.parametrize("where", [COMMITTED_BUNDLE, PLATFORM_BUNDLE], ids=["quick", "quick-platforms"])
+def test_committed_quick_bundle_loads_and_serves_a_prior(tiny_library, where):
+    bundle = Bundle.open(where)  # verifies every file's hash
     assert bundle.manifest.preset == "quick"
     prov = bundle.manifest.provenance
     assert prov["seed"] == 0 and prov["commit"] and prov["dataset_sha256"]

@@ -329,7 +329,8 @@ def all_tables(
     data: Path | None = typer.Option(
         None,
         "--data",
-        help="the fleet dataset the bundle was trained on (default: runs/PRESET/data, collected if missing)",
+        help="the fleet dataset the bundle was trained on, for Table II (default: runs/PRESET/data, "
+        "collected if missing)",
     ),
     novel: list[str] = typer.Option(
         DEFAULT_NOVEL,
@@ -398,12 +399,13 @@ def all_tables(
         if library.manifest.preset != preset_name:
             raise ValueError(f"{bundle} is a {library.manifest.preset} library, not {preset_name}")
         cfg = preset(preset_name)
-        ensure_fleet_data(
-            cfg.model_copy(update={"seed": library.manifest.provenance.get("seed", cfg.seed)}),
-            data,
-            workers,
-            console,
-        )
+        if "table2" in parts:  # the baselines train on the fleet's data; no other part reads it
+            ensure_fleet_data(
+                cfg.model_copy(update={"seed": library.manifest.provenance.get("seed", cfg.seed)}),
+                data,
+                workers,
+                console,
+            )
         settings = SuiteSettings(
             tuple(VehicleConfig.parse(v) for v in novel),
             PredictionSettings.from_preset(cfg, seed=seed, workers=workers),
