@@ -12,29 +12,18 @@ from typer.testing import CliRunner
 from sim.collect import collect
 from sim.study import NOMINAL
 from sim.terrain import WorldSpec
-from tests.tiny import tiny_preset
+from tests.experiments.test_one_step import SETTINGS as ONE_STEP_SETTINGS
 from vertiakd.cli import app
 from vertiakd.dataset import Dataset, DatasetError, log_filename
 from vertiakd.experiments.common import NovelVehicle, novel_vehicle
-from vertiakd.experiments.prediction import PredictionSettings, run_prediction
+from vertiakd.experiments.prediction import run_prediction
 from vertiakd.logs import read_log, write_log
 
 # The module's fixtures train or collect: out of the fast tier (make test-fast).
 pytestmark = pytest.mark.slow
 
-# Table I's tiny settings (tests/experiments/test_prediction.py): 16-step windows, short episodes.
-PREDICTION = PredictionSettings.from_preset(
-    tiny_preset(),
-    horizon=16,
-    adapt_minutes=0.3,
-    scratch_trajectories=12,
-    heldout_windows=6,
-    scratch_steps=2,
-    minutes=3.0,
-    episode_seconds=20.0,
-    path_windows=2,
-    workers=1,
-)
+# Table I's tiny settings: 16-step windows, short episodes.
+PREDICTION = replace(ONE_STEP_SETTINGS, workers=1)
 NAVIGATION = ["--trials", "1", "--path", "straight", "--path-length", "4", "--nominal-speed", "0.5"]
 NAVIGATION += ["--explore-s", "12", "--no-study", "--samples", "32", "--horizon", "10", "--threads", "1"]
 
