@@ -209,7 +209,9 @@ def platforms(
         0, "--seed", help="seed of the commands (the same for every platform) and split"
     ),
     workers: int = typer.Option(2, "--workers", min=1, help="parallel collection processes"),
-    out: Path = typer.Option(Path("runs/platforms"), "--out", help="folder for platforms.json"),
+    out: Path = typer.Option(
+        Path("runs/platforms"), "--out", help="folder for platforms.json, .png, report.md"
+    ),
 ) -> None:
     """Are the platforms different to a 10 Hz model? heterogeneity's ridge models, one per platform at the
     nominal configuration, every platform driving the same commands: each model's 16-step position error
@@ -219,6 +221,7 @@ def platforms(
 
     from sim.terrain import WorldSpec
     from vertiakd.experiments.heterogeneity import platform_study
+    from vertiakd.experiments.heterogeneity_report import platform_plot, platform_report
 
     console = Console()
     with _exit_2_on_bad_input(console):
@@ -245,4 +248,8 @@ def platforms(
     console.print(
         f"smallest other model's ratio: {best}; " + (verdict if doc["all_own_best"] else "[red]not all[/red]")
     )
-    _write_study(console, out, "platforms", doc)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.md").write_text(platform_report(doc))
+    _write_study(
+        console, out, "platforms", doc, lambda path: platform_plot(doc, path), f" and {out / 'report.md'}"
+    )

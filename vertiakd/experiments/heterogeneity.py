@@ -241,8 +241,10 @@ def _separations(logs: Sequence[Sequence[Log]]) -> dict[str, np.ndarray]:
     return out
 
 
-def _listed(matrix: np.ndarray, digits: int) -> list[list[float]]:
-    return np.round(matrix, digits).tolist()
+def _listed(matrix: np.ndarray, digits: int) -> list[list[float | None]]:
+    """``matrix`` rounded, as JSON lists; NaN (a separation no episode pair measures) as None, since
+    JSON has no NaN."""
+    return [[None if np.isnan(v) else float(v) for v in row] for row in np.round(matrix, digits)]
 
 
 def heterogeneity_study(

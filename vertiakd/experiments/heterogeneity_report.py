@@ -1,6 +1,7 @@
 """The heterogeneity study's report and plots (:mod:`vertiakd.experiments.heterogeneity` computes the
 document they render): report.md with the ratio matrix, the targets and what the nearest-vehicle target
-measures over every pair, and heterogeneity.png with the heat maps and the pairs' scatter."""
+measures over every pair, and heterogeneity.png with the heat maps and the pairs' scatter; the platform
+study's report.md and platforms.png likewise."""
 
 from __future__ import annotations
 
@@ -129,19 +130,93 @@ def plot(doc: dict[str, Any], path: Path) -> None:
     """Heat maps of the 1-step and 16-step ratio matrices, on a log scale centred on 1, annotated; below
     them every pair's 16-step ratio against its yaw-rate separation (:func:`pairs`)."""
     names = [vehicle_label(v) for v in doc["vehicles"]]
-    matrices = {k: np.array(r) for k, r in doc["ratio"].items()}
-    every = np.concatenate([m.ravel() for m in matrices.values()])
-    bound = max(float(every.max()), 1 / float(every.min()), 1.1)  # symmetric about 1 on the log scale
-    norm = LogNorm(vmin=1 / bound, vmax=bound)
     n = len(names)
     fig, grid = plt.subplot_mosaic(
-        [list(matrices), ["pairs"] * len(matrices)],
+        [list(doc["ratio"]), ["pairs"] * len(doc["ratio"])],
         figsize=(1.4 * n + 6.0, 0.6 * n + 7.0),
         height_ratios=(0.6 * n + 3.0, 4.0),
         layout="constrained",
     )
-    axes = [grid[k] for k in matrices]
     _plot_pairs(grid["pairs"], doc["pairs"])
+    _ratio_maps(fig, [grid[k] for k in doc["ratio"]], doc["ratio"], names)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def platform_report(doc: dict[str, Any]) -> str:
+    """report.md of :func:`vertiakd.experiments.heterogeneity.platform_study`: the setting, the 1-step and
+    16-step ratio matrices, the own models' errors, the smallest other model's ratio per platform and
+    the yaw-rate separations of the platforms that drove the same commands."""
+    names = doc["platforms"]
+    steps = str(doc["horizon"])
+    verdict = "every platform's own model is the best on its data" if doc["all_own_best"] else "not all"
+    lines = [
+        "# Platform heterogeneity: is a model of platform A worse on B's data than B's own?",
+        "",
+        f"{doc['simulator']}; platforms {', '.join(names)}, each at the configuration "
+        f"{doc['configuration']}; worlds {', '.join(doc['worlds'])}; {doc['minutes']:g} simulated minute(s) "
+        f"per platform and world in episodes of at most {doc['episode_seconds']:g} s, each platform under "
+        f"its exploration (seed {doc['seed']}). One ridge model per platform on features of x_t, u_t, "
+        f"{doc['lags']} previous step(s) and the terrain under the vehicle, fitted on half of the episodes "
+        f"and scored on the other half of every platform's. Took {doc['wall_s']['total']:.0f} s "
+        f"(collection {doc['wall_s']['collect']:.0f} s).",
+        "",
+    ]
+    for k, matrix in doc["ratio"].items():
+        lines += [
+            f"## {k}-step planar position error: model (row) on the data of (column), over the column's own "
+            "model",
+            "",
+            "| model \\ data | " + " | ".join(names) + " |",
+            "|---" * (len(names) + 1) + "|",
+            *(
+                f"| {name} | " + " | ".join(f"{r:.2f}" for r in row) + " |"
+                for name, row in zip(names, matrix, strict=True)
+            ),
+            "",
+        ]
+    own = zip(names, doc["error_m"]["1"], doc["error_m"][steps], strict=True)
+    lines += [
+        f"Own models' mean error (m), 1 step / {steps} steps: "
+        + "; ".join(f"{name} {e1[i]:.4f} / {e16[i]:.3f}" for i, (name, e1, e16) in enumerate(own)),
+        "",
+        f"Smallest other platform's model's {steps}-step ratio on each platform's data (above 1: its own "
+        "model is the best): " + ", ".join(f"{k} {v:.2f}" for k, v in doc["own_best"].items()) + ".",
+        f"**{verdict}**.",
+        "",
+        "Yaw-rate separation (rad/s) of the platforms under the same commands, without a model (— where "
+        "no episode's commands agree, as between a skid-steered platform and the cars):",
+        "",
+        "| | " + " | ".join(names) + " |",
+        "|---" * (len(names) + 1) + "|",
+        *(
+            f"| {name} | " + " | ".join("—" if v is None else f"{v:.3f}" for v in row) + " |"
+            for name, row in zip(names, doc["separation"]["yaw_rate"], strict=True)
+        ),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def platform_plot(doc: dict[str, Any], path: Path) -> None:
+    """The platform study's 1-step and 16-step ratio matrices as :func:`plot` draws the vehicles'."""
+    n = len(doc["platforms"])
+    fig, axes = plt.subplots(
+        1, len(doc["ratio"]), figsize=(1.2 * n * len(doc["ratio"]) + 2.0, 0.7 * n + 2.5), layout="constrained"
+    )
+    _ratio_maps(fig, list(np.atleast_1d(axes)), doc["ratio"], doc["platforms"])
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _ratio_maps(fig: Any, axes: list[Any], ratio: dict[str, list[list[float]]], names: list[str]) -> None:
+    """One annotated heat map per horizon of ``ratio`` (model row, data column) on ``axes``, on a shared
+    log scale symmetric about 1, with one colour bar."""
+    matrices = {k: np.array(r) for k, r in ratio.items()}
+    every = np.concatenate([m.ravel() for m in matrices.values()])
+    bound = max(float(every.max()), 1 / float(every.min()), 1.1)  # symmetric about 1 on the log scale
+    norm = LogNorm(vmin=1 / bound, vmax=bound)
+    n = len(names)
     for ax, (steps, m) in zip(axes, matrices.items(), strict=True):
         image = ax.imshow(m, cmap="RdBu_r", norm=norm)
         for i in range(n):
@@ -159,8 +234,6 @@ def plot(doc: dict[str, Any], path: Path) -> None:
     bar = fig.colorbar(image, ax=axes, shrink=0.8, label="planar position error / the data's own model's")
     bar.minorticks_off()
     bar.set_ticks(ticks, labels=[f"{t:.2f}" for t in ticks])
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _plot_pairs(ax: Any, summary: dict[str, Any]) -> None:
