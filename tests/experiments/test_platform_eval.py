@@ -113,7 +113,9 @@ def test_navigation_drives_the_platform_with_the_unconditional_prior(tiny_librar
         # The client's exploration log, the prior's input, names the platform and no configuration.
         explored = read_log(tmp_path / world["exploration"]["log"]).meta
         assert (explored.platform, explored.vehicle_config) == ("trailer", None)
-    assert "Platform `trailer`" in (tmp_path / "report.md").read_text()
+    report = " ".join((tmp_path / "report.md").read_text().split())
+    assert "Platform `trailer`" in report and "configuration given" not in report
+    assert "exploration there, without a configuration (the unconditional prior)" in report
 
 
 def test_a_novel_vehicle_must_be_named(tiny_library, tmp_path):

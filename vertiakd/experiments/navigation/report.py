@@ -27,6 +27,17 @@ def _opt(value: float | None, fmt: str = ".3f") -> str:
     return "–" if value is None else format(value, fmt)
 
 
+def _prior_path(vehicles: list[dict[str, Any]]) -> str:
+    """Which prior the vehicles get: conditional where their configuration is known (a platform's is
+    absent: ``configuration`` None), unconditional where it is not."""
+    absent = [v["vehicle_id"] for v in vehicles if v.get("configuration", "") is None]
+    if not absent:
+        return "configuration given"
+    if len(absent) == len(vehicles):
+        return "without a configuration (the unconditional prior)"
+    return f"configuration given, except for {', '.join(absent)} (the unconditional prior)"
+
+
 def render_report(results: dict[str, Any]) -> str:
     """``report.md``: per vehicle, Table III for both worlds, then the study and the control timing."""
     s = results["settings"]
@@ -46,7 +57,7 @@ def render_report(results: dict[str, Any]) -> str:
         + ". Each trial starts every mode from the same pose (the path start moved "
         f"sideways by up to {s['start_offset_m']:g} m and turned by up to {s['start_yaw_rad']:g} rad) "
         "with the same MPPI seed. The prior of each world comes from "
-        f"{s['explore_s']:g} s of the vehicle's exploration there, configuration given.",
+        f"{s['explore_s']:g} s of the vehicle's exploration there, " + _prior_path(results["vehicles"]) + ".",
         "",
         "Worlds: "
         + ", ".join(
