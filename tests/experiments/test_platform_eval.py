@@ -5,6 +5,7 @@ which no prior may see: only the unconditional path is scored, and the reports s
 import json
 from dataclasses import replace
 
+import matplotlib.pyplot as plt
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -98,7 +99,8 @@ def test_prediction_scores_the_platform_on_the_unconditional_path_only(predictio
     report = (out / "report.md").read_text()
     assert "Platform `trailer`" in report and "configuration is absent" in report
     assert "config given" not in report.split("## trailer")[1].split("Every model")[0]
-    assert (out / "latent.png").stat().st_size > 0
+    # One row of panels (4 in at 120 dpi): no empty row for the conditional space it lacks.
+    assert plt.imread(out / "latent.png").shape[0] == 4 * 120
 
 
 def test_navigation_drives_the_platform_with_the_unconditional_prior(tiny_library, tmp_path):

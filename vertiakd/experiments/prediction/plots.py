@@ -72,18 +72,20 @@ def plot_paths(runs: Sequence[VehicleRun], path: Path) -> None:
 def plot_latent(engine: PriorEngine, runs: Sequence[VehicleRun], path: Path) -> None:
     """PCA (first two components) of the training embeddings coloured by descriptor, with each novel
     vehicle's embeddings (adaptation minute: crosses, adaptation trajectories: stars); conditional and
-    unconditional spaces."""
+    unconditional spaces (a row per space some vehicle has: a platform without a configuration has
+    only the unconditional one)."""
     arrays = engine.models.descriptors.arrays
     labels = arrays["labels"]
-    fig, axes = plt.subplots(2, len(runs), figsize=(4.5 * len(runs), 8), squeeze=False)
+    rows = [mode for mode in MODES if any(f"trajectories_{mode}" in run.latent for run in runs)]
+    fig, axes = plt.subplots(len(rows), len(runs), figsize=(4.5 * len(runs), 4 * len(rows)), squeeze=False)
     cmap = plt.get_cmap("tab10")
     for col, run in enumerate(runs):
-        drawn = [mode for mode in MODES if f"trajectories_{mode}" in run.latent]  # "u" only without a config
-        for row, mode in enumerate(MODES):
-            if mode not in drawn:
-                axes[row][col].set_axis_off()
-                continue
+        drawn = [mode for mode in rows if f"trajectories_{mode}" in run.latent]
+        for row, mode in enumerate(rows):
             ax = axes[row][col]
+            if mode not in drawn:
+                ax.set_axis_off()
+                continue
             coords = arrays[f"coords_{mode}"]
             for k in range(engine.models.descriptors.k):
                 member = coords[labels == k]
@@ -94,7 +96,7 @@ def plot_latent(engine: PriorEngine, runs: Sequence[VehicleRun], path: Path) -> 
             ax.set_title(f"{run.record['label']} ({MODES[mode]})", fontsize=9)
             ax.set_xlabel("PC 1")
             ax.set_ylabel("PC 2")
-        axes[list(MODES).index(drawn[0])][col].legend(fontsize=6, markerscale=2)
+        axes[rows.index(drawn[0])][col].legend(fontsize=6, markerscale=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
