@@ -5,6 +5,7 @@ study's report.md and platforms.png likewise."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -37,16 +38,7 @@ def report(doc: dict[str, Any]) -> str:
         "on half of the episodes and scored on the other half of every vehicle's. Took "
         f"{doc['wall_s']['total']:.0f} s (collection {doc['wall_s']['collect']:.0f} s).",
         "",
-        f"## {steps}-step planar position error: model (row) on the data of (column), over the column's "
-        "own model",
-        "",
-        "| model \\ data | " + " | ".join(names) + " |",
-        "|---" * (len(names) + 1) + "|",
-        *(
-            f"| {name} | " + " | ".join(f"{r:.2f}" for r in row) + " |"
-            for name, row in zip(names, doc["ratio"][steps], strict=True)
-        ),
-        "",
+        *_ratio_table(steps, names, doc["ratio"][steps]),
         f"Own models' mean error (m), 1 step / {steps} steps: "
         + "; ".join(
             f"{v['config']} {e1[n]:.3f} / {e16[n]:.3f}"
@@ -163,18 +155,7 @@ def platform_report(doc: dict[str, Any]) -> str:
         "",
     ]
     for k, matrix in doc["ratio"].items():
-        lines += [
-            f"## {k}-step planar position error: model (row) on the data of (column), over the column's own "
-            "model",
-            "",
-            "| model \\ data | " + " | ".join(names) + " |",
-            "|---" * (len(names) + 1) + "|",
-            *(
-                f"| {name} | " + " | ".join(f"{r:.2f}" for r in row) + " |"
-                for name, row in zip(names, matrix, strict=True)
-            ),
-            "",
-        ]
+        lines += _ratio_table(k, names, matrix)
     own = zip(names, doc["error_m"]["1"], doc["error_m"][steps], strict=True)
     lines += [
         f"Own models' mean error (m), 1 step / {steps} steps: "
@@ -187,15 +168,25 @@ def platform_report(doc: dict[str, Any]) -> str:
         "Yaw-rate separation (rad/s) of the platforms under the same commands, without a model (— where "
         "no episode's commands agree, as between a skid-steered platform and the cars):",
         "",
-        "| | " + " | ".join(names) + " |",
-        "|---" * (len(names) + 1) + "|",
-        *(
-            f"| {name} | " + " | ".join("—" if v is None else f"{v:.3f}" for v in row) + " |"
-            for name, row in zip(names, doc["separation"]["yaw_rate"], strict=True)
-        ),
+        *_matrix("", names, doc["separation"]["yaw_rate"], lambda v: "—" if v is None else f"{v:.3f}"),
         "",
     ]
     return "\n".join(lines)
+
+
+def _ratio_table(steps: str, names: list[str], ratio: list[list[float]]) -> list[str]:
+    """A section of report.md: the ``steps``-step ratio matrix, model (row) on data (column)."""
+    heading = f"## {steps}-step planar position error: model (row) on the data of (column), over the column's"
+    return [heading + " own model", "", *_matrix("model \\ data", names, ratio, lambda r: f"{r:.2f}"), ""]
+
+
+def _matrix(corner: str, names: list[str], rows: list[list[Any]], cell: Callable[[Any], str]) -> list[str]:
+    """A Markdown table of the square matrix ``rows`` over ``names``, each entry written by ``cell``."""
+    return [
+        f"| {corner} | " + " | ".join(names) + " |",
+        "|---" * (len(names) + 1) + "|",
+        *(f"| {name} | " + " | ".join(map(cell, row)) + " |" for name, row in zip(names, rows, strict=True)),
+    ]
 
 
 def platform_plot(doc: dict[str, Any], path: Path) -> None:
