@@ -48,7 +48,9 @@ from client.planner import Planner, PlanRequest, SampleBudget
 from client.prior import PriorCache, PriorChoice, acquire_prior
 from vertiakd.bundle import Bundle
 from vertiakd.config import DT, MAX_SPEED_MPS, StuckRule, VehicleConfig, preset
+from vertiakd.exploration import SinusoidalExploration
 from vertiakd.foxglove import PLAN_FILE, DrivePlan
+from vertiakd.frames import wrap_angle
 from vertiakd.library import TrainedModels
 from vertiakd.logs import Log, LogMeta, read_log, write_log
 from vertiakd.wire import DEFAULT_ENDPOINT, StateMsg
@@ -76,6 +78,11 @@ class NavigationConfig(BaseModel):
     time_limit_s: float = Field(default=60.0, gt=0, description="s from the start to reach the goal")
     goal_tolerance_m: float = Field(default=1.0, gt=0, description="m from the goal that counts as there")
     stuck: StuckRule = Field(default_factory=StuckRule, description="when the run ends stuck")
+    pivots: bool = Field(
+        default=False,
+        description="the vehicle turns on the spot (skid steering): its rotation counts as progress to the "
+        "stuck rule, as it does when its data is collected",
+    )
     lost_after_s: float = Field(default=30.0, gt=0, description="wall s without a state before giving up")
     plan_deadline_s: float | None = Field(
         default=DT - 0.02,
@@ -90,6 +97,29 @@ class NavigationConfig(BaseModel):
         description="s of vehicle time after its state that a plan is followed; past it the client brakes "
         "until a fresh plan arrives",
     )
+
+
+def stuck(
+    rule: StuckRule,
+    history: deque[tuple[float, float, float, float, float]],
+    t: float,
+    pose: np.ndarray,
+    *,
+    pivots: bool = False,
+) -> bool:
+    """Whether the vehicle at time ``t`` (s) and ``pose`` (6,) is stuck by ``rule`` over the control steps
+    ``history`` ((t s, x m, y m, yaw rad, commanded speed m/s) each, oldest first; the steps older than
+    the rule's window are dropped from it). ``pivots``: the summed |yaw change| counts as progress."""
+    while len(history) > 1 and history[1][0] <= t - rule.window_s:
+        history.popleft()
+    if not history or t - history[0][0] < rule.window_s:
+        return False
+    moved = math.hypot(pose[0] - history[0][1], pose[1] - history[0][2])
+    turned = 0.0
+    if pivots:
+        yaws = np.array([h[3] for h in history] + [float(pose[5])])
+        turned = float(np.abs(wrap_angle(np.diff(yaws))).sum())
+    return rule.is_stuck(moved, sum(h[4] for h in history) / len(history), turned)
 
 
 @dataclass(frozen=True)
@@ -195,7 +225,7 @@ class Navigator:
         commands: list[np.ndarray] = []
         braked = 0  # commands that braked for want of a fresh plan
         gaps: list[float] = []
-        history: deque[tuple[float, float, float, float]] = deque()  # (t, x, y, commanded speed m/s)
+        history: deque[tuple[float, float, float, float, float]] = deque()  # (t, x, y, yaw, commanded m/s)
         lost_since: float | None = None
         end = ""
         self.steps = 0
@@ -256,9 +286,8 @@ class Navigator:
                     u, braked = BRAKE, braked + 1
                 link.command(u, newest.seq)
                 commands.append(u)
-                history.append(
-                    (newest.t, float(newest.pose[0]), float(newest.pose[1]), float(u[1]) * MAX_SPEED_MPS)
-                )
+                x, y, yaw = (float(newest.pose[i]) for i in (0, 1, 5))
+                history.append((newest.t, x, y, yaw, float(u[1]) * MAX_SPEED_MPS))
                 self.steps += 1
         finally:
             planner.close()
@@ -318,7 +347,7 @@ class Navigator:
         state: StateMsg,
         first: StateMsg,
         cost: NavigationCost,
-        history: deque[tuple[float, float, float, float]],
+        history: deque[tuple[float, float, float, float, float]],
     ) -> str:
         """Why the run ends at ``state`` ("" while it goes on); ``history`` holds the control steps."""
         cfg, limits = self.config, self.config.cost
@@ -333,13 +362,7 @@ class Navigator:
             return "rollover"
         if state.t - first.t > cfg.time_limit_s:
             return "time_limit"
-        while len(history) > 1 and history[1][0] <= state.t - cfg.stuck.window_s:
-            history.popleft()
-        if history and state.t - history[0][0] >= cfg.stuck.window_s:
-            moved = math.hypot(state.pose[0] - history[0][1], state.pose[1] - history[0][2])
-            if cfg.stuck.is_stuck(moved, sum(h[3] for h in history) / len(history)):
-                return "stuck"
-        return ""
+        return "stuck" if stuck(cfg.stuck, history, state.t, state.pose, pivots=cfg.pivots) else ""
 
     def _summary(
         self, end: str, path: ReferencePath, states: list[StateMsg], gaps: list[float]
@@ -430,6 +453,7 @@ def drive(
     console: Console | None = None,
     on_prior: Callable[[PriorChoice], None] | None = None,
     device: torch.device | str = "cpu",
+    exploration: type[SinusoidalExploration] = SinusoidalExploration,
 ) -> dict[str, Any]:
     """``vertiakd drive``: find the vehicle, get a prior (exploring ``explore_s`` unless ``log`` is
     given; ``on_prior`` is called with it before the run), drive ``path``; writes ``out/explore.npz``
@@ -437,8 +461,9 @@ def drive(
     ``out/summary.json``, and returns the summary.
 
     The exploration log's patches follow the given bundle's preset, else the preset ``preset_name``
-    (they must match the server's library, which refuses other patch sizes). MPPI computes on
-    ``device``.
+    (they must match the server's library, which refuses other patch sizes). ``exploration``: the
+    signals that suit the vehicle's steering (:func:`vertiakd.exploration.exploration_for`). MPPI computes
+    on ``device``.
     """
     console = console or Console(stderr=True)
     models = TrainedModels.from_bundle(Bundle.open(bundle_dir)) if bundle_dir is not None else None
@@ -451,7 +476,9 @@ def drive(
         def adaptation_log() -> Log:
             if log is not None:
                 return read_log(log)
-            drive_log = explore(link, patch, explore_s, vehicle_config=config, console=console)
+            drive_log = explore(
+                link, patch, explore_s, vehicle_config=config, console=console, exploration=exploration
+            )
             files["explore"] = str(write_log(out / "explore.npz", drive_log))
             return drive_log
 

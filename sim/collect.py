@@ -98,7 +98,7 @@ def record(
     """
     rng = np.random.default_rng(job.seed)
     exploration = exploration_for(sim.params.steering)
-    pivots = sim.params.steering == "skid"
+    pivots = sim.params.pivots
     world = sim.world
     half = world.spec.size_m / 2
     target = round(job.minutes * 60 / DT)

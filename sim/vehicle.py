@@ -189,6 +189,12 @@ class VehicleParams(BaseModel):
     settle_s: float = Field(default=0.5, ge=0)  # s, simulated after a reset before time starts
     rollover_up_z: float = Field(default=0.3)  # rolled over when the chassis up-axis z falls below this
 
+    @property
+    def pivots(self) -> bool:
+        """Whether the vehicle turns on the spot (skid steering), so that its rotation is progress to a
+        stuck rule (:class:`vertiakd.config.StuckRule`)."""
+        return self.steering == "skid"
+
     @model_validator(mode="after")
     def _tracks_skid_steer(self) -> VehicleParams:
         # Tracks have no knuckles to steer with, and side duties need one motor per side.

@@ -228,6 +228,8 @@ def test_tracked_parameters_must_fit_together():
     with pytest.raises(ValueError, match="at least 2 road wheels per side, got road_wheels=1"):
         tracked(1)
     assert wheel_offsets(tracked(3)).shape == (6, 2)
+    # Only the skid-steered platform turns on the spot, which the stuck rules count as progress.
+    assert [name for name in PLATFORMS if platform(name).pivots] == ["tracked"]
 
 
 def test_skid_steering_turns_by_scrubbing_and_pivots_on_the_spot(flat):

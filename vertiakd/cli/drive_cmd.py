@@ -47,6 +47,12 @@ def drive(
     workers: int = MPPI_WORKERS,
     time_limit: float = typer.Option(60.0, "--time-limit", help="s of vehicle time to reach the goal"),
     cautious: bool = typer.Option(False, "--cautious", help="penalise the model's predictive variance"),
+    steering: str = typer.Option(
+        "ackermann",
+        "--steering",
+        help="how the vehicle steers: ackermann, or skid (it explores at a skid-steered vehicle's speeds, "
+        "and turning on the spot is not being stuck)",
+    ),
     threads: int = typer.Option(1, "--threads", help="torch threads (the vehicle may share the cores)"),
     preset_name: str = typer.Option("quick", "--preset", help="patch size of the exploration log"),
     device: str = DEVICE,
@@ -67,10 +73,15 @@ def drive(
     from client.vehicle_client import NavigationConfig
     from client.vehicle_client import drive as run_drive
     from vertiakd.config import VehicleConfig
+    from vertiakd.exploration import exploration_for
     from vertiakd.wire import DEFAULT_ENDPOINT, check_vehicle_id
 
     console = Console(stderr=True)
     on = device_arg(device)
+    try:
+        exploration = exploration_for(steering)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--steering") from exc
     key = _api_key()
     try:
         check_vehicle_id(vehicle_id)
@@ -80,6 +91,7 @@ def drive(
             mppi=MPPIConfig(samples=samples, horizon=horizon, workers=workers),
             time_limit_s=time_limit,
             cautious=cautious,
+            pivots=steering == "skid",
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
@@ -108,6 +120,7 @@ def drive(
             console=console,
             on_prior=show_prior,
             device=on,
+            exploration=exploration,
         )
     except Exception as exc:
         if (code := ExitCode.for_error(exc)) is None:

@@ -91,8 +91,10 @@ class NavigationSettings:
         return MODES | {f"cautious-{w:g}": Mode(adapt=True, uncertainty_weight=w) for w in self.cautious}
 
     def navigation(
-        self, path: ReferencePath, mppi_seed: int, mode: Mode = MODES["adapted"]
+        self, path: ReferencePath, mppi_seed: int, mode: Mode = MODES["adapted"], *, pivots: bool = False
     ) -> NavigationConfig:
+        """The client's configuration for one run on ``path``; ``pivots``: the vehicle turns on the spot
+        (:attr:`sim.vehicle.VehicleParams.pivots`)."""
         mppi = MPPIConfig(
             samples=self.samples,
             horizon=self.horizon,
@@ -103,7 +105,11 @@ class NavigationSettings:
         weight = mode.uncertainty_weight
         cost = NavigationCostConfig() if weight is None else NavigationCostConfig(uncertainty_weight=weight)
         return NavigationConfig(
-            mppi=mppi, cost=cost, cautious=weight is not None, time_limit_s=self.time_limit_s(path)
+            mppi=mppi,
+            cost=cost,
+            cautious=weight is not None,
+            time_limit_s=self.time_limit_s(path),
+            pivots=pivots,
         )
 
 

@@ -154,7 +154,7 @@ def navigate_world(
                 models,
                 prior.alpha_prior,
                 adapt=spec.adapt,
-                config=settings.navigation(path, plan.mppi_seed, spec),
+                config=settings.navigation(path, plan.mppi_seed, spec, pivots=params.pivots),
                 console=quiet,
                 device=settings.device,
             )
