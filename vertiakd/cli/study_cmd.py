@@ -70,6 +70,7 @@ from vertiakd.cli import study_library_cmd, study_model_cmd, study_simulator_cmd
 study_app.command("divergence")(study_simulator_cmd.divergence)
 study_app.command("identification")(study_library_cmd.identification)
 study_app.command("transfer")(study_library_cmd.transfer)
+study_app.command("probe")(study_library_cmd.probe)
 study_app.command("history")(study_model_cmd.history)
 study_app.command("heterogeneity")(study_simulator_cmd.heterogeneity)
 study_app.command("platforms")(study_simulator_cmd.platforms)

@@ -1,7 +1,8 @@
 """``vertiakd study identification`` (descriptor identification on the training fleet,
-:mod:`vertiakd.experiments.identification`) and ``vertiakd study transfer`` (leave one training
-vehicle out of the library, :mod:`vertiakd.experiments.transfer`): the studies of a trained library's
-descriptors and weights."""
+:mod:`vertiakd.experiments.identification`), ``vertiakd study transfer`` (leave one training vehicle
+out of the library, :mod:`vertiakd.experiments.transfer`) and ``vertiakd study probe`` (does the
+embedding carry the vehicle, :mod:`vertiakd.experiments.probe`): the studies of a trained library's
+embeddings, descriptors and weights."""
 
 from __future__ import annotations
 
@@ -161,3 +162,34 @@ def transfer(
         "rows": rows,
     }
     _write_study(console, out, "transfer", doc, lambda path: plot(rows, path))
+
+
+def probe(
+    bundle_dir: Path = typer.Option(Path("bundles/quick"), "--bundle", help="the library to study"),
+    data: Path = typer.Option(..., "--data", help="a dataset of one log per vehicle and world"),
+    vehicle: list[str] = typer.Option([], "--vehicle", help="a vehicle id to keep; repeat (default: all)"),
+    out: Path = typer.Option(Path("runs/probe"), "--out", help="folder for probe.json, .png, report.md"),
+    seed: int = typer.Option(0, "--seed", help="seed of the probes"),
+) -> None:
+    """Does the library's embedding carry the vehicle? A linear probe names the vehicle of each window,
+    trained on the other worlds, from the embedding z^u and from the window's own statistics."""
+    from rich.console import Console
+
+    from vertiakd.bundle import Bundle
+    from vertiakd.dataset import Dataset
+    from vertiakd.experiments.probe import plot, probe_study, report
+    from vertiakd.prior import PriorEngine
+
+    console = Console()
+    with _exit_2_on_bad_input(console):
+        bundle = Bundle.open(bundle_dir)
+        doc = probe_study(PriorEngine.from_bundle(bundle), Dataset.load(data).logs, vehicle, seed)
+    doc |= {"data": str(data), "training_data": _is_training_data(console, bundle, data)}
+    mean = doc["mean_accuracy"]
+    console.print(
+        f"vehicle identified in an unseen world: embedding {mean['embedding']:.3f}, window statistics "
+        f"{mean['window']:.3f}, chance {doc['mean_chance']:.3f} (mean over {len(doc['worlds'])} worlds)"
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.md").write_text(report(doc))
+    _write_study(console, out, "probe", doc, lambda path: plot(doc, path), f" and {out / 'report.md'}")
