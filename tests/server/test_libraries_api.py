@@ -114,7 +114,7 @@ def test_a_worker_without_a_library_serves_the_first_activation_at_once(make_fle
 def test_requests_during_a_workers_first_library_load_wait_for_it(make_fleet, monkeypatch):
     """Two vehicles asking at once: the second request arrives while the first loads the library (seconds
     on a busy machine); it waits for that load instead of answering 409 (fleet runs saw it)."""
-    from server.active import ActiveLibrary
+    from server.active import NO_LIBRARY_CHECK_S, ActiveLibrary
 
     fleet = make_fleet(active=False, active_check_s=3600.0, socket=True)
     loading, release = threading.Event(), threading.Event()
@@ -127,6 +127,9 @@ def test_requests_during_a_workers_first_library_load_wait_for_it(make_fleet, mo
 
     monkeypatch.setattr(ActiveLibrary, "load", slow_load)
     fleet.registry.publish_library(fleet.bundles[0], activate=True)
+    # The worker read the registry at start-up; a request within NO_LIBRARY_CHECK_S of that read would be
+    # answered without a load (the full suite got there in time and waited 30 s for a load never begun).
+    time.sleep(NO_LIBRARY_CHECK_S)
     log = make_test_log(600, seed=1)
     with fleet.client("vehicle") as first, fleet.client("vehicle") as second, ThreadPoolExecutor(2) as pool:
         ahead = pool.submit(post_prior, first, log)
