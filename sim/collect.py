@@ -43,7 +43,7 @@ from vertiakd.dataset import (
 )
 from vertiakd.exploration import exploration_for, steer_home
 from vertiakd.frames import relative_motion, wrap_angle
-from vertiakd.logs import Log, LogMeta, write_log
+from vertiakd.logs import PLATFORM_KEY, Log, LogMeta, write_log
 from vertiakd.recording import Transition, transitions_log
 
 EDGE_MARGIN_M = 3.0  # the exploration guard steers home this close to the map edge
@@ -164,7 +164,7 @@ def record(
         episode_end=ends,
         # Named only when it is not the fleet's four-wheeler, so that those logs stay as they were.
         extra={"seed": job.seed, "world_spec": world.spec.model_dump(mode="json")}
-        | ({"platform": job.platform} if job.platform != DEFAULT_PLATFORM else {}),
+        | ({PLATFORM_KEY: job.platform} if job.platform != DEFAULT_PLATFORM else {}),
     )
     return transitions_log(meta, rows)
 

@@ -86,6 +86,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sim.terrain import World
 from vertiakd.config import MAX_SPEED_MPS, MAX_STEER_RAD, VehicleConfig
+from vertiakd.exploration import pivots
 
 # The simulator's physics version: logs, world specs and bundles carry it, so data from another
 # physics is named and refused instead of mixed (2: DC-motor drive, compliant tyres, smooth friction;
@@ -191,9 +192,8 @@ class VehicleParams(BaseModel):
 
     @property
     def pivots(self) -> bool:
-        """Whether the vehicle turns on the spot (skid steering), so that its rotation is progress to a
-        stuck rule (:class:`vertiakd.config.StuckRule`)."""
-        return self.steering == "skid"
+        """Whether the vehicle turns on the spot (:func:`vertiakd.exploration.pivots`)."""
+        return pivots(self.steering)
 
     @model_validator(mode="after")
     def _tracks_skid_steer(self) -> VehicleParams:
@@ -404,6 +404,15 @@ def drive_actuators(params: VehicleParams) -> list[str]:
     return [f"drive_{a}" for a in AXLES]
 
 
+def _motor(name: str, target: str, stall: float, omega_0: float) -> str:
+    """MJCF of a DC motor on ``target`` (a joint's or a tendon's attribute) taking a duty in [-1, 1]:
+    torque = stall * duty - (stall / omega_0) * omega, capped at the stall torque."""
+    return (
+        f'<general name="{name}" {target} gainprm="{stall}" biastype="affine" '
+        f'biasprm="0 0 {-stall / omega_0}" ctrlrange="-1 1" forcerange="{-stall} {stall}"/>'
+    )
+
+
 def _tracks(p: VehicleParams, omega_0: float) -> tuple[str, str]:
     """(actuator MJCF, tendon and equality MJCF) of the tracks: a side motor on the mean speed of the
     side's road wheels, and every road wheel locked to the side's front one."""
@@ -412,11 +421,7 @@ def _tracks(p: VehicleParams, omega_0: float) -> tuple[str, str]:
     # gets the four-wheeler's drive torque at equal wheel speeds whatever n.
     stall = 2 * p.stall_torque
     n = p.road_wheels
-    motors = "".join(
-        f'<general name="drive_{side}" tendon="track_{side}" gainprm="{stall}" biastype="affine" '
-        f'biasprm="0 0 {-stall / omega_0}" ctrlrange="-1 1" forcerange="{-stall} {stall}"/>'
-        for side in SIDES
-    )
+    motors = "".join(_motor(f"drive_{side}", f'tendon="track_{side}"', stall, omega_0) for side in SIDES)
     wheels = wheel_names(p)
     tendons = "".join(
         f'<fixed name="track_{side}">'
@@ -434,25 +439,15 @@ def _tracks(p: VehicleParams, omega_0: float) -> tuple[str, str]:
 
 def _drivetrain(p: VehicleParams, omega_0: float) -> tuple[str, str]:
     """(actuator MJCF, tendon and equality MJCF) of the drivetrain (module docstring)."""
-    # DC motor: torque = stall * duty - (stall / omega_0) * omega, capped at the stall torque.
     if p.drivetrain == "tracks":
         return _tracks(p, omega_0)
     if p.drivetrain == "independent":
-        motors = "".join(
-            f'<general name="drive_{n}" joint="wheel_{n}" gainprm="{p.stall_torque}" biastype="affine" '
-            f'biasprm="0 0 {-p.stall_torque / omega_0}" ctrlrange="-1 1" '
-            f'forcerange="{-p.stall_torque} {p.stall_torque}"/>'
-            for n in WHEELS
-        )
+        motors = "".join(_motor(f"drive_{n}", f'joint="wheel_{n}"', p.stall_torque, omega_0) for n in WHEELS)
         return motors, ""
     # Tendon force F puts 0.5 F on each wheel and the tendon moves at the wheels' mean speed: F of two
     # wheel motors, 2 stall (duty - mean omega / omega_0), gives each wheel one motor's torque.
     stall = 2 * p.stall_torque
-    motors = "".join(
-        f'<general name="drive_{a}" tendon="axle_{a}" gainprm="{stall}" biastype="affine" '
-        f'biasprm="0 0 {-stall / omega_0}" ctrlrange="-1 1" forcerange="{-stall} {stall}"/>'
-        for a in AXLES
-    )
+    motors = "".join(_motor(f"drive_{a}", f'tendon="axle_{a}"', stall, omega_0) for a in AXLES)
     tendons = "".join(
         f'<fixed name="axle_{a}"><joint joint="wheel_{left}" coef="0.5"/>'
         f'<joint joint="wheel_{right}" coef="0.5"/></fixed>'

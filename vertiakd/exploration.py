@@ -95,6 +95,12 @@ EXPLORATIONS: dict[str, type[SinusoidalExploration]] = {
 STEERING_EXPLORATION = {"ackermann": "sinusoidal", "skid": "skid"}
 
 
+def pivots(steering: str) -> bool:
+    """Whether a vehicle steered by ``steering`` turns on the spot (skid steering), so that its rotation
+    counts as progress to a stuck rule (:class:`vertiakd.config.StuckRule`)."""
+    return steering == "skid"
+
+
 def exploration_for(steering: str) -> type[SinusoidalExploration]:
     """The exploration of a vehicle steered by ``steering`` (a key of :data:`STEERING_EXPLORATION`)."""
     if steering not in STEERING_EXPLORATION:

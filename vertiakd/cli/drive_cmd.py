@@ -73,7 +73,7 @@ def drive(
     from client.vehicle_client import NavigationConfig
     from client.vehicle_client import drive as run_drive
     from vertiakd.config import VehicleConfig
-    from vertiakd.exploration import exploration_for
+    from vertiakd.exploration import exploration_for, pivots
     from vertiakd.wire import DEFAULT_ENDPOINT, check_vehicle_id
 
     console = Console(stderr=True)
@@ -91,7 +91,7 @@ def drive(
             mppi=MPPIConfig(samples=samples, horizon=horizon, workers=workers),
             time_limit_s=time_limit,
             cautious=cautious,
-            pivots=steering == "skid",
+            pivots=pivots(steering),
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc

@@ -11,6 +11,7 @@ import typer
 from vertiakd.cli import DEVICE, MPPI_WORKERS, app, device_arg, use_cores
 
 if TYPE_CHECKING:
+    from vertiakd.bundle import Bundle
     from vertiakd.experiments.common import NovelVehicle
 
 eval_app = typer.Typer(help="Evaluate a trained library (the paper's experiments).", no_args_is_help=True)
@@ -28,6 +29,16 @@ def novel_vehicles(configs: list[str], platforms: list[str]) -> list[NovelVehicl
     return [NovelVehicle(VehicleConfig.parse(v)) for v in configs] + [
         NovelVehicle.of_platform(name) for name in platforms
     ]
+
+
+def _library_of(bundle: Path, preset_name: str) -> Bundle:
+    """The library at ``bundle``; ValueError when it was trained with another preset than ``preset_name``."""
+    from vertiakd.bundle import Bundle
+
+    library = Bundle.open(bundle)
+    if library.manifest.preset != preset_name:
+        raise ValueError(f"{bundle} is a {library.manifest.preset} library, not {preset_name}")
+    return library
 
 
 @eval_app.command("prediction")
@@ -377,7 +388,6 @@ def all_tables(
     IV and V run on the platform library with a novel platform, its configuration absent."""
     from rich.console import Console
 
-    from vertiakd.bundle import Bundle
     from vertiakd.cli.train_cmd import ensure_fleet_data
     from vertiakd.config import VehicleConfig, preset
     from vertiakd.experiments.common import NovelVehicle
@@ -395,9 +405,7 @@ def all_tables(
     if platform_bundle is None and not part:
         console.print("Tables IV and V skipped: no platform library (--platform-bundle)")
     try:
-        library = Bundle.open(bundle)
-        if library.manifest.preset != preset_name:
-            raise ValueError(f"{bundle} is a {library.manifest.preset} library, not {preset_name}")
+        library = _library_of(bundle, preset_name)
         cfg = preset(preset_name)
         if "table2" in parts:  # the baselines train on the fleet's data; no other part reads it
             ensure_fleet_data(
@@ -416,11 +424,7 @@ def all_tables(
             platform_novel=tuple(NovelVehicle.of_platform(name) for name in novel_platform),
         )
         if platform_bundle is not None and any(p in PLATFORM_PARTS for p in parts):
-            platforms = Bundle.open(platform_bundle)
-            if platforms.manifest.preset != preset_name:
-                raise ValueError(
-                    f"{platform_bundle} is a {platforms.manifest.preset} library, not {preset_name}"
-                )
+            _library_of(platform_bundle, preset_name)
         doc = run_suite(
             bundle,
             data,

@@ -71,6 +71,24 @@ class NovelVehicle:
         }
 
 
+def configuration_absent(record: dict[str, Any]) -> bool:
+    """Whether a results document's vehicle record (:meth:`NovelVehicle.describe` in it) withholds the
+    configuration, as for a platform; records from before platforms name none and count as given."""
+    return record.get("configuration", "") is None
+
+
+def absent_configuration_lines(record: dict[str, Any], consequence: str) -> list[str]:
+    """A report's paragraph on a vehicle record whose configuration is absent, ending in ``consequence``
+    (what that means for the experiment); none for a vehicle whose configuration is given."""
+    if not configuration_absent(record):
+        return []
+    return [
+        f"Platform `{record['platform']}`, driven at {record['simulated_configuration']}; its configuration "
+        f"is absent: {consequence}",
+        "",
+    ]
+
+
 def novel_vehicle(vehicle: VehicleConfig | NovelVehicle) -> NovelVehicle:
     """A bare configuration is the fleet's four-wheeler with its configuration known."""
     return vehicle if isinstance(vehicle, NovelVehicle) else NovelVehicle(vehicle)

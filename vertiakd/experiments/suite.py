@@ -118,7 +118,7 @@ def run_suite(
     if platform_bundle is None and (asked := [p for p in parts if p in PLATFORM_PARTS]):
         raise ValueError(
             f"{', '.join(asked)} need a library trained on a fleet of platforms: vertiakd collect "
-            "--platform NAME ... then vertiakd train (README, 'The platform experiment')"
+            "--platform NAME ... then vertiakd train (README, 'Tables IV and V')"
         )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ import numpy as np
 
 from client.costs import NAMED_PATHS
 from vertiakd.config import DT
+from vertiakd.experiments.common import absent_configuration_lines, configuration_absent
 from vertiakd.experiments.navigation.settings import ROLES
 from vertiakd.experiments.statistics import mcnemar_exact
 
@@ -30,7 +31,7 @@ def _opt(value: float | None, fmt: str = ".3f") -> str:
 def _prior_path(vehicles: list[dict[str, Any]]) -> str:
     """Which prior the vehicles get: conditional where their configuration is known (a platform's is
     absent: ``configuration`` None), unconditional where it is not."""
-    absent = [v["vehicle_id"] for v in vehicles if v.get("configuration", "") is None]
+    absent = [v["vehicle_id"] for v in vehicles if configuration_absent(v)]
     if not absent:
         return "configuration given"
     if len(absent) == len(vehicles):
@@ -87,12 +88,9 @@ def render_report(results: dict[str, Any]) -> str:
         lines += [f"## {v['label']} ({v['vehicle_id']})", ""]
         if v["out_of_training_range"]:
             lines += ["Outside the training ranges: " + "; ".join(v["out_of_training_range"]), ""]
-        if v.get("configuration", "") is None:
-            lines += [
-                f"Platform `{v['platform']}`, driven at {v['simulated_configuration']}; its configuration is "
-                "absent: the prior is the unconditional one and the client never sees a configuration.",
-                "",
-            ]
+        lines += absent_configuration_lines(
+            v, "the prior is the unconditional one and the client never sees a configuration."
+        )
         lines += [
             "| | " + " | ".join(spec["label"] for spec in modes.values()) + " |",
             "|---" * (len(modes) + 1) + "|",

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from vertiakd.experiments.common import MODES
+from vertiakd.experiments.common import MODES, absent_configuration_lines
 from vertiakd.experiments.prediction.acceptance import horizon_diagnosis, shorter_horizons
 from vertiakd.experiments.prediction.settings import model_key
 
@@ -60,12 +60,9 @@ def render_report(results: dict[str, Any]) -> str:
         ]
         if v["out_of_training_range"]:
             lines += ["Outside the training ranges: " + "; ".join(v["out_of_training_range"]), ""]
-        if v.get("configuration", "") is None:
-            lines += [
-                f"Platform `{v['platform']}`, driven at {v['simulated_configuration']}; its configuration is "
-                "absent: no prior sees one, so only the unconditional (no config) path is scored.",
-                "",
-            ]
+        lines += absent_configuration_lines(
+            v, "no prior sees one, so only the unconditional (no config) path is scored."
+        )
         lines += [
             "| Configuration | Model | SWD | Weight | Pose MSE ± std | x_{t+1} MSE ± std |",
             "|---|---|---|---|---|---|",
